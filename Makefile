@@ -1,0 +1,47 @@
+# Set-up and entry points. `make test` and `make demo` do all of the set-up on a fresh machine:
+# Debian packages (EGL/Mesa for headless rendering, Node.js for the independent glTF checkers),
+# a virtual environment with the pinned Python dependencies, and the pinned npm test tools.
+
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+DEBIAN_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri nodejs npm
+CONFIG ?= experiments/configs/demo.py
+WORKDIR ?= workdirs/$(notdir $(basename $(CONFIG)))
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+.PHONY: setup system-deps test demo train bench clean
+
+setup: system-deps $(STAMP) node_modules/.installed
+
+system-deps:
+	@missing=""; for p in $(DEBIAN_PACKAGES); do \
+	  dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:$$missing"; \
+	  $(SUDO) apt-get update -qq && $(SUDO) env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+	fi
+
+$(STAMP): pyproject.toml requirements.lock
+	@[ -x $(PY) ] || $(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip==26.3 || true
+	$(PY) -m pip install -q -r requirements.lock
+	$(PY) -m pip install -q --no-deps -e .
+	@touch $@
+
+node_modules/.installed: package.json package-lock.json
+	npm ci --no-audit --no-fund --silent
+	@touch $@
+
+test: setup
+	$(PY) -m pytest -q tests
+
+demo: setup
+	$(PY) -m blarm_jax.demo
+
+train: setup
+	$(PY) -m blarm_jax.train --config $(CONFIG) --workdir $(WORKDIR)
+
+clean:
+	rm -rf $(VENV) node_modules out
