@@ -1,0 +1,165 @@
+"""The training input pipeline: prepared shards -> seeded, per-process, fixed-shape batches (grain).
+
+A prepared dataset is a folder with `manifest.json` and ArrayRecord shards (written by `blarm_jax.data.prepare`).
+Each record is one training example, an `.npz` byte string (no pickle) with
+
+  frames        (T,H,W,3) uint8    the rendered video
+  points        (N,3)     float32  surface samples of the canonical (first, normalized) frame
+  normals       (N,3)     float32  their normals
+  trajectories  (T,N,3)   float32  ground-truth positions of those samples in every frame
+  part_labels   (N,)      int32    optional, the synthetic generator's ground-truth part of each sample
+  part_features (N,P)     float    optional, PartField features of the samples
+  video_tokens  (T,K,C)   float16  optional, cached frozen video-encoder tokens (replace `frames`)
+  shape_tokens  (M,C)     float16  optional, cached frozen shape-encoder tokens
+
+The order of operations (and so the batch order) is fully determined by the seed: a global shuffle that is
+re-seeded every epoch, then each process takes every `process_count`-th example starting at its index, then a
+per-example augmentation seeded by (seed, index), then fixed-size batches. The iterator's `get_state()` /
+`set_state()` restore the exact position, which the training checkpoints save.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+from typing import Any, Iterator, Mapping
+
+import grain
+import numpy as np
+
+from blarm_jax.errors import UserError
+
+MANIFEST = "manifest.json"
+FLOAT_KEYS = ("points", "normals", "trajectories", "part_features", "video_tokens", "shape_tokens")
+
+
+def encode_example(example: Mapping[str, np.ndarray]) -> bytes:
+  """One example -> `.npz` bytes (uncompressed: frames are already small and decode speed matters)."""
+  buf = io.BytesIO()
+  np.savez(buf, **{k: np.asarray(v) for k, v in example.items()})
+  return buf.getvalue()
+
+
+def decode_example(record: bytes) -> dict[str, np.ndarray]:
+  with np.load(io.BytesIO(record), allow_pickle=False) as z:
+    return {k: z[k] for k in z.files}
+
+
+def read_manifest(data_dir: str | os.PathLike) -> dict[str, Any]:
+  path = os.path.join(data_dir, MANIFEST)
+  if not os.path.isfile(path):
+    raise UserError(f"not a prepared dataset (no {MANIFEST}); run `python -m blarm_jax.data.prepare` first", data_dir)
+  try:
+    with open(path) as f:
+      manifest = json.load(f)
+  except (OSError, json.JSONDecodeError) as e:
+    raise UserError(f"unreadable manifest ({e})", path) from None
+  for key in ("shards", "num_examples"):
+    if key not in manifest:
+      raise UserError(f"manifest has no '{key}'", path)
+  return manifest
+
+
+def shard_paths(data_dir: str | os.PathLike, split: str = "train") -> list[str]:
+  manifest = read_manifest(data_dir)
+  paths = [os.path.join(data_dir, s["file"]) for s in manifest["shards"] if s.get("split", "train") == split]
+  if not paths:
+    raise UserError(f"no shards of split '{split}'", os.path.join(data_dir, MANIFEST))
+  for p in paths:
+    if not os.path.isfile(p):
+      raise UserError("shard listed in the manifest is missing", p)
+  return paths
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+  """What the pipeline does to each example. `num_points` <= the stored count: a random subset per example."""
+
+  batch_size: int = 8  # global batch size; each process reads batch_size // process_count
+  num_points: int | None = None
+  seed: int = 0
+  shuffle: bool = True
+  num_epochs: int | None = None  # None: repeat forever
+  brightness: float = 0.1  # colour jitter of the frames, uniform in [-b, b] (fraction of 255)
+  contrast: float = 0.1  # uniform in [1-c, 1+c] about the frame mean
+  num_workers: int = 0  # grain worker processes (0: in-process)
+  use_cached_features: bool = False  # drop `frames` and read `video_tokens` / `shape_tokens` instead
+
+
+class _Augment(grain.transforms.RandomMap):
+  """Colour jitter of the frames and a random subset of points; geometry is never changed (it is supervised)."""
+
+  def __init__(self, cfg: PipelineConfig):
+    self.cfg = cfg
+
+  def random_map(self, example: dict[str, np.ndarray], rng: np.random.Generator) -> dict[str, np.ndarray]:
+    cfg = self.cfg
+    out = dict(example)
+    if cfg.use_cached_features:
+      out.pop("frames", None)
+    elif "frames" in out and (cfg.brightness > 0 or cfg.contrast > 0):
+      frames = out["frames"].astype(np.float32)
+      gain = rng.uniform(1 - cfg.contrast, 1 + cfg.contrast)
+      shift = rng.uniform(-cfg.brightness, cfg.brightness) * 255.0
+      mean = frames.mean()
+      out["frames"] = np.clip((frames - mean) * gain + mean + shift, 0, 255).astype(np.uint8)
+    if not cfg.use_cached_features:
+      out.pop("video_tokens", None)
+      out.pop("shape_tokens", None)
+    n = out["points"].shape[0]
+    if cfg.num_points is not None:
+      if cfg.num_points > n:
+        raise ValueError(f"num_points={cfg.num_points} exceeds the {n} points stored per example")
+      keep = np.sort(rng.choice(n, size=cfg.num_points, replace=False))
+      for key in ("points", "normals", "part_labels", "part_features"):
+        if key in out:
+          out[key] = out[key][keep]
+      out["trajectories"] = out["trajectories"][:, keep]
+    for key in FLOAT_KEYS:
+      if key in out:
+        out[key] = out[key].astype(np.float32)
+    return out
+
+
+class _Decode(grain.transforms.Map):
+  def map(self, record: bytes) -> dict[str, np.ndarray]:
+    return decode_example(record)
+
+
+def make_dataset(
+    data_dir: str | os.PathLike,
+    cfg: PipelineConfig,
+    *,
+    split: str = "train",
+    process_index: int = 0,
+    process_count: int = 1,
+) -> grain.IterDataset:
+  """The per-process dataset of batches of `cfg.batch_size // process_count` examples."""
+  if cfg.batch_size % process_count:
+    raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the {process_count} processes")
+  source = grain.sources.ArrayRecordDataSource(shard_paths(data_dir, split))
+  ds = grain.MapDataset.source(source)
+  if cfg.shuffle:
+    ds = ds.shuffle(seed=cfg.seed)
+  ds = ds.repeat(cfg.num_epochs)
+  ds = ds[process_index::process_count]
+  ds = ds.map(_Decode()).random_map(_Augment(cfg), seed=cfg.seed + 1)
+  ds = ds.batch(cfg.batch_size // process_count, drop_remainder=True)
+  it_ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=2, prefetch_buffer_size=4))
+  if cfg.num_workers > 0:
+    it_ds = it_ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=cfg.num_workers))
+  return it_ds
+
+
+def make_iterator(data_dir, cfg: PipelineConfig, **kwargs) -> Iterator[dict[str, np.ndarray]]:
+  """An iterator with `get_state()` / `set_state(state)` for exact resume."""
+  return iter(make_dataset(data_dir, cfg, **kwargs))
+
+
+def load_split(data_dir: str | os.PathLike, split: str, limit: int | None = None) -> list[dict[str, np.ndarray]]:
+  """All examples of a (small) split in stored order, e.g. the held-out split for periodic evaluation."""
+  source = grain.sources.ArrayRecordDataSource(shard_paths(data_dir, split))
+  n = len(source) if limit is None else min(limit, len(source))
+  return [decode_example(source[i]) for i in range(n)]
