@@ -1,0 +1,297 @@
+"""Video input and preview output: video files and frame folders in, H.264 mp4 out.
+
+Frames are `(T, H, W, 3) uint8` RGB everywhere. Video files (mp4, mov, avi, webm, mkv, m4v) are decoded with PyAV;
+frame folders hold one image per frame (png, jpg, ...), ordered naturally (`frame_2` before `frame_10`); a single
+image file is a one-frame video. RGBA frames keep their alpha through `read_frames_with_alpha`. Previews are
+written as H.264 (libx264, yuv420p) mp4 files that browsers play, atomically.
+"""
+
+from __future__ import annotations
+
+import fractions
+import math
+import os
+import re
+
+import av
+import cv2
+import numpy as np
+
+from blarm_jax.errors import UserError
+from blarm_jax.io import atomic
+
+VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".webm", ".mkv", ".m4v")
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
+DEFAULT_FOLDER_FPS = 24.0
+
+
+def natural_key(name: str) -> list:
+  """Sort key that orders embedded numbers by value: `frame_2` < `frame_10`."""
+  return [(0, int(part), "") if part.isdigit() else (1, 0, part.lower()) for part in re.split(r"(\d+)", name) if part]
+
+
+def list_frame_files(folder: str | os.PathLike) -> list[str]:
+  """The image files of a frame folder, naturally sorted; hidden files are skipped."""
+  folder = os.fspath(folder)
+  names = [n for n in os.listdir(folder)
+           if not n.startswith(".") and os.path.splitext(n)[1].lower() in IMAGE_EXTENSIONS
+           and os.path.isfile(os.path.join(folder, n))]
+  return [os.path.join(folder, n) for n in sorted(names, key=natural_key)]
+
+
+def _read_image(path: str) -> tuple[np.ndarray, np.ndarray | None]:
+  """One image as (H, W, 3) uint8 RGB and its (H, W) uint8 alpha (None without an alpha channel)."""
+  try:
+    data = np.fromfile(path, dtype=np.uint8)
+  except OSError as e:
+    raise UserError(f"cannot read frame ({e.strerror})", path) from None
+  image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+  if image is None:
+    raise UserError("not a readable image", path)
+  if image.dtype == np.uint16:
+    image = (image >> 8).astype(np.uint8)
+  elif image.dtype != np.uint8:
+    raise UserError(f"unsupported image sample type {image.dtype}", path)
+  if image.ndim == 2:
+    return np.repeat(image[..., None], 3, axis=-1), None
+  if image.shape[-1] == 4:
+    return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB), np.ascontiguousarray(image[..., 3])
+  if image.shape[-1] == 3:
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB), None
+  raise UserError(f"unsupported number of channels {image.shape[-1]}", path)
+
+
+def _read_folder(folder: str, files: list[str], max_frames: int | None):
+  if max_frames is not None:
+    files = files[:max_frames]
+  frames, alphas = [], []
+  for file in files:
+    rgb, alpha = _read_image(file)
+    if frames and rgb.shape != frames[0].shape:
+      raise UserError(f"frame size {rgb.shape[1]}x{rgb.shape[0]} differs from the first frame's "
+                      f"{frames[0].shape[1]}x{frames[0].shape[0]}", file)
+    frames.append(rgb)
+    alphas.append(alpha)
+  if not frames:
+    raise UserError(f"no frames (no {', '.join(IMAGE_EXTENSIONS)} files)", folder)
+  alpha = None
+  if any(a is not None for a in alphas):
+    full = np.full(frames[0].shape[:2], 255, np.uint8)
+    alpha = np.stack([full if a is None else a for a in alphas])
+  return np.stack(frames), alpha
+
+
+def _reason(error: Exception) -> str:
+  """The decoder's own words, without the path it repeats."""
+  return getattr(error, "strerror", None) or type(error).__name__
+
+
+def _read_video_file(path: str, max_frames: int | None):
+  try:
+    container = av.open(path)
+  except (av.FFmpegError, OSError, UnicodeDecodeError) as e:
+    raise UserError(f"not a readable video ({_reason(e)})", path) from None
+  with container:
+    if not container.streams.video:
+      raise UserError("no frames (the file has no video stream)", path)
+    stream = container.streams.video[0]
+    rate = stream.average_rate or stream.guessed_rate or stream.base_rate
+    fps = float(rate) if rate else DEFAULT_FOLDER_FPS
+    pix_fmt = stream.codec_context.pix_fmt
+    has_alpha = False
+    if pix_fmt:
+      fmt = av.VideoFormat(pix_fmt)
+      has_alpha = len(fmt.components) in (2, 4) and not fmt.has_palette
+    frames, alphas = [], []
+    try:
+      for frame in container.decode(stream):
+        if has_alpha:
+          rgba = frame.to_ndarray(format="rgba")
+          frames.append(np.ascontiguousarray(rgba[..., :3]))
+          alphas.append(np.ascontiguousarray(rgba[..., 3]))
+        else:
+          frames.append(frame.to_ndarray(format="rgb24"))
+        if max_frames is not None and len(frames) >= max_frames:
+          break
+    except av.FFmpegError as e:
+      if not frames:
+        raise UserError(f"not a readable video ({_reason(e)})", path) from None
+      # A damaged tail: keep the frames that decoded.
+  if not frames:
+    raise UserError("no frames (the video stream decodes to nothing)", path)
+  return np.stack(frames), (np.stack(alphas) if has_alpha else None), fps
+
+
+def read_frames_with_alpha(path: str | os.PathLike, *, max_frames: int | None = None,
+                           folder_fps: float = DEFAULT_FOLDER_FPS) -> tuple[np.ndarray, np.ndarray | None, float]:
+  """Reads a video file, a frame folder or one image.
+
+  Returns:
+    `(frames_TxHxWx3 uint8 RGB, alpha_TxHxW uint8 or None, fps)`. Folders and images have no frame rate of their
+    own and report `folder_fps`. Alpha is present when the frames carry it (RGBA images, video with an alpha pixel
+    format); folder frames without alpha then count as opaque.
+  """
+  path = os.fspath(path)
+  if max_frames is not None and max_frames < 1:
+    raise UserError(f"max_frames must be at least 1, got {max_frames}", path)
+  if not os.path.exists(path):
+    raise UserError("no such file or folder", path)
+  if os.path.isdir(path):
+    try:
+      files = list_frame_files(path)
+    except OSError as e:
+      raise UserError(f"cannot list the frame folder ({e.strerror})", path) from None
+    frames, alpha = _read_folder(path, files, max_frames)
+    return frames, alpha, float(folder_fps)
+  if os.path.splitext(path)[1].lower() in IMAGE_EXTENSIONS:
+    frames, alpha = _read_folder(path, [path], max_frames)
+    return frames, alpha, float(folder_fps)
+  return _read_video_file(path, max_frames)
+
+
+def read_video(path: str | os.PathLike, *, max_frames: int | None = None,
+               folder_fps: float = DEFAULT_FOLDER_FPS) -> tuple[np.ndarray, float]:
+  """`(frames_TxHxWx3 uint8 RGB, fps)` of a video file, a frame folder or one image (see `read_frames_with_alpha`)."""
+  frames, _, fps = read_frames_with_alpha(path, max_frames=max_frames, folder_fps=folder_fps)
+  return frames, fps
+
+
+def read_masks(path: str | os.PathLike, *, max_frames: int | None = None, threshold: int = 127) -> np.ndarray:
+  """Object masks `(T, H, W) bool` from a folder of mask images (or a mask video).
+
+  A pixel is inside where its alpha (RGBA images) or else its brightest channel exceeds `threshold`.
+  """
+  frames, alpha, _ = read_frames_with_alpha(path, max_frames=max_frames)
+  if alpha is not None and int(alpha.min()) < 255:
+    return alpha > threshold
+  return frames.max(axis=-1) > threshold
+
+
+# ----------------------------------------------------------------------------------------------- crops
+
+
+def object_box(masks_TxHxW: np.ndarray, margin: float = 0.1) -> tuple[int, int, int]:
+  """A square `(top, left, side)` around the union over time of the masks' bounding boxes.
+
+  The side is the longer side of the union box plus `margin` of it on each end; the square is centered on the
+  box and may reach past the image (`crop_square` pads there).
+  """
+  masks_TxHxW = np.asarray(masks_TxHxW)
+  if masks_TxHxW.ndim != 3:
+    raise UserError(f"masks must have shape (T, H, W), got {masks_TxHxW.shape}")
+  union_HxW = masks_TxHxW.astype(bool).any(axis=0)
+  rows, cols = np.flatnonzero(union_HxW.any(axis=1)), np.flatnonzero(union_HxW.any(axis=0))
+  if rows.size == 0:
+    raise UserError("the object masks are empty in every frame")
+  y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+  side = max(1, int(math.ceil(max(y1 - y0, x1 - x0) * (1.0 + 2.0 * margin))))
+  top = int(math.floor((y0 + y1) / 2.0 - side / 2.0))
+  left = int(math.floor((x0 + x1) / 2.0 - side / 2.0))
+  return top, left, side
+
+
+def _resize(image: np.ndarray, size: int) -> np.ndarray:
+  if image.shape[0] == size and image.shape[1] == size:
+    return image
+  interp = cv2.INTER_AREA if image.shape[0] > size else cv2.INTER_LINEAR
+  out = cv2.resize(image, (size, size), interpolation=interp)
+  return out.reshape((size, size) + image.shape[2:])
+
+
+def crop_square(frames: np.ndarray, box: tuple[int, int, int], size: int, fill=0) -> np.ndarray:
+  """Crops the square `(top, left, side)` out of every frame (`(T,H,W,C)` or `(T,H,W)`), padding with `fill`
+  where it leaves the image, and resizes it to `size` x `size`."""
+  frames = np.asarray(frames)
+  top, left, side = box
+  height, width = frames.shape[1:3]
+  y0, y1 = max(top, 0), min(top + side, height)
+  x0, x1 = max(left, 0), min(left + side, width)
+  out = []
+  for frame in frames:
+    square = np.empty((side, side) + frame.shape[2:], frame.dtype)
+    square[...] = fill
+    if y1 > y0 and x1 > x0:
+      square[y0 - top:y1 - top, x0 - left:x1 - left] = frame[y0:y1, x0:x1]
+    out.append(_resize(square, size))
+  return np.stack(out)
+
+
+def crop_to_object(frames_TxHxWx3: np.ndarray, masks_TxHxW: np.ndarray, size: int, margin: float = 0.1, *,
+                   background: tuple[int, int, int] | None = None) -> np.ndarray:
+  """A square crop around the object (`object_box` of the masks), resized to `size`; one box for all frames.
+
+  With `background` (an RGB color), pixels outside the masks and the padding take that color.
+  """
+  frames_TxHxWx3 = np.asarray(frames_TxHxWx3)
+  masks_TxHxW = np.asarray(masks_TxHxW)
+  if masks_TxHxW.shape != frames_TxHxWx3.shape[:3]:
+    raise UserError(f"masks {masks_TxHxW.shape} do not match frames {frames_TxHxWx3.shape[:3]}")
+  box = object_box(masks_TxHxW, margin)
+  fill = 0
+  if background is not None:
+    fill = np.asarray(background, np.uint8)
+    frames_TxHxWx3 = np.where(masks_TxHxW.astype(bool)[..., None], frames_TxHxWx3, fill)
+  return crop_square(frames_TxHxWx3, box, size, fill)
+
+
+def center_square_crop(frames_TxHxWx3: np.ndarray, size: int) -> np.ndarray:
+  """The centered square of side min(H, W) of every frame, resized to `size`."""
+  frames_TxHxWx3 = np.asarray(frames_TxHxWx3)
+  height, width = frames_TxHxWx3.shape[1:3]
+  side = min(height, width)
+  return crop_square(frames_TxHxWx3, ((height - side) // 2, (width - side) // 2, side), size)
+
+
+# ----------------------------------------------------------------------------------------------- frame rate
+
+
+def resample_indices(num_frames: int, fps_in: float, fps_out: float) -> np.ndarray:
+  """Indices of the input frames nearest in time to output frames j / fps_out that lie within the input's span
+  [0, (num_frames - 1) / fps_in] (ties go to the later frame)."""
+  if not (fps_in > 0 and fps_out > 0):
+    raise UserError(f"frame rates must be positive, got {fps_in} and {fps_out}")
+  if num_frames < 1:
+    return np.zeros((0,), np.int64)
+  num_out = int(math.floor((num_frames - 1) * fps_out / fps_in + 1e-9)) + 1
+  idx = np.floor(np.arange(num_out) * (fps_in / fps_out) + 0.5 + 1e-9).astype(np.int64)
+  return np.clip(idx, 0, num_frames - 1)
+
+
+def resample_frames(frames: np.ndarray, fps_in: float, fps_out: float) -> np.ndarray:
+  """Frames at `fps_out`, each the input frame nearest in time (see `resample_indices`)."""
+  frames = np.asarray(frames)
+  return frames[resample_indices(frames.shape[0], fps_in, fps_out)]
+
+
+# ----------------------------------------------------------------------------------------------- writing
+
+
+def write_mp4(path: str | os.PathLike, frames_TxHxWx3: np.ndarray, fps: float, *, crf: int = 18) -> str:
+  """Writes H.264 (libx264, yuv420p) mp4 atomically; odd sizes get their last row/column repeated (yuv420p needs
+  even sizes)."""
+  path = os.fspath(path)
+  frames = np.asarray(frames_TxHxWx3)
+  if frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[0] < 1:
+    raise UserError(f"frames must have shape (T>=1, H, W, 3), got {frames.shape}", path)
+  if frames.dtype != np.uint8:
+    raise UserError(f"frames must be uint8, got {frames.dtype}", path)
+  if not (np.isfinite(fps) and fps > 0):
+    raise UserError(f"fps must be positive, got {fps}", path)
+  height, width = frames.shape[1:3]
+  pad_h, pad_w = height % 2, width % 2
+  rate = fractions.Fraction(fps).limit_denominator(10000)
+  with atomic.atomic_path(path) as tmp:
+    with av.open(tmp, mode="w", format="mp4") as container:
+      stream = container.add_stream("libx264", rate=rate)
+      stream.width, stream.height = width + pad_w, height + pad_h
+      stream.pix_fmt = "yuv420p"
+      stream.options = {"crf": str(int(crf))}
+      for frame in frames:
+        if pad_h or pad_w:
+          frame = np.pad(frame, ((0, pad_h), (0, pad_w), (0, 0)), mode="edge")
+        video_frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+        for packet in stream.encode(video_frame):
+          container.mux(packet)
+      for packet in stream.encode():
+        container.mux(packet)
+  return path
