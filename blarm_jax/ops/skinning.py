@@ -6,13 +6,26 @@ K = J - 1 non-root components. Rotations act on column vectors (x' = R @ x).
 All functions accept leading batch axes on every argument (broadcast against each other). `chunk_size` splits the
 vertices into chunks processed one after another with `lax.map` (the last chunk zero-padded), so that the per-vertex
 blended transforms, T x chunk x 3 x 4, are the only intermediate and a mesh of millions of vertices blends in
-bounded memory. Each chunk is rematerialized in the backward pass, so gradients stay bounded too.
+bounded memory: the scratch space is about one output (the chunk results are laid out chunk-major and transposed
+into T x V x 3) plus one chunk's intermediates. Each chunk is rematerialized in the backward pass, so gradients
+stay bounded too.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+
+
+def _align_batch_ranks(arrays: tuple[jax.Array, ...], core_ranks: tuple[int, ...]) -> list[jax.Array]:
+  """Prepends size-1 axes so all arrays have the same number of leading batch axes.
+
+  Broadcasting is then between equal ranks (allowed under jax_numpy_rank_promotion="raise"), and size-1 axes are
+  not materialized: jnp.vectorize maps over them with in_axes=None.
+  """
+  arrays = [jnp.asarray(a) for a in arrays]
+  num_lead = max(a.ndim - r for a, r in zip(arrays, core_ranks))
+  return [a.reshape((1,) * (num_lead - (a.ndim - r)) + a.shape) for a, r in zip(arrays, core_ranks)]
 
 
 def component_world_transforms(rotations: jax.Array, translations: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -26,6 +39,7 @@ def component_world_transforms(rotations: jax.Array, translations: jax.Array) ->
     (world_rot ...xTxKx3x3, world_trans ...xTxKx3) with world_rot = R_root R_i and
     world_trans = R_root t_i + t_root, for the K = J - 1 non-root components i.
   """
+  rotations, translations = _align_batch_ranks((rotations, translations), (4, 3))
   root_rot = rotations[..., 0:1, :, :]
   root_trans = translations[..., 0:1, :]
   world_rot = root_rot @ rotations[..., 1:, :, :]
@@ -84,7 +98,7 @@ def blend_world(world_rot: jax.Array, world_trans: jax.Array, weights: jax.Array
     return _blend_affine(_affine(rot, trans), w, x, chunk_size)
 
   return jnp.vectorize(single, signature="(t,k,a,b),(t,k,a),(v,k),(v,a)->(t,v,a)")(
-      world_rot, world_trans, weights, verts)
+      *_align_batch_ranks((world_rot, world_trans, weights, verts), (4, 3, 2, 2)))
 
 
 def blend_root_relative(rotations: jax.Array, translations: jax.Array, weights: jax.Array, verts: jax.Array,
@@ -117,4 +131,4 @@ def blend_root_relative(rotations: jax.Array, translations: jax.Array, weights: 
     return blended + trans[:, 0:1]
 
   return jnp.vectorize(single, signature="(t,j,a,b),(t,j,a),(v,k),(v,a)->(t,v,a)")(
-      rotations, translations, weights, verts)
+      *_align_batch_ranks((rotations, translations, weights, verts), (4, 3, 2, 2)))
