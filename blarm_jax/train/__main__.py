@@ -22,6 +22,8 @@ _PROCESS_ID = flags.DEFINE_integer("process_id", None, "multi-host: this process
 
 def main(argv):
   del argv
+  from absl import logging
+  logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
   from blarm_jax.errors import UserError
   from blarm_jax.train import parallel
   from blarm_jax.train.typed_config import ConfigError

@@ -1,0 +1,285 @@
+"""`python -m blarm_jax.data.prepare`: animated meshes -> rendered training examples in ArrayRecord shards.
+
+Sources: folders (or files) of animated glTF (.glb/.gltf, every clip), sequence `.npz` files (DESIGN.md), and
+the procedural generator (`--synthetic N` objects from `--synthetic-seed`). Each sequence is cut into T-frame
+windows at a stride; each window is normalized by its first frame (unit box, appendix C of the paper), seen from a
+random viewpoint (all azimuths, a band of elevations), rendered, and sampled: N surface points of the first frame
+with their normals and their positions in every frame (the same face and barycentric coordinates).
+
+Work is split into shards of `--items-per-shard` source items; each shard is written by one worker to a temporary
+name, renamed when complete, and described by a sidecar `.json` (examples, checksum, skipped inputs). Re-running
+skips shards whose sidecar and checksum are intact. `manifest.json` lists every finished shard of the folder
+(all splits) with counts, the settings and checksums. A file that cannot be read is reported and skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import multiprocessing
+import os
+import sys
+from typing import Iterator, Sequence as Seq
+
+import numpy as np
+
+from blarm_jax.data import pipeline
+from blarm_jax.data.sequence import Sequence
+from blarm_jax.errors import UserError, run_cli
+from blarm_jax.io import atomic
+
+GLTF_EXT = (".glb", ".gltf")
+
+
+@dataclasses.dataclass(frozen=True)
+class PrepareConfig:
+  num_frames: int = 16
+  stride: int = 8
+  resolution: int = 128
+  num_points: int = 2048
+  elevation_min: float = -10.0
+  elevation_max: float = 45.0
+  fov_deg: float = 40.0
+  fps: float = 24.0  # glTF clips are sampled at this rate
+  max_windows_per_sequence: int = 8
+  seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Item:
+  """One source: a file (every clip of a glTF) or one synthetic seed."""
+
+  kind: str  # "gltf" | "npz" | "synthetic"
+  path: str = ""
+  seed: int = 0
+
+  @property
+  def label(self) -> str:
+    return f"synthetic:{self.seed}" if self.kind == "synthetic" else self.path
+
+
+def discover(paths: Seq[str], synthetic: int, synthetic_seed: int) -> list[Item]:
+  items = []
+  for p in paths:
+    if os.path.isdir(p):
+      for root, _, files in sorted(os.walk(p)):
+        for f in sorted(files):
+          kind = _kind(f)
+          if kind:
+            items.append(Item(kind, os.path.join(root, f)))
+    elif os.path.isfile(p):
+      kind = _kind(p)
+      if not kind:
+        raise UserError("not a .glb, .gltf or .npz file", p)
+      items.append(Item(kind, p))
+    else:
+      raise UserError("no such file or folder", p)
+  items += [Item("synthetic", seed=synthetic_seed + i) for i in range(synthetic)]
+  return items
+
+
+def _kind(name: str) -> str | None:
+  ext = os.path.splitext(name)[1].lower()
+  return "gltf" if ext in GLTF_EXT else "npz" if ext == ".npz" else None
+
+
+def load_item(item: Item, cfg: PrepareConfig) -> list[Sequence]:
+  if item.kind == "synthetic":
+    from blarm_jax.data import synthetic
+    return [synthetic.generate(item.seed, num_frames=cfg.num_frames + cfg.stride * 2, fps=cfg.fps)]
+  if item.kind == "npz":
+    return [Sequence.load_npz(item.path)]
+  from blarm_jax.io import gltf
+  clips = gltf.list_clips(item.path)
+  if not clips:
+    return [gltf.load_sequence(item.path, fps=cfg.fps)]
+  return [gltf.load_sequence(item.path, clip=i, fps=cfg.fps) for i in range(len(clips))]
+
+
+def window_starts(num_frames: int, cfg: PrepareConfig) -> list[int]:
+  """Window starts at the stride; a sequence shorter than a window is padded by holding its last frame."""
+  if num_frames <= cfg.num_frames:
+    return [0]
+  starts = list(range(0, num_frames - cfg.num_frames + 1, cfg.stride))
+  return starts[:cfg.max_windows_per_sequence]
+
+
+def _pad_frames(seq: Sequence, length: int) -> Sequence:
+  if seq.num_frames >= length:
+    return seq
+  tail = np.repeat(seq.vertices[-1:], length - seq.num_frames, axis=0)
+  return dataclasses.replace(seq, vertices=np.concatenate([seq.vertices, tail]))
+
+
+def make_example(seq: Sequence, cfg: PrepareConfig, rng: np.random.Generator, renderer) -> dict[str, np.ndarray]:
+  """One normalized, rendered, sampled window."""
+  from blarm_jax.io import mesh
+  from blarm_jax.render import camera as cam
+
+  seq = seq.normalized()
+  verts_TxVx3 = seq.vertices
+  points_Nx3, normals_Nx3, face_N, bary_Nx3 = mesh.sample_surface(
+      verts_TxVx3[0], seq.faces, cfg.num_points, seed=int(rng.integers(2**31)))
+  traj_TxNx3 = mesh.interpolate_barycentric(verts_TxVx3, seq.faces, face_N, bary_Nx3)
+  azimuth = float(rng.uniform(0.0, 360.0))
+  elevation = float(rng.uniform(cfg.elevation_min, cfg.elevation_max))
+  # Far enough that the object's bounding sphere stays in view over the whole window.
+  radius = float(np.linalg.norm(verts_TxVx3 - verts_TxVx3[0].mean(0), axis=-1).max())
+  distance = max(radius, 0.5) / np.sin(np.radians(cfg.fov_deg) / 2) * 1.05
+  camera = cam.orbit(azimuth, elevation, distance, target=(0.0, 0.0, 0.0), fov_deg=cfg.fov_deg)
+  frames, _ = renderer.render_sequence(verts_TxVx3, seq.faces, camera, vertex_colors=seq.vertex_colors,
+                                       uv=seq.uv, texture=seq.texture)
+  example = {
+      "frames": np.asarray(frames, np.uint8),
+      "points": points_Nx3.astype(np.float32),
+      "normals": normals_Nx3.astype(np.float32),
+      "trajectories": traj_TxNx3.astype(np.float32),
+  }
+  if seq.part_labels is not None:
+    # The dominant part of the triangle corner with the largest barycentric weight.
+    corner = seq.faces[face_N, np.argmax(bary_Nx3, axis=-1)]
+    example["part_labels"] = seq.part_labels[corner].astype(np.int32)
+  return example
+
+
+def examples_of_item(item: Item, cfg: PrepareConfig, item_index: int, renderer) -> Iterator[dict[str, np.ndarray]]:
+  for clip_index, seq in enumerate(load_item(item, cfg)):
+    for start in window_starts(seq.num_frames, cfg):
+      window = _pad_frames(seq.window(start, cfg.num_frames), cfg.num_frames)
+      rng = np.random.default_rng([cfg.seed, item_index, clip_index, start])
+      yield make_example(window, cfg, rng, renderer)
+
+
+def _file_sha256(path: str) -> str:
+  h = hashlib.sha256()
+  with open(path, "rb") as f:
+    for block in iter(lambda: f.read(1 << 20), b""):
+      h.update(block)
+  return h.hexdigest()
+
+
+def shard_name(split: str, index: int) -> str:
+  return f"{split}-{index:05d}.array_record"
+
+
+def shard_is_done(out_dir: str, split: str, index: int) -> bool:
+  sidecar = os.path.join(out_dir, shard_name(split, index) + ".json")
+  data = os.path.join(out_dir, shard_name(split, index))
+  if not (os.path.isfile(sidecar) and os.path.isfile(data)):
+    return False
+  try:
+    with open(sidecar) as f:
+      meta = json.load(f)
+    return meta.get("sha256") == _file_sha256(data)
+  except (OSError, json.JSONDecodeError):
+    return False
+
+
+def write_shard(args) -> dict:
+  """Worker: renders every example of one shard's items into one ArrayRecord file (atomically)."""
+  out_dir, split, index, items, first_item_index, cfg = args
+  from array_record.python.array_record_module import ArrayRecordWriter
+  from blarm_jax.render import renderer as render_mod
+
+  renderer = render_mod.Renderer(cfg.resolution, cfg.resolution)
+  path = os.path.join(out_dir, shard_name(split, index))
+  skipped, count = [], 0
+  with atomic.atomic_path(path) as tmp:
+    writer = ArrayRecordWriter(tmp, "group_size:1")
+    for offset, item in enumerate(items):
+      try:
+        for example in examples_of_item(item, cfg, first_item_index + offset, renderer):
+          writer.write(pipeline.encode_example(example))
+          count += 1
+      except UserError as e:
+        skipped.append({"input": item.label, "problem": str(e)})
+    writer.close()
+  meta = {"file": shard_name(split, index), "split": split, "num_examples": count, "sha256": _file_sha256(path),
+          "inputs": [it.label for it in items], "skipped": skipped}
+  atomic.write_text(path + ".json", json.dumps(meta, indent=1))
+  return meta
+
+
+def write_manifest(out_dir: str, cfg: PrepareConfig) -> dict:
+  shards = []
+  for name in sorted(os.listdir(out_dir)):
+    if name.endswith(".array_record.json"):
+      with open(os.path.join(out_dir, name)) as f:
+        meta = json.load(f)
+      if meta["num_examples"] > 0:
+        shards.append({k: meta[k] for k in ("file", "split", "num_examples", "sha256")})
+  manifest = {
+      "num_examples": sum(s["num_examples"] for s in shards),
+      "splits": {sp: sum(s["num_examples"] for s in shards if s["split"] == sp) for sp in {s["split"] for s in shards}},
+      "config": dataclasses.asdict(cfg),
+      "example_keys": ["frames", "points", "normals", "trajectories", "part_labels (synthetic only)"],
+      "shards": shards,
+  }
+  atomic.write_text(os.path.join(out_dir, pipeline.MANIFEST), json.dumps(manifest, indent=1))
+  return manifest
+
+
+def prepare(out_dir: str, items: list[Item], cfg: PrepareConfig, *, split: str = "train", items_per_shard: int = 16,
+            workers: int = 1, progress: bool = True) -> dict:
+  os.makedirs(out_dir, exist_ok=True)
+  jobs = []
+  for index, start in enumerate(range(0, len(items), items_per_shard)):
+    if not shard_is_done(out_dir, split, index):
+      jobs.append((out_dir, split, index, items[start:start + items_per_shard], start, cfg))
+  skipped_shards = len(range(0, len(items), items_per_shard)) - len(jobs)
+  from tqdm import tqdm
+  bar = tqdm(total=len(jobs), desc=f"prepare {split}", unit="shard", disable=not progress, file=sys.stderr)
+  results = []
+  if workers > 1 and len(jobs) > 1:
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+      for meta in pool.imap_unordered(write_shard, jobs):
+        results.append(meta)
+        bar.update()
+  else:
+    for job in jobs:
+      results.append(write_shard(job))
+      bar.update()
+  bar.close()
+  manifest = write_manifest(out_dir, cfg)
+  bad = [s for r in results for s in r["skipped"]]
+  print(f"{split}: wrote {sum(r['num_examples'] for r in results)} examples in {len(results)} shard(s), "
+        f"{skipped_shards} shard(s) already done; the folder holds {manifest['num_examples']} examples "
+        f"({manifest['splits']})", file=sys.stderr)
+  for s in bad:
+    print(f"skipped {s['input']}: {s['problem']}", file=sys.stderr)
+  return manifest
+
+
+def main(argv: Seq[str] | None = None) -> int:
+  p = argparse.ArgumentParser(prog="python -m blarm_jax.data.prepare", description=__doc__.split("\n")[0])
+  p.add_argument("inputs", nargs="*", help="glTF/.npz files or folders of them")
+  p.add_argument("--out", required=True, help="dataset folder (shards + manifest.json)")
+  p.add_argument("--split", default="train", help="split name of the shards written by this run (train, eval, ...)")
+  p.add_argument("--synthetic", type=int, default=0, help="number of procedural articulated objects to add")
+  p.add_argument("--synthetic-seed", type=int, default=0, help="seed of the first procedural object")
+  p.add_argument("--frames", type=int, default=16)
+  p.add_argument("--stride", type=int, default=8)
+  p.add_argument("--resolution", type=int, default=128)
+  p.add_argument("--points", type=int, default=2048)
+  p.add_argument("--elevation", type=float, nargs=2, default=(-10.0, 45.0), metavar=("MIN", "MAX"))
+  p.add_argument("--fps", type=float, default=24.0)
+  p.add_argument("--max-windows", type=int, default=8, help="windows per sequence at most")
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--items-per-shard", type=int, default=16)
+  p.add_argument("--workers", type=int, default=1)
+  args = p.parse_args(argv)
+  cfg = PrepareConfig(num_frames=args.frames, stride=args.stride, resolution=args.resolution,
+                      num_points=args.points, elevation_min=args.elevation[0], elevation_max=args.elevation[1],
+                      fps=args.fps, max_windows_per_sequence=args.max_windows, seed=args.seed)
+  items = discover(args.inputs, args.synthetic, args.synthetic_seed)
+  if not items:
+    raise UserError("nothing to prepare: give glTF/.npz inputs or --synthetic N", args.out)
+  manifest = prepare(args.out, items, cfg, split=args.split, items_per_shard=args.items_per_shard,
+                     workers=args.workers)
+  return 0 if manifest["num_examples"] > 0 else 1
+
+
+if __name__ == "__main__":
+  run_cli(main)

@@ -1,0 +1,27 @@
+"""The bundled default model: small trainable encoders on procedural articulated objects, 2 CPU cores, ~1 hour.
+
+Data (rendered at 64 px, 16-frame windows, 2048 points per example; eval seeds disjoint from training):
+
+  .venv/bin/python -m blarm_jax.data.prepare --out data/demo --synthetic 2000 --synthetic-seed 0 \
+      --frames 16 --resolution 64 --points 2048 --max-windows 1 --workers 2
+  .venv/bin/python -m blarm_jax.data.prepare --out data/demo --split eval --synthetic 64 \
+      --synthetic-seed 1000000 --frames 16 --resolution 64 --points 2048 --max-windows 1
+
+Train (resumes automatically from the workdir's latest checkpoint):
+
+  make train CONFIG=experiments/configs/demo.py WORKDIR=workdirs/demo
+
+A run of a few minutes: `--config=experiments/configs/demo.py:quick`.
+"""
+
+from blarm_jax.train.defaults import demo_config
+
+
+def get_config(arg: str = ""):
+  cfg = demo_config()
+  if arg == "quick":
+    cfg.steps = 50
+    cfg.eval_every = 25
+    cfg.checkpoint_every = 25
+    cfg.log_every = 5
+  return cfg
