@@ -36,8 +36,9 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Ar
       kernel, which requires float16/bfloat16 inputs).
 
   Returns:
-    ...xLxHxd, in the inputs' (common) dtype; the logits and softmax are accumulated in at least float32 by
-    jax.nn.dot_product_attention.
+    ...xLxHxd, in the inputs' (common) dtype. jax.nn.dot_product_attention accumulates the logits in at least
+    float32 and always takes the softmax in float32, so bfloat16 inputs are safe and float64 inputs are only as
+    accurate as float32 in the softmax.
   """
   dtype = jnp.result_type(q, k, v)
   q, k, v = (t.astype(dtype) for t in (q, k, v))
