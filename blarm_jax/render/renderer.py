@@ -16,8 +16,8 @@ Image formation (camera conventions in `render/camera.py`):
   eye-space position, i.e. the true facet normal, with no per-frame CPU work.
 - Color comes from `texture` sampled at `uv` when both are given, else from `vertex_colors`, else from the
   uniform `color`. Colors are used as stored (no gamma conversion), so `ambient=1, diffuse=0` returns them
-  exactly. `uv` follows the OpenGL / OBJ convention: (0, 0) is the bottom-left of the texture image, whose row 0
-  is its top. Textures repeat outside [0, 1] and are mipmapped.
+  exactly. `uv` follows the glTF convention (as `io/gltf.py` reads it): (0, 0) is the top-left corner of the
+  texture image, v grows downwards (row = v * height). Textures repeat outside [0, 1] and are mipmapped.
 - Anti-aliasing: a multisampled framebuffer (`samples`, 4 by default) resolved into a plain one. The RGB is the
   object composited over `background`; the mask is the resolved alpha, i.e. the fraction of samples covered
   (quantized to 1/255), 0 where nothing is drawn.
@@ -80,7 +80,7 @@ def default_renderer() -> "Renderer":
   with _CONTEXT_LOCK:
     ctx = get_context()
     if _DEFAULT_RENDERER is None or _DEFAULT_RENDERER.ctx is not ctx:
-      _DEFAULT_RENDERER = Renderer(ctx)
+      _DEFAULT_RENDERER = Renderer(ctx=ctx)
     return _DEFAULT_RENDERER
 
 
@@ -170,8 +170,8 @@ void main() {
   vec3 n = normalize(cross(dFdx(v_eye), dFdy(v_eye)));
 #endif
 #ifdef TEXTURED
-  // Texture rows are uploaded top row first, so t = 0 is the image top while uv's v = 0 is its bottom.
-  vec3 base = texture(u_texture, vec2(v_uv.x, 1.0 - v_uv.y)).rgb;
+  // Texture rows are uploaded top row first, so t = 0 is the image top, as v = 0 is in glTF.
+  vec3 base = texture(u_texture, v_uv).rgb;
 #else
   vec3 base = v_color;
 #endif
@@ -193,13 +193,17 @@ class _Targets:
 class Renderer:
   """Programs and framebuffers on one moderngl context, reused across calls.
 
-  Framebuffers are cached per (width, height, samples, depth); everything else is created per call and
+  `width`, `height` (defaults to `width`) and `samples` are the defaults of its calls, which may override
+  them. Framebuffers are cached per (width, height, samples, depth); everything else is created per call and
   released at its end. Calls are serialized by a lock, and the context is made current for each call, so a
   Renderer may be used from several threads (one at a time).
   """
 
-  def __init__(self, ctx=None):
+  def __init__(self, width: int = 256, height: int | None = None, samples: int = 4, ctx=None):
     self.ctx = ctx if ctx is not None else get_context()
+    self.width = int(width)
+    self.height = int(width if height is None else height)
+    self.samples = int(samples)
     self._programs: dict[tuple[bool, bool], object] = {}
     self._targets: dict[tuple[int, int, int, bool], _Targets] = {}
     self._lock = threading.Lock()
@@ -289,12 +293,16 @@ def _broadcast_cameras(cameras, num_frames: int) -> tuple[list[Camera], int]:
   return cams, total
 
 
-def _render_sequence(renderer: Renderer, verts_TxVx3, faces_Fx3, cameras, *, width: int = 256,
+def _render_sequence(renderer: Renderer, verts_TxVx3, faces_Fx3, cameras, *, width: int | None = None,
                      height: int | None = None, vertex_colors=None, uv=None, texture=None,
                      color=(0.7, 0.7, 0.7), background=(1.0, 1.0, 1.0), ambient: float = 0.35,
-                     diffuse: float = 0.65, light_dir=None, shading: str = "smooth", samples: int = 4,
+                     diffuse: float = 0.65, light_dir=None, shading: str = "smooth", samples: int | None = None,
                      return_depth: bool = False):
-  height = width if height is None else height
+  if width is None:  # the renderer's size; a lone height overrides its height
+    width, height = renderer.width, (renderer.height if height is None else height)
+  elif height is None:
+    height = width
+  samples = renderer.samples if samples is None else samples
   verts_TxVx3 = np.asarray(verts_TxVx3, dtype=np.float32)
   if verts_TxVx3.ndim != 3 or verts_TxVx3.shape[-1] != 3 or verts_TxVx3.shape[1] < 1:
     raise UserError(f"vertices must have shape (T, V, 3), got {verts_TxVx3.shape}")

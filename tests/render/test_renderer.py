@@ -199,7 +199,7 @@ def test_texture_orientation_and_colors():
   camera = cam_lib.look_at((0.0, 0.0, 2.0), fov_deg=50.0)
   hx, hy = _ndc_to_world(0.8, 0.8, 2.0, camera, 1.0)
   verts, faces = _quad((0.0, 0.0), hx, hy)
-  uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.float32)  # BL, BR, TR, TL: v = 0 at the image bottom
+  uv = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], dtype=np.float32)  # BL, BR, TR, TL: glTF's v = 0 is the top
   rgb, _ = renderer_lib.render(verts, faces, camera, width=width, uv=uv, texture=texture,
                                vertex_colors=np.zeros((4, 3), np.uint8), **UNLIT)
   # The quad spans NDC [-0.8, 0.8]: pixels 12.8..115.2, so block k covers 12.8 + 25.6 * [k, k + 1).
@@ -230,6 +230,17 @@ def test_render_sequence_moves_with_vertices_and_cameras():
     centroid = np.array([(masks_s[t] * jj).sum(), (masks_s[t] * ii).sum()]) / masks_s[t].sum()
     predicted, _ = cameras[t].project(verts.mean(axis=0, keepdims=True), width, height)
     np.testing.assert_allclose(centroid, predicted[0], atol=0.25)
+
+
+def test_renderer_object_defaults_and_overrides():
+  verts, faces = _quad((0.0, 0.0), 0.3, 0.3)
+  camera = cam_lib.look_at((0.0, 0.0, 2.0))
+  renderer = renderer_lib.Renderer(40, 24, samples=0)
+  frames, masks = renderer.render_sequence(verts[None], faces, camera)
+  assert frames.shape == (1, 24, 40, 3) and set(np.unique(masks)) <= {0.0, 1.0}
+  rgb, mask, depth = renderer.render(verts, faces, camera, width=20, height=30, return_depth=True)
+  assert rgb.shape == (30, 20, 3) and mask.shape == depth.shape == (30, 20)
+  np.testing.assert_allclose(depth[mask == 1.0], 2.0, rtol=1e-5)
 
 
 def test_vertex_normals_match_a_loop_over_faces():
