@@ -65,7 +65,8 @@ _COMPONENT_DTYPES = {
     5126: np.dtype("<f4"),
 }
 # Element shapes; matrices are (columns, rows) as stored (column-major).
-_TYPE_SHAPES = {"SCALAR": (1,), "VEC2": (2,), "VEC3": (3,), "VEC4": (4,), "MAT2": (2, 2), "MAT3": (3, 3), "MAT4": (4, 4)}
+_TYPE_SHAPES = {"SCALAR": (1,), "VEC2": (2,), "VEC3": (3,), "VEC4": (4,),
+                "MAT2": (2, 2), "MAT3": (3, 3), "MAT4": (4, 4)}
 
 _TRIANGLES, _TRIANGLE_STRIP, _TRIANGLE_FAN = 4, 5, 6
 _UNSUPPORTED_EXTENSIONS = ("KHR_draco_mesh_compression", "EXT_meshopt_compression", "KHR_meshopt_compression")
@@ -122,8 +123,8 @@ class AnimatedMesh:
 
 def list_clips(path: str | os.PathLike) -> list[Clip]:
   """The animations of a glTF file, in file order."""
-  doc = _Document(path)
-  return _checked(doc, lambda: [doc.clip_info(i) for i in range(len(doc.gltf.animations or []))])
+  doc = _open(path)
+  return _checked(doc.path, lambda: [doc.clip_info(i) for i in range(len(doc.gltf.animations or []))])
 
 
 def read_gltf(
@@ -145,7 +146,7 @@ def read_gltf(
     times: explicit sample times in seconds; overrides fps, start and end.
     max_frames: keep only the first frames of the sampled range.
   """
-  doc = _Document(path)
+  doc = _open(path)
   explicit_T = None
   if times is not None:
     explicit_T = np.asarray(list(times), dtype=np.float64).reshape(-1)
@@ -162,7 +163,7 @@ def read_gltf(
       times_T, rate = explicit_T, _frame_times(doc, None, fps, None, None)[1]
     return _bake(doc, chosen, times_T[:max_frames], rate)
 
-  return _checked(doc, run)
+  return _checked(doc.path, run)
 
 
 def load_sequence(
@@ -217,10 +218,10 @@ class _Document:
     version = str(getattr(self.gltf.asset, "version", "") or "")
     if not version.startswith("2."):
       raise UserError(f"glTF version '{version}' is not supported (only 2.x)", self.path)
-    self._check_extensions()
     self._buffers: dict[int, bytes] = {}
     self._accessors: dict[int, np.ndarray] = {}
     self.notes: list[str] = []
+    self._check_extensions()
 
   def _split_glb(self, data: bytes) -> str:
     if len(data) < 12:
@@ -259,6 +260,11 @@ class _Document:
         raise UserError(f"needs the compression extension {name}, which this reader does not support", self.path)
       if name != "KHR_mesh_quantization" and not name.startswith(_HARMLESS_REQUIRED_PREFIXES):
         raise UserError(f"needs the extension {name}, which this reader does not support", self.path)
+    used = set(self.gltf.extensionsUsed or [])
+    if "EXT_mesh_gpu_instancing" in used:
+      self.notes.append("EXT_mesh_gpu_instancing is not applied: each instanced mesh appears once")
+    if "KHR_texture_transform" in used:
+      self.notes.append("KHR_texture_transform is not applied to the uvs")
 
   # --- checked element access ---
 
@@ -498,12 +504,16 @@ def _wrap(value: Any) -> Any:
   return value
 
 
-def _checked(doc: _Document, fn: Any) -> Any:
+def _checked(path: str, fn: Any) -> Any:
   """Runs `fn`; members of the wrong JSON type (a string for a count, ...) become one clear UserError."""
   try:
     return fn()
   except (TypeError, ValueError, AttributeError, IndexError, KeyError) as e:
-    raise UserError(f"malformed glTF document ({type(e).__name__}: {e})", doc.path) from None
+    raise UserError(f"malformed glTF document ({type(e).__name__}: {e})", path) from None
+
+
+def _open(path: str | os.PathLike) -> _Document:
+  return _checked(os.fspath(path), lambda: _Document(path))
 
 
 def _type_name(width: int) -> str:
@@ -893,11 +903,12 @@ def _read_primitive(doc: _Document, node_index: int, mesh_index: int, p_index: i
   if node.skin is not None:
     joint_sets, weight_sets = [], []
     n = 0
-    while _attribute(prim.attributes, f"JOINTS_{n}") is not None and _attribute(prim.attributes, f"WEIGHTS_{n}") is not None:
-      j = doc.accessor(_attribute(prim.attributes, f"JOINTS_{n}"), f"{what} JOINTS_{n}")
+    while (joint_index := _attribute(prim.attributes, f"JOINTS_{n}")) is not None and (
+        weight_index := _attribute(prim.attributes, f"WEIGHTS_{n}")) is not None:
+      j = doc.accessor(joint_index, f"{what} JOINTS_{n}")
       if j.ndim != 2 or j.shape[1] != 4:
         raise UserError(f"{what}: JOINTS_{n} must be VEC4", doc.path)
-      w = doc.float_accessor(_attribute(prim.attributes, f"WEIGHTS_{n}"), f"{what} WEIGHTS_{n}", (4,))
+      w = doc.float_accessor(weight_index, f"{what} WEIGHTS_{n}", (4,))
       joint_sets.append(_per_vertex(doc, j, num_verts, f"{what} JOINTS_{n}"))
       weight_sets.append(_per_vertex(doc, w, num_verts, f"{what} WEIGHTS_{n}"))
       n += 1
@@ -1025,6 +1036,8 @@ def _bake(doc: _Document, clip: Clip | None, times_T: np.ndarray, fps: float) ->
     if prim.deltas_KxVx3 is not None:
       k = prim.deltas_KxVx3.shape[0]
       w = _morph_weights(doc, prim.node, mesh, k, animation.get(prim.node))
+      if w.shape[1] != k:  # animated weights sized for a sibling primitive with more targets
+        w = np.pad(w, ((0, 0), (0, max(0, k - w.shape[1]))))[:, :k]
       local = local + (w @ prim.deltas_KxVx3.reshape(k, -1)).reshape(-1, *prim.positions_Vx3.shape)
     if node.skin is not None and prim.joints_VxI is not None:
       posed = _skin_vertices(doc, prim, node.skin, world, local, num_times)

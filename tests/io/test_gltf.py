@@ -527,9 +527,12 @@ def test_several_joint_sets_closed_form(tmp_path):
   b = _Builder()
   rng = np.random.default_rng(0)
   pos = rng.normal(size=(4, 3)).astype(np.float32)
-  joints = np.array([[0, 1, 2, 3, 4, 5, 6, 7], [7, 6, 5, 4, 3, 2, 1, 0], [0, 2, 4, 6, 1, 3, 5, 7], [1, 0, 3, 2, 5, 4, 7, 6]])
+  joints = np.array([[0, 1, 2, 3, 4, 5, 6, 7], [7, 6, 5, 4, 3, 2, 1, 0],
+                     [0, 2, 4, 6, 1, 3, 5, 7], [1, 0, 3, 2, 5, 4, 7, 6]])
   w = rng.uniform(0.05, 1, size=(4, 8))
   w /= w.sum(axis=1, keepdims=True)
+  stored = w.copy()
+  stored[2] *= 0.8  # weights that do not sum to 1 are renormalized, as renderers do for malformed assets
   offsets = rng.normal(size=(8, 3))
   doc = b.document(
       scenes=[{"nodes": [0, 1]}],
@@ -537,8 +540,8 @@ def test_several_joint_sets_closed_form(tmp_path):
              *[{"translation": o.tolist()} for o in offsets]],
       meshes=[{"primitives": [{"attributes": {
           "POSITION": b.floats(pos, "VEC3"),
-          "JOINTS_0": b.accessor(joints[:, :4], 5123, "VEC4"), "WEIGHTS_0": b.floats(w[:, :4], "VEC4"),
-          "JOINTS_1": b.accessor(joints[:, 4:], 5123, "VEC4"), "WEIGHTS_1": b.floats(w[:, 4:], "VEC4")},
+          "JOINTS_0": b.accessor(joints[:, :4], 5123, "VEC4"), "WEIGHTS_0": b.floats(stored[:, :4], "VEC4"),
+          "JOINTS_1": b.accessor(joints[:, 4:], 5123, "VEC4"), "WEIGHTS_1": b.floats(stored[:, 4:], "VEC4")},
           "indices": b.accessor([0, 1, 2, 0, 2, 3], 5125, "SCALAR")}]}],
       skins=[{"joints": list(range(2, 10))}],  # no inverse bind matrices: identity
   )
@@ -637,3 +640,18 @@ def test_error_unknown_clip_and_bad_json(tmp_path, gltf_dir):
   _raises(bad, "not valid glTF JSON")
   missing = tmp_path / "nothing.glb"
   _raises(missing, "no such file")
+
+
+def test_error_malformed_members_and_extensions(tmp_path):
+  b, doc = _triangle_builder()
+  doc["accessors"][0]["count"] = "three"
+  _raises(b.write_gltf(tmp_path / "count.gltf", doc), "accessor 0 has an invalid count")
+  b, doc = _triangle_builder()
+  doc["nodes"] = [5]
+  _raises(b.write_gltf(tmp_path / "nodes.gltf", doc), "malformed glTF document")
+  b, doc = _triangle_builder()
+  doc["extensionsRequired"] = doc["extensionsUsed"] = ["KHR_draco_mesh_compression"]
+  _raises(b.write_gltf(tmp_path / "draco.gltf", doc), "KHR_draco_mesh_compression", "not support")
+  b, doc = _triangle_builder()
+  doc["nodes"] = [{"mesh": 0, "children": [1]}, {"children": [0]}]
+  _raises(b.write_gltf(tmp_path / "cycle.gltf", doc), "node 0")
