@@ -23,9 +23,13 @@ What is read:
 - Morph targets (POSITION deltas) with the mesh's default weights, the node's weights or the animated weights.
 - Accessors of every component type, normalized integers, byteStride, sparse storage, matrix column padding; every
   access is checked against its bufferView and buffer.
-- Appearance: COLOR_0 times the material's base color factor as vertex colors (the factor alone when there is no
-  texture), TEXCOORD_n and the first base-color texture (decoded with OpenCV). UVs keep the glTF convention:
-  (0, 0) is the top-left corner of the image, v grows downwards (row = v * height).
+- Appearance: vertex colors are COLOR_0 (white where a primitive has none) times the material's base color factor;
+  they are given when some primitive has COLOR_0, or when there is no texture and some primitive has a material.
+  The first base-color texture (decoded with OpenCV, RGB) comes with the TEXCOORD_n set it names; with several
+  textured materials the first is kept and a note says so. UVs keep the glTF convention: (0, 0) is the top-left
+  corner of the image, v grows downwards (row = v * height).
+- What is skipped or not applied (lines, points, unsupported images, instancing, texture transforms) is listed in
+  `AnimatedMesh.notes`; `load_sequence` turns each note into a warning.
 
 Time sampling (`fps=None`): a clip whose keys all lie on one regular grid of at least 24 keys per second is sampled
 at its key rate, so frames land on the keys; any other clip at 24 frames per second. The default range is the
