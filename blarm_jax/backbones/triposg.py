@@ -17,11 +17,14 @@ cat(q, k, v) to (B, L, heads, 3 * head_dim) and splits the last axis; cross-atte
 Splitting each projection into heads on its own gives a different (wrong) model with the same weights.
 
 Which tensor the rest of BLARM reads as the "dense geometric features": by default the latent **mean**
-(num_tokens x latent_channels, 2048 x 64 for the release). It is the shape code the rest of TripoSG consumes (the
-only tensor its decoder and its diffusion model read), so it is the representation the VAE was trained to make
-complete and well-scaled (KL-regularised); the 512-wide tokens before `quant` are an intermediate no part of
-TripoSG was trained to read, and eight times wider for the cross-attention that consumes them. Pass
-`features="tokens"` to `TripoSGShapeEncoder` to read those pre-quant tokens (after `norm_out`) instead.
+(num_tokens x latent_channels, 2048 x 64 for the release; the deterministic `latent_dist.mode()`). It is the shape
+code the rest of TripoSG consumes (the only tensor its decoder and its diffusion model read), so it is the
+representation the VAE was trained to make complete and well-scaled (KL-regularised); the 512-wide tokens before
+`quant` are an intermediate that only `quant` reads, and eight times wider for the cross-attention that consumes
+them. `TripoSGShapeEncoder(features="tokens")` reads those pre-quant tokens (after `norm_out`) instead.
+
+Positions are expected in TripoSG's frame, the cube [-1, 1]^3 (its decoder is queried on that cube);
+`TripoSGShapeEncoder` scales BLARM's unit box into it.
 """
 
 from __future__ import annotations

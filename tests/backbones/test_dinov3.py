@@ -35,10 +35,22 @@ def _random_checkpoint(folder: pathlib.Path, gated: bool) -> "transformers.DINOv
   return model
 
 
-@pytest.fixture(scope="module", params=[False, True], ids=["plain_mlp", "gated_mlp"])
-def checkpoint(request, tmp_path_factory):
-  folder = tmp_path_factory.mktemp("gated" if request.param else "plain")
-  return folder, _random_checkpoint(folder, request.param)
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+  return {gated: (folder, _random_checkpoint(folder, gated))
+          for gated in (False, True) for folder in [tmp_path_factory.mktemp("gated" if gated else "plain")]}
+
+
+@pytest.fixture(params=[False, True], ids=["plain_mlp", "gated_mlp"])
+def checkpoint(request, checkpoints):
+  """Each MLP variant in turn."""
+  return checkpoints[request.param]
+
+
+@pytest.fixture
+def plain(checkpoints):
+  """The plain-MLP checkpoint, for tests that do not depend on the MLP."""
+  return checkpoints[False]
 
 
 def _reference(model, pixels_BxHxWx3: np.ndarray) -> np.ndarray:
@@ -53,7 +65,7 @@ def test_last_hidden_state_matches_transformers(checkpoint, height, width):
   module, variables = dinov3.load_dinov3(folder)
   pixels = np.random.default_rng(height + width).normal(size=(2, height, width, 3)).astype(np.float32)
   want = _reference(model, pixels)
-  got = np.asarray(module.apply(variables, jnp.asarray(pixels)))
+  got = np.asarray(jax.jit(module.apply)(variables, jnp.asarray(pixels)))
   assert got.shape == want.shape == (2, 1 + 4 + (height // 16) * (width // 16), 64)
   np.testing.assert_allclose(got, want, atol=1e-4, rtol=0)
 
@@ -72,7 +84,7 @@ def test_video_encoder_returns_patch_tokens(checkpoint):
   assert isinstance(encoder, VideoEncoder)
   assert (encoder.embed_dim, encoder.patch_size) == (64, 16)
   frames = np.random.default_rng(0).integers(0, 256, size=(1, 3, 32, 48, 3), dtype=np.uint8)
-  features = encoder.apply(variables, jnp.asarray(frames))
+  features = jax.jit(encoder.apply)(variables, jnp.asarray(frames))
   assert isinstance(features, VideoFeatures) and features.grid_hw == (2, 3)
   # The checkpoints' preprocessing, written out: scale to [0, 1], then ImageNet mean and std.
   pixels = (frames[0] / 255.0 - np.array([0.485, 0.456, 0.406])) / np.array([0.229, 0.224, 0.225])
@@ -81,11 +93,11 @@ def test_video_encoder_returns_patch_tokens(checkpoint):
   np.testing.assert_allclose(np.asarray(features.tokens[0]), want, atol=1e-4, rtol=0)
 
 
-def test_video_encoder_resizes_to_multiple_of_patch(checkpoint):
-  folder, _ = checkpoint
+def test_video_encoder_resizes_to_multiple_of_patch(plain):
+  folder, _ = plain
   encoder, variables = dinov3.load_dinov3_video_encoder(folder, image_size=None, frames_per_batch=None)
   frames = np.full((2, 1, 40, 70, 3), 200, np.uint8)
-  features = encoder.apply(variables, jnp.asarray(frames))
+  features = jax.jit(encoder.apply)(variables, jnp.asarray(frames))
   assert features.grid_hw == (3, 4) and features.tokens.shape == (2, 1, 12, 64)
 
 
@@ -113,21 +125,21 @@ def test_rope_tables_closed_form():
   np.testing.assert_allclose(np.asarray(sin), np.sin(angles), atol=1e-6)
 
 
-def test_bfloat16_compute_is_close(checkpoint):
-  folder, _ = checkpoint
+def test_bfloat16_compute_is_close(plain):
+  folder, _ = plain
   module32, variables = dinov3.load_dinov3(folder)
   module16 = dinov3.DINOv3ViT(module32.config, dtype=jnp.bfloat16)
   pixels = jnp.asarray(np.random.default_rng(5).normal(size=(1, 32, 48, 3)).astype(np.float32))
-  out32 = np.asarray(module32.apply(variables, pixels))
-  out16 = module16.apply(variables, pixels)
+  out32 = np.asarray(jax.jit(module32.apply)(variables, pixels))
+  out16 = jax.jit(module16.apply)(variables, pixels)
   assert out16.dtype == jnp.bfloat16
   assert jax.tree.leaves(variables)[0].dtype == jnp.float32
   err = np.abs(np.asarray(out16, np.float32) - out32).max()
   assert err < 0.1 * np.abs(out32).max()
 
 
-def test_wrong_model_type_is_refused(checkpoint, tmp_path):
-  folder, _ = checkpoint
+def test_wrong_model_type_is_refused(plain, tmp_path):
+  folder, _ = plain
   raw = json.loads((folder / "config.json").read_text())
   raw["model_type"] = "dinov2"
   (tmp_path / "config.json").write_text(json.dumps(raw))
@@ -137,9 +149,9 @@ def test_wrong_model_type_is_refused(checkpoint, tmp_path):
   assert "config.json" in str(err.value) and "dinov3_vit" in str(err.value) and "'dinov2'" in str(err.value)
 
 
-def test_missing_key_is_refused(checkpoint, tmp_path):
+def test_missing_key_is_refused(plain, tmp_path):
   from safetensors.numpy import load_file, save_file
-  folder, _ = checkpoint
+  folder, _ = plain
   state = load_file(folder / "model.safetensors")
   del state["layer.1.layer_scale2.lambda1"]
   save_file(state, tmp_path / "model.safetensors")
@@ -149,8 +161,8 @@ def test_missing_key_is_refused(checkpoint, tmp_path):
   assert "model.safetensors" in str(err.value) and "layer.1.layer_scale2.lambda1" in str(err.value)
 
 
-def test_mismatched_config_is_refused(checkpoint, tmp_path):
-  folder, _ = checkpoint
+def test_mismatched_config_is_refused(plain, tmp_path):
+  folder, _ = plain
   raw = json.loads((folder / "config.json").read_text())
   raw["intermediate_size"] = 128
   (tmp_path / "config.json").write_text(json.dumps(raw))
@@ -163,3 +175,20 @@ def test_mismatched_config_is_refused(checkpoint, tmp_path):
 def test_missing_folder_is_refused(tmp_path):
   with pytest.raises(UserError, match="config.json"):
     dinov3.load_dinov3(tmp_path)
+
+
+def test_sharded_checkpoint_loads(plain, tmp_path):
+  from safetensors.numpy import load_file, save_file
+  folder, model = plain
+  state = load_file(folder / "model.safetensors")
+  keys = sorted(state)
+  shards = {"model-00001-of-00002.safetensors": keys[::2], "model-00002-of-00002.safetensors": keys[1::2]}
+  for name, shard_keys in shards.items():
+    save_file({k: state[k] for k in shard_keys}, tmp_path / name)
+  weight_map = {k: name for name, shard_keys in shards.items() for k in shard_keys}
+  (tmp_path / "model.safetensors.index.json").write_text(json.dumps({"weight_map": weight_map}))
+  (tmp_path / "config.json").write_text((folder / "config.json").read_text())
+  module, variables = dinov3.load_dinov3(tmp_path)
+  pixels = np.random.default_rng(9).normal(size=(1, 16, 32, 3)).astype(np.float32)
+  got = np.asarray(jax.jit(module.apply)(variables, jnp.asarray(pixels)))
+  np.testing.assert_allclose(got, _reference(model, pixels), atol=1e-4, rtol=0)
