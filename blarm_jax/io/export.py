@@ -596,15 +596,18 @@ def write_animation_npz(path: str | os.PathLike, rotations: np.ndarray, translat
 
 
 def refit_bone_transforms(rest_verts_Vx3: np.ndarray, weights_VxK: np.ndarray, target_verts_TxVx3: np.ndarray,
-                          *, gauss_newton_steps: int = 3, ridge: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+                          *, gauss_newton_steps: int = 5, ridge: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
   """Per-frame rigid bone transforms for FIXED weights so that LBS matches the target vertices (least squares).
 
-  Minimizes  sum_v || sum_k w_vk (R_k x_v + t_k) - y_v ||^2  over R_k in SO(3), t_k, frame by frame:
-  1. the linear problem over unconstrained affine bones A_k = [M_k | t_k] (one factorization shared by all
-     frames), with a tiny ridge towards the identity so bones without (enough) weight stay put;
-  2. each M_k projected to its nearest rotation, translations re-solved for those rotations;
-  3. `gauss_newton_steps` damped Gauss-Newton steps on SO(3) x R^3 (rotation updates exp(w) R), kept only when they
-     lower the residual.
+  Minimizes  sum_v || sum_k w_vk (R_k x_v + t_k) - y_v ||^2  over R_k in SO(3), t_k, frame by frame. Stacking the
+  bones as an affine A (4K x 3) with rows [R_k^T; t_k^T], the residual is Phi A - Y with Phi_v = (w_vk [x_v, 1])_k,
+  so the cost is tr(A^T G A) - 2 tr(A^T C) + |Y|^2 with the frame-independent G = Phi^T Phi and C = Phi^T Y:
+  after one pass over the vertices every step below costs nothing in V.
+  1. The linear problem over unconstrained affine bones, with a tiny ridge towards the identity so bones without
+     (enough) weight stay put.
+  2. Each 3x3 block projected to its nearest rotation, translations re-solved for those rotations.
+  3. `gauss_newton_steps` damped Gauss-Newton steps on SO(3) x R^3 (rotation updates exp(w) R), each kept only
+     when it lowers the cost.
   Data produced by LBS with rigid bones is recovered exactly (up to rounding) by step 1 whenever the bones are
   identifiable (each bone drives non-coplanar vertices); steps 2-3 make the answer rigid and optimal otherwise.
 
@@ -625,60 +628,60 @@ def refit_bone_transforms(rest_verts_Vx3: np.ndarray, weights_VxK: np.ndarray, t
     raise UserError(f"target vertices must have shape (T, {num_v}, 3), got {y.shape}")
   num_t, num_k = y.shape[0], w.shape[1]
 
-  # Step 1: y_v = sum_k w_vk [x_v, 1] A_k^T  ->  Phi (V, 4K) X (4K, 3) = Y (V, 3) for every frame at once.
   xh_Vx4 = np.concatenate([x, np.ones((num_v, 1))], axis=1)
   phi = (w[:, :, None] * xh_Vx4[:, None, :]).reshape(num_v, 4 * num_k)
   gram = phi.T @ phi
+  cross_Tx4Kx3 = np.tensordot(phi.T, y, axes=(1, 1)).transpose(1, 0, 2)
+  y_sq_T = np.einsum("tvc,tvc->t", y, y)
+
+  # Step 1: the affine least squares for all frames at once.
   lam = ridge * max(float(np.trace(gram)) / (4 * num_k), 1e-30)
   prior_4Kx3 = np.tile(np.concatenate([np.eye(3), np.zeros((1, 3))]), (num_k, 1))
-  rhs_Tx4Kx3 = np.einsum("va,tvc->tac", phi, y) + lam * prior_4Kx3
-  sol_Tx4Kx3 = np.linalg.solve(gram + lam * np.eye(4 * num_k), rhs_Tx4Kx3)
-  affine_TxKx4x3 = sol_Tx4Kx3.reshape(num_t, num_k, 4, 3)
-  # Rows 0..2 hold M^T (y = x M^T + t), row 3 holds t.
+  affine_Tx4Kx3 = np.linalg.solve(gram + lam * np.eye(4 * num_k), cross_Tx4Kx3 + lam * prior_4Kx3)
+  affine_TxKx4x3 = affine_Tx4Kx3.reshape(num_t, num_k, 4, 3)
   rot = nearest_rotation(np.swapaxes(affine_TxKx4x3[:, :, :3, :], -1, -2))
 
-  # Step 2: translations for fixed rotations: W t = y - sum_k w_vk R_k x_v.
-  wtw = w.T @ w
-  lam_t = ridge * max(float(np.trace(wtw)) / num_k, 1e-30)
+  # Step 2: translations (rows 4k+3) for fixed rotation rows: G_tt t = C_t - G_tr A_r.
+  t_rows = np.arange(num_k) * 4 + 3
+  r_rows = np.setdiff1d(np.arange(4 * num_k), t_rows)
+  g_tt = gram[np.ix_(t_rows, t_rows)]
+  lam_t = ridge * max(float(np.trace(g_tt)) / num_k, 1e-30)
+  rot_rows_Tx3Kx3 = np.swapaxes(rot, -1, -2).reshape(num_t, 3 * num_k, 3)
+  rhs = cross_Tx4Kx3[:, t_rows] - np.einsum("ab,tbc->tac", gram[np.ix_(t_rows, r_rows)], rot_rows_Tx3Kx3)
+  trans = np.linalg.solve(g_tt + lam_t * np.eye(num_k), rhs)
 
-  def solve_trans(rot_TxKx3x3: np.ndarray) -> np.ndarray:
-    rotated_TxVx3 = blend_world(rot_TxKx3x3, np.zeros((num_t, num_k, 3)), w, x)
-    rhs = np.einsum("vk,tvc->tkc", w, y - rotated_TxVx3)
-    return np.linalg.solve(wtw + lam_t * np.eye(num_k), rhs)
+  def stack(rot_Kx3x3: np.ndarray, trans_Kx3: np.ndarray) -> np.ndarray:
+    return np.concatenate([np.swapaxes(rot_Kx3x3, -1, -2), trans_Kx3[:, None, :]], axis=1).reshape(4 * num_k, 3)
 
-  trans = solve_trans(rot)
+  # d(A)/d(delta): rotation part  d(R_k^T) = -R_k^T [w]_x,  translation part  d(t_k) = tau.
+  basis_3x3x3 = np.zeros((3, 3, 3))  # [e_i]_x
+  basis_3x3x3[0, 1, 2], basis_3x3x3[0, 2, 1] = -1, 1
+  basis_3x3x3[1, 0, 2], basis_3x3x3[1, 2, 0] = 1, -1
+  basis_3x3x3[2, 0, 1], basis_3x3x3[2, 1, 0] = -1, 1
 
-  # Step 3: damped Gauss-Newton per frame on the rigid parametrization.
   for t in range(num_t):
-    if gauss_newton_steps <= 0:
-      break
     r_t, tr_t = rot[t], trans[t]
-    res = blend_world(r_t[None], tr_t[None], w, x)[0] - y[t]
-    cost = float(np.sum(res * res))
+    a_t = stack(r_t, tr_t)
+    cost = float(np.sum((gram @ a_t) * a_t) - 2 * np.sum(a_t * cross_Tx4Kx3[t]) + y_sq_T[t])
     damping = 1e-6
     for _ in range(gauss_newton_steps):
-      rx_VxKx3 = np.einsum("kij,vj->vki", r_t, x)
-      # d/dw of (exp(w) R x) = -[R x]_x ; d/dt = I; each scaled by w_vk.
-      jac = np.zeros((num_v, 3, num_k, 6))
-      skew = np.zeros((num_v, num_k, 3, 3))
-      skew[..., 0, 1], skew[..., 0, 2] = rx_VxKx3[..., 2], -rx_VxKx3[..., 1]
-      skew[..., 1, 0], skew[..., 1, 2] = -rx_VxKx3[..., 2], rx_VxKx3[..., 0]
-      skew[..., 2, 0], skew[..., 2, 1] = rx_VxKx3[..., 1], -rx_VxKx3[..., 0]
-      jac[..., :3] = np.einsum("vk,vkij->vikj", w, skew)
-      jac[..., 3:] = w[:, None, :, None] * np.eye(3)[None, :, None, :]
-      jac = jac.reshape(num_v * 3, num_k * 6)
-      jtj = jac.T @ jac
-      jtr = jac.T @ res.reshape(-1)
-      scale = max(float(np.trace(jtj)) / (6 * num_k), 1e-30)
+      jac = np.zeros((num_k, 4, 3, num_k, 6))
+      jac[np.arange(num_k), :3, :, np.arange(num_k), :3] = -np.einsum("kab,iac->kbci", r_t, basis_3x3x3)
+      jac[np.arange(num_k), 3, :, np.arange(num_k), 3:] = np.eye(3)
+      jac = jac.reshape(4 * num_k, 3, 6 * num_k)
+      g_jac = np.tensordot(gram, jac, axes=(1, 0))  # (4K, 3, 6K)
+      hess = np.tensordot(jac, g_jac, axes=([0, 1], [0, 1]))
+      grad = np.tensordot(jac, gram @ a_t - cross_Tx4Kx3[t], axes=([0, 1], [0, 1]))
+      scale = max(float(np.trace(hess)) / (6 * num_k), 1e-30)
       improved = False
-      for _ in range(6):
-        delta = -np.linalg.solve(jtj + damping * scale * np.eye(6 * num_k), jtr).reshape(num_k, 6)
+      for _ in range(8):
+        delta = -np.linalg.solve(hess + damping * scale * np.eye(6 * num_k), grad).reshape(num_k, 6)
         new_r = _so3_exp(delta[:, :3]) @ r_t
         new_tr = tr_t + delta[:, 3:]
-        new_res = blend_world(new_r[None], new_tr[None], w, x)[0] - y[t]
-        new_cost = float(np.sum(new_res * new_res))
+        new_a = stack(new_r, new_tr)
+        new_cost = float(np.sum((gram @ new_a) * new_a) - 2 * np.sum(new_a * cross_Tx4Kx3[t]) + y_sq_T[t])
         if new_cost < cost:
-          r_t, tr_t, res, cost = new_r, new_tr, new_res, new_cost
+          r_t, tr_t, a_t, cost = new_r, new_tr, new_a, new_cost
           damping = max(damping / 10, 1e-12)
           improved = True
           break

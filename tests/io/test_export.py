@@ -513,3 +513,26 @@ def test_refit_is_a_local_minimum_for_blended_weights():
     r[0, k] = Rotation.from_rotvec(step[:3]).as_matrix() @ r[0, k]
     t[0, k] += step[3:]
     assert cost(r, t) >= best - 1e-9 * best
+
+
+def test_paper_model_through_ops_exports_with_a_root_bone(tmp_path):
+  """The paper's root-relative blend (blarm_jax.ops) and the exported rig agree in three.js."""
+  import jax
+  from blarm_jax.ops import skinning
+
+  rng = np.random.default_rng(11)
+  verts, faces = _mesh()
+  num_t, num_j = 4, 5
+  rotations = _random_rotations(rng, (num_t, num_j))
+  translations = rng.normal(size=(num_t, num_j, 3)) * 0.3
+  weights = _sparse_weights(rng, verts.shape[0], num_j - 1, 3)
+  with jax.enable_x64(True):
+    paper = np.asarray(skinning.blend_root_relative(rotations, translations, weights, verts.astype(np.float64)))
+    world_rot, world_trans = map(np.asarray, skinning.component_world_transforms(rotations, translations))
+  path = tmp_path / "paper.glb"
+  report = export.write_skinned_glb(path, verts, faces, weights, world_rot, world_trans, 16.0,
+                                    root_rot_Tx3x3=rotations[:, 0], root_trans_Tx3=translations[:, 0])
+  got = _three_vertices(path, np.arange(num_t) / 16.0, tmp_path)
+  diag = _diag(paper)
+  assert np.linalg.norm(got - paper, axis=-1).max() <= 2e-6 * diag
+  assert report.topk_max_error <= 2e-6 * diag
