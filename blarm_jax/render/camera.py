@@ -28,7 +28,7 @@ _DEFAULT_NEAR = 0.05
 _DEFAULT_FAR = 50.0
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)  # eq=False: an array field cannot take part in == or hash
 class Camera:
   """A pinhole camera: a world-to-eye rigid transform plus a vertical field of view and clip planes."""
 

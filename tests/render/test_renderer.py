@@ -269,6 +269,28 @@ def test_bad_inputs_raise_user_errors():
     renderer_lib.render(verts, faces, camera, vertex_colors=np.zeros((3, 3), np.uint8))
 
 
+def test_forked_child_of_a_rendering_parent_fails_fast():
+  import os
+  import signal
+
+  verts, faces = _quad((0.0, 0.0), 0.1, 0.1)
+  camera = cam_lib.look_at((0.0, 0.0, 2.0))
+  renderer_lib.render(verts, faces, camera, width=8)
+  pid = os.fork()
+  if pid == 0:  # the child: a clear error, not a hang (SIGALRM ends a hang with a non-zero status)
+    signal.alarm(20)
+    try:
+      renderer_lib.render(verts, faces, camera, width=8)
+      code = 1
+    except RuntimeError as e:
+      code = 0 if "forked" in str(e) else 1
+    except BaseException:  # noqa: BLE001
+      code = 1
+    os._exit(code)
+  _, status = os.waitpid(pid, 0)
+  assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0
+
+
 def test_missing_egl_gives_one_line_error(monkeypatch):
   import moderngl
 

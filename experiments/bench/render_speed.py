@@ -1,0 +1,97 @@
+"""Frames per second of the headless renderer on a 5k-face mesh, one context reused throughout.
+
+The mesh is an icosphere with 5,120 faces whose vertices wobble every frame (so every frame uploads new
+positions and, for smooth shading, new normals). Each configuration renders `--frames` frames through
+`render_sequence` after a warm-up call, `--repeats` times; the best and median rates are reported. The default
+configuration is the library's: 256 px, 4x MSAA, smooth shading, RGB + mask. The CPU load average is recorded
+before and after, because the cores are shared and the rates fall when other work runs.
+
+  .venv/bin/python experiments/bench/render_speed.py   # writes experiments/results/render_speed.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import time
+
+import numpy as np
+import trimesh
+
+from blarm_jax.io.atomic import write_text
+from blarm_jax.render import camera, renderer
+
+RESULTS = pathlib.Path(__file__).resolve().parents[1] / "results" / "render_speed.json"
+
+CONFIGS = [  # (name, render_sequence options)
+    ("256px msaa4 smooth (default)", dict(width=256, samples=4, shading="smooth")),
+    ("256px msaa4 flat", dict(width=256, samples=4, shading="flat")),
+    ("256px no-aa smooth", dict(width=256, samples=0, shading="smooth")),
+    ("256px no-aa flat", dict(width=256, samples=0, shading="flat")),
+    ("256px msaa4 smooth +depth", dict(width=256, samples=4, shading="smooth", return_depth=True)),
+    ("512px msaa4 smooth", dict(width=512, samples=4, shading="smooth")),
+]
+
+
+def wobbling_sphere(num_frames: int) -> tuple[np.ndarray, np.ndarray]:
+  """(T, V, 3) vertices of a 5,120-face icosphere under a travelling radial wave, and its faces."""
+  mesh = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
+  rest_Vx3 = np.asarray(mesh.vertices)
+  phase_T = np.linspace(0.0, 2 * np.pi, num_frames, endpoint=False)
+  radial_TxV = 1.0 + 0.1 * np.sin(4 * rest_Vx3[None, :, 1] * np.pi + phase_T[:, None])
+  return (rest_Vx3[None] * radial_TxV[..., None]).astype(np.float32), np.asarray(mesh.faces, np.int32)
+
+
+def measure(verts_TxVx3, faces_Fx3, cameras, options: dict, repeats: int) -> dict:
+  renderer.render_sequence(verts_TxVx3[:4], faces_Fx3, cameras[:4], **options)  # warm-up: programs, targets
+  rates = []
+  for _ in range(repeats):
+    start = time.perf_counter()
+    renderer.render_sequence(verts_TxVx3, faces_Fx3, cameras, **options)
+    rates.append(len(verts_TxVx3) / (time.perf_counter() - start))
+  return {"fps_best": round(max(rates), 1), "fps_median": round(float(np.median(rates)), 1),
+          "fps_all": [round(r, 1) for r in rates]}
+
+
+def main(argv=None) -> None:
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--frames", type=int, default=240, help="frames per timed render_sequence call")
+  parser.add_argument("--repeats", type=int, default=5, help="timed calls per configuration")
+  parser.add_argument("--out", default=str(RESULTS), help="where to write the JSON results")
+  args = parser.parse_args(argv)
+
+  verts_TxVx3, faces_Fx3 = wobbling_sphere(args.frames)
+  cameras = [camera.orbit(360.0 * t / args.frames, 20.0, 2.0) for t in range(args.frames)]
+  ctx = renderer.get_context()
+  load_before = os.getloadavg()
+  results = {}
+  for name, options in CONFIGS:
+    results[name] = measure(verts_TxVx3, faces_Fx3, cameras, options, args.repeats)
+    print(f"{name:32s} best {results[name]['fps_best']:7.1f} fps   median {results[name]['fps_median']:7.1f} fps")
+  load_after = os.getloadavg()
+  report = {
+      "benchmark": "render_sequence frames/s, 5,120-face icosphere, new vertices every frame, one context",
+      "command": "python experiments/bench/render_speed.py " + (
+          f"--frames {args.frames} --repeats {args.repeats}"),
+      "faces": int(faces_Fx3.shape[0]),
+      "vertices": int(verts_TxVx3.shape[1]),
+      "frames_per_call": args.frames,
+      "results": results,
+      "gl_renderer": ctx.info.get("GL_RENDERER"),
+      "gl_version": ctx.info.get("GL_VERSION"),
+      "cpu_count": os.cpu_count(),
+      "load_average_1_5_15_before": [round(x, 2) for x in load_before],
+      "load_average_1_5_15_after": [round(x, 2) for x in load_after],
+      "note": "the CPU cores were shared with other work while this ran; see the load averages",
+      "platform": platform.platform(),
+      "python": platform.python_version(),
+  }
+  write_text(args.out, json.dumps(report, indent=2) + "\n")
+  print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+  main()
