@@ -536,3 +536,34 @@ def test_paper_model_through_ops_exports_with_a_root_bone(tmp_path):
   diag = _diag(paper)
   assert np.linalg.norm(got - paper, axis=-1).max() <= 2e-6 * diag
   assert report.topk_max_error <= 2e-6 * diag
+
+
+# ----------------------------------------------------------------------------------------------- real assets
+
+
+def test_real_textured_asset_round_trips_through_morph_glb(gltf_dir, tmp_path):
+  """CesiumMan (skinned, textured), baked by io.gltf, re-exported as morph targets: three.js gives its frames."""
+  from blarm_jax.io import gltf
+
+  seq = gltf.load_sequence(gltf_dir / "CesiumMan.glb", fps=10.0, end=0.6)
+  assert seq.texture is not None and seq.uv is not None
+  path = tmp_path / "cesium_morph.glb"
+  export.write_morph_glb(path, seq.vertices, seq.faces, seq.fps, uv=seq.uv, texture=seq.texture)
+  (report,) = _validate(path)
+  assert report["numErrors"] == 0, report["issues"][:5]
+  got = _three_vertices(path, np.arange(seq.num_frames) / seq.fps, tmp_path)
+  assert np.abs(got - seq.vertices).max() <= 1e-6 * _diag(seq.vertices)
+  again = gltf.load_sequence(path)
+  np.testing.assert_array_equal(again.texture, seq.texture)
+  np.testing.assert_allclose(again.uv, seq.uv, atol=0)
+
+
+def test_skinned_glb_reads_back_through_io_gltf_with_eight_influences(skinned_files):
+  """The project's own glTF importer (which reads every JOINTS_n/WEIGHTS_n set) sees the exact blend."""
+  from blarm_jax.io import gltf
+
+  f = skinned_files["files"]["all8_root"]
+  exact = _reference_blend(skinned_files["rot"], skinned_files["trans"], f["weights"], skinned_files["verts"])
+  seq = gltf.load_sequence(f["path"], fps=10.0)
+  assert seq.num_frames == 5
+  assert np.linalg.norm(seq.vertices - exact, axis=-1).max() <= 2e-6 * _diag(exact)
