@@ -74,9 +74,10 @@ def motion_descriptor(traj: jax.Array, static_threshold: float, eps: float = 1e-
   static flag with s the mean of the two displacement lengths. m = [(1-b) r, (1-b) h, b], divided by its norm
   (a moving point that reverses exactly has m = 0, and similarity 0 to everything).
 
-  `axis_eps` is the epsilon of r. It is larger than `eps` on purpose: a straight (translating) trajectory stored in
-  float32 has u- x u+ of the size of rounding, ~1e-6; with a tiny epsilon r would be a unit vector of random
-  direction and split one translating part into dissimilar points. With 1e-3, turning rates below ~1e-3 rad per
+  `axis_eps` is the epsilon of r. It is larger than `eps` on purpose: for a straight (translating) trajectory
+  u- x u+ is rounding noise, ~1e-7 to 1e-5 in float32 (it is not exactly 0 even for bitwise-equal displacements,
+  as compiled code fuses multiply-adds); with a tiny epsilon r would be a unit vector of random direction and
+  would split one translating part into dissimilar points. With 1e-3, turning rates below ~1e-3 rad per
   frame give a short r, while ordinary rotations (a degree per frame and more) keep |r| > 0.9.
 
   Args:
@@ -147,18 +148,13 @@ def _rows(desc_SxNx7: jax.Array, canon_Nx3: jax.Array, idx_A: jax.Array) -> tupl
   return sim_AxN, dist_AxN
 
 
-def _sample_negatives(key: jax.Array, sim_AxN: jax.Array, dist_AxN: jax.Array, not_self_AxN: jax.Array,
-                      theta_neg: float, num_hard: int, num_easy: int) -> tuple[jax.Array, jax.Array]:
-  """Hard (q ~ 1/d) then easy (q ~ d) negatives from {m : s_mot < theta_neg}, with replacement -> (AxM, A)."""
+def _negative_logits(sim_AxN: jax.Array, dist_AxN: jax.Array, not_self_AxN: jax.Array,
+                     theta_neg: float) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """Log-probabilities of hard (q ~ 1/d) and easy (q ~ d) negatives on {m : s_mot < theta_neg}, and any()."""
   candidates = (sim_AxN < theta_neg) & not_self_AxN
   log_dist = jnp.log(jnp.maximum(dist_AxN, MIN_PAIR_DISTANCE))
-  num_anchors = sim_AxN.shape[0]
-  key_hard, key_easy = jax.random.split(key)
-  hard = jax.random.categorical(key_hard, jnp.where(candidates, -log_dist, -jnp.inf), axis=-1,
-                                shape=(num_hard, num_anchors))
-  easy = jax.random.categorical(key_easy, jnp.where(candidates, log_dist, -jnp.inf), axis=-1,
-                                shape=(num_easy, num_anchors))
-  return jnp.concatenate([hard, easy], axis=0).T.astype(jnp.int32), jnp.any(candidates, axis=-1)
+  return (jnp.where(candidates, -log_dist, -jnp.inf), jnp.where(candidates, log_dist, -jnp.inf),
+          jnp.any(candidates, axis=-1))
 
 
 def mine_contrastive_pairs(key: jax.Array, traj: jax.Array, num_anchors: int, num_negatives: int,
@@ -174,9 +170,10 @@ def mine_contrastive_pairs(key: jax.Array, traj: jax.Array, num_anchors: int, nu
   replacement, so all shapes are fixed; anchors without a positive or without negatives are marked invalid (their
   indices are arbitrary but in range).
 
-  Memory and time are O(A N) (only the similarity rows of anchors and positives are formed), but the points mined
-  on are meant to be a subset of a few thousand surface points (the sampled training points, or a random subset of
-  them), not the full mesh.
+  Only the similarity rows of anchors and positives are formed (O(A N), not N^2), but jax.random.categorical draws
+  one Gumbel number per candidate and sample, 4 x max(hard, easy) x A x N in all (about 2M for N = 512, A = 128,
+  M = 16). The points mined on are therefore meant to be a subset of at most a few thousand surface points (the
+  sampled training points, or a random subset of them), not the full mesh.
 
   Args:
     key: PRNG key.
@@ -195,7 +192,7 @@ def mine_contrastive_pairs(key: jax.Array, traj: jax.Array, num_anchors: int, nu
   canon_Nx3 = traj[0]
   num_hard = int(round(hard_fraction * num_negatives))
   num_easy = num_negatives - num_hard
-  key_anchor, key_pos, key_neg_a, key_neg_b = jax.random.split(key, 4)
+  key_anchor, key_pos, key_neg = jax.random.split(key, 3)
   anchors = jax.random.choice(key_anchor, num_points, (num_anchors,), replace=num_anchors > num_points)
   anchors = anchors.astype(jnp.int32)
   point_ids = jnp.arange(num_points, dtype=jnp.int32)[None, :]
@@ -205,11 +202,15 @@ def mine_contrastive_pairs(key: jax.Array, traj: jax.Array, num_anchors: int, nu
   pos_candidates = (sim_a > theta_pos) & not_self_a
   pos_logits = jnp.where(pos_candidates, -jnp.log(jnp.maximum(dist_a, MIN_PAIR_DISTANCE)), -jnp.inf)
   positives = jax.random.categorical(key_pos, pos_logits, axis=-1).astype(jnp.int32)
-  neg_a, has_neg_a = _sample_negatives(key_neg_a, sim_a, dist_a, not_self_a, theta_neg, num_hard, num_easy)
+  hard_a, easy_a, has_neg_a = _negative_logits(sim_a, dist_a, not_self_a, theta_neg)
 
   sim_b, dist_b = _rows(desc_SxNx7, canon_Nx3, positives)
-  neg_b, has_neg_b = _sample_negatives(key_neg_b, sim_b, dist_b, point_ids != positives[:, None], theta_neg,
-                                       num_hard, num_easy)
+  hard_b, easy_b, has_neg_b = _negative_logits(sim_b, dist_b, point_ids != positives[:, None], theta_neg)
+  # One draw for all four negative sets (each random op compiles to its own generator).
+  draws = jax.random.categorical(key_neg, jnp.stack([hard_a, easy_a, hard_b, easy_b]), axis=-1,
+                                 shape=(max(num_hard, num_easy), 4, num_anchors)).astype(jnp.int32)
+  neg_a = jnp.concatenate([draws[:num_hard, 0], draws[:num_easy, 1]], axis=0).T
+  neg_b = jnp.concatenate([draws[:num_hard, 2], draws[:num_easy, 3]], axis=0).T
   valid = jnp.any(pos_candidates, axis=-1) & has_neg_a & has_neg_b
   return ContrastivePairs(anchors, positives, neg_a, neg_b, valid)
 
