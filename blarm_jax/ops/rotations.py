@@ -151,4 +151,6 @@ def axis_angle_to_matrix(axis_angle: jax.Array) -> jax.Array:
   b = jnp.where(small, 0.5 - theta_sq / 24.0 + theta_sq * theta_sq / 720.0, 0.5 * jnp.square(jnp.sin(half) / half))
   skew = _skew(axis_angle)
   eye = jnp.broadcast_to(jnp.eye(3, dtype=skew.dtype), skew.shape)
-  return eye + a[..., None, None] * skew + b[..., None, None] * (skew @ skew)
+  # Full float32 product: the default precision may use TF32/bf16 passes on accelerators.
+  skew_sq = jnp.matmul(skew, skew, precision=jax.lax.Precision.HIGHEST)
+  return eye + a[..., None, None] * skew + b[..., None, None] * skew_sq

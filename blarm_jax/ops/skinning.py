@@ -16,6 +16,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+# The outputs are vertex positions: full float32 products, not the TF32/bf16 passes that the default precision
+# allows on GPUs and TPUs (errors of ~1e-3 of the object's size). These contractions are a small part of a step.
+_PRECISION = jax.lax.Precision.HIGHEST
+
 
 def _align_batch_ranks(arrays: tuple[jax.Array, ...], core_ranks: tuple[int, ...]) -> list[jax.Array]:
   """Prepends size-1 axes so all arrays have the same number of leading batch axes.
@@ -42,8 +46,8 @@ def component_world_transforms(rotations: jax.Array, translations: jax.Array) ->
   rotations, translations = _align_batch_ranks((rotations, translations), (4, 3))
   root_rot = rotations[..., 0:1, :, :]
   root_trans = translations[..., 0:1, :]
-  world_rot = root_rot @ rotations[..., 1:, :, :]
-  world_trans = (root_rot @ translations[..., 1:, :, None])[..., 0] + root_trans
+  world_rot = jnp.matmul(root_rot, rotations[..., 1:, :, :], precision=_PRECISION)
+  world_trans = jnp.matmul(root_rot, translations[..., 1:, :, None], precision=_PRECISION)[..., 0] + root_trans
   return world_rot, world_trans
 
 
@@ -51,8 +55,8 @@ def _blend_chunk(affine_TxKx3x4: jax.Array, weights_CxK: jax.Array, verts_Cx3: j
   """sum_k w_ck (A_tk [x_c; 1]) for one chunk of vertices -> TxCx3."""
   # Blending the 3x4 matrices first (one K-contraction GEMM) keeps the intermediate at 12 numbers per vertex and
   # frame, instead of the 3K numbers of transforming every vertex by every component.
-  blended_TxCx3x4 = jnp.einsum("ck,tkab->tcab", weights_CxK, affine_TxKx3x4)
-  return (jnp.einsum("tcab,cb->tca", blended_TxCx3x4[..., :3], verts_Cx3)
+  blended_TxCx3x4 = jnp.einsum("ck,tkab->tcab", weights_CxK, affine_TxKx3x4, precision=_PRECISION)
+  return (jnp.einsum("tcab,cb->tca", blended_TxCx3x4[..., :3], verts_Cx3, precision=_PRECISION)
           + blended_TxCx3x4[..., 3])
 
 
@@ -125,8 +129,8 @@ def blend_root_relative(rotations: jax.Array, translations: jax.Array, weights: 
     root_rot = rot[:, 0:1]
     # R_root (R_i x + t_i) = (R_root R_i) x + R_root t_i: fold the root rotation into each component's affine map,
     # so the blend is one pass over vertices; the root translation is added after blending.
-    rel_rot = root_rot @ rot[:, 1:]
-    rel_trans = (root_rot @ trans[:, 1:, :, None])[..., 0]
+    rel_rot = jnp.matmul(root_rot, rot[:, 1:], precision=_PRECISION)
+    rel_trans = jnp.matmul(root_rot, trans[:, 1:, :, None], precision=_PRECISION)[..., 0]
     blended = _blend_affine(_affine(rel_rot, rel_trans), w, x, chunk_size)
     return blended + trans[:, 0:1]
 

@@ -364,9 +364,10 @@ def test_matching_weights_give_lower_contrastive_loss():
 
 
 def test_mining_and_loss_vmap_over_a_batch():
-  traj, _ = _static_and_translating(n=6)
-  batch = jnp.asarray(np.stack([traj, traj[:, ::-1]]), jnp.float32)
-  keys = jax.random.split(jax.random.key(4), 2)  # threefry: the same numbers with and without vmap
+  traj, right = _static_and_translating(n=6)
+  flipped = traj[:, ::-1]  # the second example lists its points in reverse order
+  batch = jnp.asarray(np.stack([traj, flipped]), jnp.float32)
+  keys = jax.random.split(jax.random.key(4, impl="rbg"), 2)
   weights = jax.nn.softmax(jnp.asarray(np.random.default_rng(13).normal(size=(2, 36, 3)), jnp.float32))
 
   def one(key, traj_TxNx3, weights_NxK):
@@ -374,8 +375,9 @@ def test_mining_and_loss_vmap_over_a_batch():
     return pairs, losses.contrastive_loss(weights_NxK, pairs)
 
   batched_pairs, batched_loss = jax.jit(jax.vmap(one))(keys, batch, weights)
-  for i in range(2):
-    pairs, loss = jax.jit(one)(keys[i], batch[i], weights[i])
-    for got, want in zip(batched_pairs, pairs):
-      np.testing.assert_array_equal(got[i], want)
-    np.testing.assert_allclose(batched_loss[i], loss, rtol=1e-6)
+  for i, part in enumerate((right, right[::-1])):
+    pairs = losses.ContrastivePairs(*(x[i] for x in batched_pairs))
+    a, b = np.asarray(pairs.anchor_A), np.asarray(pairs.positive_A)
+    assert np.all(np.asarray(pairs.valid_A)) and np.all(part[a] == part[b])
+    assert np.all(part[np.asarray(pairs.negatives_AxM)] != part[a][:, None])
+    np.testing.assert_allclose(batched_loss[i], _contrastive(weights[i], pairs, 1.0), rtol=1e-6)
