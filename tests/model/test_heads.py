@@ -97,3 +97,23 @@ def test_offset_head_starts_at_zero_and_chunks_consistently():
   changed = np.asarray(apply(moved, points, normals, latents2))
   np.testing.assert_allclose(changed[:, [0, 2]], chunked[:, [0, 2]], rtol=1e-5, atol=1e-6)
   assert np.abs(changed[:, 1] - chunked[:, 1]).max() > 1e-4
+
+
+def test_dropout_acts_only_when_not_deterministic():
+  cfg = dataclasses.replace(CFG, dropout=0.5)
+  points, normals = _points(20)
+  latents = jnp.asarray(np.random.default_rng(8).normal(size=(2, cfg.num_components, cfg.width)).astype(np.float32))
+  head = heads.SkinningHead(cfg)
+  variables = random_params(head, points, normals, latents, seed=9)
+  train = fast_jit(lambda v, key: head.apply(v, points, normals, latents, deterministic=False,
+                                             rngs={"dropout": key})[0])
+  a, b, a2 = (np.asarray(train(variables, jax.random.PRNGKey(s))) for s in (0, 1, 0))
+  test = np.asarray(fast_jit(lambda v: head.apply(v, points, normals, latents)[0])(variables))
+  np.testing.assert_array_equal(a, a2)
+  assert np.abs(a - b).max() > 1e-4 and np.abs(a - test).max() > 1e-4
+  np.testing.assert_allclose(a.sum(-1), 1.0, atol=1e-5)
+  # Chunks draw their own masks: two chunks holding the same points get different weights in training.
+  same = jnp.concatenate([points[:, :7]] * 2, axis=1), jnp.concatenate([normals[:, :7]] * 2, axis=1)
+  w = np.asarray(fast_jit(lambda v, key: head.apply(v, *same, latents, deterministic=False,
+                                                    rngs={"dropout": key})[0])(variables, jax.random.PRNGKey(3)))
+  assert np.abs(w[:, :7] - w[:, 7:]).max() > 1e-4
