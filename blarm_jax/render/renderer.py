@@ -1,10 +1,11 @@
 """Headless rasterization of triangle meshes with moderngl on an EGL context.
 
 One OpenGL context serves the whole process: it is created lazily on first use and reused by every call
-(creating contexts is slow and leaks driver memory). On CPU machines the context is Mesa's llvmpipe (whose 4x
-MSAA costs about 2-3x the time of `samples=0`); where a GPU's EGL driver is installed, EGL runs on it. Driver state does not survive fork(): worker processes may render if the parent
-has not (each then creates its own context), otherwise start them with 'spawn' / 'forkserver'; a forked child of
-a rendering parent gets a RuntimeError rather than a hang.
+(creating contexts is slow and leaks driver memory). On CPU machines the context is Mesa's llvmpipe, whose 4x
+MSAA costs about 2-3x the time of `samples=0`; where a GPU's EGL driver is installed, EGL runs on it.
+Driver state does not survive fork(): worker processes may render if the parent has not (each then creates its
+own context), otherwise start them with 'spawn' / 'forkserver'; a forked child of a rendering parent gets a
+RuntimeError rather than a hang.
 
 Image formation (camera conventions in `render/camera.py`):
 - Shading is Lambert plus ambient: `color * (ambient + diffuse * max(n . l, 0))`, clamped to [0, 1], two-sided

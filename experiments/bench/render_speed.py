@@ -4,7 +4,8 @@ The mesh is an icosphere with 5,120 faces whose vertices wobble every frame (so 
 positions and, for smooth shading, new normals). Each configuration renders `--frames` frames through
 `render_sequence` after a warm-up call, `--repeats` times; the best and median rates are reported. The default
 configuration is the library's: 256 px, 4x MSAA, smooth shading, RGB + mask. The CPU load average is recorded
-before and after, because the cores are shared and the rates fall when other work runs.
+before and after, because the cores are shared and the rates fall when other work runs; the CPU time per
+frame (all threads of this process) depends less on that load.
 
   .venv/bin/python experiments/bench/render_speed.py   # writes experiments/results/render_speed.json
 """
@@ -47,13 +48,15 @@ def wobbling_sphere(num_frames: int) -> tuple[np.ndarray, np.ndarray]:
 
 def measure(verts_TxVx3, faces_Fx3, cameras, options: dict, repeats: int) -> dict:
   renderer.render_sequence(verts_TxVx3[:4], faces_Fx3, cameras[:4], **options)  # warm-up: programs, targets
-  rates = []
+  rates, cpu_ms = [], []
   for _ in range(repeats):
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     renderer.render_sequence(verts_TxVx3, faces_Fx3, cameras, **options)
     rates.append(len(verts_TxVx3) / (time.perf_counter() - start))
+    # CPU time of all threads (the rasterizer's included) varies less with other load than wall time does.
+    cpu_ms.append(1000.0 * (time.process_time() - start_cpu) / len(verts_TxVx3))
   return {"fps_best": round(max(rates), 1), "fps_median": round(float(np.median(rates)), 1),
-          "fps_all": [round(r, 1) for r in rates]}
+          "fps_all": [round(r, 1) for r in rates], "cpu_ms_per_frame_min": round(min(cpu_ms), 3)}
 
 
 def main(argv=None) -> None:
@@ -70,7 +73,9 @@ def main(argv=None) -> None:
   results = {}
   for name, options in CONFIGS:
     results[name] = measure(verts_TxVx3, faces_Fx3, cameras, options, args.repeats)
-    print(f"{name:32s} best {results[name]['fps_best']:7.1f} fps   median {results[name]['fps_median']:7.1f} fps")
+    r = results[name]
+    print(f"{name:30s} best {r['fps_best']:7.1f} fps  median {r['fps_median']:7.1f} fps  "
+          f"cpu {r['cpu_ms_per_frame_min']:.2f} ms/frame")
   load_after = os.getloadavg()
   report = {
       "benchmark": "render_sequence frames/s, 5,120-face icosphere, new vertices every frame, one context",
