@@ -12,10 +12,12 @@ Each record is one training example, an `.npz` byte string (no pickle) with
   video_tokens  (T,K,C)   float16  optional, cached frozen video-encoder tokens (replace `frames`)
   shape_tokens  (M,C)     float16  optional, cached frozen shape-encoder tokens
 
-The order of operations (and so the batch order) is fully determined by the seed: a global shuffle that is
-re-seeded every epoch, then each process takes every `process_count`-th example starting at its index, then a
-per-example augmentation seeded by (seed, index), then fixed-size batches. The iterator's `get_state()` /
-`set_state()` restore the exact position, which the training checkpoints save.
+The batch order is fully determined by the seed and independent of how many processes read it: a global shuffle
+re-seeded every epoch defines a stream of examples; global batch `j` is stream positions `j*B .. j*B+B-1`, and
+process `p` of `P` reads rows `p*B/P .. (p+1)*B/P - 1` of each global batch, so concatenating the processes' rows in
+process order gives the single-process batch. Augmentation is seeded by (seed, stream position), so it too does not
+depend on the process count. Each example carries its stream position as `example_index`. The iterator's
+`get_state()` / `set_state()` restore the exact position, which the training checkpoints save.
 """
 
 from __future__ import annotations
@@ -88,44 +90,55 @@ class PipelineConfig:
   use_cached_features: bool = False  # drop `frames` and read `video_tokens` / `shape_tokens` instead
 
 
-class _Augment(grain.transforms.RandomMap):
-  """Colour jitter of the frames and a random subset of points; geometry is never changed (it is supervised)."""
+class _ReadExample:
+  """Local index -> the decoded, augmented example at its global stream position (picklable for workers)."""
 
-  def __init__(self, cfg: PipelineConfig):
+  def __init__(self, stream: grain.MapDataset, cfg: PipelineConfig, process_index: int, process_count: int):
+    self.stream = stream
     self.cfg = cfg
+    self.process_index = process_index
+    self.local_batch = cfg.batch_size // process_count
 
-  def random_map(self, example: dict[str, np.ndarray], rng: np.random.Generator) -> dict[str, np.ndarray]:
-    cfg = self.cfg
-    out = dict(example)
-    if cfg.use_cached_features:
-      out.pop("frames", None)
-    elif "frames" in out and (cfg.brightness > 0 or cfg.contrast > 0):
+  def global_position(self, local_index: int) -> int:
+    batch, row = divmod(local_index, self.local_batch)
+    return batch * self.cfg.batch_size + self.process_index * self.local_batch + row
+
+  def __call__(self, local_index: int) -> dict[str, np.ndarray]:
+    position = self.global_position(int(local_index))
+    example = decode_example(self.stream[position])
+    rng = np.random.default_rng([self.cfg.seed, position])
+    example = augment(example, self.cfg, rng)
+    example["example_index"] = np.int64(position)
+    return example
+
+
+def augment(example: dict[str, np.ndarray], cfg: PipelineConfig, rng: np.random.Generator) -> dict[str, np.ndarray]:
+  """Colour jitter of the frames and a random subset of points; geometry is never changed (it is supervised)."""
+  out = dict(example)
+  if cfg.use_cached_features:
+    out.pop("frames", None)
+  else:
+    out.pop("video_tokens", None)
+    out.pop("shape_tokens", None)
+    if "frames" in out and (cfg.brightness > 0 or cfg.contrast > 0):
       frames = out["frames"].astype(np.float32)
       gain = rng.uniform(1 - cfg.contrast, 1 + cfg.contrast)
       shift = rng.uniform(-cfg.brightness, cfg.brightness) * 255.0
       mean = frames.mean()
       out["frames"] = np.clip((frames - mean) * gain + mean + shift, 0, 255).astype(np.uint8)
-    if not cfg.use_cached_features:
-      out.pop("video_tokens", None)
-      out.pop("shape_tokens", None)
-    n = out["points"].shape[0]
-    if cfg.num_points is not None:
-      if cfg.num_points > n:
-        raise ValueError(f"num_points={cfg.num_points} exceeds the {n} points stored per example")
-      keep = np.sort(rng.choice(n, size=cfg.num_points, replace=False))
-      for key in ("points", "normals", "part_labels", "part_features"):
-        if key in out:
-          out[key] = out[key][keep]
-      out["trajectories"] = out["trajectories"][:, keep]
-    for key in FLOAT_KEYS:
+  n = out["points"].shape[0]
+  if cfg.num_points is not None:
+    if cfg.num_points > n:
+      raise ValueError(f"num_points={cfg.num_points} exceeds the {n} points stored per example")
+    keep = np.sort(rng.choice(n, size=cfg.num_points, replace=False))
+    for key in ("points", "normals", "part_labels", "part_features"):
       if key in out:
-        out[key] = out[key].astype(np.float32)
-    return out
-
-
-class _Decode(grain.transforms.Map):
-  def map(self, record: bytes) -> dict[str, np.ndarray]:
-    return decode_example(record)
+        out[key] = out[key][keep]
+    out["trajectories"] = out["trajectories"][:, keep]
+  for key in FLOAT_KEYS:
+    if key in out:
+      out[key] = out[key].astype(np.float32)
+  return out
 
 
 def make_dataset(
@@ -140,13 +153,15 @@ def make_dataset(
   if cfg.batch_size % process_count:
     raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the {process_count} processes")
   source = grain.sources.ArrayRecordDataSource(shard_paths(data_dir, split))
-  ds = grain.MapDataset.source(source)
+  stream = grain.MapDataset.source(source)
   if cfg.shuffle:
-    ds = ds.shuffle(seed=cfg.seed)
-  ds = ds.repeat(cfg.num_epochs)
-  ds = ds[process_index::process_count]
-  ds = ds.map(_Decode()).random_map(_Augment(cfg), seed=cfg.seed + 1)
-  ds = ds.batch(cfg.batch_size // process_count, drop_remainder=True)
+    stream = stream.shuffle(seed=cfg.seed)
+  stream = stream.repeat(cfg.num_epochs)
+  num_global_batches = len(stream) // cfg.batch_size
+  local_batch = cfg.batch_size // process_count
+  ds = grain.MapDataset.range(num_global_batches * local_batch)
+  ds = ds.map(_ReadExample(stream, cfg, process_index, process_count))
+  ds = ds.batch(local_batch, drop_remainder=True)
   it_ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=2, prefetch_buffer_size=4))
   if cfg.num_workers > 0:
     it_ds = it_ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=cfg.num_workers))

@@ -113,6 +113,20 @@ def _pad_frames(seq: Sequence, length: int) -> Sequence:
   return dataclasses.replace(seq, vertices=np.concatenate([seq.vertices, tail]))
 
 
+def framing_distance(points_Nx3: np.ndarray, azimuth: float, elevation: float, fov_deg: float,
+                     margin: float = 1.08) -> float:
+  """The smallest orbit distance at which every point (all frames of the window) lies inside the view.
+
+  In the camera frame of the same orbit at distance 1, a point at depth z1 and offsets (x, y) stays inside a
+  square frustum of half-angle h at distance D iff D >= 1 + z1 + max(|x|, |y|) / tan(h).
+  """
+  from blarm_jax.render import camera as cam
+  view = cam.orbit(azimuth, elevation, 1.0, target=(0.0, 0.0, 0.0), fov_deg=fov_deg).view_4x4
+  p_cam = points_Nx3 @ view[:3, :3].T + view[:3, 3]
+  need = 1.0 + p_cam[:, 2] + np.abs(p_cam[:, :2]).max(axis=1) / np.tan(np.radians(fov_deg) / 2)
+  return float(need.max() * margin)
+
+
 def make_example(seq: Sequence, cfg: PrepareConfig, rng: np.random.Generator, renderer) -> dict[str, np.ndarray]:
   """One normalized, rendered, sampled window."""
   from blarm_jax.io import mesh
@@ -125,9 +139,7 @@ def make_example(seq: Sequence, cfg: PrepareConfig, rng: np.random.Generator, re
   traj_TxNx3 = mesh.interpolate_barycentric(verts_TxVx3, seq.faces, face_N, bary_Nx3)
   azimuth = float(rng.uniform(0.0, 360.0))
   elevation = float(rng.uniform(cfg.elevation_min, cfg.elevation_max))
-  # Far enough that the object's bounding sphere stays in view over the whole window.
-  radius = float(np.linalg.norm(verts_TxVx3 - verts_TxVx3[0].mean(0), axis=-1).max())
-  distance = max(radius, 0.5) / np.sin(np.radians(cfg.fov_deg) / 2) * 1.05
+  distance = framing_distance(verts_TxVx3.reshape(-1, 3), azimuth, elevation, cfg.fov_deg)
   camera = cam.orbit(azimuth, elevation, distance, target=(0.0, 0.0, 0.0), fov_deg=cfg.fov_deg)
   frames, _ = renderer.render_sequence(verts_TxVx3, seq.faces, camera, vertex_colors=seq.vertex_colors,
                                        uv=seq.uv, texture=seq.texture)

@@ -55,9 +55,11 @@ class MultiHeadAttention(nn.Module):
   @nn.compact
   def __call__(self, x_NxLxD: jax.Array, context_NxSxC: jax.Array, mask: jax.Array | None = None) -> jax.Array:
     inner = self.num_heads * self.head_dim
-    dense = lambda name: nn.Dense(inner, dtype=self.dtype, name=name)  # noqa: E731
+    dense = lambda name, bias=True: nn.Dense(inner, dtype=self.dtype, use_bias=bias, name=name)  # noqa: E731
     q_NxLxHxd = attention_ops.split_heads(dense("query")(x_NxLxD), self.num_heads)
-    k_NxSxHxd = attention_ops.split_heads(dense("key")(context_NxSxC), self.num_heads)
+    # No key bias: it adds the same score to every key of a query, which softmax cancels. Its gradient is pure
+    # rounding noise, and Adam would turn that noise into full-size steps.
+    k_NxSxHxd = attention_ops.split_heads(dense("key", bias=False)(context_NxSxC), self.num_heads)
     v_NxSxHxd = attention_ops.split_heads(dense("value")(context_NxSxC), self.num_heads)
     o_NxLxHxd = attention_ops.dot_product_attention(q_NxLxHxd, k_NxSxHxd, v_NxSxHxd, mask=mask,
                                                     implementation=self.attention_impl)

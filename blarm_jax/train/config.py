@@ -36,6 +36,7 @@ class OptimConfig:
   clip_norm: float = 1.0
   b1: float = 0.9
   b2: float = 0.999
+  eps: float = 1e-8
   weight_decay: float = 0.0
 
 

@@ -113,6 +113,14 @@ def init_state(system, optimizer, cfg: TrainConfig, example: dict[str, Any], mes
   return jax.jit(init_fn, out_shardings=parallel.replicated(mesh))(jax.random.PRNGKey(cfg.seed))
 
 
+def compile_train_step(system, optimizer, cfg: TrainConfig, mesh):
+  """The jitted step: replicated state (donated), batch split on `data`, replicated metrics."""
+  return jax.jit(functools.partial(train_step, system=system, optimizer=optimizer, loss_cfg=cfg.loss),
+                 in_shardings=(parallel.replicated(mesh), parallel.batch_sharding(mesh)),
+                 out_shardings=(parallel.replicated(mesh), parallel.replicated(mesh)),
+                 donate_argnums=(0,))
+
+
 def evaluate(params, system, cfg: TrainConfig, mesh, examples: list[dict[str, np.ndarray]], eval_fn) -> dict[str, float]:
   """Means of the per-example statistics over the held-out examples (batched by the device count)."""
   n_dev = mesh.devices.size
@@ -175,6 +183,7 @@ def train(cfg: TrainConfig, workdir: str, config_json: dict | None = None) -> Tr
                                     process_count=jax.process_count())
   first_state = iterator.get_state()
   first_batch = next(iterator)
+  first_batch.pop("example_index")
   example = _example_batch(first_batch, cfg.data.batch_size)
   state = init_state(system, optimizer, cfg, example, mesh)
   n_params = sum(x.size for x in jax.tree.leaves(state.params))
@@ -187,13 +196,12 @@ def train(cfg: TrainConfig, workdir: str, config_json: dict | None = None) -> Tr
   else:
     iterator.set_state(first_state)
 
-  step_fn = jax.jit(functools.partial(train_step, system=system, optimizer=optimizer, loss_cfg=cfg.loss),
-                    in_shardings=(parallel.replicated(mesh), parallel.batch_sharding(mesh)),
-                    out_shardings=(parallel.replicated(mesh), parallel.replicated(mesh)),
-                    donate_argnums=(0,))
+  step_fn = compile_train_step(system, optimizer, cfg, mesh)
   eval_fn = jax.jit(functools.partial(eval_step, system=system), out_shardings=parallel.replicated(mesh))
   eval_examples = _eval_examples(cfg)
   writer = MetricsWriter(workdir)
+  # The stream positions of every step's examples (this process's rows): the record of the batch order.
+  batch_log = open(os.path.join(workdir, f"batches.{jax.process_index()}.jsonl"), "a", buffering=1)
   _log(f"training {n_params / 1e6:.2f}M parameters on {mesh.devices.size} device(s) x {jax.process_count()} "
        f"process(es), global batch {cfg.data.batch_size}, {cfg.steps} steps -> {workdir}")
 
@@ -213,6 +221,7 @@ def train(cfg: TrainConfig, workdir: str, config_json: dict | None = None) -> Tr
     with _StopSignal() as stop:
       while step < cfg.steps:
         local = next(iterator)
+        batch_log.write(json.dumps({"step": step + 1, "examples": local.pop("example_index").tolist()}) + "\n")
         batch = parallel.global_batch(local, mesh)
         data_state = iterator.get_state()
         state, metrics = step_fn(state, batch)
@@ -242,6 +251,7 @@ def train(cfg: TrainConfig, workdir: str, config_json: dict | None = None) -> Tr
     if pending is not None:
       check(*pending)
   finally:
+    batch_log.close()
     writer.close()
     ckpt.close()
   return state

@@ -38,9 +38,9 @@ def learning_rate_schedule(cfg: OptimConfig, total_steps: int) -> optax.Schedule
 def make_optimizer(cfg: OptimConfig, total_steps: int) -> optax.GradientTransformation:
   schedule = learning_rate_schedule(cfg, total_steps)
   if cfg.weight_decay > 0:
-    adam = optax.adamw(schedule, b1=cfg.b1, b2=cfg.b2, weight_decay=cfg.weight_decay)
+    adam = optax.adamw(schedule, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay)
   else:
-    adam = optax.adam(schedule, b1=cfg.b1, b2=cfg.b2)
+    adam = optax.adam(schedule, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps)
   return optax.chain(optax.clip_by_global_norm(cfg.clip_norm), adam)
 
 

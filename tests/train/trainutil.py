@@ -27,7 +27,8 @@ def two_part_example(seed: int, num_frames: int = 4, num_points: int = 96, image
     c, s = np.cos(angle), np.sin(angle)
     rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32)
     frame = np.where(moving[:, None], points @ rot.T, points)
-    traj.append(frame + np.array([0.05 * t, 0.0, 0.0], np.float32))
+    # Frame 0 is shifted too: an exact zero error at the identity init would make the L1 gradient a coin toss.
+    traj.append(frame + np.array([0.05 * (t + 1), 0.02, -0.03], np.float32))
   frames = rng.integers(0, 256, size=(num_frames, image, image, 3), dtype=np.uint8)
   return {"frames": frames, "points": points, "normals": normals, "trajectories": np.stack(traj).astype(np.float32),
           "part_labels": moving.astype(np.int32)}
@@ -47,3 +48,24 @@ def write_dataset(out_dir: str, examples_by_split: dict[str, list[dict[str, np.n
       json.dump(meta, f)
   prepare.write_manifest(out_dir, prepare.PrepareConfig())
   return out_dir
+
+
+def tiny_config(train_dir: str, steps: int = 10, batch_size: int = 4, dropout: float = 0.05):
+  """A network of a few thousand parameters on the two-part toy data (4 frames, 32 px, 64 points)."""
+  from blarm_jax.train.defaults import base_config
+  cfg = base_config()
+  m = cfg.system.model
+  m.num_components, m.width, m.head_dim, m.num_motion_blocks, m.num_geometry_blocks = 4, 32, 8, 1, 1
+  m.mlp_ratio, m.dropout, m.max_frames, m.skin_query_chunk = 2.0, dropout, 4, 64
+  m.pos_num_freqs, m.normal_num_freqs, m.visual_pos_dim = 4, 2, 8
+  s = cfg.system
+  s.video_width, s.video_depth, s.video_heads, s.patch_size, s.image_size = 32, 1, 2, 8, 32
+  s.shape_width, s.shape_depth, s.shape_heads, s.shape_num_latents, s.num_points = 32, 1, 2, 8, 64
+  cfg.data.train_dir = train_dir
+  cfg.data.batch_size = batch_size
+  cfg.data.num_points = 64
+  cfg.data.eval_examples = 2
+  cfg.loss.mining_points, cfg.loss.num_anchors, cfg.loss.num_negatives = 64, 16, 4
+  cfg.optim.learning_rate = 3e-3
+  cfg.steps, cfg.log_every, cfg.eval_every, cfg.checkpoint_every = steps, 1, 1000, 1000
+  return cfg
