@@ -1,0 +1,120 @@
+"""Trained models on disk: the bundled-model format and loading from a training workdir.
+
+A model bundle is a folder with
+  config.json      {"system": <SystemConfig fields>, "training": <the run's whole config>, "step": N, ...}
+  params.msgpack   the system's parameters (flax.serialization, float32)
+It is what `python -m blarm_jax.infer --checkpoint` reads; a training workdir (with `config.json` and orbax
+`checkpoints/`) is accepted as well and its latest checkpoint is used.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+import flax.serialization
+import jax
+import numpy as np
+
+from blarm_jax.errors import UserError
+from blarm_jax.io import atomic
+from blarm_jax.system import SystemConfig, build_system
+from blarm_jax.train.typed_config import ConfigError, from_config
+
+BUNDLED_MODEL = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "demo_model")
+
+
+def save_bundle(out_dir: str, system_config: dict, params: Any, *, training_config: dict | None = None,
+                step: int | None = None, extra: dict | None = None) -> None:
+  os.makedirs(out_dir, exist_ok=True)
+  params = jax.tree.map(lambda x: np.asarray(x, np.float32), jax.device_get(params))
+  atomic.write_bytes(os.path.join(out_dir, "params.msgpack"), flax.serialization.msgpack_serialize(params))
+  meta = {"system": system_config, "training": training_config, "step": step, **(extra or {})}
+  atomic.write_text(os.path.join(out_dir, "config.json"), json.dumps(meta, indent=1))
+
+
+def _system_config(meta: dict, path: str) -> SystemConfig:
+  try:
+    return from_config(SystemConfig, meta["system"], prefix="system")
+  except (KeyError, ConfigError) as e:
+    raise UserError(f"not a usable model config ({e})", path) from None
+
+
+def _abstract_params(system_cfg: SystemConfig) -> Any:
+  """Parameter shapes of the system, from a tiny dummy input (shapes do not depend on the input sizes)."""
+  system = build_system(system_cfg)
+  t = min(2, system_cfg.model.max_frames)
+  s = system_cfg.image_size
+  dummy = dict(frames=np.zeros((1, t, s, s, 3), np.uint8), points=np.zeros((1, 16, 3), np.float32),
+               normals=np.zeros((1, 16, 3), np.float32))
+  if system_cfg.model.use_part_features:
+    dummy["part_features"] = np.zeros((1, 16, system_cfg.model.part_feature_dim), np.float32)
+  init = lambda: system.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, **dummy)
+  return jax.eval_shape(init)["params"]
+
+
+def load_model(path: str | None = None) -> tuple[SystemConfig, Any, dict]:
+  """(system config, params, metadata) from a bundle folder or a training workdir (default: the bundled model)."""
+  path = BUNDLED_MODEL if path is None else path
+  cfg_path = os.path.join(path, "config.json")
+  if not os.path.isdir(path):
+    raise UserError("no such model folder", path)
+  if not os.path.isfile(cfg_path):
+    raise UserError("not a model bundle or training workdir (no config.json)", path)
+  try:
+    with open(cfg_path) as f:
+      meta = json.load(f)
+  except (OSError, json.JSONDecodeError) as e:
+    raise UserError(f"unreadable config ({e})", cfg_path) from None
+  params_path = os.path.join(path, "params.msgpack")
+  if os.path.isfile(params_path):
+    system_cfg = _system_config(meta, cfg_path)
+    template = _abstract_params(system_cfg)
+    try:
+      with open(params_path, "rb") as f:
+        state = flax.serialization.msgpack_restore(f.read())
+      params = flax.serialization.from_state_dict(template, state)
+    except Exception as e:  # a truncated or foreign file
+      raise UserError(f"unreadable parameters ({type(e).__name__}: {e})", params_path) from None
+    _check_shapes(template, params, params_path)
+    return system_cfg, params, meta
+  if os.path.isdir(os.path.join(path, "checkpoints")):
+    return _load_workdir(path, meta)
+  raise UserError("holds neither params.msgpack nor checkpoints/", path)
+
+
+def _check_shapes(template, params, path):
+  for (k, a), b in zip(jax.tree_util.tree_flatten_with_path(template)[0], jax.tree.leaves(params)):
+    if tuple(a.shape) != tuple(np.shape(b)):
+      raise UserError(f"parameter {jax.tree_util.keystr(k)} has shape {np.shape(b)}, the config needs {a.shape}",
+                      path)
+
+
+def _load_workdir(workdir: str, meta: dict) -> tuple[SystemConfig, Any, dict]:
+  from blarm_jax.train.checkpoint import Checkpoints
+  from blarm_jax.train.config import TrainConfig
+  try:
+    train_cfg = from_config(TrainConfig, meta)
+  except ConfigError as e:
+    raise UserError(f"not a usable training config ({e})", os.path.join(workdir, "config.json")) from None
+  ckpt = Checkpoints(workdir)
+  step = ckpt.latest_step()
+  if step is None:
+    raise UserError("training workdir has no finished checkpoint", workdir)
+  import orbax.checkpoint as ocp
+  from blarm_jax.train.state import make_optimizer, new_state
+  template = _abstract_params(train_cfg.system)
+  optimizer = make_optimizer(train_cfg.optim, train_cfg.steps)
+  device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
+                          jax.eval_shape(lambda p: new_state(p, optimizer, 0), template))
+  restored = ckpt.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
+  ckpt.close()
+  params = jax.device_get(restored["state"].params)
+  return train_cfg.system, params, {"system": meta["system"], "training": meta, "step": step}
+
+
+def bundle_from_workdir(workdir: str, out_dir: str, extra: dict | None = None) -> None:
+  system_cfg, params, meta = load_model(workdir)
+  save_bundle(out_dir, meta["system"], params, training_config=meta["training"], step=meta["step"], extra=extra)
