@@ -7,9 +7,11 @@ random viewpoint (all azimuths, a band of elevations), rendered, and sampled: N 
 with their normals and their positions in every frame (the same face and barycentric coordinates).
 
 Work is split into shards of `--items-per-shard` source items; each shard is written by one worker to a temporary
-name, renamed when complete, and described by a sidecar `.json` (examples, checksum, skipped inputs). Re-running
-skips shards whose sidecar and checksum are intact. `manifest.json` lists every finished shard of the folder
-(all splits) with counts, the settings and checksums. A file that cannot be read is reported and skipped.
+name, renamed when complete, and described by a sidecar `.json` (examples, checksum, inputs, settings, skipped
+inputs). Re-running skips shards whose checksum is intact and that were made of the same inputs with the same
+settings; any other shard is written again. `manifest.json` lists every finished shard of the folder (all splits)
+with counts, the settings and checksums, and every skipped input. A file that cannot be read (or fails anywhere
+on its way to examples) is reported and skipped whole; the others are written.
 """
 
 from __future__ import annotations
@@ -176,7 +178,9 @@ def shard_name(split: str, index: int) -> str:
   return f"{split}-{index:05d}.array_record"
 
 
-def shard_is_done(out_dir: str, split: str, index: int) -> bool:
+def shard_is_done(out_dir: str, split: str, index: int, inputs: Seq[str] | None = None,
+                  cfg: PrepareConfig | None = None) -> bool:
+  """Whether the shard's file matches its sidecar's checksum (and, if given, was made of `inputs` with `cfg`)."""
   sidecar = os.path.join(out_dir, shard_name(split, index) + ".json")
   data = os.path.join(out_dir, shard_name(split, index))
   if not (os.path.isfile(sidecar) and os.path.isfile(data)):
@@ -184,6 +188,11 @@ def shard_is_done(out_dir: str, split: str, index: int) -> bool:
   try:
     with open(sidecar) as f:
       meta = json.load(f)
+    # Other inputs (a folder that changed) or other settings make another shard: the old one is stale.
+    if inputs is not None and meta.get("inputs") != list(inputs):
+      return False
+    if cfg is not None and meta.get("config") != dataclasses.asdict(cfg):
+      return False
     return meta.get("sha256") == _file_sha256(data)
   except (OSError, json.JSONDecodeError):
     return False
@@ -197,37 +206,54 @@ def write_shard(args) -> dict:
 
   renderer = render_mod.Renderer(cfg.resolution, cfg.resolution)
   path = os.path.join(out_dir, shard_name(split, index))
-  skipped, count = [], 0
+  skipped, count, key_counts = [], 0, {}
   with atomic.atomic_path(path) as tmp:
     writer = ArrayRecordWriter(tmp, "group_size:1")
     for offset, item in enumerate(items):
       try:
-        for example in examples_of_item(item, cfg, first_item_index + offset, renderer):
-          writer.write(pipeline.encode_example(example))
-          count += 1
-      except UserError as e:
-        skipped.append({"input": item.label, "problem": str(e)})
+        # An item is written whole or not at all: a file that fails in its last clip leaves no examples behind.
+        records = [(pipeline.encode_example(e), sorted(e))
+                   for e in examples_of_item(item, cfg, first_item_index + offset, renderer)]
+      except render_mod.EGLUnavailableError:
+        raise
+      except Exception as e:  # noqa: BLE001  (whatever breaks on one input file must not stop the others)
+        problem = str(e) if isinstance(e, UserError) else f"{type(e).__name__}: {e}"
+        skipped.append({"input": item.label, "problem": problem})
+        continue
+      for record, keys in records:
+        writer.write(record)
+        for key in keys:
+          key_counts[key] = key_counts.get(key, 0) + 1
+      count += len(records)
     writer.close()
   meta = {"file": shard_name(split, index), "split": split, "num_examples": count, "sha256": _file_sha256(path),
-          "inputs": [it.label for it in items], "skipped": skipped}
+          "inputs": [it.label for it in items], "skipped": skipped, "key_counts": key_counts,
+          "config": dataclasses.asdict(cfg)}
   atomic.write_text(path + ".json", json.dumps(meta, indent=1))
   return meta
 
 
 def write_manifest(out_dir: str, cfg: PrepareConfig) -> dict:
-  shards = []
+  shards, skipped, key_counts = [], [], {}
   for name in sorted(os.listdir(out_dir)):
     if name.endswith(".array_record.json"):
       with open(os.path.join(out_dir, name)) as f:
         meta = json.load(f)
+      skipped += meta.get("skipped", [])
       if meta["num_examples"] > 0:
         shards.append({k: meta[k] for k in ("file", "split", "num_examples", "sha256")})
+        for key, n in meta.get("key_counts", {}).items():
+          key_counts[key] = key_counts.get(key, 0) + n
   manifest = {
       "num_examples": sum(s["num_examples"] for s in shards),
-      "splits": {sp: sum(s["num_examples"] for s in shards if s["split"] == sp) for sp in {s["split"] for s in shards}},
+      "splits": {sp: sum(s["num_examples"] for s in shards if s["split"] == sp)
+                 for sp in sorted({s["split"] for s in shards})},
       "config": dataclasses.asdict(cfg),
       "example_keys": ["frames", "points", "normals", "trajectories", "part_labels (synthetic only)"],
+      # How many examples hold each key: the pipeline completes keys that only some examples have.
+      "key_counts": dict(sorted(key_counts.items())),
       "shards": shards,
+      "skipped": skipped,
   }
   atomic.write_text(os.path.join(out_dir, pipeline.MANIFEST), json.dumps(manifest, indent=1))
   return manifest
@@ -238,8 +264,9 @@ def prepare(out_dir: str, items: list[Item], cfg: PrepareConfig, *, split: str =
   os.makedirs(out_dir, exist_ok=True)
   jobs = []
   for index, start in enumerate(range(0, len(items), items_per_shard)):
-    if not shard_is_done(out_dir, split, index):
-      jobs.append((out_dir, split, index, items[start:start + items_per_shard], start, cfg))
+    shard_items = items[start:start + items_per_shard]
+    if not shard_is_done(out_dir, split, index, [it.label for it in shard_items], cfg):
+      jobs.append((out_dir, split, index, shard_items, start, cfg))
   skipped_shards = len(range(0, len(items), items_per_shard)) - len(jobs)
   from tqdm import tqdm
   bar = tqdm(total=len(jobs), desc=f"prepare {split}", unit="shard", disable=not progress, file=sys.stderr)
