@@ -7,7 +7,9 @@ Each record is one training example, an `.npz` byte string (no pickle) with
   points        (N,3)     float32  surface samples of the canonical (first, normalized) frame
   normals       (N,3)     float32  their normals
   trajectories  (T,N,3)   float32  ground-truth positions of those samples in every frame
-  part_labels   (N,)      int32    optional, the synthetic generator's ground-truth part of each sample
+  part_labels   (N,)      int32    optional, the synthetic generator's ground-truth part of each sample; in a
+                                   folder where some examples have them, the pipeline gives the others -1
+                                   (unknown), so that batches mixing sources keep one structure
   part_features (N,P)     float    optional, PartField features of the samples
   video_tokens  (T,K,C)   float16  optional, cached frozen video-encoder tokens (replace `frames`)
   shape_tokens  (M,C)     float16  optional, cached frozen shape-encoder tokens
@@ -66,6 +68,10 @@ def read_manifest(data_dir: str | os.PathLike) -> dict[str, Any]:
 
 def shard_paths(data_dir: str | os.PathLike, split: str = "train") -> list[str]:
   manifest = read_manifest(data_dir)
+  return _shard_paths(data_dir, manifest, split)
+
+
+def _shard_paths(data_dir: str | os.PathLike, manifest: Mapping[str, Any], split: str) -> list[str]:
   paths = [os.path.join(data_dir, s["file"]) for s in manifest["shards"] if s.get("split", "train") == split]
   if not paths:
     raise UserError(f"no shards of split '{split}'", os.path.join(data_dir, MANIFEST))
@@ -90,14 +96,28 @@ class PipelineConfig:
   use_cached_features: bool = False  # drop `frames` and read `video_tokens` / `shape_tokens` instead
 
 
+def _labels_somewhere(manifest: Mapping[str, Any]) -> bool:
+  """Whether any example of the folder has `part_labels` (manifests written before key counts: no)."""
+  return manifest.get("key_counts", {}).get("part_labels", 0) > 0
+
+
+def _complete(example: dict[str, np.ndarray], labels_somewhere: bool) -> dict[str, np.ndarray]:
+  """Unknown part labels (-1) where other examples of the folder have labels: one structure for every example."""
+  if labels_somewhere and "part_labels" not in example:
+    example["part_labels"] = np.full(example["points"].shape[0], -1, np.int32)
+  return example
+
+
 class _ReadExample:
   """Local index -> the decoded, augmented example at its global stream position (picklable for workers)."""
 
-  def __init__(self, stream: grain.MapDataset, cfg: PipelineConfig, process_index: int, process_count: int):
+  def __init__(self, stream: grain.MapDataset, cfg: PipelineConfig, process_index: int, process_count: int,
+               labels_somewhere: bool = False):
     self.stream = stream
     self.cfg = cfg
     self.process_index = process_index
     self.local_batch = cfg.batch_size // process_count
+    self.labels_somewhere = labels_somewhere
 
   def global_position(self, local_index: int) -> int:
     batch, row = divmod(local_index, self.local_batch)
@@ -105,7 +125,7 @@ class _ReadExample:
 
   def __call__(self, local_index: int) -> dict[str, np.ndarray]:
     position = self.global_position(int(local_index))
-    example = decode_example(self.stream[position])
+    example = _complete(decode_example(self.stream[position]), self.labels_somewhere)
     rng = np.random.default_rng([self.cfg.seed, position])
     example = augment(example, self.cfg, rng)
     example["example_index"] = np.int64(position)
@@ -152,7 +172,10 @@ def make_dataset(
   """The per-process dataset of batches of `cfg.batch_size // process_count` examples."""
   if cfg.batch_size % process_count:
     raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the {process_count} processes")
-  source = grain.sources.ArrayRecordDataSource(shard_paths(data_dir, split))
+  if not 0 <= process_index < process_count:
+    raise ValueError(f"process_index {process_index} is not in [0, {process_count})")
+  manifest = read_manifest(data_dir)
+  source = grain.sources.ArrayRecordDataSource(_shard_paths(data_dir, manifest, split))
   stream = grain.MapDataset.source(source)
   if cfg.shuffle:
     stream = stream.shuffle(seed=cfg.seed)
@@ -160,7 +183,7 @@ def make_dataset(
   num_global_batches = len(stream) // cfg.batch_size
   local_batch = cfg.batch_size // process_count
   ds = grain.MapDataset.range(num_global_batches * local_batch)
-  ds = ds.map(_ReadExample(stream, cfg, process_index, process_count))
+  ds = ds.map(_ReadExample(stream, cfg, process_index, process_count, _labels_somewhere(manifest)))
   ds = ds.batch(local_batch, drop_remainder=True)
   it_ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=2, prefetch_buffer_size=4))
   if cfg.num_workers > 0:
@@ -175,6 +198,8 @@ def make_iterator(data_dir, cfg: PipelineConfig, **kwargs) -> Iterator[dict[str,
 
 def load_split(data_dir: str | os.PathLike, split: str, limit: int | None = None) -> list[dict[str, np.ndarray]]:
   """All examples of a (small) split in stored order, e.g. the held-out split for periodic evaluation."""
-  source = grain.sources.ArrayRecordDataSource(shard_paths(data_dir, split))
+  manifest = read_manifest(data_dir)
+  source = grain.sources.ArrayRecordDataSource(_shard_paths(data_dir, manifest, split))
   n = len(source) if limit is None else min(limit, len(source))
-  return [decode_example(source[i]) for i in range(n)]
+  labels_somewhere = _labels_somewhere(manifest)
+  return [_complete(decode_example(source[i]), labels_somewhere) for i in range(n)]
