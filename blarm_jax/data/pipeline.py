@@ -10,6 +10,8 @@ Each record is one training example, an `.npz` byte string (no pickle) with
   part_labels   (N,)      int32    optional, the synthetic generator's ground-truth part of each sample; in a
                                    folder where some examples have them, the pipeline gives the others -1
                                    (unknown), so that batches mixing sources keep one structure
+  face_index    (N,)      int32    optional, the triangle each sample lies on
+  barycentric   (N,3)     float32  optional, its barycentric coordinates in that triangle
   part_features (N,P)     float    optional, PartField features of the samples
   video_tokens  (T,K,C)   float16  optional, cached frozen video-encoder tokens (replace `frames`)
   shape_tokens  (M,C)     float16  optional, cached frozen shape-encoder tokens
@@ -28,15 +30,19 @@ import dataclasses
 import io
 import json
 import os
-from typing import Any, Iterator, Mapping
+from typing import TYPE_CHECKING, Any, Iterator, Mapping
 
-import grain
 import numpy as np
 
 from blarm_jax.errors import UserError
 
+if TYPE_CHECKING:
+  import grain  # imported where used: it pulls in jax, which data-preparation workers have no use for
+
 MANIFEST = "manifest.json"
 FLOAT_KEYS = ("points", "normals", "trajectories", "part_features", "video_tokens", "shape_tokens")
+# Arrays with one row per sampled point: a subset of the points takes the same rows of each.
+PER_POINT_KEYS = ("points", "normals", "part_labels", "part_features", "face_index", "barycentric")
 
 
 def encode_example(example: Mapping[str, np.ndarray]) -> bytes:
@@ -133,7 +139,11 @@ class _ReadExample:
 
 
 def augment(example: dict[str, np.ndarray], cfg: PipelineConfig, rng: np.random.Generator) -> dict[str, np.ndarray]:
-  """Colour jitter of the frames and a random subset of points; geometry is never changed (it is supervised)."""
+  """Colour jitter of the frames and a random subset of points; geometry is never changed (it is supervised).
+
+  The jitter is one contrast gain about the video's mean and one brightness shift per example, so the frames of a
+  video stay consistent with each other. A point subset takes the same rows of every per-point array.
+  """
   out = dict(example)
   if cfg.use_cached_features:
     out.pop("frames", None)
@@ -151,7 +161,7 @@ def augment(example: dict[str, np.ndarray], cfg: PipelineConfig, rng: np.random.
     if cfg.num_points > n:
       raise ValueError(f"num_points={cfg.num_points} exceeds the {n} points stored per example")
     keep = np.sort(rng.choice(n, size=cfg.num_points, replace=False))
-    for key in ("points", "normals", "part_labels", "part_features"):
+    for key in PER_POINT_KEYS:
       if key in out:
         out[key] = out[key][keep]
     out["trajectories"] = out["trajectories"][:, keep]
@@ -174,6 +184,7 @@ def make_dataset(
     raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the {process_count} processes")
   if not 0 <= process_index < process_count:
     raise ValueError(f"process_index {process_index} is not in [0, {process_count})")
+  import grain  # noqa: PLC0415
   manifest = read_manifest(data_dir)
   source = grain.sources.ArrayRecordDataSource(_shard_paths(data_dir, manifest, split))
   stream = grain.MapDataset.source(source)
@@ -198,6 +209,7 @@ def make_iterator(data_dir, cfg: PipelineConfig, **kwargs) -> Iterator[dict[str,
 
 def load_split(data_dir: str | os.PathLike, split: str, limit: int | None = None) -> list[dict[str, np.ndarray]]:
   """All examples of a (small) split in stored order, e.g. the held-out split for periodic evaluation."""
+  import grain  # noqa: PLC0415
   manifest = read_manifest(data_dir)
   source = grain.sources.ArrayRecordDataSource(_shard_paths(data_dir, manifest, split))
   n = len(source) if limit is None else min(limit, len(source))

@@ -26,6 +26,8 @@ def _example(i: int, with_labels: bool = True) -> dict[str, np.ndarray]:
       "points": points,
       "normals": rng.normal(size=(N, 3)).astype(np.float32),
       "trajectories": traj.astype(np.float32),
+      "face_index": rng.permutation(50)[:N].astype(np.int32),
+      "barycentric": rng.dirichlet(np.ones(3), size=N).astype(np.float32),
   }
   example["frames"][0, 0, :2] = np.array([[0, 0, 0], [255, 255, 255]], np.uint8)
   if with_labels:
@@ -174,7 +176,8 @@ def test_augmentation_keeps_geometry_and_jitters_within_bounds(data_dir, stored)
       np.testing.assert_array_equal(batch["points"][row], src["points"][rows])
       np.testing.assert_array_equal(batch["normals"][row], src["normals"][rows])
       np.testing.assert_array_equal(batch["trajectories"][row], src["trajectories"][:, rows])
-      np.testing.assert_array_equal(batch["part_labels"][row], src["part_labels"][rows])
+      for k in ("part_labels", "face_index", "barycentric"):
+        np.testing.assert_array_equal(batch[k][row], src[k][rows], err_msg=k)
       # Frames: one gain and one brightness shift per example, inside the configured bounds.
       gain, shift = _affine_fit(src["frames"], batch["frames"][row])
       assert 1 - contrast - 0.01 <= gain <= 1 + contrast + 0.01
@@ -193,7 +196,7 @@ def test_no_jitter_keeps_frames_exact(data_dir, stored):
   cfg = pipeline.PipelineConfig(batch_size=4, seed=0, brightness=0.0, contrast=0.0)
   for batch in _take(pipeline.make_iterator(data_dir, cfg), 3):
     for row, i in enumerate(_ids(batch)):
-      for k in ("frames", "points", "normals", "trajectories", "part_labels"):
+      for k in ("frames", "points", "normals", "trajectories", "part_labels", "face_index", "barycentric"):
         np.testing.assert_array_equal(batch[k][row], stored[i][k], err_msg=k)
 
 

@@ -213,6 +213,9 @@ def test_trajectories_lie_on_every_frame_of_the_normalized_source(tmp_path):
       for t in range(cfg.num_frames):
         dist_NxF = _point_triangle_distance(traj[t], verts_TxVx3[t][faces])
         assert dist_NxF.min(axis=1).max() < 1e-5, (seed, start, t)
+      if "face_index" in rec:  # where the samples lie, if stored: their corners carried through every frame
+        corners = verts_TxVx3[:, faces[rec["face_index"]]]  # (T, N, 3 corners, 3)
+        np.testing.assert_allclose(traj, np.einsum("tnkc,nk->tnc", corners, rec["barycentric"]), atol=1e-5)
       # The motion is real (the test would not notice a frozen copy of frame 0 otherwise).
       assert np.abs(traj[-1] - traj[0]).max() > 1e-3
       # Normals: unit, along the normal of the face the sample lies on; part label of one of its corners.
