@@ -32,15 +32,18 @@ Everything here is numpy/scipy except the ICP, which runs in JAX.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import os
 
+import jax
 import numpy as np
 import trimesh
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from blarm_jax.errors import UserError
-from blarm_jax.eval.icp import Similarity, apply_similarity, icp_align, subset_indices
+from blarm_jax.eval.icp import Similarity, icp_align, subset_indices
 from blarm_jax.io.mesh import unit_box_transform
 
 
@@ -194,7 +197,9 @@ def motion_chamfer(pred_tracked_TxNx3, gt_tracked_TxMx3) -> float:
 
 
 def _moved(sim: Similarity, points_Nx3: np.ndarray) -> np.ndarray:
-  return np.asarray(apply_similarity(sim, points_Nx3.astype(np.float32)), np.float64)
+  """`apply_similarity` in numpy (float64): eager jnp would compile for every new cloud shape."""
+  rotation_3x3, translation_3, scale_3 = (np.asarray(x, np.float64) for x in sim[:3])
+  return (points_Nx3 * scale_3) @ rotation_3x3.T + translation_3
 
 
 def _fit(pred_Nx3: np.ndarray, gt_Mx3: np.ndarray, protocol: Protocol) -> Similarity:
@@ -208,7 +213,13 @@ def frame_icps(pred_frames_TxNx3, gt_frames_TxMx3, protocol: Protocol = Protocol
   _same_frames(pred_TxNx3, gt_TxMx3)
   pred_sub = subset_indices(pred_TxNx3.shape[1], protocol.icp_points, protocol.seed)
   gt_sub = subset_indices(gt_TxMx3.shape[1], protocol.icp_points, protocol.seed)
-  return [_fit(p[pred_sub], g[gt_sub], protocol) for p, g in zip(pred_TxNx3, gt_TxMx3)]
+  pairs = [(p[pred_sub], g[gt_sub]) for p, g in zip(pred_TxNx3, gt_TxMx3)]
+  # Frame 0 alone first (it compiles the ICP once); then the frames run side by side, one per core, since a
+  # small ICP keeps about one core busy.
+  first = _fit(*pairs[0], protocol)
+  with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, min(len(pairs) - 1, os.cpu_count() or 1))) as pool:
+    rest = list(pool.map(lambda pair: jax.block_until_ready(_fit(*pair, protocol)), pairs[1:]))
+  return [first] + rest
 
 
 def _aligned_chamfers(pred_TxNx3, gt_TxMx3, sims: list[Similarity], protocol: Protocol,
@@ -314,9 +325,14 @@ def score_sequence(pred_verts_TxVx3, pred_faces_Fx3, gt_surfaces_TxMx3, *, proto
     # the normalized meshes.
     center_3, scale = unit_box_transform(gt_TxMx3[0])
     center_3 = center_3.astype(np.float64)
-    normalize = lambda x: (x - center_3) * scale  # noqa: E731
-    paper_trees = [_NormalizedTree(tree, center_3, scale) for tree in gt_trees]
-    paper = _score(normalize(pred_TxNx3), normalize(pred_tracked_TxPx3), normalize(gt_TxMx3), protocol, paper_trees)
+    if "actionbench" in conventions and np.abs(center_3).max() < 1e-6 and abs(scale - 1.0) < 1e-6:
+      # The ground truth is in the unit box already: the normalized run would repeat the raw one.
+      paper = {k: scores[k] for k in ("cd_3d", "cd_4d", "cd_motion")}
+    else:
+      normalize = lambda x: (x - center_3) * scale  # noqa: E731
+      paper_trees = [_NormalizedTree(tree, center_3, scale) for tree in gt_trees]
+      paper = _score(normalize(pred_TxNx3), normalize(pred_tracked_TxPx3), normalize(gt_TxMx3), protocol,
+                     paper_trees)
     scores.update({f"paper_{k}": 100.0 * v for k, v in paper.items()})
   return scores
 

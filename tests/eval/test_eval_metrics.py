@@ -196,23 +196,23 @@ def _bent_box_sequence(num_frames: int) -> tuple[np.ndarray, np.ndarray]:
 def test_score_sequence_paper_convention_is_the_unit_box_times_100():
   verts, faces = _bent_box_sequence(3)
   gt = metrics.surfaces_from_mesh(verts, faces, 600, seed=9)
-  # Put the ground truth's frame 0 in the unit box: then the paper's numbers are 100x the raw ones.
+  # The same sequence with the ground truth's frame 0 in the unit box: its raw numbers are the paper's / 100.
   center, scale = unit_box_transform(gt[0, :, :3])
   verts_unit = (verts - center) * scale
   gt_unit = np.concatenate([(gt[..., :3] - center) * scale, gt[..., 3:]], axis=-1)
   pred_unit = verts_unit.copy()
   pred_unit[1:] += np.array([0.0, 0.08, 0.0])
-  scores = metrics.score_sequence(pred_unit, faces, gt_unit, protocol=SMALL)
+  unit = metrics.score_sequence(pred_unit, faces, gt_unit, protocol=SMALL, conventions=("actionbench",))
+  assert unit["cd_4d"] > 1.2 * unit["cd_3d"]
+  # The original, 7x larger and shifted: different raw numbers, the paper's numbers are those of the unit box.
+  pred = pred_unit / scale * 7.0 + 3.0
+  big_gt = np.concatenate([gt_unit[..., :3] / scale * 7.0 + 3.0, gt_unit[..., 3:]], axis=-1)
+  scores = metrics.score_sequence(pred, faces, big_gt, protocol=SMALL)
   for name in ("cd_3d", "cd_4d", "cd_motion"):
-    assert scores[f"paper_{name}"] == pytest.approx(100 * scores[name], rel=1e-4)
-  assert scores["cd_4d"] > scores["cd_3d"]
-  # A prediction and ground truth both 7x larger and shifted give the same paper numbers (normalized away).
-  big = metrics.score_sequence(pred_unit * 7.0 + 3.0, faces,
-                               np.concatenate([gt_unit[..., :3] * 7.0 + 3.0, gt_unit[..., 3:]], -1),
-                               protocol=SMALL, conventions=("paper",))
-  for name in ("cd_3d", "cd_4d", "cd_motion"):
-    assert big[f"paper_{name}"] == pytest.approx(scores[f"paper_{name}"], rel=2e-3)
-  assert set(big) == {"paper_cd_3d", "paper_cd_4d", "paper_cd_motion"}
+    assert scores[f"paper_{name}"] == pytest.approx(100 * unit[name], rel=2e-3), name
+    assert scores[name] > 2 * unit[name], name
+  paper_only = metrics.score_sequence(pred, faces, big_gt, protocol=SMALL, conventions=("paper",))
+  assert paper_only == {k: v for k, v in scores.items() if k.startswith("paper_")}
 
 
 def test_score_sequence_of_the_ground_truth_mesh_is_at_the_sampling_floor():

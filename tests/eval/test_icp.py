@@ -70,11 +70,12 @@ def test_squared_chamfer_matches_brute_force(chunk):
   np.testing.assert_allclose(float(value), _brute_chamfer_sq(source, target), rtol=1e-5)
 
 
-def test_squared_chamfer_gradient_closed_form_and_finite_differences():
+@pytest.mark.parametrize("chunk", [5, 64])  # chunks recomputed (5 does not divide 23: padding) or one kept block
+def test_squared_chamfer_gradient_closed_form_and_finite_differences(chunk):
   rng = np.random.default_rng(4)
   source, target = rng.normal(size=(23, 3)), rng.normal(size=(17, 3))
   with jax.enable_x64(True):
-    fun = jax.jit(lambda s, t: icp.squared_chamfer(s, t, chunk=5))  # 5 does not divide 23: padding is used
+    fun = jax.jit(lambda s, t: icp.squared_chamfer(s, t, chunk=chunk))
     grads = jax.grad(fun, argnums=(0, 1))(jnp.asarray(source), jnp.asarray(target))
     expected = _brute_chamfer_sq_grads(source, target)
     np.testing.assert_allclose(grads[0], expected[0], rtol=1e-9, atol=1e-12)
@@ -83,16 +84,28 @@ def test_squared_chamfer_gradient_closed_form_and_finite_differences():
     check_grads(fun, (jnp.asarray(source), jnp.asarray(target)), order=1, modes=["rev"], eps=1e-6)
 
 
-def test_squared_chamfer_splits_the_gradient_of_tied_minima():
-  # Target point 0 is duplicated: source point 0 has two nearest neighbours at exactly the same distance.
-  target = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [5.0, 0.0, 0.0]])
-  source = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 0.0]])
+@pytest.mark.parametrize("chunk", [2, 8])
+def test_duplicates_become_weights_with_the_same_loss_and_gradient(chunk):
+  rng = np.random.default_rng(5)
+  distinct_src, distinct_tgt = rng.normal(size=(6, 3)), rng.normal(size=(5, 3))
+  # Duplicates on both sides: source point 0 has a tied pair of nearest neighbours among the targets, and so on.
+  source = distinct_src[[0, 1, 2, 2, 3, 4, 5, 5, 5]]
+  target = distinct_tgt[[0, 0, 1, 2, 3, 3, 4]]
+  points_s, weights_s, valid_s = icp.unique_points(source)
+  points_t, weights_t, valid_t = icp.unique_points(target)
+  assert valid_s.sum() == 6 and valid_t.sum() == 5
+  np.testing.assert_allclose(weights_s.sum(), 1.0)
+  k_s, k_t = valid_s.sum(), valid_t.sum()
   with jax.enable_x64(True):
-    grads = jax.grad(lambda s, t: icp.squared_chamfer(s, t, chunk=1), argnums=(0, 1))(
-        jnp.asarray(source), jnp.asarray(target))
-  expected = _brute_chamfer_sq_grads(source, target)
-  np.testing.assert_allclose(grads[0], expected[0], atol=1e-12)
-  np.testing.assert_allclose(grads[1], expected[1], atol=1e-12)
+    loss, grad_s = jax.value_and_grad(lambda s: icp.squared_chamfer(
+        s, points_t[:k_t], source_weights_N=weights_s[:k_s], target_weights_M=weights_t[:k_t], chunk=chunk))(
+            jnp.asarray(points_s[:k_s]))
+  assert float(loss) == pytest.approx(_brute_chamfer_sq(source, target), rel=1e-9)
+  # The gradient at a distinct point is the sum of the (tie-split) gradients at its copies in the original cloud.
+  expected_src, _ = _brute_chamfer_sq_grads(source, target)
+  for i, point in enumerate(points_s[:k_s]):
+    copies = np.all(source == point, axis=1)
+    np.testing.assert_allclose(grad_s[i], expected_src[copies].sum(axis=0), atol=1e-12)
 
 
 @pytest.mark.parametrize("start", [0, 13])
@@ -133,6 +146,40 @@ def test_icp_keeps_the_best_iterate_over_starts_and_iterations():
   history = np.asarray(history)
   assert float(best.loss) == pytest.approx(history.min(), rel=1e-6)
   assert history[-1].min() > 1.2 * float(best.loss)
+
+
+def test_icp_with_duplicate_points_matches_the_brute_force_loss():
+  distinct = _asymmetric_cloud(150, seed=9)
+  source = np.concatenate([distinct, distinct[:ICP_POINTS - 150]])  # 50 duplicates: 50 rows become padding
+  rotation = Rotation.from_rotvec([0.3, -0.2, 0.4]).as_matrix()
+  target = source @ rotation.T + np.array([0.1, 0.0, -0.2])
+  best = icp.icp_align(source, target)
+  assert _angle_deg(best.rotation, rotation) < 1.0
+  moved = np.asarray(icp.apply_similarity(best, source), np.float64)
+  np.testing.assert_allclose(float(best.loss), _brute_chamfer_sq(moved, target), rtol=1e-3, atol=1e-7)
+
+
+def test_icp_ignores_invalid_rows_wherever_they_are():
+  """Rows marked invalid (padding) take no part, even where they would be the nearest neighbours."""
+  offset = np.array([0.05, 0.0, 0.0])
+  source = _asymmetric_cloud(150, seed=10)
+  target = source + offset + np.random.default_rng(11).normal(size=source.shape) * 0.01
+
+  def padded(points_Kx3, fill_Px3):
+    points, weights, valid = icp.unique_points(points_Kx3)
+    pad = len(fill_Px3)
+    return (np.concatenate([points, fill_Px3]).astype(np.float32),
+            np.concatenate([weights, np.zeros(pad)]).astype(np.float32), np.concatenate([valid, np.zeros(pad, bool)]))
+
+  # Invalid source rows that the solution moves exactly onto target points, and invalid target rows exactly where
+  # the solution moves source points: counted, they would pull the loss below the true chamfer.
+  src = padded(source, target[:ICP_POINTS - 150] - offset)
+  tgt = padded(target, source[:ICP_POINTS - 150] + offset)
+  best, _ = icp._icp(src, tgt, jnp.asarray(icp.axis_aligned_rotations()), jnp.float32(0.01), num_iters=200,
+                     chunk=ICP_POINTS, start_batch=24)
+  moved = np.asarray(icp.apply_similarity(best, source), np.float64)
+  np.testing.assert_allclose(float(best.loss), _brute_chamfer_sq(moved, target), rtol=1e-3)
+  np.testing.assert_allclose(best.translation, offset, atol=1e-2)
 
 
 def test_icp_rejects_bad_clouds():
