@@ -84,11 +84,22 @@ def apply_similarity(sim: Similarity, points_Nx3: jax.Array) -> jax.Array:
   return moved + jnp.reshape(sim.translation, lead + (3,)).astype(points_Nx3.dtype)
 
 
-def subset_indices(num_total: int, num_points: int | None, seed: int) -> np.ndarray:
-  """The protocol's subset: the first `num_points` of a seeded permutation (all points if there are not more)."""
+@functools.lru_cache(maxsize=64)
+def _subset_indices(num_total: int, num_points: int | None, seed: int) -> np.ndarray:
   if num_points is None or num_points <= 0 or num_total <= num_points:
-    return np.arange(num_total)
-  return np.random.RandomState(seed).permutation(num_total)[:num_points]
+    indices = np.arange(num_total)
+  else:
+    indices = np.random.RandomState(seed).permutation(num_total)[:num_points]
+  indices.flags.writeable = False
+  return indices
+
+
+def subset_indices(num_total: int, num_points: int | None, seed: int) -> np.ndarray:
+  """The protocol's subset: the first `num_points` of a seeded permutation (all points if there are not more).
+
+  Read-only and cached: scoring asks for the same permutation once per frame.
+  """
+  return _subset_indices(int(num_total), None if num_points is None else int(num_points), int(seed))
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -58,8 +58,10 @@ class Protocol:
   seed: int = 44
 
 
-# The protocol with the ICP cut to 256-point subsets: what a few CPU cores score in seconds per sequence (the
-# 10,000-point ICP costs ~1e13 distance evaluations per 16-frame sequence). Sampling and chamfer are unchanged.
+# The protocol with the ICP cut to 256-point subsets, for CPUs: the 10,000-point ICP costs ~1e13 distance
+# evaluations per 16-frame sequence (hours on two cores, seconds on an accelerator); 256 points score a sequence in
+# seconds. Sampling and chamfer are unchanged. The noisier fit reads high: on the tube of
+# experiments/bench/eval_speed.py, CD-3D is ~15% above the 1024-point value (experiments/results/eval_speed.json).
 CPU_PROTOCOL = Protocol(icp_points=256)
 
 
@@ -199,7 +201,8 @@ def motion_chamfer(pred_tracked_TxNx3, gt_tracked_TxMx3) -> float:
 def _moved(sim: Similarity, points_Nx3: np.ndarray) -> np.ndarray:
   """`apply_similarity` in numpy (float64): eager jnp would compile for every new cloud shape."""
   rotation_3x3, translation_3, scale_3 = (np.asarray(x, np.float64) for x in sim[:3])
-  return (points_Nx3 * scale_3) @ rotation_3x3.T + translation_3
+  # einsum, not @: a (N, 3) x (3, 3) product gains nothing from BLAS threads, which stall on a busy machine.
+  return np.einsum("...j,ij->...i", points_Nx3 * scale_3, rotation_3x3) + translation_3
 
 
 def _fit(pred_Nx3: np.ndarray, gt_Mx3: np.ndarray, protocol: Protocol) -> Similarity:
