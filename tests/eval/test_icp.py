@@ -197,4 +197,7 @@ def test_icp_subsets_follow_the_seeded_permutation():
   via_option = icp.icp_align(source, target, num_points=ICP_POINTS, seed=44)
   via_subsets = icp.icp_align(source[sub], target[sub])
   np.testing.assert_allclose(via_option.translation, via_subsets.translation, atol=1e-6)
+  compiled = icp._icp._cache_size()
+  icp.icp_align(target[sub], source[sub], lr=0.02)
+  assert icp._icp._cache_size() == compiled  # new data and a new learning rate reuse the compiled ICP
   np.testing.assert_allclose(via_option.translation, [0.05, 0.0, 0.0], atol=5e-3)
