@@ -100,7 +100,7 @@ class Sequence:
     try:
       with np.load(path, allow_pickle=False) as z:
         data = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as e:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
       raise UserError(f"not a readable sequence .npz ({e})", path) from None
     for key in ("vertices", "faces"):
       if key not in data:
