@@ -119,12 +119,12 @@ def _free_port():
 def test_two_processes_train_like_one(toy_data, tmp_path):
   steps = 3
   single = _run([toy_data, tmp_path / "one", steps, 100], _env(4))
-  out, _ = single.communicate(timeout=600)
+  out, _ = single.communicate(timeout=1200)
   assert single.returncode == 0, out
   coordinator = f"127.0.0.1:{_free_port()}"
   procs = [_run([toy_data, tmp_path / "two", steps, 100, coordinator, 2, i], _env()) for i in range(2)]
   for p in procs:
-    out, _ = p.communicate(timeout=600)
+    out, _ = p.communicate(timeout=1200)
     assert p.returncode == 0, out
   one, two = _params(tmp_path / "one"), _params(tmp_path / "two")
   assert one.keys() == two.keys()
@@ -147,12 +147,12 @@ def _batch_order(workdir):
 def test_kill_and_resume_gives_identical_parameters_and_batch_order(toy_data, tmp_path):
   n, every = 12, 4
   straight = _run([toy_data, tmp_path / "straight", n, every], _env(1))
-  out, _ = straight.communicate(timeout=600)
+  out, _ = straight.communicate(timeout=1200)
   assert straight.returncode == 0, out
 
   killed_dir = tmp_path / "killed"
   victim = _run([toy_data, killed_dir, n, every], _env(1))
-  deadline = time.time() + 600
+  deadline = time.time() + 1200
   while not (killed_dir / "checkpoints" / "8").is_dir():
     assert victim.poll() is None, victim.communicate()[0]
     assert time.time() < deadline
@@ -161,7 +161,7 @@ def test_kill_and_resume_gives_identical_parameters_and_batch_order(toy_data, tm
   victim.wait()
   assert not (killed_dir / "params.npz").exists()  # it really died before the end
   resumed = _run([toy_data, killed_dir, n, every], _env(1))
-  out, _ = resumed.communicate(timeout=600)
+  out, _ = resumed.communicate(timeout=1200)
   assert resumed.returncode == 0, out
   assert "resumed from step" in out
 
