@@ -1,0 +1,85 @@
+"""`python -m blarm_jax.demo`: the bundled example, its rendering and the errors it reports, recomputed here from
+the shared copy of the asset, an independent render and the files the demo wrote."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+
+import numpy as np
+import pytest
+
+import infer_testing as it
+from blarm_jax import demo, model_io
+from blarm_jax.data.prepare import framing_distance
+from blarm_jax.io import gltf, mesh as mesh_io, video as video_io
+from blarm_jax.render import camera as cam, render_sequence
+
+
+def test_bundled_example_is_the_fox_with_its_credits(gltf_dir):
+  with open(demo.EXAMPLE, "rb") as a, open(gltf_dir / "Fox.glb", "rb") as b:
+    assert hashlib.sha256(a.read()).digest() == hashlib.sha256(b.read()).digest()
+  with open(os.path.join(os.path.dirname(demo.EXAMPLE), "ATTRIBUTION.md")) as f:
+    text = f.read()
+  for credit in ("PixelMannen", "CC0", "@tomkranis", "CC BY 4.0", "@AsoboStudio", "@scurest"):
+    assert credit in text
+
+
+@pytest.fixture(scope="module")
+def tiny_demo(tmp_path_factory):
+  root = tmp_path_factory.mktemp("demo")
+  bundle = it.make_tiny_bundle(str(root / "bundle"))
+  out = str(root / "out")
+  summary = demo.run_demo(out, checkpoint=bundle, preview_size=48, log=lambda s: None)
+  return out, summary
+
+
+def test_demo_reports_errors_against_the_clip(tiny_demo, gltf_dir):
+  out, summary = tiny_demo
+  truth = gltf.load_sequence(gltf_dir / "Fox.glb", clip="Walk", fps=24.0).vertices.astype(np.float64)
+  assert summary["num_frames"] == len(truth) == 18  # the whole Walk clip at 24 fps
+  diag = np.linalg.norm(np.ptp(truth[0], axis=0))
+  with np.load(os.path.join(out, "animation.npz")) as z:
+    pred = z["vertices"].astype(np.float64)
+  assert pred.shape == truth.shape
+  model = 100 * np.mean(np.sqrt(np.sum((pred - truth) ** 2, axis=-1))) / diag
+  static = 100 * np.mean(np.sqrt(np.sum((truth[:1] - truth) ** 2, axis=-1))) / diag
+  assert summary["model_error_percent"] == pytest.approx(model, rel=1e-6)
+  assert summary["static_error_percent"] == pytest.approx(static, rel=1e-6)
+  assert 1.0 < static < 20.0  # the clip moves
+  with open(os.path.join(out, "report.json")) as f:
+    skinned = json.load(f)["outputs"]["skinned_report"]
+  assert summary["skinned_topk_error_percent"] == pytest.approx(100 * skinned["topk_max_error"] / diag)
+  with open(os.path.join(out, "demo.json")) as f:
+    assert json.load(f)["model_error_percent"] == pytest.approx(model, rel=1e-6)
+  # The static mesh handed to the inference is the clip's first frame, in the file's coordinates.
+  verts, _, extras = mesh_io.load_mesh(os.path.join(out, "input_mesh.glb"))
+  np.testing.assert_array_equal(verts, truth[0].astype(np.float32))
+  assert extras["texture"].shape == (1024, 1024, 3)
+
+
+def test_demo_video_is_rendered_like_the_training_windows(tiny_demo, gltf_dir):
+  out, summary = tiny_demo
+  view = summary["view"]
+  assert 0 <= view["azimuth_deg"] < 360 and -10 <= view["elevation_deg"] <= 45
+  seq = gltf.load_sequence(gltf_dir / "Fox.glb", clip="Walk", fps=24.0).normalized()
+  distance = framing_distance(seq.vertices.reshape(-1, 3), view["azimuth_deg"], view["elevation_deg"], 40.0)
+  assert view["distance"] == pytest.approx(distance)
+  camera = cam.orbit(view["azimuth_deg"], view["elevation_deg"], distance, fov_deg=40.0)
+  expected, _ = render_sequence(seq.vertices, seq.faces, camera, width=it.TINY_SIZE, uv=seq.uv, texture=seq.texture)
+  frames, fps = video_io.read_video(os.path.join(out, "input.mp4"))
+  assert frames.shape == (18, it.TINY_SIZE, it.TINY_SIZE, 3) and fps == pytest.approx(24.0)
+  assert np.abs(frames.astype(float) - expected).mean() < 4  # H.264 at crf 18
+  assert (expected.min(axis=-1) < 200).mean() > 0.05  # the fox fills part of the frame
+  for name in ("animated_skinned.glb", "animated_morph.glb", "mesh_17.glb", "preview.mp4"):
+    assert os.path.isfile(os.path.join(out, name))
+
+
+@pytest.mark.skipif(not os.path.isfile(os.path.join(model_io.BUNDLED_MODEL, "params.msgpack")),
+                    reason="the bundled model is not installed")
+def test_demo_runs_with_the_bundled_model(tmp_path):
+  summary = demo.run_demo(str(tmp_path / "out"), preview_size=64, log=lambda s: None)
+  assert summary["num_frames"] == 18
+  for key in ("model_error_percent", "static_error_percent", "skinned_topk_error_percent"):
+    assert np.isfinite(summary[key])
