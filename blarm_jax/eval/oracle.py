@@ -1,0 +1,298 @@
+"""The oracle baseline: the paper's representation fitted to ground-truth trajectories by optimization.
+
+J rigid components per frame (component 0 the root) and time-invariant softmax skinning weights over the J - 1
+others, blended by the paper's root-relative LBS (`ops.skinning.blend_root_relative`):
+    x_hat(t) = R_root(t) (sum_i w_i (R_i(t) x + t_i(t))) + t_root(t),     x = the frame-0 vertex.
+Rotations are 6D (`ops.rotations.rotation_6d_to_matrix`), weights a softmax of per-vertex logits. The fit minimizes
+the mean squared vertex error over all frames with Adam (cosine-decayed learning rate), the whole loop one jitted
+`lax.scan`; the iterate with the lowest loss is kept. No network predicts anything here: the result bounds what
+any model of this representation (with this J) can reach on a sequence.
+
+The fit runs in the unit box of frame 0 (learning rates are in those units) and is mapped back to the input's
+coordinates at the end.
+
+Initialization ("kmeans", the default): vertices are grouped by their trajectories, first by k-means (k-means++
+seeding, Lloyd iterations) on the stacked positions of all frames, then refined k-means-style with rigid
+prototypes: each cluster's per-frame rigid motion is fitted in closed form (weighted Kabsch), every vertex moves to
+the cluster whose motion explains its trajectory best, and so on until nothing changes. Component k + 1 starts at
+cluster k's motion, the root at the identity, and a vertex's logits favour its cluster by `init_margin` over
+log(J - 2) (so its own weight starts at about 1 / (1 + e^-margin)). An exactly rigid sequence of <= J - 1 parts is
+then already (almost) solved; the optimization removes the leftover weight leakage and, on soft skinning, finds
+the blend. "random": identity transforms plus small seeded noise and N(0, 1) logits (a test of the optimizer, and
+of how much the clustering matters).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from blarm_jax.io.mesh import unit_box_transform
+from blarm_jax.ops.rotations import matrix_to_rotation_6d, rotation_6d_to_matrix
+from blarm_jax.ops.skinning import blend_root_relative
+
+
+@dataclasses.dataclass(frozen=True)
+class OracleConfig:
+  """Settings of the oracle fit.
+
+  Attributes:
+    num_components: J, components including the root.
+    num_iters: Adam iterations.
+    learning_rate: peak Adam learning rate (unit-box units), cosine-decayed to `final_lr_fraction` of it.
+    final_lr_fraction: the learning rate at the last iteration, as a fraction of the peak.
+    init: "kmeans" (trajectory clustering, see the module docstring) or "random".
+    init_margin: how far a vertex's own-cluster logit starts above log(J - 2) (kmeans init).
+    logit_scale: the logits are stored divided by this, so Adam's steps on them are this many times larger than
+      on the transforms: weights need moves of several units, transforms a fraction of the unit box.
+    kmeans_iters: Lloyd iterations of the position k-means.
+    rigid_iters: rounds of the rigid-prototype refinement at most.
+    seed: seed of the k-means++ seeding and of the random init.
+  """
+
+  num_components: int = 32
+  num_iters: int = 1000
+  learning_rate: float = 5e-3
+  final_lr_fraction: float = 0.01
+  init: Literal["kmeans", "random"] = "kmeans"
+  init_margin: float = 8.0
+  logit_scale: float = 10.0
+  kmeans_iters: int = 20
+  rigid_iters: int = 10
+  seed: int = 0
+
+  def validate(self) -> OracleConfig:
+    if self.num_components < 2:
+      raise ValueError(f"OracleConfig.num_components={self.num_components}: needs the root and one more component")
+    if self.num_iters < 0:
+      raise ValueError(f"OracleConfig.num_iters={self.num_iters}: must be >= 0")
+    if self.init not in ("kmeans", "random"):
+      raise ValueError(f"OracleConfig.init={self.init!r}: must be 'kmeans' or 'random'")
+    if not self.logit_scale > 0:
+      raise ValueError(f"OracleConfig.logit_scale={self.logit_scale}: must be > 0")
+    if not self.learning_rate > 0:
+      raise ValueError(f"OracleConfig.learning_rate={self.learning_rate}: must be > 0")
+    return self
+
+
+@dataclasses.dataclass
+class OracleFit:
+  """The fitted representation, in the input's coordinates.
+
+  Attributes:
+    vertices: (T, V, 3) the blended vertices.
+    rotations: (T, J, 3, 3) component 0 the root.
+    translations: (T, J, 3).
+    weights: (V, J - 1) softmax weights over the non-root components.
+    losses: (num_iters,) the loss (mean squared vertex error, unit box of frame 0) at each iteration.
+    init_error: mean vertex L2 error of the initialization (unit box of frame 0).
+    error: mean vertex L2 error of the fit (unit box of frame 0).
+  """
+
+  vertices: np.ndarray
+  rotations: np.ndarray
+  translations: np.ndarray
+  weights: np.ndarray
+  losses: np.ndarray
+  init_error: float
+  error: float
+
+
+# ----------------------------------------------------------------------------------------------- closed forms
+
+
+def rigid_fit(source_Nx3: np.ndarray, target_TxNx3: np.ndarray,
+              weights_N: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+  """Weighted least-squares rigid motions (Kabsch) taking `source` to each frame of `target`.
+
+  Returns (rotations Tx3x3, translations Tx3) minimizing sum_n w_n |R x_n + t - y_tn|^2 with det R = +1.
+  """
+  source_Nx3 = np.asarray(source_Nx3, np.float64)
+  target_TxNx3 = np.asarray(target_TxNx3, np.float64)
+  w_N = np.ones(len(source_Nx3)) if weights_N is None else np.asarray(weights_N, np.float64)
+  w_N = w_N / w_N.sum()
+  mu_src_3 = w_N @ source_Nx3
+  mu_tgt_Tx3 = np.einsum("n,tnd->td", w_N, target_TxNx3)
+  cov_Tx3x3 = np.einsum("n,ni,tnj->tij", w_N, source_Nx3 - mu_src_3, target_TxNx3 - mu_tgt_Tx3[:, None])
+  u, _, vt = np.linalg.svd(cov_Tx3x3)
+  # The reflection fix: flip the last singular direction where V U^T would have det -1.
+  sign_T = np.sign(np.linalg.det(np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)))
+  sign_T = np.where(sign_T == 0, 1.0, sign_T)
+  diag_Tx3 = np.stack([np.ones_like(sign_T), np.ones_like(sign_T), sign_T], axis=-1)
+  rot_Tx3x3 = np.swapaxes(vt, -1, -2) @ (diag_Tx3[:, :, None] * np.swapaxes(u, -1, -2))
+  trans_Tx3 = mu_tgt_Tx3 - np.einsum("tij,j->ti", rot_Tx3x3, mu_src_3)
+  return rot_Tx3x3, trans_Tx3
+
+
+def _kmeans(features_VxD: np.ndarray, k: int, iters: int, rng: np.random.Generator) -> np.ndarray:
+  """k-means++ seeding and Lloyd iterations: labels (V,)."""
+  num_v = len(features_VxD)
+  centers = [features_VxD[rng.integers(num_v)]]
+  sq_VxK = np.sum(np.square(features_VxD - centers[0]), axis=1, keepdims=True)
+  for _ in range(1, k):
+    closest_V = sq_VxK.min(axis=1)
+    total = closest_V.sum()
+    index = rng.choice(num_v, p=closest_V / total) if total > 0 else rng.integers(num_v)
+    centers.append(features_VxD[index])
+    sq_VxK = np.concatenate([sq_VxK, np.sum(np.square(features_VxD - centers[-1]), axis=1, keepdims=True)], 1)
+  centers_KxD = np.stack(centers)
+  labels_V = np.argmin(sq_VxK, axis=1)
+  for _ in range(iters):
+    for c in range(k):
+      members = labels_V == c
+      if members.any():
+        centers_KxD[c] = features_VxD[members].mean(axis=0)
+    sq_VxK = (np.sum(np.square(features_VxD), 1, keepdims=True) - 2.0 * features_VxD @ centers_KxD.T
+              + np.sum(np.square(centers_KxD), 1)[None])
+    new_V = _fill_empty(np.argmin(sq_VxK, axis=1), sq_VxK, k)
+    if np.array_equal(new_V, labels_V):
+      break
+    labels_V = new_V
+  return labels_V
+
+
+def _fill_empty(labels_V: np.ndarray, cost_VxK: np.ndarray, k: int) -> np.ndarray:
+  """Gives every empty cluster the vertex its current cluster explains worst (clusters stay non-empty)."""
+  labels_V = labels_V.copy()
+  for c in range(k):
+    if not np.any(labels_V == c):
+      own_V = cost_VxK[np.arange(len(labels_V)), labels_V]
+      counts_K = np.bincount(labels_V, minlength=k)
+      own_V = np.where(counts_K[labels_V] > 1, own_V, -np.inf)  # never empty another cluster
+      labels_V[int(np.argmax(own_V))] = c
+  return labels_V
+
+
+def _cluster_motions(rest_Vx3: np.ndarray, traj_TxVx3: np.ndarray, labels_V: np.ndarray,
+                     k: int) -> tuple[np.ndarray, np.ndarray]:
+  rots, transs = zip(*(rigid_fit(rest_Vx3[labels_V == c], traj_TxVx3[:, labels_V == c]) for c in range(k)))
+  return np.stack(rots, 1), np.stack(transs, 1)  # TxKx3x3, TxKx3
+
+
+def _rigid_residuals(rest_Vx3, traj_TxVx3, rot_TxKx3x3, trans_TxKx3) -> np.ndarray:
+  """Squared error of each vertex's trajectory under each cluster's motion, summed over frames: VxK."""
+  moved_TxKxVx3 = np.einsum("tkij,vj->tkvi", rot_TxKx3x3, rest_Vx3) + trans_TxKx3[:, :, None]
+  return np.sum(np.square(moved_TxKxVx3 - traj_TxVx3[:, None]), axis=(0, 3)).T
+
+
+def cluster_trajectories(traj_TxVx3: np.ndarray, num_clusters: int, *, seed: int = 0, kmeans_iters: int = 20,
+                         rigid_iters: int = 10) -> np.ndarray:
+  """Groups vertices that move together: labels (V,) in [0, min(num_clusters, V)) (see the module docstring)."""
+  traj_TxVx3 = np.asarray(traj_TxVx3, np.float64)
+  num_t, num_v, _ = traj_TxVx3.shape
+  k = int(min(num_clusters, num_v))
+  if k == num_v:
+    return np.arange(num_v)
+  rng = np.random.default_rng(seed)
+  labels_V = _kmeans(traj_TxVx3.transpose(1, 0, 2).reshape(num_v, num_t * 3), k, kmeans_iters, rng)
+  rest_Vx3 = traj_TxVx3[0]
+  for _ in range(rigid_iters):
+    residual_VxK = _rigid_residuals(rest_Vx3, traj_TxVx3, *_cluster_motions(rest_Vx3, traj_TxVx3, labels_V, k))
+    new_V = _fill_empty(np.argmin(residual_VxK, axis=1), residual_VxK, k)
+    if np.array_equal(new_V, labels_V):
+      break
+    labels_V = new_V
+  return labels_V
+
+
+# ----------------------------------------------------------------------------------------------- the fit
+
+
+def _init_params(rest_Vx3: np.ndarray, traj_TxVx3: np.ndarray, cfg: OracleConfig) -> dict[str, np.ndarray]:
+  num_t, num_v = traj_TxVx3.shape[:2]
+  num_j, num_k = cfg.num_components, cfg.num_components - 1
+  rot_TxJx3x3 = np.broadcast_to(np.eye(3), (num_t, num_j, 3, 3)).copy()
+  trans_TxJx3 = np.zeros((num_t, num_j, 3))
+  rng = np.random.default_rng(cfg.seed)
+  if cfg.init == "random":
+    r6 = matrix_to_rotation_6d(rot_TxJx3x3) + rng.normal(0.0, 0.01, (num_t, num_j, 6))
+    return dict(r6=np.asarray(r6, np.float32),
+                translations=rng.normal(0.0, 0.01, (num_t, num_j, 3)).astype(np.float32),
+                logits=(rng.normal(0.0, 1.0, (num_v, num_k)) / cfg.logit_scale).astype(np.float32))
+  labels_V = cluster_trajectories(traj_TxVx3, num_k, seed=cfg.seed, kmeans_iters=cfg.kmeans_iters,
+                                  rigid_iters=cfg.rigid_iters)
+  k = int(labels_V.max()) + 1
+  rot_TxKx3x3, trans_TxKx3 = _cluster_motions(rest_Vx3, traj_TxVx3, labels_V, k)
+  rot_TxJx3x3[:, 1:k + 1], trans_TxJx3[:, 1:k + 1] = rot_TxKx3x3, trans_TxKx3
+  logits_VxK = np.zeros((num_v, num_k))
+  logits_VxK[np.arange(num_v), labels_V] = np.log(max(num_k - 1, 1)) + cfg.init_margin
+  return dict(r6=np.asarray(matrix_to_rotation_6d(rot_TxJx3x3), np.float32),
+              translations=trans_TxJx3.astype(np.float32), logits=(logits_VxK / cfg.logit_scale).astype(np.float32))
+
+
+def _transforms(params, logit_scale):
+  weights = jax.nn.softmax(params["logits"] * logit_scale, axis=-1)
+  return rotation_6d_to_matrix(params["r6"]), params["translations"], weights
+
+
+def _loss(params, rest_Vx3, target_TxVx3, logit_scale):
+  pred_TxVx3 = blend_root_relative(*_transforms(params, logit_scale), rest_Vx3)
+  return jnp.mean(jnp.sum(jnp.square(pred_TxVx3 - target_TxVx3), axis=-1))
+
+
+@functools.partial(jax.jit, static_argnames=("num_iters",))
+def _optimize(params, rest_Vx3, target_TxVx3, learning_rate, final_lr_fraction, logit_scale, *, num_iters: int):
+  """Adam on `_loss`; returns the params of the lowest loss seen and the loss of every iteration."""
+  schedule = optax.cosine_decay_schedule(learning_rate, max(num_iters, 1), alpha=final_lr_fraction)
+  optimizer = optax.adam(schedule)
+  loss_fn = functools.partial(_loss, rest_Vx3=rest_Vx3, target_TxVx3=target_TxVx3, logit_scale=logit_scale)
+
+  def step(carry, _):
+    params, opt_state, best_params, best_loss = carry
+    loss, grads = jax.value_and_grad(loss_fn)(params)
+    better = loss < best_loss
+    best_params = jax.tree.map(lambda new, old: jnp.where(better, new, old), params, best_params)
+    best_loss = jnp.where(better, loss, best_loss)
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    return (optax.apply_updates(params, updates), opt_state, best_params, best_loss), loss
+
+  init = (params, optimizer.init(params), params, jnp.array(jnp.inf, jnp.float32))
+  (last, _, best_params, best_loss), losses = jax.lax.scan(step, init, None, length=num_iters)
+  last_better = loss_fn(last) < best_loss
+  best_params = jax.tree.map(lambda new, old: jnp.where(last_better, new, old), last, best_params)
+  return best_params, losses
+
+
+@jax.jit
+def _evaluate(params, rest_Vx3, logit_scale):
+  rot, trans, weights = _transforms(params, logit_scale)
+  return rot, trans, weights, blend_root_relative(rot, trans, weights, rest_Vx3)
+
+
+def _mean_l2(pred_TxVx3, target_TxVx3) -> float:
+  return float(np.mean(np.linalg.norm(np.asarray(pred_TxVx3, np.float64) - target_TxVx3, axis=-1)))
+
+
+def fit_oracle(verts_TxVx3: np.ndarray, config: OracleConfig = OracleConfig()) -> OracleFit:
+  """Fits J rigid components + softmax weights to a vertex sequence (fixed topology); frame 0 is the rest pose."""
+  cfg = config.validate()
+  verts_TxVx3 = np.asarray(verts_TxVx3, np.float64)
+  if verts_TxVx3.ndim != 3 or verts_TxVx3.shape[-1] != 3 or 0 in verts_TxVx3.shape[:2]:
+    raise ValueError(f"vertices must have shape (T>=1, V>=1, 3), got {verts_TxVx3.shape}")
+  center_3, scale = unit_box_transform(verts_TxVx3[0])
+  center_3 = center_3.astype(np.float64)
+  target_TxVx3 = (verts_TxVx3 - center_3) * scale
+  rest_Vx3 = target_TxVx3[0]
+  params = _init_params(rest_Vx3, target_TxVx3, cfg)
+  rest32, target32 = rest_Vx3.astype(np.float32), target_TxVx3.astype(np.float32)
+  logit_scale = jnp.float32(cfg.logit_scale)
+  init_error = _mean_l2(_evaluate(params, rest32, logit_scale)[3], target_TxVx3)
+  if cfg.num_iters > 0:
+    params, losses = _optimize(params, rest32, target32, jnp.float32(cfg.learning_rate),
+                               jnp.float32(cfg.final_lr_fraction), logit_scale, num_iters=int(cfg.num_iters))
+  else:
+    losses = np.zeros((0,), np.float32)
+  rot, trans, weights, pred = (np.asarray(x, np.float64) for x in _evaluate(params, rest32, logit_scale))
+  error = _mean_l2(pred, target_TxVx3)
+  # Back to the input's coordinates: S(x) = (x - c) s conjugates every transform (R stays, t -> t/s + c - R c);
+  # the weights sum to one, so the blend of the conjugated transforms is the conjugated blend.
+  trans = trans / scale + center_3 - np.einsum("tjab,b->tja", rot, center_3)
+  return OracleFit(vertices=(pred / scale + center_3).astype(np.float32), rotations=rot.astype(np.float32),
+                   translations=trans.astype(np.float32), weights=weights.astype(np.float32),
+                   losses=np.asarray(losses, np.float32), init_error=init_error, error=error)
