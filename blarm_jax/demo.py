@@ -106,7 +106,7 @@ def run_demo(out_dir: str = os.path.join("out", "demo"), *, checkpoint: str | No
       "example": os.path.basename(EXAMPLE), "clip": clip, "num_frames": seq.num_frames, "fps": fps,
       "image_size": int(frames.shape[1]), "view": {"seed": seed, "azimuth_deg": view[0], "elevation_deg": view[1],
                                                    "distance": distance, "fov_deg": FOV_DEG},
-      "checkpoint": report["checkpoint"], "bbox_diagonal": diagonal,
+      "checkpoint": os.path.abspath(checkpoint) if checkpoint else "bundled", "bbox_diagonal": diagonal,
       "model_error_percent": mean_error_percent(pred_TxVx3, gt_TxVx3, diagonal),
       "static_error_percent": mean_error_percent(np.broadcast_to(gt_TxVx3[:1], gt_TxVx3.shape), gt_TxVx3, diagonal),
       "skinned_topk_error_percent": 100.0 * skinned["topk_max_error"] / diagonal,

@@ -67,13 +67,12 @@ SAMPLE_SEED = 0  # surface samples of the shape encoder: the same points for the
 DEFAULT_MODEL_FPS = 24.0
 DEFAULT_PREVIEW_VIEW = (30.0, 15.0)  # (azimuth, elevation) in degrees of the preview's orbit camera
 PREVIEW_FOV_DEG = 40.0
-MESH_EXTENSIONS = (".glb", ".gltf", ".obj", ".ply")
 
 # A fixed palette for the dominant-component view (colors that stay apart from each other and from white).
 _PALETTE = np.array([
     (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
     (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207), (174, 199, 232), (255, 187, 120),
-    (152, 223, 138), (255, 152, 150), (197, 176, 213), (196, 156, 148), (247, 182, 210), (199, 199, 199),
+    (152, 223, 138), (255, 152, 150), (197, 176, 213), (196, 156, 148), (247, 182, 210), (70, 70, 70),
     (219, 219, 141), (158, 218, 229), (57, 59, 121), (99, 121, 57), (140, 109, 49), (132, 60, 57),
     (123, 65, 115), (82, 84, 163), (140, 162, 82), (189, 158, 57), (173, 73, 74), (165, 81, 148),
     (107, 110, 207), (206, 219, 156)], np.uint8)
@@ -103,11 +102,13 @@ def compose(rot_a: np.ndarray, trans_a: np.ndarray, rot_b: np.ndarray,
 
 
 def invert(rot: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """The inverse rigid transform x -> R^T (x - t)."""
   rot_t = np.swapaxes(rot, -1, -2)
   return rot_t, -np.einsum("...ij,...j->...i", rot_t, trans)
 
 
-def world_from_relative(rot_xJ: np.ndarray, trans_xJ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def world_from_relative(rot_xJ: np.ndarray, trans_xJ: np.ndarray
+                        ) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
   """Root-relative transforms (..., J) -> (root (...), world bones (..., J-1)) with world_i = root o rel_i."""
   root_rot, root_trans = rot_xJ[..., 0, :, :], trans_xJ[..., 0, :]
   world_rot, world_trans = compose(root_rot[..., None, :, :], root_trans[..., None, :], rot_xJ[..., 1:, :, :],
@@ -124,6 +125,26 @@ def window_starts(num_frames: int, max_frames: int) -> list[int]:
 
 
 # ----------------------------------------------------------------------------------------------- the model
+
+
+class Timings:
+  """Wall seconds and CPU seconds (all threads of this process) per stage; a stage timed again adds up.
+
+  Both are kept because the cores may be shared: wall time grows with other load, CPU time much less.
+  """
+
+  def __init__(self):
+    self.wall: dict[str, float] = {}
+    self.cpu: dict[str, float] = {}
+
+  @contextlib.contextmanager
+  def __call__(self, stage: str) -> Iterator[None]:
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    try:
+      yield
+    finally:
+      self.wall[stage] = self.wall.get(stage, 0.0) + time.perf_counter() - wall0
+      self.cpu[stage] = self.cpu.get(stage, 0.0) + time.process_time() - cpu0
 
 
 @dataclasses.dataclass
@@ -152,6 +173,7 @@ class Predictor:
     fps: the frame rate the model was trained at.
     system: the built module (default: `build_system(config)`; pass one with frozen encoders handed in).
     vertex_chunk: vertices per skinning call (bounds memory on large meshes; rounded to the model's chunk).
+    source: where the model came from, for error messages.
   """
 
   def __init__(self, config, params: Any, fps: float = DEFAULT_MODEL_FPS, system=None,
@@ -181,11 +203,15 @@ class Predictor:
     self._grid_hw: tuple[int, int] | None = None
     system = self.system
 
-    def tokens(params, frames, points, normals):
-      video_tokens, grid_hw, shape_tokens = system.apply(
-          {"params": params}, frames, points, normals, None, None, None, method=BLARMSystem._tokens)
-      self._grid_hw = tuple(int(v) for v in grid_hw)  # static: recorded while tracing
-      return video_tokens, shape_tokens
+    # The two encoders run as separate programs so that each is timed on its own (frozen or not, inference
+    # needs no gradient stop).
+    def video_tokens(params, frames):
+      features = system.apply({"params": params}, frames, method=lambda m, f: m.video_encoder(f))
+      self._grid_hw = tuple(int(v) for v in features.grid_hw)  # static: recorded while tracing
+      return features.tokens
+
+    def shape_tokens(params, points, normals):
+      return system.apply({"params": params}, points, normals, method=lambda m, p, n: m.shape_encoder(p, n))
 
     def encode(params, video_tokens, shape_tokens):
       return system.apply({"params": params}, video_tokens=video_tokens, shape_tokens=shape_tokens,
@@ -195,7 +221,8 @@ class Predictor:
       pred = system.apply({"params": params}, latents, points, normals, method=BLARMSystem.skin)
       return pred.rotations, pred.translations, pred.weights, pred.vertices
 
-    self._tokens = jax.jit(tokens)
+    self._video_tokens = jax.jit(video_tokens)
+    self._shape_tokens = jax.jit(shape_tokens)
     self._encode = jax.jit(encode)
     self._skin = jax.jit(skin)
 
@@ -207,54 +234,48 @@ class Predictor:
     config, params, meta = model_io.load_model(path)
     return cls(config, params, fps=model_fps(meta), source=path or model_io.BUNDLED_MODEL, **kwargs)
 
-  def _window(self, frames_MxSxSx3: np.ndarray, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray,
-              timings: dict[str, float]):
+  def _window(self, frames_MxSxSx3: np.ndarray, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, timings: Timings):
     """One window in the model's frame: (rotations (M,J,3,3), translations (M,J,3), weights (V,K), verts (M,V,3))."""
     import jax
 
     from blarm_jax.io import mesh as mesh_io
 
-    t0 = time.perf_counter()
-    points_Nx3, normals_Nx3, _, _ = mesh_io.sample_surface(verts_Vx3, faces_Fx3, self.config.num_points,
-                                                           seed=SAMPLE_SEED)
-    query_normals_Vx3 = mesh_io.vertex_normals(verts_Vx3, faces_Fx3)
-    t1 = time.perf_counter()
-    video_tokens, shape_tokens = jax.block_until_ready(
-        self._tokens(self.params, frames_MxSxSx3[None], points_Nx3[None], normals_Nx3[None]))
-    t2 = time.perf_counter()
-    latents = jax.block_until_ready(self._encode(self.params, video_tokens, shape_tokens))
-    t3 = time.perf_counter()
-    num_v = verts_Vx3.shape[0]
-    chunk = min(self.vertex_chunk, -(-num_v // self.config.model.skin_query_chunk)
-                * self.config.model.skin_query_chunk)
-    num_m = frames_MxSxSx3.shape[0]
-    num_k = self.config.model.num_bones
-    weights_VxK = np.empty((num_v, num_k), np.float32)
-    out_MxVx3 = np.empty((num_m, num_v, 3), np.float32)
-    rot = trans = None
-    for lo in range(0, num_v, chunk):
-      hi = min(lo + chunk, num_v)
-      # The last chunk is padded with copies of its last vertex: one compiled size for every chunk.
-      pad = chunk - (hi - lo)
-      q = np.pad(verts_Vx3[lo:hi], ((0, pad), (0, 0)), mode="edge")
-      n = np.pad(query_normals_Vx3[lo:hi], ((0, pad), (0, 0)), mode="edge")
-      r, t, w, v = self._skin(self.params, latents, q[None], n[None])
-      if rot is None:
-        rot, trans = np.asarray(r[0], np.float64), np.asarray(t[0], np.float64)
-      weights_VxK[lo:hi] = np.asarray(w[0, :hi - lo])
-      out_MxVx3[:, lo:hi] = np.asarray(v[0, :, :hi - lo])
-    t4 = time.perf_counter()
-    for key, dt in (("mesh_sampling", t1 - t0), ("encoders", t2 - t1), ("motion_model", t3 - t2),
-                    ("skinning", t4 - t3)):
-      timings[key] = timings.get(key, 0.0) + dt
+    with timings("mesh_sampling"):
+      points_Nx3, normals_Nx3, _, _ = mesh_io.sample_surface(verts_Vx3, faces_Fx3, self.config.num_points,
+                                                             seed=SAMPLE_SEED)
+      query_normals_Vx3 = mesh_io.vertex_normals(verts_Vx3, faces_Fx3)
+    with timings("video_encoder"):
+      video_tokens = jax.block_until_ready(self._video_tokens(self.params, frames_MxSxSx3[None]))
+    with timings("shape_encoder"):
+      shape_tokens = jax.block_until_ready(self._shape_tokens(self.params, points_Nx3[None], normals_Nx3[None]))
+    with timings("motion_model"):
+      latents = jax.block_until_ready(self._encode(self.params, video_tokens, shape_tokens))
+    with timings("skinning"):
+      num_v = verts_Vx3.shape[0]
+      query_chunk = self.config.model.skin_query_chunk
+      chunk = min(self.vertex_chunk, -(-num_v // query_chunk) * query_chunk)
+      weights_VxK = np.empty((num_v, self.config.model.num_bones), np.float32)
+      out_MxVx3 = np.empty((frames_MxSxSx3.shape[0], num_v, 3), np.float32)
+      rot = trans = None
+      for lo in range(0, num_v, chunk):
+        hi = min(lo + chunk, num_v)
+        # The last chunk is padded with copies of its last vertex: one compiled size for every chunk.
+        pad = chunk - (hi - lo)
+        q = np.pad(verts_Vx3[lo:hi], ((0, pad), (0, 0)), mode="edge")
+        n = np.pad(query_normals_Vx3[lo:hi], ((0, pad), (0, 0)), mode="edge")
+        r, t, w, v = self._skin(self.params, latents, q[None], n[None])
+        if rot is None:
+          rot, trans = np.asarray(r[0], np.float64), np.asarray(t[0], np.float64)
+        weights_VxK[lo:hi] = np.asarray(w[0, :hi - lo])
+        out_MxVx3[:, lo:hi] = np.asarray(v[0, :, :hi - lo])
     return rot, trans, weights_VxK, out_MxVx3
 
   def predict(self, frames_TxSxSx3: np.ndarray, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray,
-              timings: dict[str, float] | None = None, log: Callable[[str], None] | None = None) -> Animation:
+              timings: Timings | None = None, log: Callable[[str], None] | None = None) -> Animation:
     """Runs every window (module docstring) on frames at the model's size and rate; outputs in mesh coordinates."""
     from blarm_jax.io.mesh import unit_box_transform
 
-    timings = {} if timings is None else timings
+    timings = Timings() if timings is None else timings
     frames = np.asarray(frames_TxSxSx3, np.uint8)
     size = self.config.image_size
     if frames.ndim != 4 or frames.shape[1:] != (size, size, 3) or frames.shape[0] < 1:
@@ -321,10 +342,9 @@ class MeshInput:
 
 
 def load_input_mesh(path: str) -> MeshInput:
+  """The static mesh (glb/gltf/obj/ply, and what else `io.mesh.load_mesh` reads), vertex order kept."""
   from blarm_jax.io import mesh as mesh_io
 
-  if os.path.isfile(path) and os.path.splitext(path)[1].lower() not in MESH_EXTENSIONS:
-    raise UserError(f"unsupported mesh format (expected one of {', '.join(MESH_EXTENSIONS)})", path)
   verts, faces, extras = mesh_io.load_mesh(path)
   lo, hi = verts.min(axis=0), verts.max(axis=0)
   if not np.any(hi > lo):
@@ -511,22 +531,20 @@ def render_preview(anim: Animation, mesh: MeshInput, input_frames: np.ndarray, s
 
 def export_all(folder: str, anim: Animation, mesh: MeshInput, formats: Seq[str], *, input_frames: np.ndarray,
                normalization: tuple[np.ndarray, float], max_influences: int = 4, preview_size: int = 256,
-               preview_view: tuple[float, float] = DEFAULT_PREVIEW_VIEW, timings: dict[str, float] | None = None,
+               preview_view: tuple[float, float] = DEFAULT_PREVIEW_VIEW, timings: Timings | None = None,
                log: Callable[[str], None] = print) -> dict[str, Any]:
   """Writes the requested formats into `folder`; returns what was written and the skinned export's errors."""
   from blarm_jax.io import export, video as video_io
 
-  timings = {} if timings is None else timings
+  timings = Timings() if timings is None else timings
   appearance = dict(vertex_colors=mesh.vertex_colors, uv=mesh.uv, texture=mesh.texture)
   written: dict[str, Any] = {}
   lo, hi = anim.vertices.reshape(-1, 3).min(axis=0), anim.vertices.reshape(-1, 3).max(axis=0)
   diagonal = float(np.linalg.norm(hi.astype(np.float64) - lo))
 
   def timed(name: str, fn: Callable[[], Any]) -> Any:
-    t0 = time.perf_counter()
-    out = fn()
-    timings[f"export_{name}"] = time.perf_counter() - t0
-    return out
+    with timings(f"export_{name}"):
+      return fn()
 
   if "npz" in formats:
     path = os.path.join(folder, "animation.npz")
@@ -593,8 +611,11 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
         preview_view: tuple[float, float] = DEFAULT_PREVIEW_VIEW, predictor: Predictor | None = None,
         log: Callable[[str], None] = print) -> dict[str, Any]:
   """The whole command: returns the report it also writes as `report.json`."""
-  t_start = time.perf_counter()
-  timings: dict[str, float] = {}
+  from blarm_jax.io import atomic
+  from blarm_jax.io.mesh import unit_box_transform
+
+  t_start, cpu_start = time.perf_counter(), time.process_time()
+  timings = Timings()
   formats = tuple(f for f in FORMATS if f in formats)
   if not formats:
     raise UserError(f"no output format chosen (choose from {','.join(FORMATS)})")
@@ -603,39 +624,38 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
   if start is not None and end is not None and end < start:
     raise UserError(f"--end {end} lies before --start {start}")
   check_output_folder(os.path.abspath(out_dir), overwrite)
-  t0 = time.perf_counter()
-  mesh = load_input_mesh(mesh_path)
-  timings["mesh_load"] = time.perf_counter() - t0
-  t0 = time.perf_counter()
-  video = read_input_video(video_path, fps=fps, start=start, end=end, mask_dir=mask_dir)
-  timings["video_decode"] = time.perf_counter() - t0
   if predictor is None:
-    t0 = time.perf_counter()
-    predictor = Predictor.from_checkpoint(checkpoint)
-    timings["model_load"] = time.perf_counter() - t0
-  t0 = time.perf_counter()
-  frames = model_frames(video, predictor.config.image_size, predictor.fps)
-  fps_in = video.fps
-  timings["video_preprocess"] = time.perf_counter() - t0
-  log(f"{len(frames)} frames at {predictor.fps:g} fps (video at {fps_in:g} fps), mesh of {len(mesh.verts)} vertices "
-      f"and {len(mesh.faces)} faces")
+    checkpoint_label = os.path.abspath(checkpoint) if checkpoint else "bundled"
+  else:
+    checkpoint_label = "given"
+  with timings("mesh_load"):
+    mesh = load_input_mesh(mesh_path)
+  with timings("video_decode"):
+    video = read_input_video(video_path, fps=fps, start=start, end=end, mask_dir=mask_dir)
+  if predictor is None:
+    with timings("model_load"):
+      predictor = Predictor.from_checkpoint(checkpoint)
+  with timings("video_preprocess"):
+    frames = model_frames(video, predictor.config.image_size, predictor.fps)
+  log(f"{len(frames)} frames at {predictor.fps:g} fps (video at {video.fps:g} fps), mesh of {len(mesh.verts)} "
+      f"vertices and {len(mesh.faces)} faces")
   anim = predictor.predict(frames, mesh.verts, mesh.faces, timings=timings, log=log)
-  from blarm_jax.io.mesh import unit_box_transform
   normalization = unit_box_transform(mesh.verts)
   with staging_folder(out_dir, overwrite) as folder:
     written = export_all(folder, anim, mesh, formats, input_frames=frames, normalization=normalization,
                          max_influences=max_influences, preview_size=preview_size, preview_view=preview_view,
                          timings=timings, log=log)
-    timings["total"] = time.perf_counter() - t_start
     report = {
-        "mesh": os.path.abspath(mesh_path), "video": os.path.abspath(video_path),
-        "checkpoint": os.path.abspath(checkpoint) if checkpoint else "bundled",
-        "num_frames": anim.num_frames, "fps": anim.fps, "input_fps": fps_in,
+        "mesh": os.path.abspath(mesh_path), "video": os.path.abspath(video_path), "checkpoint": checkpoint_label,
+        "num_frames": anim.num_frames, "fps": anim.fps, "input_fps": video.fps,
         "num_vertices": int(mesh.verts.shape[0]), "num_faces": int(mesh.faces.shape[0]),
         "num_components": int(anim.rotations.shape[1]), "window_starts": anim.window_starts.tolist(),
-        "outputs": written, "seconds": {k: round(v, 4) for k, v in timings.items()},
+        "outputs": written,
+        "seconds": {k: round(v, 4) for k, v in timings.wall.items()},
+        "cpu_seconds": {k: round(v, 4) for k, v in timings.cpu.items()},
     }
-    from blarm_jax.io import atomic
+    report["seconds"]["total"] = round(time.perf_counter() - t_start, 4)
+    report["cpu_seconds"]["total"] = round(time.process_time() - cpu_start, 4)
     atomic.write_text(os.path.join(folder, "report.json"), json.dumps(report, indent=1))
   for key in ("skinned", "morph", "npz", "preview"):
     if key in written:

@@ -161,7 +161,7 @@ def test_exported_glbs_pass_the_validator(run40):
     assert report["numErrors"] == 0, report
 
 
-def test_skinned_glb_matches_the_npz_in_our_reader_and_three_js(run40, tmp_path):
+def test_skinned_glb_matches_the_npz_in_our_reader_and_three_js(run40, fox, tmp_path):
   npz, out = run40["npz"], run40["out"]
   skinned = run40["report"]["outputs"]["skinned_report"]
   path = os.path.join(out, "animated_skinned.glb")
@@ -173,6 +173,15 @@ def test_skinned_glb_matches_the_npz_in_our_reader_and_three_js(run40, tmp_path)
   assert err.max() <= bound
   # Within the first window the rig reproduces the model up to its top-k truncation alone.
   assert err[:MAX_FRAMES].max() <= skinned["topk_max_error"] + 1e-5 * diag
+  # Later, its bones fit the predictions at least as well as blending the stored (composed) transforms with the
+  # stored weights (root-relative blend in numpy), and better overall: they are refitted where that helps.
+  verts_in, _, _ = mesh_io.load_mesh(fox)
+  rot, trans = npz["rotations"].astype(np.float64), npz["translations"].astype(np.float64)
+  rel = np.einsum("tkij,vj->tkvi", rot[:, 1:], verts_in) + trans[:, 1:, None]
+  composed = np.einsum("tij,tvj->tvi", rot[:, 0], np.einsum("vk,tkvi->tvi", npz["weights"], rel)) + trans[:, 0, None]
+  composed_err = np.linalg.norm(composed - npz["vertices"], axis=-1).max(axis=1)
+  assert np.all(err.max(axis=1) <= composed_err + skinned["topk_max_error"] + 1e-5 * diag)
+  assert err.max() < 0.9 * composed_err.max()
   # The bound is not vacuous: the animation moves far more than it.
   assert np.linalg.norm(npz["vertices"] - npz["vertices"][:1], axis=-1).max() > 20 * bound
   _need_node("three")
