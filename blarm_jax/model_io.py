@@ -20,7 +20,7 @@ import numpy as np
 from blarm_jax.errors import UserError
 from blarm_jax.io import atomic
 from blarm_jax.system import SystemConfig, build_system
-from blarm_jax.train.typed_config import ConfigError, from_config
+from blarm_jax.train.typed_config import ConfigError, from_config, to_dict
 
 BUNDLED_MODEL = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "demo_model")
 
@@ -34,9 +34,17 @@ def save_bundle(out_dir: str, system_config: dict, params: Any, *, training_conf
   atomic.write_text(os.path.join(out_dir, "config.json"), json.dumps(meta, indent=1))
 
 
+def _with_defaults(defaults: Any, saved: Any) -> Any:
+  """Saved values over the current defaults: a model saved before a field existed still loads (at its default)."""
+  if isinstance(defaults, dict) and isinstance(saved, dict):
+    return {k: _with_defaults(defaults[k], saved[k]) if k in saved else v for k, v in defaults.items()} | {
+        k: v for k, v in saved.items() if k not in defaults}
+  return saved
+
+
 def _system_config(meta: dict, path: str) -> SystemConfig:
   try:
-    return from_config(SystemConfig, meta["system"], prefix="system")
+    return from_config(SystemConfig, _with_defaults(to_dict(SystemConfig()), meta["system"]), prefix="system")
   except (KeyError, ConfigError) as e:
     raise UserError(f"not a usable model config ({e})", path) from None
 
@@ -95,7 +103,8 @@ def _load_workdir(workdir: str, meta: dict) -> tuple[SystemConfig, Any, dict]:
   from blarm_jax.train.checkpoint import Checkpoints
   from blarm_jax.train.config import TrainConfig
   try:
-    train_cfg = from_config(TrainConfig, meta)
+    from blarm_jax.train.defaults import base_config
+    train_cfg = from_config(TrainConfig, _with_defaults(base_config().to_dict(), meta))
   except ConfigError as e:
     raise UserError(f"not a usable training config ({e})", os.path.join(workdir, "config.json")) from None
   ckpt = Checkpoints(workdir)
