@@ -4,9 +4,11 @@ J rigid components per frame (component 0 the root) and time-invariant softmax s
 others, blended by the paper's root-relative LBS (`ops.skinning.blend_root_relative`):
     x_hat(t) = R_root(t) (sum_i w_i (R_i(t) x + t_i(t))) + t_root(t),     x = the frame-0 vertex.
 Rotations are 6D (`ops.rotations.rotation_6d_to_matrix`), weights a softmax of per-vertex logits. The fit minimizes
-the mean squared vertex error over all frames with Adam (cosine-decayed learning rate), the whole loop one jitted
-`lax.scan`; the iterate with the lowest loss is kept. No network predicts anything here: the result bounds what
-any model of this representation (with this J) can reach on a sequence.
+the mean vertex L2 error over all frames (the measure the benchmark reports; a squared loss converges to a visibly
+worse mean L2 on real assets) with Adam (cosine-decayed learning rate), the whole loop one jitted `lax.fori_loop`
+(the iteration count is traced and meshes are padded to a few size buckets, so a benchmark compiles the fit a few
+times); the iterate with the lowest loss is kept. No network predicts anything here: the result bounds what any
+model of this representation (with this J) can reach on a sequence.
 
 The fit runs in the unit box of frame 0 (learning rates are in those units) and is mapped back to the input's
 coordinates at the end.
@@ -38,6 +40,11 @@ from blarm_jax.ops.rotations import matrix_to_rotation_6d, rotation_6d_to_matrix
 from blarm_jax.ops.skinning import blend_root_relative
 
 
+# Fits are padded to a power of two of at least this many vertices: the benchmark's meshes share a few compiled fits
+# (~10 s each on two busy cores) at a per-iteration cost of a few milliseconds.
+MIN_PADDED_VERTICES = 1024
+
+
 @dataclasses.dataclass(frozen=True)
 class OracleConfig:
   """Settings of the oracle fit.
@@ -58,7 +65,7 @@ class OracleConfig:
 
   num_components: int = 32
   num_iters: int = 1000
-  learning_rate: float = 5e-3
+  learning_rate: float = 1e-2
   final_lr_fraction: float = 0.01
   init: Literal["kmeans", "random"] = "kmeans"
   init_margin: float = 8.0
@@ -90,7 +97,6 @@ class OracleFit:
     rotations: (T, J, 3, 3) component 0 the root.
     translations: (T, J, 3).
     weights: (V, J - 1) softmax weights over the non-root components.
-    losses: (num_iters,) the loss (mean squared vertex error, unit box of frame 0) at each iteration.
     init_error: mean vertex L2 error of the initialization (unit box of frame 0).
     error: mean vertex L2 error of the fit (unit box of frame 0).
   """
@@ -99,7 +105,6 @@ class OracleFit:
   rotations: np.ndarray
   translations: np.ndarray
   weights: np.ndarray
-  losses: np.ndarray
   init_error: float
   error: float
 
@@ -231,38 +236,54 @@ def _transforms(params, logit_scale):
   return rotation_6d_to_matrix(params["r6"]), params["translations"], weights
 
 
-def _loss(params, rest_Vx3, target_TxVx3, logit_scale):
+def _loss(params, rest_Vx3, target_TxVx3, valid_V, logit_scale):
+  """Mean vertex L2 error (the benchmark's measure) over the valid (not padding) vertices and all frames."""
   pred_TxVx3 = blend_root_relative(*_transforms(params, logit_scale), rest_Vx3)
-  return jnp.mean(jnp.sum(jnp.square(pred_TxVx3 - target_TxVx3), axis=-1))
+  # sqrt(|e|^2 + eps^2): the L2 norm with a finite gradient at zero error (eps = 1e-6 of the unit box).
+  dist_TxV = jnp.sqrt(jnp.sum(jnp.square(pred_TxVx3 - target_TxVx3), axis=-1) + 1e-12)
+  return jnp.sum(dist_TxV * valid_V[None, :]) / (dist_TxV.shape[0] * jnp.sum(valid_V))
 
 
-@functools.partial(jax.jit, static_argnames=("num_iters",))
-def _optimize(params, rest_Vx3, target_TxVx3, learning_rate, final_lr_fraction, logit_scale, *, num_iters: int):
-  """Adam on `_loss`; returns the params of the lowest loss seen and the loss of every iteration."""
-  schedule = optax.cosine_decay_schedule(learning_rate, max(num_iters, 1), alpha=final_lr_fraction)
-  optimizer = optax.adam(schedule)
-  loss_fn = functools.partial(_loss, rest_Vx3=rest_Vx3, target_TxVx3=target_TxVx3, logit_scale=logit_scale)
+@jax.jit
+def _optimize(params, rest_Vx3, target_TxVx3, valid_V, num_iters, learning_rate, final_lr_fraction, logit_scale):
+  """Adam on `_loss` for `num_iters` steps (traced: one compile for any count); returns the params of the lowest
+  loss seen and that loss."""
+  decay_steps = jnp.maximum(num_iters, 1).astype(jnp.float32)
 
-  def step(carry, _):
+  def schedule(count):  # cosine decay from learning_rate to final_lr_fraction of it
+    progress = jnp.minimum(count.astype(jnp.float32), decay_steps) / decay_steps
+    return learning_rate * (final_lr_fraction + (1.0 - final_lr_fraction) * 0.5 * (1.0 + jnp.cos(jnp.pi * progress)))
+
+  optimizer = optax.chain(optax.scale_by_adam(), optax.scale_by_schedule(lambda count: -schedule(count)))
+  loss_fn = functools.partial(_loss, rest_Vx3=rest_Vx3, target_TxVx3=target_TxVx3, valid_V=valid_V,
+                              logit_scale=logit_scale)
+
+  def step(_, carry):
     params, opt_state, best_params, best_loss = carry
     loss, grads = jax.value_and_grad(loss_fn)(params)
     better = loss < best_loss
     best_params = jax.tree.map(lambda new, old: jnp.where(better, new, old), params, best_params)
     best_loss = jnp.where(better, loss, best_loss)
     updates, opt_state = optimizer.update(grads, opt_state, params)
-    return (optax.apply_updates(params, updates), opt_state, best_params, best_loss), loss
+    return optax.apply_updates(params, updates), opt_state, best_params, best_loss
 
   init = (params, optimizer.init(params), params, jnp.array(jnp.inf, jnp.float32))
-  (last, _, best_params, best_loss), losses = jax.lax.scan(step, init, None, length=num_iters)
-  last_better = loss_fn(last) < best_loss
+  last, _, best_params, best_loss = jax.lax.fori_loop(0, num_iters, step, init)
+  last_loss = loss_fn(last)
+  last_better = last_loss < best_loss
   best_params = jax.tree.map(lambda new, old: jnp.where(last_better, new, old), last, best_params)
-  return best_params, losses
+  return best_params, jnp.minimum(last_loss, best_loss)
 
 
 @jax.jit
 def _evaluate(params, rest_Vx3, logit_scale):
   rot, trans, weights = _transforms(params, logit_scale)
   return rot, trans, weights, blend_root_relative(rot, trans, weights, rest_Vx3)
+
+
+def padded_size(num_vertices: int) -> int:
+  """The vertex count a fit is padded to: the next power of two, at least `MIN_PADDED_VERTICES`."""
+  return max(MIN_PADDED_VERTICES, 1 << max(int(num_vertices) - 1, 0).bit_length())
 
 
 def _mean_l2(pred_TxVx3, target_TxVx3) -> float:
@@ -280,19 +301,24 @@ def fit_oracle(verts_TxVx3: np.ndarray, config: OracleConfig = OracleConfig()) -
   target_TxVx3 = (verts_TxVx3 - center_3) * scale
   rest_Vx3 = target_TxVx3[0]
   params = _init_params(rest_Vx3, target_TxVx3, cfg)
-  rest32, target32 = rest_Vx3.astype(np.float32), target_TxVx3.astype(np.float32)
+  # Padded to a size bucket (zero rows, masked out of the loss): a benchmark's meshes share a few compiled fits.
+  num_v = rest_Vx3.shape[0]
+  pad = padded_size(num_v) - num_v
+  params["logits"] = np.pad(params["logits"], ((0, pad), (0, 0)))
+  rest32 = np.pad(rest_Vx3, ((0, pad), (0, 0))).astype(np.float32)
+  target32 = np.pad(target_TxVx3, ((0, 0), (0, pad), (0, 0))).astype(np.float32)
+  valid_V = (np.arange(num_v + pad) < num_v).astype(np.float32)
   logit_scale = jnp.float32(cfg.logit_scale)
-  init_error = _mean_l2(_evaluate(params, rest32, logit_scale)[3], target_TxVx3)
+  init_error = _mean_l2(_evaluate(params, rest32, logit_scale)[3][:, :num_v], target_TxVx3)
   if cfg.num_iters > 0:
-    params, losses = _optimize(params, rest32, target32, jnp.float32(cfg.learning_rate),
-                               jnp.float32(cfg.final_lr_fraction), logit_scale, num_iters=int(cfg.num_iters))
-  else:
-    losses = np.zeros((0,), np.float32)
+    params, _ = _optimize(params, rest32, target32, valid_V, jnp.int32(cfg.num_iters),
+                          jnp.float32(cfg.learning_rate), jnp.float32(cfg.final_lr_fraction), logit_scale)
   rot, trans, weights, pred = (np.asarray(x, np.float64) for x in _evaluate(params, rest32, logit_scale))
+  weights, pred = weights[:num_v], pred[:, :num_v]
   error = _mean_l2(pred, target_TxVx3)
   # Back to the input's coordinates: S(x) = (x - c) s conjugates every transform (R stays, t -> t/s + c - R c);
   # the weights sum to one, so the blend of the conjugated transforms is the conjugated blend.
   trans = trans / scale + center_3 - np.einsum("tjab,b->tja", rot, center_3)
   return OracleFit(vertices=(pred / scale + center_3).astype(np.float32), rotations=rot.astype(np.float32),
                    translations=trans.astype(np.float32), weights=weights.astype(np.float32),
-                   losses=np.asarray(losses, np.float32), init_error=init_error, error=error)
+                   init_error=init_error, error=error)

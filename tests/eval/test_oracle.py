@@ -7,8 +7,7 @@ import pytest
 
 from blarm_jax.eval import oracle
 
-NUM_ITERS = 300  # one compiled fit per (J, shapes); every test uses these sizes
-NUM_FRAMES = 6
+NUM_FRAMES = 8  # the fit compiles once per (J, frames, vertex bucket): every test here shares these sizes
 
 
 def _rodrigues(axis_3, angle: float) -> np.ndarray:
@@ -73,7 +72,7 @@ def test_clustering_finds_the_rigid_parts():
 
 def test_oracle_fits_an_exactly_rigid_sequence_to_near_zero():
   traj, _ = _rigid_sequence()
-  fit = oracle.fit_oracle(traj, oracle.OracleConfig(num_components=4, num_iters=NUM_ITERS))
+  fit = oracle.fit_oracle(traj, oracle.OracleConfig(num_components=4, num_iters=300))
   extent = float((traj[0].max(0) - traj[0].min(0)).max())
   # Error in the unit box of frame 0 (the fit's own measure) and in the input's coordinates.
   assert fit.error < 1e-4, fit.error
@@ -88,7 +87,7 @@ def test_oracle_fits_an_exactly_rigid_sequence_to_near_zero():
 
 def test_too_few_components_cannot_fit_three_parts():
   traj, _ = _rigid_sequence()
-  fit = oracle.fit_oracle(traj, oracle.OracleConfig(num_components=2, num_iters=NUM_ITERS))
+  fit = oracle.fit_oracle(traj, oracle.OracleConfig(num_components=2, num_iters=300))
   # One non-root component + the root is one rigid motion for all points: far from three independent ones.
   assert fit.error > 1e-2, fit.error
 
@@ -105,10 +104,9 @@ def test_optimization_improves_on_the_clustering_for_soft_weights():
     b = (_rodrigues([0.0, 1.0, 0.0], -0.3 * t) @ (rest - [1.0, 0.0, 0.0]).T).T + [1.0, 0.05 * t, 0.0]
     frames.append(weights[:, :1] * a.T + weights[:, 1:] * b)
   traj = np.stack(frames).astype(np.float32)
-  fit = oracle.fit_oracle(traj, oracle.OracleConfig(num_components=4, num_iters=NUM_ITERS))
-  assert fit.error < 0.5 * fit.init_error, (fit.init_error, fit.error)
-  assert fit.losses.shape == (NUM_ITERS,)
-  assert fit.losses[-1] < fit.losses[0]
+  fit = oracle.fit_oracle(traj, oracle.OracleConfig(num_components=4, num_iters=1000))
+  # The exact answer (two of the three components, the root fixed) is in the representation: the fit gets close.
+  assert fit.error < 0.1 * fit.init_error and fit.error < 5e-3, (fit.init_error, fit.error)
 
 
 def test_config_is_checked():
