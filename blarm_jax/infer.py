@@ -670,7 +670,6 @@ def build_parser() -> argparse.ArgumentParser:
       prog="python -m blarm_jax.infer",
       description="Animate a static mesh from a video of the object moving: predicts rigid motion components and "
                   "skinning weights and writes the animated mesh.",
-      formatter_class=argparse.RawDescriptionHelpFormatter,
       epilog="Outputs in OUT: animated_skinned.glb (rigged), animated_morph.glb (one morph target per frame), "
              "mesh_00.glb... (one mesh per frame), animation.npz (transforms, weights, vertices), preview.mp4, "
              "report.json. Errors print one line and exit with status 2; nothing is left half-written.")
