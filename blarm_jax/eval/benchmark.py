@@ -21,6 +21,12 @@ are all the same (or a file without animation) is skipped and listed. Every wind
     window's first frame (all methods keep the input's topology), and Lat./Vtx, Lat./Shape where a method has
     skinning weights.
 The results go to `<results_dir>/<name>.json` and `<name>.md` (written whole or not at all).
+
+The benchmark set: every animated asset of the shared glTF folder (the first 16-frame window of each clip, sampled
+at 24 fps; clips without animation or without motion in the window are skipped and listed) plus the synthetic
+test split, seeds from `SYNTHETIC_TEST_SEED` (training uses 0..3999 and 1000000..1000063). Any animated mesh saved
+as a sequence `.npz` joins it by being named in `--inputs`:
+  python -m blarm_jax.eval run --inputs ../shared/data/gltf --synthetic 16 --name bench
 """
 
 from __future__ import annotations
@@ -614,7 +620,10 @@ def markdown_report(results: dict[str, Any]) -> str:
       f"Protocol: {p['num_samples']} surface points per predicted frame, ICP on {p['icp_points']}-point subsets "
       f"({p['icp_iters']} Adam iterations, lr {p['icp_lr']:g}, 24 axis-aligned starts), chamfer with "
       f"{p['num_queries']} queries per side, seed {p['seed']}; ground truth: {p['num_samples']} tracked surface "
-      f"points of the window (seed {s['gt_seed']}). ActionBench's sizes are 100000 / 10000 / 200 iterations.", "",
+      f"points of the window (seed {s['gt_seed']}). ActionBench's sizes are 100000 / 10000 / 200 iterations. On a "
+      "shape with a rotational symmetry (a cube, a cylinder) the best of the 24 ICP starts can be a symmetric pose "
+      "whose tie with the right one is broken by sampling noise: CD-4D and CD-Motion are then unreliable there (even "
+      "an exact prediction can score above the static baseline).", "",
       "Columns: *raw* = ActionBench's convention (the source's own units, no scale factor); *x100 box* = the "
       "paper's convention (both clouds moved by the transform that puts the ground truth's frame-0 bounding box "
       "in the unit box, the protocol run again, distances x100); *Vtx L2 box* = mean vertex distance over frames "
