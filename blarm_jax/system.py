@@ -46,6 +46,12 @@ class SystemConfig:
     freeze_shape: stop gradients at the shape encoder's output (always on for "triposg").
     image_size: side of the square input frames; with `patch_size` it fixes the token grid of cached tokens.
     num_points: surface points sampled for the shape encoder.
+    dinov3_path: folder of the DINOv3 checkpoint for video_encoder "dinov3" (Hugging Face layout: config.json +
+      model.safetensors); "" = not used (cached tokens only).
+    dinov3_variant: the DINOv3 the config expects, e.g. "vitl16" (`blarm_jax.train.encoders.DINOV3_VARIANTS`);
+      a checkpoint or cached tokens of another size are refused; "" = any.
+    triposg_path: folder of the TripoSG model (holding vae/) or its vae/ folder, for shape_encoder "triposg";
+      "" = not used (cached tokens only).
   """
 
   model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
@@ -63,6 +69,9 @@ class SystemConfig:
   freeze_shape: bool = False
   image_size: int = 128
   num_points: int = 2048
+  dinov3_path: str = ""
+  dinov3_variant: str = ""
+  triposg_path: str = ""
 
   @property
   def video_grid_hw(self) -> tuple[int, int]:

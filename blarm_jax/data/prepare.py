@@ -150,6 +150,9 @@ def make_example(seq: Sequence, cfg: PrepareConfig, rng: np.random.Generator, re
       "points": points_Nx3.astype(np.float32),
       "normals": normals_Nx3.astype(np.float32),
       "trajectories": traj_TxNx3.astype(np.float32),
+      # Where each sample lies on the mesh: per-face or per-vertex features (PartField) are read off it later.
+      "face_index": face_N.astype(np.int32),
+      "barycentric": bary_Nx3.astype(np.float32),
   }
   if seq.part_labels is not None:
     # The dominant part of the triangle corner with the largest barycentric weight.
@@ -212,8 +215,10 @@ def write_shard(args) -> dict:
     for offset, item in enumerate(items):
       try:
         # An item is written whole or not at all: a file that fails in its last clip leaves no examples behind.
+        # `source_item`: which of this shard's "inputs" the example came from (its mesh, for PartField features).
         records = [(pipeline.encode_example(e), sorted(e))
-                   for e in examples_of_item(item, cfg, first_item_index + offset, renderer)]
+                   for e in ({**e, "source_item": np.int32(offset)}
+                             for e in examples_of_item(item, cfg, first_item_index + offset, renderer))]
       except render_mod.EGLUnavailableError:
         raise
       except Exception as e:  # noqa: BLE001  (whatever breaks on one input file must not stop the others)
@@ -249,7 +254,8 @@ def write_manifest(out_dir: str, cfg: PrepareConfig) -> dict:
       "splits": {sp: sum(s["num_examples"] for s in shards if s["split"] == sp)
                  for sp in sorted({s["split"] for s in shards})},
       "config": dataclasses.asdict(cfg),
-      "example_keys": ["frames", "points", "normals", "trajectories", "part_labels (synthetic only)"],
+      "example_keys": ["frames", "points", "normals", "trajectories", "face_index", "barycentric", "source_item",
+                       "part_labels (synthetic only)"],
       # How many examples hold each key: the pipeline completes keys that only some examples have.
       "key_counts": dict(sorted(key_counts.items())),
       "shards": shards,

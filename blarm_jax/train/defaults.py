@@ -60,3 +60,66 @@ def demo_config() -> ml_collections.ConfigDict:
   cfg.eval_every = 500
   cfg.checkpoint_every = 250
   return cfg
+
+
+# The weights the paper's configuration expects, relative to the working directory (gated downloads: the user
+# brings the files). Override with --config.system.dinov3_path=... / --config.system.triposg_path=...
+PAPER_DINOV3_PATH = "weights/dinov3-vitl16-pretrain-lvd1689m"
+PAPER_TRIPOSG_PATH = "weights/TripoSG"
+
+
+def paper_config(arg: str = "") -> ml_collections.ConfigDict:
+  """The paper's recipe (sec. 3 and appendix C), for experiments/configs/paper.py and its ablations.
+
+  Network: `ModelConfig.paper(use_part_features=True)` (J = 32, width 512, 16 motion blocks, head dim 64, dropout
+  0.05, PartField features in the skinning descriptors). Frozen encoders: DINOv3 ViT-L/16,
+  `facebook/dinov3-vitl16-pretrain-lvd1689m` (the paper names no size: this is a choice, held in the config field
+  `system.dinov3_variant`), on 512 x 512 frames (32 x 32 patch tokens), TripoSG's VAE encoder on 10,000 surface
+  points. Adam at 2e-3 with gradient clipping (norm 1: the paper gives no value), lambda_rec / ent / con = 3 /
+  0.001 / 0.3, 16-frame windows. Not in the paper, chosen here: a global batch of 64 (8 per GPU on 8 GPUs), a
+  constant learning rate, no colour jitter (cached features cannot have it), and 156,250 steps = 1000 epochs of
+  ~10k windows.
+
+  `arg`, comma-separated: "" trains on cached features (`python -m blarm_jax.features`) in data/paper_features;
+  "online" runs the frozen encoders inside the step on the frames of data/paper; "quick" makes it a 20-step run.
+  """
+  from blarm_jax.model.config import ModelConfig  # pylint: disable=g-import-not-at-top
+
+  flags = {a.strip() for a in arg.split(",") if a.strip()}
+  unknown = flags - {"online", "quick"}
+  if unknown:
+    raise ValueError(f"unknown paper config variant(s) {sorted(unknown)}: use 'online' and/or 'quick'")
+  cfg = base_config()
+  cfg.system.model.update(to_dict(ModelConfig.paper(use_part_features=True)))
+  s = cfg.system
+  s.video_encoder = "dinov3"
+  s.dinov3_path = PAPER_DINOV3_PATH
+  s.dinov3_variant = "vitl16"
+  s.patch_size = 16
+  s.image_size = 512
+  s.shape_encoder = "triposg"
+  s.triposg_path = PAPER_TRIPOSG_PATH
+  s.num_points = 10_000
+  d = cfg.data
+  d.train_dir = "data/paper" if "online" in flags else "data/paper_features"
+  d.use_cached_features = "online" not in flags
+  d.batch_size = 64
+  d.num_points = 10_000  # every stored point: the shape encoder's input, the skinning queries and the supervision
+  d.brightness = 0.0
+  d.contrast = 0.0
+  d.num_workers = 8
+  d.eval_examples = 64
+  o = cfg.optim
+  o.learning_rate = 2e-3
+  o.schedule = "constant"
+  o.clip_norm = 1.0
+  loss = cfg.loss
+  loss.rec_weight, loss.ent_weight, loss.con_weight = 3.0, 1e-3, 0.3
+  loss.theta_pos, loss.theta_neg, loss.tau = 0.9, 0.5, 1.0
+  cfg.steps = 156_250
+  cfg.log_every = 50
+  cfg.eval_every = 2000
+  cfg.checkpoint_every = 1000
+  if "quick" in flags:
+    cfg.steps, cfg.log_every, cfg.eval_every, cfg.checkpoint_every = 20, 1, 10, 10
+  return cfg

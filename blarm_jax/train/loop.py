@@ -25,7 +25,7 @@ import numpy as np
 from blarm_jax.data import pipeline
 from blarm_jax.io import atomic
 from blarm_jax.system import build_system
-from blarm_jax.train import parallel
+from blarm_jax.train import encoders, parallel
 from blarm_jax.train.checkpoint import Checkpoints, abstract_like
 from blarm_jax.train.config import TrainConfig
 from blarm_jax.train.state import TrainState, make_optimizer, new_state
@@ -103,14 +103,29 @@ def _example_batch(local_batch: dict[str, np.ndarray], global_batch_size: int) -
   return {k: jax.ShapeDtypeStruct((global_batch_size,) + v.shape[1:], v.dtype) for k, v in local_batch.items()}
 
 
-def init_state(system, optimizer, cfg: TrainConfig, example: dict[str, Any], mesh) -> TrainState:
-  """Initializes params directly into their (replicated) shardings: no host copy of a full model."""
-  def init_fn(rng):
+def init_state(system, optimizer, cfg: TrainConfig, example: dict[str, Any], mesh,
+               frozen_params: dict[str, Any] | None = None) -> TrainState:
+  """Initializes params directly into their (replicated) shardings: no host copy of a full model.
+
+  `frozen_params` (loaded frozen encoders, `{"video_encoder": ..., "shape_encoder": ...}`) replace the random
+  init of those subtrees (which XLA then never computes).
+  """
+  replicated = parallel.replicated(mesh)
+  frozen = jax.tree.map(lambda x: _replicate(np.asarray(x), replicated), frozen_params or {})
+
+  def init_fn(rng, frozen):
     k_params, k_dropout = jax.random.split(rng)
     dummy = {k: jnp.zeros(v.shape, v.dtype) for k, v in example.items()}
     params = system.init({"params": k_params, "dropout": k_dropout}, **model_inputs(dummy), deterministic=True)["params"]
-    return new_state(params, optimizer, cfg.seed)
-  return jax.jit(init_fn, out_shardings=parallel.replicated(mesh))(jax.random.PRNGKey(cfg.seed))
+    for name, subtree in frozen.items():
+      if jax.tree.map(jnp.shape, subtree) != jax.tree.map(jnp.shape, params[name]):
+        raise ValueError(f"the loaded {name} parameters do not fit the system's {name}")
+    return new_state({**params, **frozen}, optimizer, cfg.seed)
+  return jax.jit(init_fn, out_shardings=replicated)(jax.random.PRNGKey(cfg.seed), frozen)
+
+
+def _replicate(array: np.ndarray, sharding) -> jax.Array:
+  return jax.make_array_from_callback(array.shape, sharding, functools.partial(_index, array))
 
 
 def compile_train_step(system, optimizer, cfg: TrainConfig, mesh):
@@ -163,7 +178,7 @@ def _eval_examples(cfg: TrainConfig) -> list[dict[str, np.ndarray]]:
       if key in e:
         e[key] = e[key][:n]
     e["trajectories"] = e["trajectories"][:, :n]
-    out.append(e)
+    out.append(encoders.strip_unused(e, cfg.system))
   return out
 
 
@@ -175,8 +190,7 @@ def train(cfg: TrainConfig, workdir: str, config_json: dict | None = None) -> Tr
                       json.dumps(config_json if config_json is not None else to_dict(cfg), indent=2))
   mesh = parallel.data_mesh()
   parallel.check_batch_size(cfg.data.batch_size, mesh)
-  system = build_system(cfg.system)
-  optimizer = make_optimizer(cfg.optim, cfg.steps)
+  encoders.check_weight_paths(cfg.system, cfg.data.use_cached_features)
 
   data_cfg = pipeline_config(cfg)
   iterator = pipeline.make_iterator(cfg.data.train_dir, data_cfg, process_index=jax.process_index(),
@@ -184,8 +198,13 @@ def train(cfg: TrainConfig, workdir: str, config_json: dict | None = None) -> Tr
   first_state = iterator.get_state()
   first_batch = next(iterator)
   first_batch.pop("example_index")
+  first_batch = encoders.strip_unused(first_batch, cfg.system)
+  # Frozen encoders are loaded only for inputs the examples do not hold cached tokens of.
+  video_encoder, shape_encoder, frozen_params = encoders.for_training(cfg, first_batch)
+  system = build_system(cfg.system, video_encoder=video_encoder, shape_encoder=shape_encoder)
+  optimizer = make_optimizer(cfg.optim, cfg.steps, trainable_mask=system.trainable_mask if frozen_params else None)
   example = _example_batch(first_batch, cfg.data.batch_size)
-  state = init_state(system, optimizer, cfg, example, mesh)
+  state = init_state(system, optimizer, cfg, example, mesh, frozen_params=frozen_params)
   n_params = sum(x.size for x in jax.tree.leaves(state.params))
 
   ckpt = Checkpoints(workdir, keep=cfg.keep_checkpoints)
@@ -222,6 +241,7 @@ def train(cfg: TrainConfig, workdir: str, config_json: dict | None = None) -> Tr
       while step < cfg.steps:
         local = next(iterator)
         batch_log.write(json.dumps({"step": step + 1, "examples": local.pop("example_index").tolist()}) + "\n")
+        local = encoders.strip_unused(local, cfg.system)
         batch = parallel.global_batch(local, mesh)
         data_state = iterator.get_state()
         state, metrics = step_fn(state, batch)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import flax.struct
 import jax
@@ -35,13 +35,23 @@ def learning_rate_schedule(cfg: OptimConfig, total_steps: int) -> optax.Schedule
       end_value=cfg.learning_rate * cfg.end_learning_rate_factor)
 
 
-def make_optimizer(cfg: OptimConfig, total_steps: int) -> optax.GradientTransformation:
+def make_optimizer(cfg: OptimConfig, total_steps: int,
+                   trainable_mask: Callable[[Any], Any] | None = None) -> optax.GradientTransformation:
+  """Adam with clipping; with `trainable_mask` (params -> pytree of bools), parameters marked False (frozen
+  encoders) get zero updates and no optimizer state, and stay out of the clipping norm."""
   schedule = learning_rate_schedule(cfg, total_steps)
   if cfg.weight_decay > 0:
     adam = optax.adamw(schedule, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay)
   else:
     adam = optax.adam(schedule, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps)
-  return optax.chain(optax.clip_by_global_norm(cfg.clip_norm), adam)
+  optimizer = optax.chain(optax.clip_by_global_norm(cfg.clip_norm), adam)
+  if trainable_mask is None:
+    return optimizer
+
+  def labels(params):
+    return jax.tree.map(lambda keep: "trainable" if keep else "frozen", trainable_mask(params))
+
+  return optax.multi_transform({"trainable": optimizer, "frozen": optax.set_to_zero()}, labels)
 
 
 def new_state(params: Any, optimizer: optax.GradientTransformation, seed: int) -> TrainState:
