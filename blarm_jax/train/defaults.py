@@ -55,7 +55,7 @@ def demo_config() -> ml_collections.ConfigDict:
   cfg.optim.learning_rate = 1e-3
   cfg.optim.schedule = "cosine"
   cfg.optim.warmup_steps = 100
-  cfg.steps = 4000
+  cfg.steps = 2400
   cfg.log_every = 25
   cfg.eval_every = 500
   cfg.checkpoint_every = 250
