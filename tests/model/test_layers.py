@@ -16,7 +16,8 @@ def _np_layernorm(x, p, eps=1e-6):
 
 
 def _np_dense(x, p):
-  return x @ np.asarray(p["kernel"]) + np.asarray(p["bias"])
+  bias = np.asarray(p["bias"]) if "bias" in p else 0.0  # keys have no bias
+  return x @ np.asarray(p["kernel"]) + bias
 
 
 def _np_attention(xq, xkv, p, num_heads, mask=None):
