@@ -359,7 +359,9 @@ def _write_manifest(data_dir: str, out_dir: str, source: dict[str, Any], record:
 
 
 def main(argv: Seq[str] | None = None) -> int:
-  p = argparse.ArgumentParser(prog="python -m blarm_jax.features", description=__doc__.split("\n")[0])
+  p = argparse.ArgumentParser(prog="python -m blarm_jax.features",
+                              description="Runs the frozen encoders once over a prepared dataset and writes a "
+                                          "dataset of their outputs beside it.")
   p.add_argument("--data", required=True, help="a prepared dataset (python -m blarm_jax.data.prepare)")
   p.add_argument("--out", required=True, help="the new dataset folder with cached features")
   p.add_argument("--dinov3", default="", help="DINOv3 checkpoint folder (config.json + model.safetensors)")
