@@ -37,6 +37,7 @@ import re
 from typing import Any, Literal, NamedTuple
 
 import flax.linen as nn
+from flax import traverse_util
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -320,17 +321,7 @@ def load_triposg_encoder(folder: str | os.PathLike, dtype: Any = jnp.float32
   if unexpected:
     raise UserError(f"unexpected weight {unexpected[0]!r}: the checkpoint does not match config.json",
                     weights_path)
-  return module, {"params": _unflatten(flat)}
-
-
-def _unflatten(flat: dict[tuple[str, ...], Any]) -> dict[str, Any]:
-  tree: dict[str, Any] = {}
-  for path, value in flat.items():
-    node = tree
-    for name in path[:-1]:
-      node = node.setdefault(name, {})
-    node[path[-1]] = value
-  return tree
+  return module, {"params": traverse_util.unflatten_dict(flat)}
 
 
 class TripoSGShapeEncoder(nn.Module):
