@@ -27,15 +27,19 @@ from blarm_jax.io import video as video_io
 BASE_MB = 700
 PER_VERTEX_BYTES = 600
 
+# The peak is read from VmHWM, the high-water mark of this process's own address space. `ru_maxrss` would not do:
+# Linux carries it across fork and exec, so it starts at the RSS of the parent (the test runner, gigabytes after
+# the other tests) at the moment of the fork.
 _MEASURE = """
-import resource, runpy, sys
+import runpy, sys
 sys.argv = ["blarm_jax.infer"] + sys.argv[1:]
 code = 0
 try:
   runpy.run_module("blarm_jax.infer", run_name="__main__")
 except SystemExit as e:
   code = e.code or 0
-print("PEAK_RSS_KB", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+with open("/proc/self/status") as f:
+  print("PEAK_RSS_KB", next(line.split()[1] for line in f if line.startswith("VmHWM:")))
 sys.exit(code)
 """
 
