@@ -56,6 +56,11 @@ class SmallPatchViT(nn.Module):
 
   Image normalization (ImageNet mean/std) -> patchify -> linear patch embedding + fixed 2-D sinusoidal position
   -> `depth` pre-norm transformer blocks -> LayerNorm.
+
+  With `frame_difference`, each pixel also carries its change since the clip's first frame (normalized frame t
+  minus normalized frame 0, three more channels before patchifying): a direct motion cue for an encoder too small
+  to learn one from appearance alone in a CPU-sized training run. Frame 0 then carries zeros in those channels,
+  and the tokens of a frame depend on the clip's first frame as well as on its own.
   """
 
   embed_dim: int = 128
@@ -63,6 +68,7 @@ class SmallPatchViT(nn.Module):
   depth: int = 2
   num_heads: int = 4
   mlp_ratio: float = 4.0
+  frame_difference: bool = False
   dtype: Any = jnp.float32
 
   @nn.compact
@@ -74,6 +80,8 @@ class SmallPatchViT(nn.Module):
     mean = jnp.asarray(IMAGE_MEAN, jnp.float32).reshape(shape5)
     std = jnp.asarray(IMAGE_STD, jnp.float32).reshape(shape5)
     images = (frames_BxTxHxWx3.astype(jnp.float32) / 255.0 - mean) / std
+    if self.frame_difference:
+      images = jnp.concatenate([images, images - images[:, :1]], axis=-1)
     patches_BxTxKxP, grid_hw = patchify(images, self.patch_size)
     tokens = nn.Dense(self.embed_dim, dtype=self.dtype, name="patch_embed")(patches_BxTxKxP)
     tokens = tokens + grid_position_embedding(grid_hw, self.embed_dim)[None, None].astype(tokens.dtype)

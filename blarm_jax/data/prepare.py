@@ -3,8 +3,9 @@
 Sources: folders (or files) of animated glTF (.glb/.gltf, every clip), sequence `.npz` files (DESIGN.md), and
 the procedural generator (`--synthetic N` objects from `--synthetic-seed`). Each sequence is cut into T-frame
 windows at a stride; each window is normalized by its first frame (unit box, appendix C of the paper), seen from a
-random viewpoint (all azimuths, a band of elevations), rendered, and sampled: N surface points of the first frame
-with their normals and their positions in every frame (the same face and barycentric coordinates).
+random viewpoint (a band of azimuths, all by default, and a band of elevations), rendered, and sampled: N
+surface points of the first frame with their normals and their positions in every frame (the same face and
+barycentric coordinates).
 
 Work is split into shards of `--items-per-shard` source items; each shard is written by one worker to a temporary
 name, renamed when complete, and described by a sidecar `.json` (examples, checksum, inputs, settings, skipped
@@ -43,6 +44,9 @@ class PrepareConfig:
   num_points: int = 2048
   elevation_min: float = -10.0
   elevation_max: float = 45.0
+  # Azimuths are drawn uniformly from [azimuth_min, azimuth_max) degrees (render.camera.orbit's convention).
+  azimuth_min: float = 0.0
+  azimuth_max: float = 360.0
   fov_deg: float = 40.0
   fps: float = 24.0  # glTF clips are sampled at this rate
   max_windows_per_sequence: int = 8
@@ -139,7 +143,7 @@ def make_example(seq: Sequence, cfg: PrepareConfig, rng: np.random.Generator, re
   points_Nx3, normals_Nx3, face_N, bary_Nx3 = mesh.sample_surface(
       verts_TxVx3[0], seq.faces, cfg.num_points, seed=int(rng.integers(2**31)))
   traj_TxNx3 = mesh.interpolate_barycentric(verts_TxVx3, seq.faces, face_N, bary_Nx3)
-  azimuth = float(rng.uniform(0.0, 360.0))
+  azimuth = float(rng.uniform(cfg.azimuth_min, cfg.azimuth_max))
   elevation = float(rng.uniform(cfg.elevation_min, cfg.elevation_max))
   distance = framing_distance(verts_TxVx3.reshape(-1, 3), azimuth, elevation, cfg.fov_deg)
   camera = cam.orbit(azimuth, elevation, distance, target=(0.0, 0.0, 0.0), fov_deg=cfg.fov_deg)
@@ -309,15 +313,21 @@ def main(argv: Seq[str] | None = None) -> int:
   p.add_argument("--resolution", type=int, default=128)
   p.add_argument("--points", type=int, default=2048)
   p.add_argument("--elevation", type=float, nargs=2, default=(-10.0, 45.0), metavar=("MIN", "MAX"))
+  p.add_argument("--azimuth", type=float, nargs=2, default=(0.0, 360.0), metavar=("MIN", "MAX"),
+                 help="band of camera azimuths in degrees (default all around)")
   p.add_argument("--fps", type=float, default=24.0)
   p.add_argument("--max-windows", type=int, default=8, help="windows per sequence at most")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--items-per-shard", type=int, default=16)
   p.add_argument("--workers", type=int, default=1)
   args = p.parse_args(argv)
+  for name, (lo, hi) in (("--azimuth", args.azimuth), ("--elevation", args.elevation)):
+    if not lo <= hi:
+      raise UserError(f"{name} MIN MAX needs MIN <= MAX, got {lo:g} {hi:g}", args.out)
   cfg = PrepareConfig(num_frames=args.frames, stride=args.stride, resolution=args.resolution,
                       num_points=args.points, elevation_min=args.elevation[0], elevation_max=args.elevation[1],
-                      fps=args.fps, max_windows_per_sequence=args.max_windows, seed=args.seed)
+                      azimuth_min=args.azimuth[0], azimuth_max=args.azimuth[1], fps=args.fps,
+                      max_windows_per_sequence=args.max_windows, seed=args.seed)
   items = discover(args.inputs, args.synthetic, args.synthetic_seed)
   if not items:
     raise UserError("nothing to prepare: give glTF/.npz inputs or --synthetic N", args.out)

@@ -56,6 +56,30 @@ def test_patch_vit_shapes_and_frames_are_encoded_independently():
   assert np.abs(np.asarray(out2.tokens)[:, 1] - np.asarray(out.tokens)[:, 1]).max() > 1e-3
 
 
+def test_patch_vit_frame_difference_channels_match_a_numpy_reference():
+  # depth 0: tokens = LayerNorm(patch_embed([x_t, x_t - x_0] per patch) + position), computed here by hand.
+  vit = SmallPatchViT(embed_dim=8, patch_size=4, depth=0, num_heads=2, frame_difference=True)
+  frames = np.random.default_rng(3).integers(0, 256, (1, 3, 8, 4, 3), dtype=np.uint8)
+  params = _random_params(vit, frames)
+  kernel = np.asarray(params["params"]["patch_embed"]["kernel"], np.float64)
+  assert kernel.shape == (4 * 4 * 6, 8)
+  x = (frames.astype(np.float64) / 255.0 - np.array([0.485, 0.456, 0.406])) / np.array([0.229, 0.224, 0.225])
+  x = np.concatenate([x, x - x[:, :1]], axis=-1)  # (1,3,8,4,6)
+  patches = np.stack([x[:, :, 0:4], x[:, :, 4:8]], axis=2).reshape(1, 3, 2, 4 * 4 * 6)
+  h = patches @ kernel + np.asarray(params["params"]["patch_embed"]["bias"])
+  h = h + np.asarray(grid_position_embedding((2, 1), 8))[None, None]
+  mu, var = h.mean(-1, keepdims=True), h.var(-1, keepdims=True)
+  norm = params["params"]["norm_out"]
+  want = (h - mu) / np.sqrt(var + 1e-6) * np.asarray(norm["scale"]) + np.asarray(norm["bias"])
+  got = np.asarray(jax.jit(vit.apply, compiler_options=FAST)(params, frames).tokens)
+  np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+  # Frame 0's tokens do not depend on the difference half of the kernel (its differences are zero).
+  zeroed = jax.tree.map(lambda a: a, params)
+  zeroed["params"]["patch_embed"]["kernel"] = jnp.asarray(
+      np.where(np.arange(96)[:, None] % 6 >= 3, 0.0, kernel).astype(np.float32))
+  np.testing.assert_allclose(np.asarray(vit.apply(zeroed, frames).tokens)[:, 0], got[:, 0], rtol=1e-5, atol=1e-5)
+
+
 def test_point_perceiver_is_invariant_to_point_order_and_trains():
   perceiver = SmallPointPerceiver(embed_dim=16, num_latents=5, depth=1, num_heads=2, num_freqs=3)
   assert isinstance(perceiver, ShapeEncoder)

@@ -12,6 +12,7 @@ import pytest
 from array_record.python.array_record_module import ArrayRecordReader
 
 from blarm_jax.data import pipeline, prepare, synthetic
+from blarm_jax.errors import UserError
 from blarm_jax.render import camera as cam
 
 SMALL = prepare.PrepareConfig(num_frames=4, stride=2, resolution=32, num_points=64, max_windows_per_sequence=2)
@@ -272,3 +273,37 @@ def test_rendered_object_stays_inside_every_frame(tmp_path):
     rows, cols = np.nonzero(foreground.any(axis=0))
     gap = min(rows.min(), cols.min(), 47 - rows.max(), 47 - cols.max())
     assert gap <= 0.15 * 48
+
+
+def test_camera_follows_the_azimuth_and_elevation_bands(tmp_path):
+  """With one-value bands the camera is known: the surface samples of every frame, projected through it, land on
+  the rendered object; through the camera a quarter turn away, many do not."""
+  azimuth, elevation = 30.0, 20.0
+  cfg = prepare.PrepareConfig(num_frames=4, stride=4, resolution=64, num_points=256, azimuth_min=azimuth,
+                              azimuth_max=azimuth, elevation_min=elevation, elevation_max=elevation,
+                              max_windows_per_sequence=1, seed=5)
+  out = str(tmp_path / "ds")
+  seed = 21
+  prepare.prepare(out, prepare.discover([], 1, seed), cfg, items_per_shard=1, progress=False)
+  (rec,) = _records(_shards(out)[0])
+  verts_TxVx3, _, _ = _reference_window(seed, 0, cfg)
+  foreground = (rec["frames"] != 255).any(axis=-1)
+
+  def hit_fraction(az: float) -> float:
+    distance = prepare.framing_distance(verts_TxVx3.reshape(-1, 3), az, elevation, cfg.fov_deg)
+    camera = cam.orbit(az, elevation, distance, fov_deg=cfg.fov_deg)
+    hits = []
+    for t in range(cfg.num_frames):
+      pixels, _ = camera.project(rec["trajectories"][t].astype(np.float64), 64, 64)
+      cols, rows = np.clip(np.floor(pixels).astype(int), 0, 63).T
+      hits.append(foreground[t, rows, cols])
+    return float(np.mean(hits))
+
+  assert hit_fraction(azimuth) > 0.97
+  assert hit_fraction(azimuth + 90.0) < 0.9
+
+
+def test_bad_bands_are_refused(tmp_path):
+  with pytest.raises(UserError, match="--azimuth MIN MAX needs MIN <= MAX"):
+    prepare.main(["--out", str(tmp_path / "ds"), "--synthetic", "1", "--azimuth", "40", "10"])
+  assert not os.path.exists(tmp_path / "ds")
