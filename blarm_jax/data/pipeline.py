@@ -138,37 +138,64 @@ class _ReadExample:
     return example
 
 
+def model_inputs(example: dict[str, np.ndarray], use_cached_features: bool) -> dict[str, np.ndarray]:
+  """A copy of the example with the inputs the model does not read dropped: the frames when cached features are
+  used, the cached tokens otherwise."""
+  out = dict(example)
+  for key in (("frames",) if use_cached_features else ("video_tokens", "shape_tokens")):
+    out.pop(key, None)
+  return out
+
+
+def take_points(example: dict[str, np.ndarray], keep_N: np.ndarray) -> dict[str, np.ndarray]:
+  """A copy of the example with only the points `keep_N`: the same rows of every per-point array."""
+  out = dict(example)
+  for key in PER_POINT_KEYS:
+    if key in out:
+      out[key] = out[key][keep_N]
+  out["trajectories"] = out["trajectories"][:, keep_N]
+  return out
+
+
+def _as_float32(example: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+  return {k: (v.astype(np.float32) if k in FLOAT_KEYS else v) for k, v in example.items()}
+
+
+def _check_num_points(num_points: int, example: dict[str, np.ndarray]) -> int:
+  n = example["points"].shape[0]
+  if num_points > n:
+    raise ValueError(f"num_points={num_points} exceeds the {n} points stored per example")
+  return n
+
+
 def augment(example: dict[str, np.ndarray], cfg: PipelineConfig, rng: np.random.Generator) -> dict[str, np.ndarray]:
   """Colour jitter of the frames and a random subset of points; geometry is never changed (it is supervised).
 
   The jitter is one contrast gain about the video's mean and one brightness shift per example, so the frames of a
   video stay consistent with each other. A point subset takes the same rows of every per-point array.
   """
-  out = dict(example)
-  if cfg.use_cached_features:
-    out.pop("frames", None)
-  else:
-    out.pop("video_tokens", None)
-    out.pop("shape_tokens", None)
-    if "frames" in out and (cfg.brightness > 0 or cfg.contrast > 0):
-      frames = out["frames"].astype(np.float32)
-      gain = rng.uniform(1 - cfg.contrast, 1 + cfg.contrast)
-      shift = rng.uniform(-cfg.brightness, cfg.brightness) * 255.0
-      mean = frames.mean()
-      out["frames"] = np.clip((frames - mean) * gain + mean + shift, 0, 255).astype(np.uint8)
-  n = out["points"].shape[0]
+  out = model_inputs(example, cfg.use_cached_features)
+  if "frames" in out and (cfg.brightness > 0 or cfg.contrast > 0):
+    frames = out["frames"].astype(np.float32)
+    gain = rng.uniform(1 - cfg.contrast, 1 + cfg.contrast)
+    shift = rng.uniform(-cfg.brightness, cfg.brightness) * 255.0
+    mean = frames.mean()
+    out["frames"] = np.clip((frames - mean) * gain + mean + shift, 0, 255).astype(np.uint8)
   if cfg.num_points is not None:
-    if cfg.num_points > n:
-      raise ValueError(f"num_points={cfg.num_points} exceeds the {n} points stored per example")
-    keep = np.sort(rng.choice(n, size=cfg.num_points, replace=False))
-    for key in PER_POINT_KEYS:
-      if key in out:
-        out[key] = out[key][keep]
-    out["trajectories"] = out["trajectories"][:, keep]
-  for key in FLOAT_KEYS:
-    if key in out:
-      out[key] = out[key].astype(np.float32)
-  return out
+    n = _check_num_points(cfg.num_points, out)
+    out = take_points(out, np.sort(rng.choice(n, size=cfg.num_points, replace=False)))
+  return _as_float32(out)
+
+
+def evaluation_view(example: dict[str, np.ndarray], num_points: int | None,
+                    use_cached_features: bool) -> dict[str, np.ndarray]:
+  """What periodic evaluation feeds the model: `augment` without its randomness (no jitter, the first
+  `num_points` points), so that every evaluation sees the same inputs."""
+  out = model_inputs(example, use_cached_features)
+  if num_points is not None:
+    _check_num_points(num_points, out)
+    out = take_points(out, np.arange(num_points))
+  return _as_float32(out)
 
 
 def make_dataset(

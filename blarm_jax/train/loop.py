@@ -137,7 +137,11 @@ def compile_train_step(system, optimizer, cfg: TrainConfig, mesh):
 
 
 def evaluate(params, system, cfg: TrainConfig, mesh, examples: list[dict[str, np.ndarray]], eval_fn) -> dict[str, float]:
-  """Means of the per-example statistics over the held-out examples (batched by the device count)."""
+  """Means of the per-example statistics over the held-out examples (batched by the device count).
+
+  Besides the device-side statistics of `eval_step` (l2, l2_static, lat_per_vtx, lat_per_shape), each example
+  gets the evaluation protocol's chamfer scores on its N supervised points (`chamfer_scores`).
+  """
   n_dev = mesh.devices.size
   totals: dict[str, list[np.ndarray]] = {}
   for start in range(0, len(examples), n_dev):
@@ -148,10 +152,34 @@ def evaluate(params, system, cfg: TrainConfig, mesh, examples: list[dict[str, np
     batch = {k: (v.astype(np.float32) if v.dtype == np.float16 else v) for k, v in batch.items()}
     sharding = parallel.batch_sharding(mesh)  # every process holds the whole eval batch
     batch = {k: jax.make_array_from_callback(v.shape, sharding, functools.partial(_index, v)) for k, v in batch.items()}
-    out = eval_fn(params, batch)
+    out = {k: np.asarray(v)[:len(chunk) - pad] for k, v in eval_fn(params, batch).items()}
+    vertices = out.pop("vertices")
+    for example, verts_TxNx3 in zip(chunk, vertices):
+      for k, v in chamfer_scores(verts_TxNx3, example["trajectories"]).items():
+        out.setdefault(k, []).append(v)
     for k, v in out.items():
-      totals.setdefault(k, []).append(np.asarray(v)[:len(chunk) - pad])
+      totals.setdefault(k, []).append(np.asarray(v))
   return {k: float(np.concatenate(v).mean()) for k, v in totals.items()}
+
+
+def chamfer_scores(pred_TxNx3: np.ndarray, gt_TxNx3: np.ndarray) -> dict[str, float]:
+  """The chamfer metrics of `blarm_jax.eval.metrics` on one example's supervised points, in unit-box units.
+
+  No ICP: prediction and ground truth are already in the same (normalized) frame. `chamfer` is the per-frame
+  chamfer score averaged over frames (CD-4D without its alignment), `cd_motion` the tracked error of frame-0
+  nearest-neighbour correspondences (CD-Motion without its alignment), `cd_motion_static` the same for the first
+  frame held still: the static-mesh baseline that a model must beat.
+  """
+  from blarm_jax.eval import metrics
+
+  pred = np.asarray(pred_TxNx3, np.float64)
+  gt = np.asarray(gt_TxNx3, np.float64)
+  static = np.broadcast_to(gt[:1], gt.shape)
+  return {
+      "chamfer": float(np.mean([metrics.chamfer(p, g, num_queries=0) for p, g in zip(pred, gt)])),
+      "cd_motion": metrics.motion_chamfer(pred, gt),
+      "cd_motion_static": metrics.motion_chamfer(static, gt),
+  }
 
 
 def _index(array, index):
@@ -165,21 +193,8 @@ def _eval_examples(cfg: TrainConfig) -> list[dict[str, np.ndarray]]:
   except Exception as e:  # a dataset without an eval split trains without periodic evaluation
     _log(f"no periodic evaluation: {e}")
     return []
-  n = cfg.data.num_points
-  out = []
-  for e in examples:
-    e = dict(e)
-    if cfg.data.use_cached_features:
-      e.pop("frames", None)
-    else:
-      e.pop("video_tokens", None)
-      e.pop("shape_tokens", None)
-    for key in ("points", "normals", "part_features", "part_labels"):
-      if key in e:
-        e[key] = e[key][:n]
-    e["trajectories"] = e["trajectories"][:, :n]
-    out.append(encoders.strip_unused(e, cfg.system))
-  return out
+  return [encoders.strip_unused(pipeline.evaluation_view(e, cfg.data.num_points, cfg.data.use_cached_features),
+                                 cfg.system) for e in examples]
 
 
 def train(cfg: TrainConfig, workdir: str, config_json: dict | None = None) -> TrainState:

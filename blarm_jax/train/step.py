@@ -94,13 +94,15 @@ def train_step(state: TrainState, batch: Batch, *, system: Any, optimizer: Any, 
 
 
 def eval_step(params: Any, batch: Batch, *, system: Any, threshold: float = 0.01) -> dict[str, jax.Array]:
-  """Per-example statistics of the held-out split: errors and the paper's Lat./Vtx and Lat./Shape."""
+  """Per-example statistics of the held-out split: errors and the paper's Lat./Vtx and Lat./Shape, plus the
+  predicted point trajectories (`vertices`, B x T x N x 3) for the chamfer scores computed on the host."""
   pred = system.apply({"params": params}, **model_inputs(batch), deterministic=True)
   traj = batch["trajectories"].astype(jnp.float32)
   verts = pred.vertices.astype(jnp.float32)
   out = {
       "l2": jnp.mean(jnp.linalg.norm(verts - traj, axis=-1), axis=(1, 2)),
       "l2_static": jnp.mean(jnp.linalg.norm(traj[:, :1] - traj, axis=-1), axis=(1, 2)),
+      "vertices": verts,
   }
   if pred.weights is not None:
     active_BxNxK = pred.weights > threshold

@@ -230,3 +230,18 @@ def test_missing_part_labels_become_unknown(tmp_path):
   # A folder without labels anywhere gets none.
   data_dir = _write(tmp_path / "none", [unlabelled])
   assert "part_labels" not in next(pipeline.make_iterator(data_dir, pipeline.PipelineConfig(batch_size=3)))
+
+
+def test_evaluation_view_is_the_first_points_with_exact_frames(stored):
+  src = dict(stored[3], video_tokens=np.ones((T, 4, 2), np.float16))
+  view = pipeline.evaluation_view(src, 4, use_cached_features=False)
+  assert "video_tokens" not in view
+  np.testing.assert_array_equal(view["frames"], src["frames"])
+  for k in ("points", "normals", "part_labels", "face_index", "barycentric"):
+    np.testing.assert_array_equal(view[k], src[k][:4], err_msg=k)
+  np.testing.assert_array_equal(view["trajectories"], src["trajectories"][:, :4])
+  cached = pipeline.evaluation_view(src, None, use_cached_features=True)
+  assert "frames" not in cached and cached["video_tokens"].dtype == np.float32
+  assert cached["points"].shape == src["points"].shape
+  with pytest.raises(ValueError, match="exceeds the 10 points"):
+    pipeline.evaluation_view(src, N + 1, use_cached_features=False)
