@@ -3,7 +3,8 @@
 1. The example's "Walk" clip (`assets/examples/Fox.glb`, credits in `assets/examples/ATTRIBUTION.md`) is sampled
    at the model's frame rate (at most 32 frames) and rendered the way training videos are made
    (`data.prepare.make_example`): the window normalized by its first frame (unit box), an orbit camera at a seeded
-   azimuth in [0, 360) and elevation in [-10, 45] degrees, framed to hold every frame, `image_size` pixels, white
+   azimuth and elevation drawn from the band of the model's training renders (`model_io.training_views`), framed
+   to hold every frame, `image_size` pixels, white
    background, the model's own texture. The video goes to `OUT/input.mp4`, the clip's first frame (the static
    mesh to animate, in the file's coordinates) to `OUT/input_mesh.glb`.
 2. `blarm_jax.infer` runs on them with the bundled checkpoint (or `--checkpoint`) and writes its outputs into OUT.
@@ -31,14 +32,17 @@ EXAMPLE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "ex
 CLIP = "Walk"
 MAX_FRAMES = 32
 VIEW_SEED = 0
-ELEVATION_RANGE = (-10.0, 45.0)  # degrees, the training renders' band (data.prepare.PrepareConfig)
 FOV_DEG = 40.0
 
 
-def demo_view(seed: int = VIEW_SEED) -> tuple[float, float]:
-  """The seeded (azimuth, elevation) of the demo camera, drawn as the training renders draw theirs."""
+def demo_view(seed: int = VIEW_SEED, views: dict | None = None) -> tuple[float, float]:
+  """The seeded (azimuth, elevation) of the demo camera, drawn as the training renders draw theirs: uniformly in
+  the model's band (`model_io.training_views`; default: all azimuths, elevations -10..45 degrees)."""
+  from blarm_jax.model_io import DEFAULT_VIEWS
+
+  views = DEFAULT_VIEWS if views is None else views
   rng = np.random.default_rng(seed)
-  return float(rng.uniform(0.0, 360.0)), float(rng.uniform(*ELEVATION_RANGE))
+  return float(rng.uniform(*views["azimuth_deg"])), float(rng.uniform(*views["elevation_deg"]))
 
 
 def render_input_video(seq, size: int, view: tuple[float, float]) -> tuple[np.ndarray, float]:
@@ -76,7 +80,7 @@ def run_demo(out_dir: str = os.path.join("out", "demo"), *, checkpoint: str | No
   fps = predictor.fps
   seq = gltf.load_sequence(EXAMPLE, clip=clip, fps=fps)
   seq = seq.window(0, max_frames)
-  view = demo_view(seed)
+  view = demo_view(seed, predictor.views)
   frames, distance = render_input_video(seq, predictor.config.image_size, view)
   out_dir = os.path.abspath(out_dir)
   os.makedirs(os.path.dirname(out_dir), exist_ok=True)

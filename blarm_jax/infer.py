@@ -174,10 +174,11 @@ class Predictor:
     system: the built module (default: `build_system(config)`; pass one with frozen encoders handed in).
     vertex_chunk: vertices per skinning call (bounds memory on large meshes; rounded to the model's chunk).
     source: where the model came from, for error messages.
+    views: the camera band of the training renders (`model_io.training_views`); the demo renders from it.
   """
 
   def __init__(self, config, params: Any, fps: float = DEFAULT_MODEL_FPS, system=None,
-               vertex_chunk: int = 1 << 16, source: str | None = None):
+               vertex_chunk: int = 1 << 16, source: str | None = None, views: dict | None = None):
     import jax
 
     from blarm_jax.system import BLARMSystem, build_system
@@ -193,6 +194,8 @@ class Predictor:
     self.config = config
     self.params = params
     self.fps = float(fps)
+    from blarm_jax.model_io import DEFAULT_VIEWS
+    self.views = dict(DEFAULT_VIEWS if views is None else views)
     self.system = build_system(config) if system is None else system
     if self.system.video_encoder is None or self.system.shape_encoder is None:
       raise UserError(f"the model has no built-in {'video' if self.system.video_encoder is None else 'shape'} "
@@ -232,7 +235,8 @@ class Predictor:
     from blarm_jax import model_io
 
     config, params, meta = model_io.load_model(path)
-    return cls(config, params, fps=model_fps(meta), source=path or model_io.BUNDLED_MODEL, **kwargs)
+    return cls(config, params, fps=model_fps(meta), source=path or model_io.BUNDLED_MODEL,
+               views=model_io.training_views(meta), **kwargs)
 
   def _window(self, frames_MxSxSx3: np.ndarray, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, timings: Timings):
     """One window in the model's frame: (rotations (M,J,3,3), translations (M,J,3), weights (V,K), verts (M,V,3))."""

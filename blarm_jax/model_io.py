@@ -34,6 +34,39 @@ def save_bundle(out_dir: str, system_config: dict, params: Any, *, training_conf
   atomic.write_text(os.path.join(out_dir, "config.json"), json.dumps(meta, indent=1))
 
 
+# The camera band of `data.prepare`'s default renders, in degrees: what a model without a recorded band saw.
+DEFAULT_VIEWS = {"azimuth_deg": (0.0, 360.0), "elevation_deg": (-10.0, 45.0)}
+
+
+def training_views(meta: dict) -> dict[str, tuple[float, float]]:
+  """The band of camera azimuths and elevations (degrees) of a model's training renders.
+
+  Read from the bundle's `views` entry ({"azimuth_deg": [min, max], "elevation_deg": [min, max]}); a bundle
+  without one (or with a malformed one) gets `DEFAULT_VIEWS`. The demo and the benchmark render their inputs
+  from this band, as the training data was rendered.
+  """
+  views = dict(DEFAULT_VIEWS)
+  recorded = meta.get("views") if isinstance(meta, dict) else None
+  if isinstance(recorded, dict):
+    for key in views:
+      band = recorded.get(key)
+      if (isinstance(band, (list, tuple)) and len(band) == 2
+          and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in band) and band[0] <= band[1]):
+        views[key] = (float(band[0]), float(band[1]))
+  return views
+
+
+def views_of_dataset(data_dir: str) -> dict[str, tuple[float, float]] | None:
+  """The camera band recorded in a prepared dataset's manifest, or None when there is no readable manifest."""
+  try:
+    with open(os.path.join(data_dir, "manifest.json")) as f:
+      config = json.load(f)["config"]
+    return {"azimuth_deg": (float(config.get("azimuth_min", 0.0)), float(config.get("azimuth_max", 360.0))),
+            "elevation_deg": (float(config["elevation_min"]), float(config["elevation_max"]))}
+  except (OSError, KeyError, TypeError, ValueError):
+    return None
+
+
 def _with_defaults(defaults: Any, saved: Any) -> Any:
   """Saved values over the current defaults: a model saved before a field existed still loads (at its default)."""
   if isinstance(defaults, dict) and isinstance(saved, dict):
@@ -125,5 +158,12 @@ def _load_workdir(workdir: str, meta: dict) -> tuple[SystemConfig, Any, dict]:
 
 
 def bundle_from_workdir(workdir: str, out_dir: str, extra: dict | None = None) -> None:
+  """A bundle of a workdir's latest checkpoint. Its `views` entry (`training_views`) is taken from `extra`, else
+  from the manifest of the training data (the config's `data.train_dir`, relative to the current folder)."""
   system_cfg, params, meta = load_model(workdir)
+  extra = dict(extra or {})
+  if "views" not in extra:
+    views = views_of_dataset(((meta.get("training") or {}).get("data") or {}).get("train_dir") or "")
+    if views is not None:
+      extra["views"] = {k: list(v) for k, v in views.items()}
   save_bundle(out_dir, meta["system"], params, training_config=meta["training"], step=meta["step"], extra=extra)

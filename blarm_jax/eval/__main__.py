@@ -82,6 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--oracle-iters", type=int, default=None, help="oracle Adam iterations (default 1000, quick 100)")
   r.add_argument("--oracle-init", choices=("kmeans", "random"), default="kmeans")
   r.add_argument("--view-seed", type=int, default=0, help="seed of the rendered viewpoints")
+  r.add_argument("--azimuth", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
+                 help="band of camera azimuths in degrees (default: the model's training band)")
+  r.add_argument("--elevation", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
+                 help="band of camera elevations in degrees (default: the model's training band)")
   r.add_argument("--name", default="benchmark", help="results file name (without extension)")
   r.add_argument("--results-dir", default=os.path.join("experiments", "results"))
   r.add_argument("--export", default=None, metavar="DIR", help="also write gt/, inputs/ (mesh + video) and one "
@@ -113,13 +117,24 @@ def main(argv: Seq[str] | None = None) -> int:
       benchmark.QUICK_ORACLE_ITERS if args.quick else None)
   if oracle_iters is not None and oracle_iters < 0:
     raise UserError(f"--oracle-iters must be >= 0, got {oracle_iters}")
+  views = None
+  if args.azimuth is not None or args.elevation is not None:
+    from blarm_jax.model_io import DEFAULT_VIEWS
+
+    views = dict(DEFAULT_VIEWS)
+    for flag, key, band in (("--azimuth", "azimuth_deg", args.azimuth), ("--elevation", "elevation_deg",
+                                                                         args.elevation)):
+      if band is not None:
+        if not band[0] <= band[1]:
+          raise UserError(f"{flag} MIN MAX needs MIN <= MAX, got {band[0]:g} {band[1]:g}")
+        views[key] = (band[0], band[1])
   settings = benchmark.RunSettings(
       inputs=tuple(args.inputs), synthetic=args.synthetic,
       synthetic_seed=benchmark.SYNTHETIC_TEST_SEED if args.synthetic_seed is None else args.synthetic_seed,
       num_frames=args.frames, fps=args.fps, all_windows=args.all_windows, max_windows=args.max_windows,
       checkpoint=args.checkpoint, use_model=not args.no_model, offsets_checkpoint=args.offsets_checkpoint,
       oracle_components=args.oracle_components, oracle_iters=oracle_iters, oracle_init=args.oracle_init,
-      protocol=protocol, view_seed=args.view_seed, name=args.name,
+      protocol=protocol, view_seed=args.view_seed, views=views, name=args.name,
       results_dir=args.results_dir, export_dir=args.export,
       command="python -m blarm_jax.eval " + shlex.join(argv))
   if args.no_model and args.checkpoint:

@@ -362,11 +362,23 @@ class ModelMethod:
                         None if weights[0] is None else np.concatenate(weights)[:num_v])
 
 
-def render_window(win: Window, image_size: int, view_seed: int, renderer) -> np.ndarray:
-  """The window's video as the training data renders it (orbit camera, white background): (T, S, S, 3) uint8."""
-  from blarm_jax.data.prepare import PrepareConfig, make_example
+def _model_views(settings: RunSettings, model) -> dict:
+  from blarm_jax.model_io import training_views
 
-  cfg = PrepareConfig(num_frames=win.sequence.num_frames, resolution=image_size, num_points=16)
+  return dict(settings.views) if settings.views is not None else training_views(model.meta)
+
+
+def render_window(win: Window, image_size: int, view_seed: int, renderer, views: dict | None = None) -> np.ndarray:
+  """The window's video as the training data renders it (orbit camera, white background): (T, S, S, 3) uint8.
+
+  The camera is drawn in `views` (`model_io.training_views`; default `model_io.DEFAULT_VIEWS`)."""
+  from blarm_jax.data.prepare import PrepareConfig, make_example
+  from blarm_jax.model_io import DEFAULT_VIEWS
+
+  views = DEFAULT_VIEWS if views is None else views
+  (az_lo, az_hi), (el_lo, el_hi) = views["azimuth_deg"], views["elevation_deg"]
+  cfg = PrepareConfig(num_frames=win.sequence.num_frames, resolution=image_size, num_points=16,
+                      azimuth_min=az_lo, azimuth_max=az_hi, elevation_min=el_lo, elevation_max=el_hi)
   rng = np.random.default_rng([view_seed, zlib.crc32(win.uid.encode())])
   return make_example(win.sequence, cfg, rng, renderer)["frames"]
 
@@ -393,6 +405,9 @@ class RunSettings:
   oracle_init: str = "kmeans"
   protocol: metrics.Protocol = metrics.Protocol()
   view_seed: int = 0
+  # The camera band of the input videos, {"azimuth_deg": (lo, hi), "elevation_deg": (lo, hi)}; None: each model's
+  # training band (`model_io.training_views`).
+  views: dict | None = None
   name: str = "benchmark"
   results_dir: str = os.path.join("experiments", "results")
   export_dir: str | None = None
@@ -493,16 +508,20 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
     fit = fit_oracle(norm_TxVx3, oracle_cfg)
     outputs["oracle"] = MethodOutput(fit.vertices, fit.weights)
     seconds["oracle"] += time.perf_counter() - t0
-    frames_by_size: dict[int, np.ndarray] = {}
+    frames_by_size: dict[int, np.ndarray] = {}  # the first model's video of each size is the one exported
+    videos: dict[tuple, np.ndarray] = {}
     for name, model in models.items():
       size = model.config.image_size
-      if size not in frames_by_size:
+      views = _model_views(settings, model)
+      key = (size, tuple(views["azimuth_deg"]), tuple(views["elevation_deg"]))
+      if key not in videos:
         if size not in renderers:
           from blarm_jax.render.renderer import Renderer
           renderers[size] = Renderer(size, size)
-        frames_by_size[size] = render_window(win, size, settings.view_seed, renderers[size])
+        videos[key] = render_window(win, size, settings.view_seed, renderers[size], views)
+        frames_by_size.setdefault(size, videos[key])
       t0 = time.perf_counter()
-      outputs[name] = model.predict(frames_by_size[size], norm_TxVx3[0], seq.faces)
+      outputs[name] = model.predict(videos[key], norm_TxVx3[0], seq.faces)
       seconds[name] += time.perf_counter() - t0
     for name in method_names:
       per_method[name][win.uid] = score_window(outputs[name], win, gt_surfaces, settings.protocol)
@@ -527,7 +546,9 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
           "oracle": dataclasses.asdict(oracle_cfg),
           "models": {name: {"path": os.path.abspath(m.path), "representation": m.representation,
                             "num_components": m.num_components, "image_size": m.config.image_size,
-                            "step": m.meta.get("step")} for name, m in models.items()},
+                            "step": m.meta.get("step"),
+                            "views": {k: list(v) for k, v in _model_views(settings, m).items()}}
+                     for name, m in models.items()},
       },
       "methods": method_names,
       "inputs": inputs,
