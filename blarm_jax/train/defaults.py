@@ -39,6 +39,9 @@ def demo_config() -> ml_collections.ConfigDict:
   s.video_heads = 4
   s.patch_size = 8
   s.image_size = 64
+  # Each frame's change since the clip's first frame as three more input channels: the small encoder learns
+  # motion from it within this budget (without it the recipe stayed at the static mesh's error).
+  s.video_frame_difference = True
   s.shape_encoder = "small"
   s.shape_width = 96
   s.shape_depth = 1

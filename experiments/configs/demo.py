@@ -1,11 +1,16 @@
 """The bundled default model: small trainable encoders on procedural articulated objects, 2 CPU cores, ~1 hour.
 
-Data (rendered at 64 px, 16-frame windows, 2048 points per example; eval seeds disjoint from training):
+Data (rendered at 64 px, 16-frame windows, 2048 points per example, cameras within 45 degrees of the objects'
++Z side and 0-30 degrees above them; eval seeds disjoint from training; about 3 minutes on 2 cores):
 
-  .venv/bin/python -m blarm_jax.data.prepare --out data/demo --synthetic 2000 --synthetic-seed 0 \
-      --frames 16 --resolution 64 --points 2048 --max-windows 1 --workers 2
+  .venv/bin/python -m blarm_jax.data.prepare --out data/demo --synthetic 4000 --synthetic-seed 0 \
+      --frames 16 --resolution 64 --points 2048 --max-windows 1 --workers 2 --azimuth -45 45 --elevation 0 30
   .venv/bin/python -m blarm_jax.data.prepare --out data/demo --split eval --synthetic 64 \
-      --synthetic-seed 1000000 --frames 16 --resolution 64 --points 2048 --max-windows 1
+      --synthetic-seed 1000000 --frames 16 --resolution 64 --points 2048 --max-windows 1 \
+      --azimuth -45 45 --elevation 0 30
+
+The camera band is recorded in the dataset's manifest and, from there, in a bundle made of the workdir
+(`model_io.bundle_from_workdir`): the demo and the benchmark render their inputs from it.
 
 Train (resumes automatically from the workdir's latest checkpoint):
 
