@@ -181,6 +181,7 @@ class Predictor:
                vertex_chunk: int = 1 << 16, source: str | None = None, views: dict | None = None):
     import jax
 
+    from blarm_jax.model_io import DEFAULT_VIEWS
     from blarm_jax.system import BLARMSystem, build_system
 
     model = config.model
@@ -194,7 +195,6 @@ class Predictor:
     self.config = config
     self.params = params
     self.fps = float(fps)
-    from blarm_jax.model_io import DEFAULT_VIEWS
     self.views = dict(DEFAULT_VIEWS if views is None else views)
     self.system = build_system(config) if system is None else system
     if self.system.video_encoder is None or self.system.shape_encoder is None:

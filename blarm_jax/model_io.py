@@ -19,6 +19,7 @@ import numpy as np
 
 from blarm_jax.errors import UserError
 from blarm_jax.io import atomic
+from blarm_jax.render.camera import DEFAULT_AZIMUTH_BAND, DEFAULT_ELEVATION_BAND
 from blarm_jax.system import SystemConfig, build_system
 from blarm_jax.train.typed_config import ConfigError, from_config, to_dict
 
@@ -35,7 +36,7 @@ def save_bundle(out_dir: str, system_config: dict, params: Any, *, training_conf
 
 
 # The camera band of `data.prepare`'s default renders, in degrees: what a model without a recorded band saw.
-DEFAULT_VIEWS = {"azimuth_deg": (0.0, 360.0), "elevation_deg": (-10.0, 45.0)}
+DEFAULT_VIEWS = {"azimuth_deg": DEFAULT_AZIMUTH_BAND, "elevation_deg": DEFAULT_ELEVATION_BAND}
 
 
 def training_views(meta: dict) -> dict[str, tuple[float, float]]:
@@ -61,7 +62,9 @@ def views_of_dataset(data_dir: str) -> dict[str, tuple[float, float]] | None:
   try:
     with open(os.path.join(data_dir, "manifest.json")) as f:
       config = json.load(f)["config"]
-    return {"azimuth_deg": (float(config.get("azimuth_min", 0.0)), float(config.get("azimuth_max", 360.0))),
+    # A manifest written before the azimuth band existed was rendered from all azimuths.
+    return {"azimuth_deg": (float(config.get("azimuth_min", DEFAULT_AZIMUTH_BAND[0])),
+                            float(config.get("azimuth_max", DEFAULT_AZIMUTH_BAND[1]))),
             "elevation_deg": (float(config["elevation_min"]), float(config["elevation_max"]))}
   except (OSError, KeyError, TypeError, ValueError):
     return None

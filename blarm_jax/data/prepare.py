@@ -32,6 +32,7 @@ from blarm_jax.data import pipeline
 from blarm_jax.data.sequence import Sequence
 from blarm_jax.errors import UserError, run_cli
 from blarm_jax.io import atomic
+from blarm_jax.render import camera as cam
 
 GLTF_EXT = (".glb", ".gltf")
 
@@ -42,11 +43,11 @@ class PrepareConfig:
   stride: int = 8
   resolution: int = 128
   num_points: int = 2048
-  elevation_min: float = -10.0
-  elevation_max: float = 45.0
+  elevation_min: float = cam.DEFAULT_ELEVATION_BAND[0]
+  elevation_max: float = cam.DEFAULT_ELEVATION_BAND[1]
   # Azimuths are drawn uniformly from [azimuth_min, azimuth_max) degrees (render.camera.orbit's convention).
-  azimuth_min: float = 0.0
-  azimuth_max: float = 360.0
+  azimuth_min: float = cam.DEFAULT_AZIMUTH_BAND[0]
+  azimuth_max: float = cam.DEFAULT_AZIMUTH_BAND[1]
   fov_deg: float = 40.0
   fps: float = 24.0  # glTF clips are sampled at this rate
   max_windows_per_sequence: int = 8
@@ -126,7 +127,6 @@ def framing_distance(points_Nx3: np.ndarray, azimuth: float, elevation: float, f
   In the camera frame of the same orbit at distance 1, a point at depth z1 and offsets (x, y) stays inside a
   square frustum of half-angle h at distance D iff D >= 1 + z1 + max(|x|, |y|) / tan(h).
   """
-  from blarm_jax.render import camera as cam
   view = cam.orbit(azimuth, elevation, 1.0, target=(0.0, 0.0, 0.0), fov_deg=fov_deg).view_4x4
   p_cam = points_Nx3 @ view[:3, :3].T + view[:3, 3]
   need = 1.0 + p_cam[:, 2] + np.abs(p_cam[:, :2]).max(axis=1) / np.tan(np.radians(fov_deg) / 2)
@@ -136,7 +136,6 @@ def framing_distance(points_Nx3: np.ndarray, azimuth: float, elevation: float, f
 def make_example(seq: Sequence, cfg: PrepareConfig, rng: np.random.Generator, renderer) -> dict[str, np.ndarray]:
   """One normalized, rendered, sampled window."""
   from blarm_jax.io import mesh
-  from blarm_jax.render import camera as cam
 
   seq = seq.normalized()
   verts_TxVx3 = seq.vertices
@@ -312,8 +311,8 @@ def main(argv: Seq[str] | None = None) -> int:
   p.add_argument("--stride", type=int, default=8)
   p.add_argument("--resolution", type=int, default=128)
   p.add_argument("--points", type=int, default=2048)
-  p.add_argument("--elevation", type=float, nargs=2, default=(-10.0, 45.0), metavar=("MIN", "MAX"))
-  p.add_argument("--azimuth", type=float, nargs=2, default=(0.0, 360.0), metavar=("MIN", "MAX"),
+  p.add_argument("--elevation", type=float, nargs=2, default=cam.DEFAULT_ELEVATION_BAND, metavar=("MIN", "MAX"))
+  p.add_argument("--azimuth", type=float, nargs=2, default=cam.DEFAULT_AZIMUTH_BAND, metavar=("MIN", "MAX"),
                  help="band of camera azimuths in degrees (default all around)")
   p.add_argument("--fps", type=float, default=24.0)
   p.add_argument("--max-windows", type=int, default=8, help="windows per sequence at most")
@@ -321,9 +320,8 @@ def main(argv: Seq[str] | None = None) -> int:
   p.add_argument("--items-per-shard", type=int, default=16)
   p.add_argument("--workers", type=int, default=1)
   args = p.parse_args(argv)
-  for name, (lo, hi) in (("--azimuth", args.azimuth), ("--elevation", args.elevation)):
-    if not lo <= hi:
-      raise UserError(f"{name} MIN MAX needs MIN <= MAX, got {lo:g} {hi:g}", args.out)
+  cam.check_band("--azimuth", args.azimuth, args.out)
+  cam.check_band("--elevation", args.elevation, args.out)
   cfg = PrepareConfig(num_frames=args.frames, stride=args.stride, resolution=args.resolution,
                       num_points=args.points, elevation_min=args.elevation[0], elevation_max=args.elevation[1],
                       azimuth_min=args.azimuth[0], azimuth_max=args.azimuth[1], fps=args.fps,

@@ -120,14 +120,13 @@ def main(argv: Seq[str] | None = None) -> int:
   views = None
   if args.azimuth is not None or args.elevation is not None:
     from blarm_jax.model_io import DEFAULT_VIEWS
+    from blarm_jax.render.camera import check_band
 
     views = dict(DEFAULT_VIEWS)
-    for flag, key, band in (("--azimuth", "azimuth_deg", args.azimuth), ("--elevation", "elevation_deg",
-                                                                         args.elevation)):
+    for flag, key, band in (("--azimuth", "azimuth_deg", args.azimuth),
+                            ("--elevation", "elevation_deg", args.elevation)):
       if band is not None:
-        if not band[0] <= band[1]:
-          raise UserError(f"{flag} MIN MAX needs MIN <= MAX, got {band[0]:g} {band[1]:g}")
-        views[key] = (band[0], band[1])
+        views[key] = check_band(flag, band)
   settings = benchmark.RunSettings(
       inputs=tuple(args.inputs), synthetic=args.synthetic,
       synthetic_seed=benchmark.SYNTHETIC_TEST_SEED if args.synthetic_seed is None else args.synthetic_seed,

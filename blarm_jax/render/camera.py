@@ -24,6 +24,10 @@ import numpy as np
 from blarm_jax.errors import UserError
 
 _DEFAULT_FOV_DEG = 40.0
+# The bands of orbit-camera angles (degrees) that training renders draw from by default: all azimuths, and
+# elevations from a little below the object to well above it.
+DEFAULT_AZIMUTH_BAND = (0.0, 360.0)
+DEFAULT_ELEVATION_BAND = (-10.0, 45.0)
 _DEFAULT_NEAR = 0.05
 _DEFAULT_FAR = 50.0
 
@@ -130,6 +134,14 @@ def orbit(azimuth_deg: float, elevation_deg: float, distance: float, target=(0.0
   # so the image turns continuously with the azimuth.
   up = (0.0, 1.0, 0.0) if abs(math.cos(el)) > 1e-6 else (-math.sin(az) * np.sign(el), 0.0, -math.cos(az) * np.sign(el))
   return look_at(eye, target, up, fov_deg=fov_deg, near=near, far=far)
+
+
+def check_band(flag: str, band, path: str | None = None) -> tuple[float, float]:
+  """A command line's `MIN MAX` band of angles as floats; a clear error if MIN > MAX."""
+  lo, hi = float(band[0]), float(band[1])
+  if not lo <= hi:
+    raise UserError(f"{flag} MIN MAX needs MIN <= MAX, got {lo:g} {hi:g}", path)
+  return lo, hi
 
 
 def framing_distance(radius: float, fov_deg: float = _DEFAULT_FOV_DEG, margin: float = 1.05) -> float:
