@@ -7,6 +7,10 @@ configuration is the library's: 256 px, 4x MSAA, smooth shading, RGB + mask. The
 before and after, because the cores are shared and the rates fall when other work runs; the CPU time per
 frame (all threads of this process) depends less on that load.
 
+It also times the driver's part alone ("driver floor"): the same mesh, uploaded once, drawn with flat shading,
+resolved and read back every frame, with no per-frame uploads, normals or copies. On Mesa's llvmpipe this is
+the ceiling that no change to our side of `render_sequence` can pass.
+
   .venv/bin/python experiments/bench/render_speed.py   # writes experiments/results/render_speed.json
 """
 
@@ -59,6 +63,44 @@ def measure(verts_TxVx3, faces_Fx3, cameras, options: dict, repeats: int) -> dic
           "fps_all": [round(r, 1) for r in rates], "cpu_ms_per_frame_min": round(min(cpu_ms), 3)}
 
 
+def driver_floor(verts_TxVx3, faces_Fx3, cameras, samples: int, repeats: int) -> dict:
+  """ms per frame of clear + draw + resolve + read-back of one 256 px frame, the geometry uploaded once."""
+  rend = renderer.default_renderer()
+  ctx = rend.ctx
+  with ctx:
+    targets = rend._get_targets(256, 256, samples, False)  # pylint: disable=protected-access
+    fbo = targets.multisampled if targets.multisampled is not None else targets.resolved
+    program = rend._program(False, False)  # pylint: disable=protected-access
+    colors = np.full((verts_TxVx3.shape[1], 3), 180, np.uint8)
+    buffers = [ctx.buffer(faces_Fx3.astype(np.int32).tobytes()), ctx.buffer(verts_TxVx3[0].tobytes()),
+               ctx.buffer(colors.tobytes())]
+    vao = ctx.vertex_array(program, [(buffers[1], "3f", "in_pos"), (buffers[2], "3f1", "in_color")],
+                           index_buffer=buffers[0], index_element_size=4)
+    program["u_ambient"].value, program["u_diffuse"].value = 0.35, 0.65
+    program["u_light_eye"].value = (0.0, 0.0, 1.0)
+    ctx.enable(ctx.DEPTH_TEST)
+    views = [(c.view_4x4.T.astype(np.float32).tobytes(), c.projection(1.0).T.astype(np.float32).tobytes())
+             for c in cameras]
+    per_frame = []
+    for _ in range(repeats + 1):  # the first pass warms up
+      start = time.perf_counter()
+      for view, proj in views:
+        fbo.use()
+        fbo.clear(1.0, 1.0, 1.0, 0.0, depth=1.0)
+        program["u_view"].write(view)
+        program["u_proj"].write(proj)
+        vao.render()
+        if fbo is not targets.resolved:
+          ctx.copy_framebuffer(targets.resolved, fbo)
+        targets.resolved.read_into(targets.color_buffer, components=4)
+      per_frame.append(1000.0 * (time.perf_counter() - start) / len(views))
+    vao.release()
+    for buffer in buffers:
+      buffer.release()
+  best = min(per_frame[1:])
+  return {"ms_per_frame_best": round(best, 3), "fps_ceiling": round(1000.0 / best, 1)}
+
+
 def main(argv=None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--frames", type=int, default=240, help="frames per timed render_sequence call")
@@ -76,6 +118,11 @@ def main(argv=None) -> None:
     r = results[name]
     print(f"{name:30s} best {r['fps_best']:7.1f} fps  median {r['fps_median']:7.1f} fps  "
           f"cpu {r['cpu_ms_per_frame_min']:.2f} ms/frame")
+  floors = {}
+  for name, samples in (("256px msaa4", 4), ("256px no-aa", 0)):
+    floors[name] = driver_floor(verts_TxVx3, faces_Fx3, cameras, samples, args.repeats)
+    print(f"driver floor {name:18s} {floors[name]['ms_per_frame_best']:.2f} ms/frame "
+          f"(ceiling {floors[name]['fps_ceiling']:.1f} fps)")
   load_after = os.getloadavg()
   report = {
       "benchmark": "render_sequence frames/s, 5,120-face icosphere, new vertices every frame, one context",
@@ -85,12 +132,13 @@ def main(argv=None) -> None:
       "vertices": int(verts_TxVx3.shape[1]),
       "frames_per_call": args.frames,
       "results": results,
+      "driver_floor": floors,
       "gl_renderer": ctx.info.get("GL_RENDERER"),
       "gl_version": ctx.info.get("GL_VERSION"),
       "cpu_count": os.cpu_count(),
       "load_average_1_5_15_before": [round(x, 2) for x in load_before],
       "load_average_1_5_15_after": [round(x, 2) for x in load_after],
-      "note": "the CPU cores were shared with other work while this ran; see the load averages",
+      "note": "other work on the cores lowers every rate; see the load averages",
       "platform": platform.platform(),
       "python": platform.python_version(),
   }
