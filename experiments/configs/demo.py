@@ -16,6 +16,14 @@ Train (resumes automatically from the workdir's latest checkpoint):
 
   make train CONFIG=experiments/configs/demo.py WORKDIR=workdirs/demo
 
+The bundled model is this run (2,400 steps, one cosine schedule) continued in a copy of its workdir for 3,600
+more steps under a longer cosine schedule (a warm restart: the resumed run's learning rate is the 6,000-step
+schedule's at step 2,400, 6.7e-4, decaying to 1e-5 at step 6,000):
+
+  cp -r workdirs/demo workdirs/demo_long
+  .venv/bin/python -m blarm_jax.train --config experiments/configs/demo.py --workdir workdirs/demo_long \
+      --config.steps=6000 --config.eval_every=200 --config.checkpoint_every=200
+
 A run of a few minutes: `--config=experiments/configs/demo.py:quick`.
 """
 
