@@ -8,8 +8,8 @@ before and after, because the cores are shared and the rates fall when other wor
 frame (all threads of this process) depends less on that load.
 
 It also times the driver's part alone ("driver floor"): the same mesh, uploaded once, drawn with flat shading,
-resolved and read back every frame, with no per-frame uploads, normals or copies. On Mesa's llvmpipe this is
-the ceiling that no change to our side of `render_sequence` can pass.
+resolved and read back every frame, with no per-frame uploads, normals or copies: what the driver costs before
+any of our per-frame work (on Mesa's llvmpipe, where 4x MSAA's rasterization and resolve dominate).
 
   .venv/bin/python experiments/bench/render_speed.py   # writes experiments/results/render_speed.json
 """
