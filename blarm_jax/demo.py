@@ -4,8 +4,9 @@
    at the model's frame rate (at most 32 frames) and rendered the way training videos are made
    (`data.prepare.make_example`): the window normalized by its first frame (unit box), an orbit camera at a seeded
    azimuth and elevation drawn from the band of the model's training renders (`model_io.training_views`), framed
-   to hold every frame, `image_size` pixels, white background, the model's own texture. The video goes to `OUT/input.mp4`, the clip's first frame (the static
-   mesh to animate, in the file's coordinates) to `OUT/input_mesh.glb`.
+   to hold every frame, `image_size` pixels, white background, the model's own texture. The video goes to
+   `OUT/input.mp4`, the clip's first frame (the static mesh to animate, in the file's coordinates) to
+   `OUT/input_mesh.glb`.
 2. `blarm_jax.infer` runs on them with the bundled checkpoint (or `--checkpoint`) and writes its outputs into OUT.
 3. The prediction is compared with the clip itself: mean vertex L2 error over frames and vertices, in percent of
    the bounding-box diagonal of the first frame, for the model and for the static mesh (no motion at all), and the

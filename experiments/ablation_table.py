@@ -15,6 +15,8 @@ import json
 import os
 import sys
 
+from blarm_jax.io.atomic import write_text
+
 COLUMNS = (("l2", "Vtx L2 box"), ("l2_static", "static Vtx L2 box"), ("cd_motion", "CD-Motion box"),
            ("cd_motion_static", "static CD-Motion box"), ("lat_per_vtx", "Lat./Vtx"), ("lat_per_shape", "Lat./Shape"))
 
@@ -55,10 +57,8 @@ def main(argv=None) -> int:
     cells = [f"{m[k]:.4g}" if k in m else "-" for k, _ in COLUMNS]
     lines.append(f"| {name} | {row['representation']} | {row['con_weight']:g} | " + " | ".join(cells) + " |")
   os.makedirs(args.results_dir, exist_ok=True)
-  with open(os.path.join(args.results_dir, args.name + ".json"), "w") as f:
-    json.dump(results, f, indent=1)
-  with open(os.path.join(args.results_dir, args.name + ".md"), "w") as f:
-    f.write("\n".join(lines) + "\n")
+  write_text(os.path.join(args.results_dir, args.name + ".json"), json.dumps(results, indent=1))
+  write_text(os.path.join(args.results_dir, args.name + ".md"), "\n".join(lines) + "\n")
   print("\n".join(lines))
   return 0
 
