@@ -61,6 +61,12 @@ class SmallPatchViT(nn.Module):
   minus normalized frame 0, three more channels before patchifying): a direct motion cue for an encoder too small
   to learn one from appearance alone in a CPU-sized training run. Frame 0 then carries zeros in those channels,
   and the tokens of a frame depend on the clip's first frame as well as on its own.
+
+  With `reference_attention`, each block's attention lets a frame's tokens attend to the first frame's tokens as
+  well as to their own (keys and values: the frame's K tokens, then frame 0's K tokens at the same depth), so a
+  patch can be compared with where its content was at the start: the evidence for the object's rotation since
+  then. The parameters are those of the plain encoder; frame 0's tokens are unchanged by it (its keys appear twice,
+  which leaves every softmax as it was).
   """
 
   embed_dim: int = 128
@@ -69,6 +75,7 @@ class SmallPatchViT(nn.Module):
   num_heads: int = 4
   mlp_ratio: float = 4.0
   frame_difference: bool = False
+  reference_attention: bool = False
   dtype: Any = jnp.float32
 
   @nn.compact
@@ -87,8 +94,9 @@ class SmallPatchViT(nn.Module):
     tokens = tokens + grid_position_embedding(grid_hw, self.embed_dim)[None, None].astype(tokens.dtype)
     mlp_dim = int(round(self.embed_dim * self.mlp_ratio))
     for index in range(self.depth):
+      reference = jnp.broadcast_to(tokens[:, :1], tokens.shape) if self.reference_attention else None
       tokens = SelfAttentionBlock(self.num_heads, self.embed_dim // self.num_heads, mlp_dim=mlp_dim,
-                                  dtype=self.dtype, name=f"block{index}")(tokens)
+                                  dtype=self.dtype, name=f"block{index}")(tokens, extra_context=reference)
     return VideoFeatures(nn.LayerNorm(dtype=self.dtype, name="norm_out")(tokens), grid_hw)
 
 

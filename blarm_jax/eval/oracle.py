@@ -135,6 +135,26 @@ def rigid_fit(source_Nx3: np.ndarray, target_TxNx3: np.ndarray,
   return rot_Tx3x3, trans_Tx3
 
 
+def affine_motion_fit(weights_NxK: np.ndarray, source_Nx3: np.ndarray,
+                      target_TxNx3: np.ndarray) -> np.ndarray:
+  """The best motions for given skinning weights: per frame, the K affine maps (A_k, b_k) minimizing
+  sum_n |sum_k w_nk (A_k x_n + b_k) - y_tn|^2, in closed form (linear least squares); returns the fitted
+  positions (T,N,3).
+
+  With rigid maps the blend is a subset of this, so the error of the result bounds from below what any motions
+  (the network's own, or a fit of the representation's rigid ones) reach with these weights. One weight column of
+  ones gives the best single affine motion of the whole object.
+  """
+  w_NxK = np.asarray(weights_NxK, np.float64)
+  x_Nx4 = np.concatenate([np.asarray(source_Nx3, np.float64), np.ones((len(source_Nx3), 1))], axis=1)
+  design_NxK4 = (w_NxK[:, :, None] * x_Nx4[:, None, :]).reshape(len(x_Nx4), -1)
+  target_TxNx3 = np.asarray(target_TxNx3, np.float64)
+  frames, n, _ = target_TxNx3.shape
+  stacked_Nx3T = np.moveaxis(target_TxNx3, 0, 1).reshape(n, frames * 3)
+  coef_K4x3T, *_ = np.linalg.lstsq(design_NxK4, stacked_Nx3T, rcond=None)
+  return np.moveaxis((design_NxK4 @ coef_K4x3T).reshape(n, frames, 3), 1, 0)
+
+
 def _kmeans(features_VxD: np.ndarray, k: int, iters: int, rng: np.random.Generator) -> np.ndarray:
   """k-means++ seeding and Lloyd iterations: labels (V,)."""
   num_v = len(features_VxD)

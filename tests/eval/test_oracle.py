@@ -61,6 +61,32 @@ def test_rigid_fit_recovers_a_known_motion_and_never_reflects():
   np.testing.assert_allclose(np.linalg.det(oracle.rigid_fit(src, mirrored)[0]), 1.0, atol=1e-9)
 
 
+def test_affine_motion_fit_is_exact_for_blended_affine_motions_and_least_squares_otherwise():
+  rng = np.random.default_rng(7)
+  n, k, frames = 60, 3, 4
+  x = rng.normal(size=(n, 3))
+  w = rng.dirichlet(np.ones(k), size=n)
+  a = rng.normal(size=(frames, k, 3, 3))
+  b = rng.normal(size=(frames, k, 3))
+  y = np.einsum("nk,tkij,nj->tni", w, a, x) + np.einsum("nk,tki->tni", w, b)
+  np.testing.assert_allclose(oracle.affine_motion_fit(w, x, y), y, atol=1e-9)
+  # Noisy targets: the residual is orthogonal to every column of the design (the normal equations), so no
+  # other choice of maps does better; checked against random perturbations of the fit.
+  noisy = y + rng.normal(scale=0.3, size=y.shape)
+  fit = oracle.affine_motion_fit(w, x, noisy)
+  design = (w[:, :, None] * np.concatenate([x, np.ones((n, 1))], 1)[:, None, :]).reshape(n, -1)
+  for t in range(frames):
+    np.testing.assert_allclose(design.T @ (noisy[t] - fit[t]), 0.0, atol=1e-9)
+  best = np.sum((fit - noisy) ** 2)
+  for _ in range(5):
+    other = fit + np.einsum("nc,tcd->tnd", design, rng.normal(scale=1e-2, size=(frames, 4 * k, 3)))
+    assert np.sum((other - noisy) ** 2) > best
+  # One column of ones: a single affine motion of the whole object (exact for a globally affine sequence).
+  glob = np.einsum("tij,nj->tni", a[:, 0], x) + b[:, None, 0]
+  np.testing.assert_allclose(oracle.affine_motion_fit(np.ones((n, 1)), x, glob), glob, atol=1e-9)
+  assert np.abs(oracle.affine_motion_fit(np.ones((n, 1)), x, y) - y).max() > 0.1
+
+
 def test_clustering_finds_the_rigid_parts():
   traj, part = _rigid_sequence()
   labels = oracle.cluster_trajectories(traj, 3, seed=0)
