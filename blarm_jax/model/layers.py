@@ -92,11 +92,7 @@ class CrossAttentionBlock(nn.Module):
 
 
 class SelfAttentionBlock(nn.Module):
-  """x + Attn(LN(x), LN(x)), then x + MLP(LN(x)) when `mlp_dim` > 0 (pre-norm, residual, dropout).
-
-  With `extra_context` (same leading axes and width as x, any length S), the keys and values are LN(x) followed by
-  LN(extra_context), normalized by the same LayerNorm: the block's parameters are those of plain self-attention.
-  """
+  """x + Attn(LN(x), LN(x)), then x + MLP(LN(x)) when `mlp_dim` > 0 (pre-norm, residual, dropout)."""
 
   num_heads: int
   head_dim: int
@@ -106,13 +102,10 @@ class SelfAttentionBlock(nn.Module):
   attention_impl: str | None = None
 
   @nn.compact
-  def __call__(self, x_NxLxD: jax.Array, mask: jax.Array | None = None, deterministic: bool = True,
-               extra_context: jax.Array | None = None) -> jax.Array:
-    norm = nn.LayerNorm(dtype=self.dtype, name="norm")
-    h_NxLxD = norm(x_NxLxD)
-    kv = h_NxLxD if extra_context is None else jnp.concatenate([h_NxLxD, norm(extra_context)], axis=-2)
+  def __call__(self, x_NxLxD: jax.Array, mask: jax.Array | None = None, deterministic: bool = True) -> jax.Array:
+    h_NxLxD = nn.LayerNorm(dtype=self.dtype, name="norm")(x_NxLxD)
     attended = MultiHeadAttention(self.num_heads, self.head_dim, dtype=self.dtype,
-                                  attention_impl=self.attention_impl, name="attn")(h_NxLxD, kv, mask)
+                                  attention_impl=self.attention_impl, name="attn")(h_NxLxD, h_NxLxD, mask)
     x_NxLxD = x_NxLxD + nn.Dropout(self.dropout)(attended, deterministic=deterministic)
     return _mlp_branch(self, x_NxLxD, deterministic)
 

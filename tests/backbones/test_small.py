@@ -56,34 +56,6 @@ def test_patch_vit_shapes_and_frames_are_encoded_independently():
   assert np.abs(np.asarray(out2.tokens)[:, 1] - np.asarray(out.tokens)[:, 1]).max() > 1e-3
 
 
-def test_patch_vit_reference_attention_compares_each_frame_with_the_first():
-  plain = SmallPatchViT(embed_dim=16, patch_size=4, depth=2, num_heads=2)
-  ref = SmallPatchViT(embed_dim=16, patch_size=4, depth=2, num_heads=2, reference_attention=True)
-  frames = np.random.default_rng(5).integers(0, 256, (2, 4, 8, 8, 3), dtype=np.uint8)
-  params = _random_params(plain, frames)
-  # Same parameters as the plain encoder.
-  assert jax.tree.map(np.shape, params) == jax.tree.map(np.shape, jax.eval_shape(ref.init, jax.random.PRNGKey(0),
-                                                                                   frames))
-  run = lambda module, f: np.asarray(jax.jit(module.apply, compiler_options=FAST)(params, f).tokens)  # noqa: E731
-  base, out = run(plain, frames), run(ref, frames)
-  # Frame 0 attends to itself twice over: unchanged. The other frames now see frame 0.
-  np.testing.assert_allclose(out[:, 0], base[:, 0], rtol=1e-5, atol=1e-5)
-  assert np.abs(out[:, 1:] - base[:, 1:]).max() > 1e-3
-  # Changing frame 0 changes every frame's tokens; changing frame 2 only frame 2's.
-  first = frames.copy()
-  first[:, 0] = 255 - first[:, 0]
-  moved = run(ref, first)
-  assert np.abs(moved[:, 1:] - out[:, 1:]).reshape(2, 3, -1).max(-1).min() > 1e-3
-  np.testing.assert_allclose(run(plain, first)[:, 1:], base[:, 1:], rtol=1e-5, atol=1e-5)
-  other = frames.copy()
-  other[:, 2] = 255 - other[:, 2]
-  moved = run(ref, other)
-  np.testing.assert_allclose(moved[:, [0, 1, 3]], out[:, [0, 1, 3]], rtol=1e-5, atol=1e-5)
-  # Frame t's tokens equal those of a two-frame clip (frame 0, frame t): nothing else is attended to.
-  pair = run(ref, frames[:, [0, 3]])
-  np.testing.assert_allclose(pair[:, 1], out[:, 3], rtol=1e-5, atol=1e-5)
-
-
 def test_patch_vit_frame_difference_channels_match_a_numpy_reference():
   # depth 0: tokens = LayerNorm(patch_embed([x_t, x_t - x_0] per patch) + position), computed here by hand.
   vit = SmallPatchViT(embed_dim=8, patch_size=4, depth=0, num_heads=2, frame_difference=True)

@@ -79,26 +79,6 @@ def test_self_attention_block_matches_numpy_and_respects_leading_axes():
   assert "mlp" not in variables["params"]  # mlp_dim=0 means attention only
 
 
-def test_self_attention_with_extra_context_matches_numpy():
-  # Keys and values: LN(x) then LN(extra), one LayerNorm for both; the parameters are those of plain self-attention.
-  rng = np.random.default_rng(4)
-  x = rng.normal(size=(2, 5, 16)).astype(np.float32)
-  extra = rng.normal(size=(2, 3, 16)).astype(np.float32)
-  block = layers.SelfAttentionBlock(num_heads=4, head_dim=4, mlp_dim=12)
-  variables = random_params(block, x, seed=5)
-  got = np.asarray(fast_jit(lambda v, a, e: block.apply(v, a, extra_context=e))(variables, x, extra))
-  p = _params64(variables["params"])
-  x64, e64 = x.astype(np.float64), extra.astype(np.float64)
-  hx, he = _np_layernorm(x64, p["norm"]), _np_layernorm(e64, p["norm"])
-  h = x64 + _np_attention(hx, np.concatenate([hx, he], axis=1), p["attn"], 4)
-  want = h + _np_mlp(_np_layernorm(h, p["norm_mlp"]), p["mlp"])
-  np.testing.assert_allclose(got, want, rtol=2e-4, atol=2e-4)
-  # Extra keys equal to the block's own input leave the output as plain self-attention gives it.
-  plain = np.asarray(fast_jit(block.apply)(variables, x))
-  doubled = np.asarray(fast_jit(lambda v, a: block.apply(v, a, extra_context=a))(variables, x))
-  np.testing.assert_allclose(doubled, plain, rtol=1e-5, atol=1e-5)
-
-
 def test_cross_attention_reads_only_its_own_leading_index():
   # Leading (B, T) axes: frame t's queries see only frame t's tokens (the motion encoder relies on it).
   rng = np.random.default_rng(2)

@@ -119,3 +119,14 @@ def test_system_config_validate_names_the_bad_field(field, value):
     dataclasses.replace(CFG, **{field: value}).validate()
   with pytest.raises(ValueError, match="ModelConfig.width"):
     dataclasses.replace(CFG, model=dataclasses.replace(CFG.model, width=0)).validate()
+
+
+@pytest.mark.parametrize("difference,flow,channels", [(False, False, 3), (True, False, 6), (True, True, 8),
+                                                      (False, True, 5)])
+def test_video_input_options_reach_the_small_encoder(difference, flow, channels):
+  cfg = dataclasses.replace(CFG, video_frame_difference=difference, video_flow=flow)
+  system = build_system(cfg)
+  assert (system.video_encoder.frame_difference, system.video_encoder.flow) == (difference, flow)
+  shapes = jax.eval_shape(lambda k: system.init(k, **_inputs()), jax.random.PRNGKey(0))
+  kernel = shapes["params"]["video_encoder"]["patch_embed"]["kernel"]
+  assert kernel.shape == (8 * 8 * channels, 16)
