@@ -42,8 +42,6 @@ class SystemConfig:
     patch_size: patch size of the video encoder (16 for DINOv3 and the default small ViT).
     video_frame_difference: the small patch ViT also sees each frame's change since the clip's first frame
       (`SmallPatchViT.frame_difference`).
-    video_flow: the small patch ViT also sees each frame's optical flow from the previous one
-      (`SmallPatchViT.flow`).
     freeze_video: stop gradients at the video encoder's output (always on for "dinov3").
     shape_encoder: "small" (trainable SmallPointPerceiver), "triposg" (frozen, like "dinov3") or "precomputed".
     shape_width / shape_depth / shape_heads / shape_num_latents: sizes of the small point perceiver.
@@ -65,7 +63,6 @@ class SystemConfig:
   video_heads: int = 4
   patch_size: int = 16
   video_frame_difference: bool = False
-  video_flow: bool = False
   freeze_video: bool = False
   shape_encoder: Literal["small", "triposg", "precomputed"] = "small"
   shape_width: int = 128
@@ -196,7 +193,6 @@ def build_system(cfg: SystemConfig, video_encoder: nn.Module | None = None,
   if video_encoder is None and cfg.video_encoder == "small":
     video_encoder = SmallPatchViT(embed_dim=cfg.video_width, patch_size=cfg.patch_size, depth=cfg.video_depth,
                                   num_heads=cfg.video_heads, frame_difference=cfg.video_frame_difference,
-                                  flow=cfg.video_flow,
                                   dtype=cfg.model.compute_dtype)
   if shape_encoder is None and cfg.shape_encoder == "small":
     shape_encoder = SmallPointPerceiver(embed_dim=cfg.shape_width, num_latents=cfg.shape_num_latents,

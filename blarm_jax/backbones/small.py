@@ -15,10 +15,6 @@ import jax.numpy as jnp
 from blarm_jax.backbones.video import VideoFeatures
 from blarm_jax.model.layers import CrossAttentionBlock, SelfAttentionBlock
 from blarm_jax.ops import encoding
-from blarm_jax.ops import flow as flow_ops
-
-FLOW_DAMPING = 1e-2
-FLOW_CLIP_PX = 4.0
 
 # ImageNet statistics, the normalization most image backbones (DINOv3 among them) expect.
 IMAGE_MEAN = (0.485, 0.456, 0.406)
@@ -50,31 +46,6 @@ def grid_position_embedding(grid_hw: tuple[int, int], dim: int) -> jax.Array:
   return jnp.concatenate([rows_HxWxE, cols_HxWxE], axis=-1).reshape(grid_h * grid_w, dim)
 
 
-def pixel_channels(frames_BxTxHxWx3: jax.Array, *, frame_difference: bool = False,
-                   flow: bool = False) -> jax.Array:
-  """What `SmallPatchViT` patchifies, (B,T,H,W,C): the ImageNet-normalized frame (3 channels), then with
-  `frame_difference` its change since frame 0 (3), then with `flow` the optical flow from the previous frame in
-  pixels per frame, clipped to +-FLOW_CLIP_PX and halved (2: along columns, along rows; zeros for frame 0).
-
-  The flow's damping (`FLOW_DAMPING`, on grayscale in [0, 1] over 7 x 7 windows) keeps weakly textured regions
-  near zero: on the demo's 64-pixel renders the undamped solve gives rare spikes of tens of pixels at edges."""
-  shape5 = (1, 1, 1, 1, 3)
-  mean = jnp.asarray(IMAGE_MEAN, jnp.float32).reshape(shape5)
-  std = jnp.asarray(IMAGE_STD, jnp.float32).reshape(shape5)
-  unit = frames_BxTxHxWx3.astype(jnp.float32) / 255.0
-  images = (unit - mean) / std
-  channels = [images]
-  if frame_difference:
-    channels.append(images - images[:, :1])
-  if flow:
-    gray_BxTxHxW = jnp.mean(unit, axis=-1)
-    moved = flow_ops.lucas_kanade(gray_BxTxHxW[:, :-1], gray_BxTxHxW[:, 1:], damping=FLOW_DAMPING)
-    moved = jnp.clip(moved, -FLOW_CLIP_PX, FLOW_CLIP_PX)
-    moved = jnp.concatenate([jnp.zeros_like(moved[:, :1]), moved], axis=1)
-    channels.append(jax.lax.stop_gradient(0.5 * moved))
-  return jnp.concatenate(channels, axis=-1)
-
-
 def _check_heads(embed_dim: int, num_heads: int) -> None:
   if embed_dim % num_heads or embed_dim % 2:
     raise ValueError(f"embed_dim={embed_dim} must be even and divisible by num_heads={num_heads}")
@@ -90,10 +61,6 @@ class SmallPatchViT(nn.Module):
   minus normalized frame 0, three more channels before patchifying): a direct motion cue for an encoder too small
   to learn one from appearance alone in a CPU-sized training run. Frame 0 then carries zeros in those channels,
   and the tokens of a frame depend on the clip's first frame as well as on its own.
-
-  With `flow`, each pixel also carries its optical flow from the previous frame (`ops.flow.lucas_kanade` on
-  the grayscale frames, in pixels per frame, halved; zeros for frame 0), two more channels: where the content of
-  the image moves, which the frame difference shows only indirectly (rotations of the object above all).
   """
 
   embed_dim: int = 128
@@ -102,7 +69,6 @@ class SmallPatchViT(nn.Module):
   num_heads: int = 4
   mlp_ratio: float = 4.0
   frame_difference: bool = False
-  flow: bool = False
   dtype: Any = jnp.float32
 
   @nn.compact
@@ -110,7 +76,12 @@ class SmallPatchViT(nn.Module):
     _check_heads(self.embed_dim, self.num_heads)
     if frames_BxTxHxWx3.ndim != 5 or frames_BxTxHxWx3.shape[-1] != 3:
       raise ValueError(f"expected frames (B,T,H,W,3), got {frames_BxTxHxWx3.shape}")
-    images = pixel_channels(frames_BxTxHxWx3, frame_difference=self.frame_difference, flow=self.flow)
+    shape5 = (1, 1, 1, 1, 3)
+    mean = jnp.asarray(IMAGE_MEAN, jnp.float32).reshape(shape5)
+    std = jnp.asarray(IMAGE_STD, jnp.float32).reshape(shape5)
+    images = (frames_BxTxHxWx3.astype(jnp.float32) / 255.0 - mean) / std
+    if self.frame_difference:
+      images = jnp.concatenate([images, images - images[:, :1]], axis=-1)
     patches_BxTxKxP, grid_hw = patchify(images, self.patch_size)
     tokens = nn.Dense(self.embed_dim, dtype=self.dtype, name="patch_embed")(patches_BxTxKxP)
     tokens = tokens + grid_position_embedding(grid_hw, self.embed_dim)[None, None].astype(tokens.dtype)

@@ -121,12 +121,9 @@ def test_system_config_validate_names_the_bad_field(field, value):
     dataclasses.replace(CFG, model=dataclasses.replace(CFG.model, width=0)).validate()
 
 
-@pytest.mark.parametrize("difference,flow,channels", [(False, False, 3), (True, False, 6), (True, True, 8),
-                                                      (False, True, 5)])
-def test_video_input_options_reach_the_small_encoder(difference, flow, channels):
-  cfg = dataclasses.replace(CFG, video_frame_difference=difference, video_flow=flow)
-  system = build_system(cfg)
-  assert (system.video_encoder.frame_difference, system.video_encoder.flow) == (difference, flow)
+@pytest.mark.parametrize("difference,channels", [(False, 3), (True, 6)])
+def test_frame_difference_option_reaches_the_small_encoder(difference, channels):
+  system = build_system(dataclasses.replace(CFG, video_frame_difference=difference))
+  assert system.video_encoder.frame_difference == difference
   shapes = jax.eval_shape(lambda k: system.init(k, **_inputs()), jax.random.PRNGKey(0))
-  kernel = shapes["params"]["video_encoder"]["patch_embed"]["kernel"]
-  assert kernel.shape == (8 * 8 * channels, 16)
+  assert shapes["params"]["video_encoder"]["patch_embed"]["kernel"].shape == (8 * 8 * channels, 16)
