@@ -10,7 +10,9 @@ their first `--points` points (what periodic evaluation sees), in the unit box o
 - `weights + best motions`: the model's own skinning weights with, per frame, the best affine map per component
   (`eval.oracle.affine_motion_fit`, closed form). What is left is the weights' share of the error; the gap up to
   `model` is the share of the predicted motions.
-- `best single motion`: one best affine map of the whole object per frame: how far the global motion alone gets.
+- `best single motion`: one best affine map of the whole object per frame: how far the global motion alone gets;
+  `best single translation`: the same with a translation only (the mean displacement), so the gap between the
+  two is what the global rotation (and scale and shear, which the data does not have) is worth.
 - global motion, per frame t >= 1 (Kabsch fits of the whole point set, `eval.oracle.rigid_fit`): the ground
   truth's rotation angle since frame 0 and translation, and the angle between the model's global rotation and the
   ground truth's, and the distance between their translations.
@@ -56,7 +58,8 @@ def diagnose(model_path: str, examples: list[dict[str, np.ndarray]], batch_size:
       rest_Nx3 = gt_TxNx3[0]
       err = lambda p: float(np.linalg.norm(p - gt_TxNx3, axis=-1).mean())  # noqa: E731
       row = {"model": err(verts[b]), "static": err(np.broadcast_to(rest_Nx3, gt_TxNx3.shape)),
-             "best_single_motion": err(oracle.affine_motion_fit(np.ones((len(rest_Nx3), 1)), rest_Nx3, gt_TxNx3))}
+             "best_single_motion": err(oracle.affine_motion_fit(np.ones((len(rest_Nx3), 1)), rest_Nx3, gt_TxNx3)),
+             "best_single_translation": err(rest_Nx3 + (gt_TxNx3 - rest_Nx3).mean(axis=1, keepdims=True))}
       if weights is not None:
         row["weights_best_motions"] = err(oracle.affine_motion_fit(weights[b], rest_Nx3, gt_TxNx3))
       rot_gt, trans_gt = oracle.rigid_fit(rest_Nx3, gt_TxNx3[1:])
@@ -74,7 +77,8 @@ def diagnose(model_path: str, examples: list[dict[str, np.ndarray]], batch_size:
 
 
 COLUMNS = (("model", "model Vtx L2"), ("static", "static Vtx L2"), ("weights_best_motions", "weights + best motions"),
-           ("best_single_motion", "best single motion"), ("gt_rotation_deg", "GT global rotation (deg)"),
+           ("best_single_motion", "best single motion"), ("best_single_translation", "best single translation"),
+           ("gt_rotation_deg", "GT global rotation (deg)"),
            ("rotation_error_deg", "global rotation error (deg)"), ("gt_translation", "GT global translation"),
            ("translation_error", "global translation error"))
 
