@@ -15,6 +15,7 @@ import json
 import os
 import sys
 
+from blarm_jax.errors import UserError, run_cli
 from blarm_jax.io.atomic import write_text
 
 COLUMNS = (("l2", "Vtx L2 box"), ("l2_static", "static Vtx L2 box"), ("cd_motion", "CD-Motion box"),
@@ -23,12 +24,15 @@ COLUMNS = (("l2", "Vtx L2 box"), ("l2_static", "static Vtx L2 box"), ("cd_motion
 
 def eval_row(workdir: str, step: int) -> dict:
   path = os.path.join(workdir, "metrics.jsonl")
-  with open(path) as f:
-    for line in f:
-      row = json.loads(line)
-      if row.get("split") == "eval" and row.get("step") == step:
-        return row
-  raise SystemExit(f"{path}: no eval row at step {step}")
+  try:
+    with open(path) as f:
+      for line in f:
+        row = json.loads(line)
+        if row.get("split") == "eval" and row.get("step") == step:
+          return row
+  except (OSError, json.JSONDecodeError) as e:
+    raise UserError(f"not a readable training log ({e.__class__.__name__}: {e})", path) from None
+  raise UserError(f"no eval row at step {step}", path)
 
 
 def main(argv=None) -> int:
@@ -41,8 +45,14 @@ def main(argv=None) -> int:
   rows = {}
   for spec in args.runs:
     name, _, workdir = spec.partition("=")
-    with open(os.path.join(workdir, "config.json")) as f:
-      config = json.load(f)
+    if not name or not workdir:
+      raise UserError(f"expected name=path, got {spec!r}")
+    config_path = os.path.join(workdir, "config.json")
+    try:
+      with open(config_path) as f:
+        config = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+      raise UserError(f"not a training workdir's config ({e.__class__.__name__})", config_path) from None
     rows[name] = {"workdir": workdir, "metrics": eval_row(workdir, args.step),
                   "representation": config["system"]["model"]["representation"],
                   "con_weight": config["loss"]["con_weight"]}
@@ -64,4 +74,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  run_cli(main)

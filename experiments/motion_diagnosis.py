@@ -31,6 +31,7 @@ import numpy as np
 from blarm_jax import model_io
 from blarm_jax.data import pipeline
 from blarm_jax.eval import oracle
+from blarm_jax.errors import UserError, run_cli
 from blarm_jax.io.atomic import write_text
 from blarm_jax.system import build_system
 from blarm_jax.train import encoders
@@ -98,6 +99,8 @@ def main(argv=None) -> int:
   runs = {}
   for spec in args.runs:
     name, _, path = spec.partition("=")
+    if not name or not path:
+      raise UserError(f"expected name=path, got {spec!r}")
     runs[name] = {"path": path, "metrics": diagnose(path, examples)}
     print(name, json.dumps(runs[name]["metrics"]), flush=True)
   command = "python experiments/motion_diagnosis.py " + " ".join(sys.argv[1:] if argv is None else argv)
@@ -118,4 +121,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  run_cli(main)
