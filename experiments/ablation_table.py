@@ -16,7 +16,7 @@ import os
 import sys
 
 from blarm_jax.errors import UserError, run_cli
-from blarm_jax.io.atomic import write_text
+from tables import parse_runs, write_table
 
 COLUMNS = (("l2", "Vtx L2 box"), ("l2_static", "static Vtx L2 box"), ("cd_motion", "CD-Motion box"),
            ("cd_motion_static", "static CD-Motion box"), ("lat_per_vtx", "Lat./Vtx"), ("lat_per_shape", "Lat./Shape"))
@@ -43,10 +43,7 @@ def main(argv=None) -> int:
   p.add_argument("--results-dir", default=os.path.join("experiments", "results"))
   args = p.parse_args(argv)
   rows = {}
-  for spec in args.runs:
-    name, _, workdir = spec.partition("=")
-    if not name or not workdir:
-      raise UserError(f"expected name=path, got {spec!r}")
+  for name, workdir in parse_runs(args.runs):
     config_path = os.path.join(workdir, "config.json")
     try:
       with open(config_path) as f:
@@ -66,10 +63,7 @@ def main(argv=None) -> int:
     m = row["metrics"]
     cells = [f"{m[k]:.4g}" if k in m else "-" for k, _ in COLUMNS]
     lines.append(f"| {name} | {row['representation']} | {row['con_weight']:g} | " + " | ".join(cells) + " |")
-  os.makedirs(args.results_dir, exist_ok=True)
-  write_text(os.path.join(args.results_dir, args.name + ".json"), json.dumps(results, indent=1))
-  write_text(os.path.join(args.results_dir, args.name + ".md"), "\n".join(lines) + "\n")
-  print("\n".join(lines))
+  write_table(args.results_dir, args.name, results, lines)
   return 0
 
 

@@ -31,11 +31,11 @@ import numpy as np
 from blarm_jax import model_io
 from blarm_jax.data import pipeline
 from blarm_jax.eval import oracle
-from blarm_jax.errors import UserError, run_cli
-from blarm_jax.io.atomic import write_text
+from blarm_jax.errors import run_cli
 from blarm_jax.system import build_system
 from blarm_jax.train import encoders
 from blarm_jax.train import step as train_step
+from tables import parse_runs, write_table
 
 
 def _angle_deg(rot_Tx3x3: np.ndarray) -> np.ndarray:
@@ -97,10 +97,7 @@ def main(argv=None) -> int:
   examples = [pipeline.evaluation_view(e, args.points, False)
               for e in pipeline.load_split(args.data, args.split, limit=args.limit)]
   runs = {}
-  for spec in args.runs:
-    name, _, path = spec.partition("=")
-    if not name or not path:
-      raise UserError(f"expected name=path, got {spec!r}")
+  for name, path in parse_runs(args.runs):
     runs[name] = {"path": path, "metrics": diagnose(path, examples)}
     print(name, json.dumps(runs[name]["metrics"]), flush=True)
   command = "python experiments/motion_diagnosis.py " + " ".join(sys.argv[1:] if argv is None else argv)
@@ -113,10 +110,7 @@ def main(argv=None) -> int:
   for name, run in runs.items():
     m = run["metrics"]
     lines.append(f"| {name} | " + " | ".join(f"{m[k]:.4g}" if k in m else "-" for k, _ in COLUMNS) + " |")
-  os.makedirs(args.results_dir, exist_ok=True)
-  write_text(os.path.join(args.results_dir, args.name + ".json"), json.dumps(results, indent=1))
-  write_text(os.path.join(args.results_dir, args.name + ".md"), "\n".join(lines) + "\n")
-  print("\n".join(lines))
+  write_table(args.results_dir, args.name, results, lines)
   return 0
 
 
