@@ -13,10 +13,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 
 from blarm_jax.errors import UserError, run_cli
-from tables import parse_runs, write_table
+from tables import command_line, parse_runs, write_table
 
 COLUMNS = (("l2", "Vtx L2 box"), ("l2_static", "static Vtx L2 box"), ("cd_motion", "CD-Motion box"),
            ("cd_motion_static", "static CD-Motion box"), ("lat_per_vtx", "Lat./Vtx"), ("lat_per_shape", "Lat./Shape"))
@@ -53,7 +52,7 @@ def main(argv=None) -> int:
     rows[name] = {"workdir": workdir, "metrics": eval_row(workdir, args.step),
                   "representation": config["system"]["model"]["representation"],
                   "con_weight": config["loss"]["con_weight"]}
-  results = {"step": args.step, "command": "python experiments/ablation_table.py " + " ".join(sys.argv[1:]),
+  results = {"step": args.step, "command": command_line("experiments/ablation_table.py", argv),
              "runs": rows}
   lines = [f"# {args.name}", "", f"Periodic evaluation at step {args.step} (held-out split, unit box of each "
            "window's first frame; '-' = not computed by that run). Made by `" + results["command"] + "`.", "",

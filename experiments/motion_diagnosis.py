@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 
 import jax
 import numpy as np
@@ -35,7 +34,7 @@ from blarm_jax.errors import run_cli
 from blarm_jax.system import build_system
 from blarm_jax.train import encoders
 from blarm_jax.train import step as train_step
-from tables import parse_runs, write_table
+from tables import command_line, parse_runs, write_table
 
 
 def _angle_deg(rot_Tx3x3: np.ndarray) -> np.ndarray:
@@ -100,7 +99,7 @@ def main(argv=None) -> int:
   for name, path in parse_runs(args.runs):
     runs[name] = {"path": path, "metrics": diagnose(path, examples)}
     print(name, json.dumps(runs[name]["metrics"]), flush=True)
-  command = "python experiments/motion_diagnosis.py " + " ".join(sys.argv[1:] if argv is None else argv)
+  command = command_line("experiments/motion_diagnosis.py", argv)
   results = {"data": args.data, "split": args.split, "examples": len(examples), "points": args.points,
              "command": command, "runs": runs}
   lines = [f"# {args.name}", "", f"{len(examples)} examples of the `{args.split}` split of `{args.data}`, "

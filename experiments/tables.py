@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from typing import Any, Sequence
 
 from blarm_jax.errors import UserError
@@ -23,6 +24,11 @@ def parse_runs(specs: Sequence[str]) -> list[tuple[str, str]]:
       raise UserError(f"expected name=path, got {spec!r}")
     runs.append((name, path))
   return runs
+
+
+def command_line(script: str, argv: Sequence[str] | None) -> str:
+  """The command that reproduces a run of `script` (a path under experiments/) with `argv` (None: sys.argv)."""
+  return f"python {script} " + " ".join(sys.argv[1:] if argv is None else argv)
 
 
 def write_table(results_dir: str, name: str, results: dict[str, Any], lines: list[str]) -> None:
