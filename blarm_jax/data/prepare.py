@@ -2,10 +2,12 @@
 
 Sources: folders (or files) of animated glTF (.glb/.gltf, every clip), sequence `.npz` files (DESIGN.md), and
 the procedural generator (`--synthetic N` objects from `--synthetic-seed`). Each sequence is cut into T-frame
-windows at a stride; each window is normalized by its first frame (unit box, appendix C of the paper), seen from a
-random viewpoint (a band of azimuths, all by default, and a band of elevations), rendered, and sampled: N
-surface points of the first frame with their normals and their positions in every frame (the same face and
-barycentric coordinates).
+windows at a stride (from `--first-frame` on: a later start holds out the beginning of every clip, such as the
+windows an evaluation scores); each window is normalized by its first frame (unit box, appendix C of the paper),
+seen from a random viewpoint (a band of azimuths, all by default, and a band of elevations), rendered, and
+sampled: N surface points of the first frame with their normals and their positions in every frame (the same face
+and barycentric coordinates). `--views K` makes K such examples of every window, each from its own viewpoint and
+with its own samples: a few sequences can then weigh as much as many.
 
 Work is split into shards of `--items-per-shard` source items; each shard is written by one worker to a temporary
 name, renamed when complete, and described by a sidecar `.json` (examples, checksum, inputs, settings, skipped
@@ -52,6 +54,8 @@ class PrepareConfig:
   fps: float = 24.0  # glTF clips are sampled at this rate
   max_windows_per_sequence: int = 8
   seed: int = 0
+  first_frame: int = 0  # windows start at this frame or later
+  views_per_window: int = 1  # examples of each window, each from its own camera and with its own samples
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,7 +99,8 @@ def _kind(name: str) -> str | None:
 def load_item(item: Item, cfg: PrepareConfig) -> list[Sequence]:
   if item.kind == "synthetic":
     from blarm_jax.data import synthetic
-    return [synthetic.generate(item.seed, num_frames=cfg.num_frames + cfg.stride * 2, fps=cfg.fps)]
+    return [synthetic.generate(item.seed, num_frames=cfg.first_frame + cfg.num_frames + cfg.stride * 2,
+                               fps=cfg.fps)]
   if item.kind == "npz":
     return [Sequence.load_npz(item.path)]
   from blarm_jax.io import gltf
@@ -106,10 +111,11 @@ def load_item(item: Item, cfg: PrepareConfig) -> list[Sequence]:
 
 
 def window_starts(num_frames: int, cfg: PrepareConfig) -> list[int]:
-  """Window starts at the stride; a sequence shorter than a window is padded by holding its last frame."""
-  if num_frames <= cfg.num_frames:
+  """Window starts at the stride from `cfg.first_frame`. From frame 0, a sequence shorter than a window is padded
+  by holding its last frame; from a later frame, only whole windows are cut (a short sequence gives none)."""
+  if cfg.first_frame == 0 and num_frames <= cfg.num_frames:
     return [0]
-  starts = list(range(0, num_frames - cfg.num_frames + 1, cfg.stride))
+  starts = list(range(cfg.first_frame, num_frames - cfg.num_frames + 1, cfg.stride))
   return starts[:cfg.max_windows_per_sequence]
 
 
@@ -168,8 +174,10 @@ def examples_of_item(item: Item, cfg: PrepareConfig, item_index: int, renderer) 
   for clip_index, seq in enumerate(load_item(item, cfg)):
     for start in window_starts(seq.num_frames, cfg):
       window = _pad_frames(seq.window(start, cfg.num_frames), cfg.num_frames)
-      rng = np.random.default_rng([cfg.seed, item_index, clip_index, start])
-      yield make_example(window, cfg, rng, renderer)
+      for view in range(cfg.views_per_window):
+        # The first view's stream is the one a single view has always drawn.
+        rng = np.random.default_rng([cfg.seed, item_index, clip_index, start] + ([view] if view else []))
+        yield make_example(window, cfg, rng, renderer)
 
 
 def _file_sha256(path: str) -> str:
@@ -197,7 +205,8 @@ def shard_is_done(out_dir: str, split: str, index: int, inputs: Seq[str] | None 
     # Other inputs (a folder that changed) or other settings make another shard: the old one is stale.
     if inputs is not None and meta.get("inputs") != list(inputs):
       return False
-    if cfg is not None and meta.get("config") != dataclasses.asdict(cfg):
+    # A setting the sidecar lacks was added later: the shard was made with its default.
+    if cfg is not None and {**dataclasses.asdict(PrepareConfig()), **meta.get("config", {})} != dataclasses.asdict(cfg):
       return False
     return meta.get("sha256") == _file_sha256(data)
   except (OSError, json.JSONDecodeError):
@@ -316,16 +325,25 @@ def main(argv: Seq[str] | None = None) -> int:
                  help="band of camera azimuths in degrees (default all around)")
   p.add_argument("--fps", type=float, default=24.0)
   p.add_argument("--max-windows", type=int, default=8, help="windows per sequence at most")
+  p.add_argument("--first-frame", type=int, default=0,
+                 help="windows start at this frame or later (e.g. --first-frame 16 leaves out every clip's first "
+                      "16-frame window)")
+  p.add_argument("--views", type=int, default=1, help="examples of each window, each from its own camera")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--items-per-shard", type=int, default=16)
   p.add_argument("--workers", type=int, default=1)
   args = p.parse_args(argv)
   cam.check_band("--azimuth", args.azimuth, args.out)
   cam.check_band("--elevation", args.elevation, args.out)
+  if args.first_frame < 0:
+    raise UserError(f"--first-frame must be >= 0, got {args.first_frame}", args.out)
+  if args.views < 1:
+    raise UserError(f"--views must be >= 1, got {args.views}", args.out)
   cfg = PrepareConfig(num_frames=args.frames, stride=args.stride, resolution=args.resolution,
                       num_points=args.points, elevation_min=args.elevation[0], elevation_max=args.elevation[1],
                       azimuth_min=args.azimuth[0], azimuth_max=args.azimuth[1], fps=args.fps,
-                      max_windows_per_sequence=args.max_windows, seed=args.seed)
+                      max_windows_per_sequence=args.max_windows, seed=args.seed, first_frame=args.first_frame,
+                      views_per_window=args.views)
   items = discover(args.inputs, args.synthetic, args.synthetic_seed)
   if not items:
     raise UserError("nothing to prepare: give glTF/.npz inputs or --synthetic N", args.out)

@@ -307,3 +307,63 @@ def test_bad_bands_are_refused(tmp_path):
   with pytest.raises(UserError, match="--azimuth MIN MAX needs MIN <= MAX"):
     prepare.main(["--out", str(tmp_path / "ds"), "--synthetic", "1", "--azimuth", "40", "10"])
   assert not os.path.exists(tmp_path / "ds")
+
+
+def test_window_starts_from_a_later_first_frame():
+  cfg = prepare.PrepareConfig(num_frames=4, stride=3, max_windows_per_sequence=3, first_frame=5)
+  assert prepare.window_starts(20, cfg) == [5, 8, 11]
+  assert prepare.window_starts(9, cfg) == [5]  # frames 5-8: one whole window
+  assert prepare.window_starts(8, cfg) == []  # no whole window from frame 5 on; nothing is padded
+  assert prepare.window_starts(3, cfg) == []
+
+
+def test_views_of_windows_from_the_first_frame(tmp_path):
+  """`views_per_window` K: K examples of each window, all on the source window that starts at its frame (from
+  `first_frame` on), each seen from its own camera and sampled anew; the first is the single-view example."""
+  base = dict(num_frames=4, stride=3, resolution=24, num_points=32, max_windows_per_sequence=2, seed=4,
+              first_frame=2)
+  seed, views = 31, 3
+  one, many = str(tmp_path / "one"), str(tmp_path / "many")
+  prepare.prepare(one, prepare.discover([], 1, seed), prepare.PrepareConfig(**base), progress=False)
+  cfg = prepare.PrepareConfig(**base, views_per_window=views)
+  prepare.prepare(many, prepare.discover([], 1, seed), cfg, progress=False)
+  single, multi = _records(_shards(one)[0]), _records(_shards(many)[0])
+  assert len(single) == 2 and len(multi) == 2 * views
+  for w, start in enumerate((2, 5)):
+    verts_TxVx3, faces, _ = _reference_window(seed, start, cfg)
+    group = multi[views * w:views * (w + 1)]
+    assert sorted(group[0]) == sorted(single[w])
+    for key in single[w]:
+      np.testing.assert_array_equal(group[0][key], single[w][key])
+    for rec in group:
+      for t in range(cfg.num_frames):
+        assert _point_triangle_distance(rec["trajectories"][t], verts_TxVx3[t][faces]).min(axis=1).max() < 1e-5
+    for a, b in ((0, 1), (0, 2), (1, 2)):
+      assert np.abs(group[a]["frames"].astype(int) - group[b]["frames"]).mean() > 1.0  # another camera
+      assert not np.allclose(group[a]["points"], group[b]["points"])  # other samples
+
+
+def test_a_shard_from_before_a_setting_existed_counts_as_made_with_its_default(tmp_path):
+  out = str(tmp_path / "ds")
+  items = prepare.discover([], 1, 3)
+  prepare.prepare(out, items, SMALL, progress=False)
+  sidecar = _shards(out)[0] + ".json"
+  with open(sidecar) as f:
+    meta = json.load(f)
+  for name in ("first_frame", "views_per_window"):
+    del meta["config"][name]
+  with open(sidecar, "w") as f:
+    json.dump(meta, f)
+  labels = [it.label for it in items]
+  assert prepare.shard_is_done(out, "train", 0, labels, SMALL)
+  assert not prepare.shard_is_done(out, "train", 0, labels, prepare.PrepareConfig(**{**SMALL.__dict__,
+                                                                                      "views_per_window": 2}))
+
+
+@pytest.mark.parametrize("flag, value, problem", [("--views", "0", "--views must be >= 1, got 0"),
+                                                  ("--first-frame", "-1", "--first-frame must be >= 0, got -1")])
+def test_bad_views_or_first_frame_are_refused(tmp_path, flag, value, problem):
+  out = str(tmp_path / "ds")
+  with pytest.raises(UserError, match=f"^{out}: {problem}$"):
+    prepare.main(["--out", out, "--synthetic", "1", flag, value])
+  assert not os.path.exists(out)
