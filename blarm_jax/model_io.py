@@ -58,16 +58,23 @@ def training_views(meta: dict) -> dict[str, tuple[float, float]]:
 
 
 def views_of_dataset(data_dir: str) -> dict[str, tuple[float, float]] | None:
-  """The camera band recorded in a prepared dataset's manifest, or None when there is no readable manifest."""
-  try:
-    with open(os.path.join(data_dir, "manifest.json")) as f:
-      config = json.load(f)["config"]
-    # A manifest written before the azimuth band existed was rendered from all azimuths.
-    return {"azimuth_deg": (float(config.get("azimuth_min", DEFAULT_AZIMUTH_BAND[0])),
-                            float(config.get("azimuth_max", DEFAULT_AZIMUTH_BAND[1]))),
-            "elevation_deg": (float(config["elevation_min"]), float(config["elevation_max"]))}
-  except (OSError, KeyError, TypeError, ValueError):
+  """The camera band recorded in a prepared dataset's manifest, or None when there is no readable manifest.
+
+  Of several folders separated by commas (one training set): the smallest band that holds all of theirs."""
+  bands = []
+  for folder in (d.strip() for d in data_dir.split(",") if d.strip()):
+    try:
+      with open(os.path.join(folder, "manifest.json")) as f:
+        config = json.load(f)["config"]
+      # A manifest written before the azimuth band existed was rendered from all azimuths.
+      bands.append({"azimuth_deg": (float(config.get("azimuth_min", DEFAULT_AZIMUTH_BAND[0])),
+                                    float(config.get("azimuth_max", DEFAULT_AZIMUTH_BAND[1]))),
+                    "elevation_deg": (float(config["elevation_min"]), float(config["elevation_max"]))})
+    except (OSError, KeyError, TypeError, ValueError):
+      return None
+  if not bands:
     return None
+  return {key: (min(b[key][0] for b in bands), max(b[key][1] for b in bands)) for key in bands[0]}
 
 
 def _with_defaults(defaults: Any, saved: Any) -> Any:

@@ -73,3 +73,13 @@ def test_benchmark_renders_from_the_given_band(azimuth):
 
   assert hits(azimuth) > 0.97
   assert hits(azimuth + 90.0) < 0.9
+
+
+def test_views_of_several_folders_are_the_band_that_holds_them_all(tmp_path):
+  for name, az, el in (("a", (-30.0, 20.0), (5.0, 25.0)), ("b", (-10.0, 45.0), (0.0, 10.0))):
+    os.makedirs(tmp_path / name)
+    prepare.write_manifest(str(tmp_path / name), prepare.PrepareConfig(
+        azimuth_min=az[0], azimuth_max=az[1], elevation_min=el[0], elevation_max=el[1]))
+  assert model_io.views_of_dataset(f"{tmp_path / 'a'},{tmp_path / 'b'}") == {
+      "azimuth_deg": (-30.0, 45.0), "elevation_deg": (0.0, 25.0)}
+  assert model_io.views_of_dataset(f"{tmp_path / 'a'},{tmp_path / 'missing'}") is None

@@ -1,6 +1,8 @@
 """The training input pipeline: prepared shards -> seeded, per-process, fixed-shape batches (grain).
 
 A prepared dataset is a folder with `manifest.json` and ArrayRecord shards (written by `blarm_jax.data.prepare`).
+Where a dataset is named, several folders separated by commas read as one: their shards, concatenated in order
+(e.g. many synthetic objects and a few real clips prepared with `--views`).
 Each record is one training example, an `.npz` byte string (no pickle) with
 
   frames        (T,H,W,3) uint8    the rendered video
@@ -70,6 +72,24 @@ def read_manifest(data_dir: str | os.PathLike) -> dict[str, Any]:
     if key not in manifest:
       raise UserError(f"manifest has no '{key}'", path)
   return manifest
+
+
+def data_dirs(spec: str | os.PathLike) -> list[str]:
+  """The folders of a dataset spec: one folder, or several separated by commas."""
+  dirs = [d.strip() for d in os.fspath(spec).split(",") if d.strip()]
+  if not dirs:
+    raise UserError(f"no dataset folder given ({os.fspath(spec)!r})")
+  return dirs
+
+
+def _sources(spec: str | os.PathLike, split: str) -> tuple[list[str], bool]:
+  """The shards of `split` in every folder of `spec`, and whether any of the folders has part labels."""
+  paths, labels_somewhere = [], False
+  for data_dir in data_dirs(spec):
+    manifest = read_manifest(data_dir)
+    paths += _shard_paths(data_dir, manifest, split)
+    labels_somewhere = labels_somewhere or _labels_somewhere(manifest)
+  return paths, labels_somewhere
 
 
 def shard_paths(data_dir: str | os.PathLike, split: str = "train") -> list[str]:
@@ -212,8 +232,8 @@ def make_dataset(
   if not 0 <= process_index < process_count:
     raise ValueError(f"process_index {process_index} is not in [0, {process_count})")
   import grain  # noqa: PLC0415
-  manifest = read_manifest(data_dir)
-  source = grain.sources.ArrayRecordDataSource(_shard_paths(data_dir, manifest, split))
+  paths, labels_somewhere = _sources(data_dir, split)
+  source = grain.sources.ArrayRecordDataSource(paths)
   stream = grain.MapDataset.source(source)
   if cfg.shuffle:
     stream = stream.shuffle(seed=cfg.seed)
@@ -221,7 +241,7 @@ def make_dataset(
   num_global_batches = len(stream) // cfg.batch_size
   local_batch = cfg.batch_size // process_count
   ds = grain.MapDataset.range(num_global_batches * local_batch)
-  ds = ds.map(_ReadExample(stream, cfg, process_index, process_count, _labels_somewhere(manifest)))
+  ds = ds.map(_ReadExample(stream, cfg, process_index, process_count, labels_somewhere))
   ds = ds.batch(local_batch, drop_remainder=True)
   it_ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=2, prefetch_buffer_size=4))
   if cfg.num_workers > 0:
@@ -237,8 +257,7 @@ def make_iterator(data_dir, cfg: PipelineConfig, **kwargs) -> Iterator[dict[str,
 def load_split(data_dir: str | os.PathLike, split: str, limit: int | None = None) -> list[dict[str, np.ndarray]]:
   """All examples of a (small) split in stored order, e.g. the held-out split for periodic evaluation."""
   import grain  # noqa: PLC0415
-  manifest = read_manifest(data_dir)
-  source = grain.sources.ArrayRecordDataSource(_shard_paths(data_dir, manifest, split))
+  paths, labels_somewhere = _sources(data_dir, split)
+  source = grain.sources.ArrayRecordDataSource(paths)
   n = len(source) if limit is None else min(limit, len(source))
-  labels_somewhere = _labels_somewhere(manifest)
   return [_complete(decode_example(source[i]), labels_somewhere) for i in range(n)]

@@ -10,7 +10,8 @@ from blarm_jax.system import SystemConfig
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
-  train_dir: str = ""  # a prepared dataset (python -m blarm_jax.data.prepare); its 'train' split
+  # a prepared dataset (python -m blarm_jax.data.prepare), or several separated by commas: their 'train' splits
+  train_dir: str = ""
   eval_dir: str = ""  # a prepared dataset whose 'eval' split is scored periodically ("" = train_dir)
   batch_size: int = 8  # global, over all devices and hosts
   num_points: int = 1024  # sampled surface points per example (<= stored); queries and supervision

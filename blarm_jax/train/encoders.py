@@ -278,8 +278,8 @@ def for_training(cfg: Any, batch: Mapping[str, Any]) -> tuple[nn.Module | None, 
   from blarm_jax.data import pipeline  # pylint: disable=g-import-not-at-top
 
   s, data_dir = cfg.system, cfg.data.train_dir
-  record = pipeline.read_manifest(data_dir).get("features") or {}
-  _check_cached(s, batch, record, data_dir)
+  for folder in pipeline.data_dirs(data_dir):
+    _check_cached(s, batch, pipeline.read_manifest(folder).get("features") or {}, folder)
   hint = "cache them with `python -m blarm_jax.features` and set data.use_cached_features=True"
   if "video_tokens" not in batch:
     if s.video_encoder == "precomputed":

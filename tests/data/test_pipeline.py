@@ -245,3 +245,30 @@ def test_evaluation_view_is_the_first_points_with_exact_frames(stored):
   assert cached["points"].shape == src["points"].shape
   with pytest.raises(ValueError, match="exceeds the 10 points"):
     pipeline.evaluation_view(src, N + 1, use_cached_features=False)
+
+
+def test_several_folders_read_as_one_dataset(tmp_path):
+  """"a,b": the examples of a's shards then b's, in order; labels completed across folders; eval splits likewise."""
+  labelled = [_example(i) for i in range(4)]
+  unlabelled = [_example(i, with_labels=False) for i in range(4, 7)]
+  a = _write(tmp_path / "a", [labelled[:2], labelled[2:]])
+  b = _write(tmp_path / "b", [unlabelled])
+  cfg = pipeline.PipelineConfig(batch_size=7, shuffle=False, brightness=0.0, contrast=0.0)
+  batch = next(pipeline.make_iterator(f"{a}, {b}", cfg))
+  assert _ids(batch) == list(range(7))
+  stored = labelled + unlabelled
+  for row, e in enumerate(stored):
+    for k in ("frames", "points", "trajectories"):
+      np.testing.assert_array_equal(batch[k][row], e[k], err_msg=k)
+  np.testing.assert_array_equal(batch["part_labels"][:4], np.stack([e["part_labels"] for e in labelled]))
+  np.testing.assert_array_equal(batch["part_labels"][4:], -1)
+  # Shuffled, one epoch still holds every example of both folders once.
+  shuffled = pipeline.PipelineConfig(batch_size=7, num_epochs=1, seed=3)
+  assert sorted(_ids(next(pipeline.make_iterator(f"{b},{a}", shuffled)))) == list(range(7))
+  a_eval = _write(tmp_path / "a", [labelled[:1]], split="eval")
+  b_eval = _write(tmp_path / "b", [unlabelled[:2]], split="eval")
+  assert [int(e["points"][0, 0]) for e in pipeline.load_split(f"{b_eval},{a_eval}", "eval")] == [4, 5, 0]
+  with pytest.raises(UserError, match="not a prepared dataset"):
+    pipeline.make_iterator(f"{a},{tmp_path / 'missing'}", cfg)
+  with pytest.raises(UserError, match="no dataset folder given"):
+    pipeline.make_iterator(" , ", cfg)
