@@ -17,6 +17,7 @@ import flax.serialization
 import jax
 import numpy as np
 
+from blarm_jax.data import pipeline
 from blarm_jax.errors import UserError
 from blarm_jax.io import atomic
 from blarm_jax.render.camera import DEFAULT_AZIMUTH_BAND, DEFAULT_ELEVATION_BAND
@@ -62,7 +63,7 @@ def views_of_dataset(data_dir: str) -> dict[str, tuple[float, float]] | None:
 
   Of several folders separated by commas (one training set): the smallest band that holds all of theirs."""
   bands = []
-  for folder in (d.strip() for d in data_dir.split(",") if d.strip()):
+  for folder in pipeline.data_dirs(data_dir):
     try:
       with open(os.path.join(folder, "manifest.json")) as f:
         config = json.load(f)["config"]

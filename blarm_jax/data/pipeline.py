@@ -75,15 +75,14 @@ def read_manifest(data_dir: str | os.PathLike) -> dict[str, Any]:
 
 
 def data_dirs(spec: str | os.PathLike) -> list[str]:
-  """The folders of a dataset spec: one folder, or several separated by commas."""
-  dirs = [d.strip() for d in os.fspath(spec).split(",") if d.strip()]
-  if not dirs:
-    raise UserError(f"no dataset folder given ({os.fspath(spec)!r})")
-  return dirs
+  """The folders of a dataset spec: one folder, or several separated by commas (none for an empty spec)."""
+  return [d.strip() for d in os.fspath(spec).split(",") if d.strip()]
 
 
 def _sources(spec: str | os.PathLike, split: str) -> tuple[list[str], bool]:
   """The shards of `split` in every folder of `spec`, and whether any of the folders has part labels."""
+  if not data_dirs(spec):
+    raise UserError(f"no dataset folder given ({os.fspath(spec)!r})")
   paths, labels_somewhere = [], False
   for data_dir in data_dirs(spec):
     manifest = read_manifest(data_dir)
