@@ -81,10 +81,11 @@ def data_dirs(spec: str | os.PathLike) -> list[str]:
 
 def _sources(spec: str | os.PathLike, split: str) -> tuple[list[str], bool]:
   """The shards of `split` in every folder of `spec`, and whether any of the folders has part labels."""
-  if not data_dirs(spec):
+  dirs = data_dirs(spec)
+  if not dirs:
     raise UserError(f"no dataset folder given ({os.fspath(spec)!r})")
   paths, labels_somewhere = [], False
-  for data_dir in data_dirs(spec):
+  for data_dir in dirs:
     manifest = read_manifest(data_dir)
     paths += _shard_paths(data_dir, manifest, split)
     labels_somewhere = labels_somewhere or _labels_somewhere(manifest)

@@ -12,7 +12,7 @@ from blarm_jax.system import SystemConfig
 class DataConfig:
   # a prepared dataset (python -m blarm_jax.data.prepare), or several separated by commas: their 'train' splits
   train_dir: str = ""
-  eval_dir: str = ""  # a prepared dataset whose 'eval' split is scored periodically ("" = train_dir)
+  eval_dir: str = ""  # dataset(s) as train_dir whose 'eval' split is scored periodically ("" = train_dir)
   batch_size: int = 8  # global, over all devices and hosts
   num_points: int = 1024  # sampled surface points per example (<= stored); queries and supervision
   num_workers: int = 0
