@@ -41,6 +41,7 @@ Exports (each written atomically, the whole folder renamed into place at the end
   against the exact blend of its bones plus, after the first window, the refit error against the predictions.
 - `preview.mp4` (H.264): the model's input frames | the animated mesh in its own appearance | the mesh colored by
   its dominant component (fixed palette), seen from an orbit camera.
+- `viewer.html`: the input frames and `animated_skinned.glb` side by side in a browser (`blarm_jax.io.viewer`).
 - `report.json`: the settings, the errors above and the seconds each stage took.
 """
 
@@ -62,7 +63,7 @@ import numpy as np
 
 from blarm_jax.errors import UserError, run_cli
 
-FORMATS = ("skinned", "morph", "frames", "npz", "preview")
+FORMATS = ("skinned", "morph", "frames", "npz", "preview", "viewer")
 SAMPLE_SEED = 0  # surface samples of the shape encoder: the same points for the same mesh, run after run
 DEFAULT_MODEL_FPS = 24.0
 DEFAULT_PREVIEW_VIEW = (30.0, 15.0)  # (azimuth, elevation) in degrees of the preview's orbit camera
@@ -594,6 +595,11 @@ def export_all(folder: str, anim: Animation, mesh: MeshInput, formats: Seq[str],
       video_io.write_mp4(os.path.join(folder, "preview.mp4"), frames, anim.fps)
     timed("preview", preview)
     written["preview"] = "preview.mp4"
+  if "viewer" in formats:  # after the skinned GLB, which the page shows
+    from blarm_jax.io.viewer import write_viewer
+    palette_Kx3 = component_palette(anim.weights.shape[1])
+    written["viewer"] = timed("viewer", lambda: write_viewer(folder, input_frames, anim.weights, palette_Kx3,
+                                                             fps=anim.fps))
   return written
 
 
@@ -661,7 +667,7 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
     report["seconds"]["total"] = round(time.perf_counter() - t_start, 4)
     report["cpu_seconds"]["total"] = round(time.process_time() - cpu_start, 4)
     atomic.write_text(os.path.join(folder, "report.json"), json.dumps(report, indent=1))
-  for key in ("skinned", "morph", "npz", "preview"):
+  for key in ("skinned", "morph", "npz", "preview", "viewer"):
     if key in written:
       log(f"wrote {os.path.join(out_dir, written[key])}")
   if "frames" in written:
@@ -676,7 +682,8 @@ def build_parser() -> argparse.ArgumentParser:
                   "skinning weights and writes the animated mesh.",
       epilog="Outputs in OUT: animated_skinned.glb (rigged), animated_morph.glb (one morph target per frame), "
              "mesh_00.glb... (one mesh per frame), animation.npz (transforms, weights, vertices), preview.mp4, "
-             "report.json. Errors print one line and exit with status 2; nothing is left half-written.")
+             "viewer.html (a page to look at them in a browser), report.json. Errors print one line and exit "
+             "with status 2; nothing is left half-written.")
   p.add_argument("--mesh", required=True, help="the static mesh to animate (.glb, .gltf, .obj or .ply); outputs "
                                                 "keep its vertex order, coordinates, texture and colors")
   p.add_argument("--video", required=True, help="a video file (.mp4, .mov, .avi, .webm) or a folder of frame "
