@@ -1,19 +1,21 @@
 # Set-up and entry points. `make test` and `make demo` do all of the set-up on a fresh machine:
-# Debian packages (EGL/Mesa for headless rendering, Node.js for the independent glTF checkers),
-# a virtual environment with the pinned Python dependencies, and the pinned npm test tools.
+# Debian packages (EGL/Mesa for headless rendering, Node.js for the independent glTF checkers, Chromium for the
+# viewer page's browser tests), a virtual environment with the pinned Python dependencies, the pinned npm packages,
+# and three.js copied from them into the package for the viewer page.
 
 PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-DEBIAN_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri
+DEBIAN_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri chromium
+THREE_ASSET := blarm_jax/assets/viewer/three.modules.json.gz
 CONFIG ?= experiments/configs/demo.py
 WORKDIR ?= workdirs/$(notdir $(basename $(CONFIG)))
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
 .PHONY: setup system-deps test demo train bench clean
 
-setup: system-deps $(STAMP) node_modules/.installed
+setup: system-deps $(STAMP) node_modules/.installed $(THREE_ASSET)
 
 system-deps:
 	@missing=""; for p in $(DEBIAN_PACKAGES); do \
@@ -35,6 +37,9 @@ node_modules/.installed: package.json package-lock.json
 	npm ci --no-audit --no-fund --silent
 	@touch $@
 
+$(THREE_ASSET): $(STAMP) node_modules/.installed blarm_jax/io/viewer.py
+	$(PY) -m blarm_jax.io.viewer node_modules/three --out $@
+
 test: setup
 	$(PY) -m pytest -q tests
 
@@ -45,4 +50,4 @@ train: setup
 	$(PY) -m blarm_jax.train --config $(CONFIG) --workdir $(WORKDIR)
 
 clean:
-	rm -rf $(VENV) node_modules out
+	rm -rf $(VENV) node_modules out $(THREE_ASSET)

@@ -8,6 +8,7 @@ The result folder is the demo's kind (the bundled Fox, textured, with a root and
 from __future__ import annotations
 
 import base64
+import gzip
 import json
 import os
 import re
@@ -284,10 +285,13 @@ def test_write_viewer_rejects_bad_input(tmp_path):
 def test_three_is_vendored_from_the_pinned_package():
   with open(os.path.join(REPO, "package-lock.json")) as f:
     pinned = json.load(f)["packages"]["node_modules/three"]["version"]
-  three = viewer.vendor_three(viewer.REPO_THREE) if os.path.isdir(viewer.REPO_THREE) else None
-  if three is None:
+  if os.path.isfile(viewer.THREE_ASSET):  # the package's copy (make setup) is of the pinned version
+    with gzip.open(viewer.THREE_ASSET) as f:
+      assert json.load(f)["version"] == pinned
+  if not os.path.isdir(viewer.REPO_THREE):
     pytest.skip("node_modules/three is not installed")
-  assert three["version"] == pinned
+  three = viewer.vendor_three(viewer.REPO_THREE)
+  assert three["version"] == pinned and "MIT" in three["license"]
   assert set(viewer.THREE_ENTRIES) <= set(three["modules"])
   for name, source in three["modules"].items():  # every import names a module of the map
     for spec in re.findall(r"""^\s*(?:import|export)[^'"]*?from\s*['"]([^'"]+)['"]""", source, re.M):

@@ -36,7 +36,7 @@ VIEWER_NAME = "viewer.html"
 SKINNED_NAME = "animated_skinned.glb"
 ASSET_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets", "viewer")
 THREE_ASSET = os.path.join(ASSET_DIR, "three.modules.json.gz")
-REPO_THREE = os.path.join(os.path.dirname(os.path.dirname(ASSET_DIR)), os.pardir, "node_modules", "three")
+REPO_THREE = os.path.normpath(os.path.join(ASSET_DIR, os.pardir, os.pardir, os.pardir, "node_modules", "three"))
 # The modules the page imports, by the names it imports them under, and their files in the three package.
 THREE_ENTRIES = {
     "three": "build/three.module.js",
