@@ -72,7 +72,7 @@ def test_demo_video_is_rendered_like_the_training_windows(tiny_demo, gltf_dir):
   assert frames.shape == (18, it.TINY_SIZE, it.TINY_SIZE, 3) and fps == pytest.approx(24.0)
   assert np.abs(frames.astype(float) - expected).mean() < 4  # H.264 at crf 18
   assert (expected.min(axis=-1) < 200).mean() > 0.05  # the fox fills part of the frame
-  for name in ("animated_skinned.glb", "animated_morph.glb", "mesh_17.glb", "preview.mp4"):
+  for name in ("animated_skinned.glb", "animated_morph.glb", "mesh_17.glb", "preview.mp4", "viewer.html"):
     assert os.path.isfile(os.path.join(out, name))
 
 

@@ -305,3 +305,16 @@ def test_view_cli_errors_are_one_line(tmp_path):
                           env=env, timeout=60)
     assert done.returncode == 2
     assert len(done.stderr.strip().splitlines()) == 1 and done.stderr.startswith("error: ")
+
+
+def test_a_rig_too_large_to_embed_is_named_not_embedded(result, monkeypatch):
+  size = os.path.getsize(os.path.join(result["folder"], "animated_skinned.glb"))
+  monkeypatch.setattr(viewer, "MAX_EMBEDDED_BYTES", size - 1)
+  data = viewer.viewer_data(result["folder"], result["frames"], None, None, fps=FPS)
+  assert data["glb"] is None and [m["file"] for m in data["missing"]] == ["animated_skinned.glb"]
+  assert "too large" in data["missing"][0]["why"]
+  monkeypatch.setattr(viewer, "MAX_EMBEDDED_BYTES", size)
+  data = viewer.viewer_data(result["folder"], result["frames"], None, None, fps=FPS)
+  assert data["missing"] == []
+  with open(os.path.join(result["folder"], "animated_skinned.glb"), "rb") as f:
+    assert base64.b64decode(data["glb"]) == f.read()

@@ -43,6 +43,7 @@ THREE_ENTRIES = {
     "three/addons/loaders/GLTFLoader.js": "examples/jsm/loaders/GLTFLoader.js",
     "three/addons/controls/OrbitControls.js": "examples/jsm/controls/OrbitControls.js",
 }
+MAX_EMBEDDED_BYTES = 128 * 2**20  # a larger animated_skinned.glb stays out of the page (browsers choke on it)
 SILHOUETTE_RGBA = (230, 30, 120, 120)  # the fitted silhouette drawn over the video frame
 _SPECIFIER = re.compile(r"""(\bfrom\s*|\bimport\s*\(?\s*)(['"])([^'"\n]+)\2""")
 
@@ -150,7 +151,11 @@ def viewer_data(folder: str, frames_TxHxWx3: np.ndarray, weights_VxK: np.ndarray
                           "frames": [_png_data_url(f) for f in frames], "glb": None, "missing": [],
                           "weightColors": None, "components": [], "fit": None}
   skinned = os.path.join(folder, SKINNED_NAME)
-  if os.path.isfile(skinned):
+  if os.path.isfile(skinned) and os.path.getsize(skinned) > MAX_EMBEDDED_BYTES:
+    data["missing"].append({"file": SKINNED_NAME, "why": (
+        f"the animated rig, but at {os.path.getsize(skinned) / 2**20:.0f} MiB it is too large to embed in this page "
+        f"(at most {MAX_EMBEDDED_BYTES // 2**20} MiB); open it in Blender or another glTF viewer.")})
+  elif os.path.isfile(skinned):
     with open(skinned, "rb") as f:
       data["glb"] = base64.b64encode(f.read()).decode("ascii")
   else:
