@@ -11,7 +11,7 @@ access be checked here.
 
 What is read:
 - .glb (binary chunk) and .gltf with data: URIs or external files next to it. URIs that leave the asset's folder
-  (`../`, absolute paths, other schemes) are refused.
+  (`../`, absolute paths, other schemes, links that resolve outside it) are refused.
 - The node hierarchy of the default scene (TRS or matrix), every mesh instance and primitive in scene order
   (depth first, a node's primitives before its children). Triangles, strips and fans are kept (strips and fans
   become triangles); points and lines are skipped.
@@ -35,6 +35,13 @@ Time sampling (`fps=None`): a clip whose keys all lie on one regular grid of at 
 at its key rate, so frames land on the keys; any other clip at 24 frames per second. The default range is the
 clip's [first key, last key] over all its samplers, both ends included. A file without animations gives one frame:
 the rest pose.
+
+Hostile files: every size the file states is checked against the bytes that back it before anything is allocated;
+what nothing backs (an accessor without a bufferView, the frame count of a clip's time span, mesh instances, morph
+targets, joints and channels multiplied by frames) is bounded by the budgets of `blarm_jax.io.limits`
+(`MAX_ZERO_ACCESSOR_VALUES`, `MAX_FRAMES`, `MAX_BAKE_VALUES`, `MAX_JSON_DEPTH`), and a file past one is refused
+with one line naming the element. `read_gltf(..., max_frames=1)` samples only the first frame, whatever the clip's
+length.
 """
 
 from __future__ import annotations
@@ -53,6 +60,7 @@ import numpy as np
 import scipy.sparse
 
 from blarm_jax.errors import UserError
+from blarm_jax.io import limits
 
 DEFAULT_FPS = 24.0
 
@@ -162,7 +170,7 @@ def read_gltf(
   def run() -> AnimatedMesh:
     chosen = doc.choose_clip(clip)
     if explicit_T is None:
-      times_T, rate = _frame_times(doc, chosen, fps, start, end)
+      times_T, rate = _frame_times(doc, chosen, fps, start, end, max_frames=max_frames)
     else:
       times_T, rate = explicit_T, _frame_times(doc, None, fps, None, None)[1]
     return _bake(doc, chosen, times_T[:max_frames], rate)
@@ -212,10 +220,7 @@ class _Document:
     self.bin_chunk: bytes | None = None
     self.is_glb = data[:4] == _GLB_MAGIC
     text = self._split_glb(data) if self.is_glb else self._decode_text(data)
-    try:
-      raw = json.loads(text)
-    except json.JSONDecodeError as e:
-      raise UserError(f"not valid glTF JSON ({e})", self.path) from None
+    raw = limits.parse_json(text, self.path, "glTF JSON")
     if not isinstance(raw, dict):
       raise UserError("glTF JSON must be an object", self.path)
     self.gltf = _View(raw)
@@ -288,12 +293,21 @@ class _Document:
     rel = urllib.parse.unquote(uri)
     if rel.startswith(("/", "\\")) or os.path.isabs(rel):
       raise UserError(f"{what} has the absolute URI '{uri}'; only paths inside the asset's folder are read", self.path)
+    if "\0" in rel:
+      raise UserError(f"{what} has a URI with a NUL character", self.path)
     norm = os.path.normpath(rel.replace("\\", "/"))
     if norm == ".." or norm.startswith(".." + os.sep) or norm.startswith("../"):
       raise UserError(f"{what} has URI '{uri}', which leaves the asset's folder", self.path)
-    return os.path.join(self.folder, norm)
+    file = os.path.join(self.folder, norm)
+    # Where the path lands after every link is followed must still be inside the folder.
+    folder_real = os.path.realpath(self.folder)
+    if os.path.commonpath([os.path.realpath(file), folder_real]) != folder_real:
+      raise UserError(f"{what} has URI '{uri[:80]}', which resolves (through a link) outside the asset's folder",
+                      self.path)
+    return file
 
-  def uri_bytes(self, uri: str, what: str) -> bytes:
+  def uri_bytes(self, uri: str, what: str, max_bytes: int | None = None) -> bytes:
+    """The bytes a URI names (at most `max_bytes + 1` of an external file: enough to tell it holds more)."""
     if uri.startswith("data:"):
       header, sep, payload = uri.partition(",")
       if not sep:
@@ -308,22 +322,22 @@ class _Document:
     if not os.path.isfile(file):
       raise UserError(f"{what} refers to '{uri}', which does not exist next to the file", self.path)
     with open(file, "rb") as f:
-      return f.read()
+      return f.read(-1 if max_bytes is None else max_bytes + 1)
 
   def buffer(self, index: int, what: str) -> bytes:
     if index in self._buffers:
       return self._buffers[index]
     buf = self.item(self.gltf.buffers, index, what)
     label = f"buffer {index}"
+    declared = buf.byteLength
+    if not isinstance(declared, int) or declared < 0:
+      raise UserError(f"{label} has an invalid byteLength {declared!r}", self.path)
     if buf.uri is None:
       if not self.is_glb or index != 0 or self.bin_chunk is None:
         raise UserError(f"{label} has no uri and the file has no binary chunk to hold it", self.path)
       data = self.bin_chunk
     else:
-      data = self.uri_bytes(buf.uri, label)
-    declared = buf.byteLength
-    if not isinstance(declared, int) or declared < 0:
-      raise UserError(f"{label} has an invalid byteLength {declared!r}", self.path)
+      data = self.uri_bytes(buf.uri, label, max_bytes=declared)
     if len(data) < declared:
       raise UserError(f"{label} holds {len(data)} bytes but declares byteLength {declared}", self.path)
     self._buffers[index] = data[:declared]
@@ -364,6 +378,11 @@ class _Document:
     if not isinstance(count, int) or count < 0:
       raise UserError(f"{label} has an invalid count {count!r}", self.path)
     if acc.bufferView is None:
+      # Nothing in the file backs these zeros (sparse values may overwrite some): a budget bounds them.
+      numbers = count * int(np.prod(shape))
+      if numbers > limits.MAX_ZERO_ACCESSOR_VALUES:
+        raise UserError(f"{label} has no bufferView and count {count}: {numbers} zeros are more than the limit of "
+                        f"{limits.MAX_ZERO_ACCESSOR_VALUES}", self.path)
       values = np.zeros((count,) + shape, dtype)
     else:
       view, stride = self.buffer_view(acc.bufferView, label)
@@ -512,7 +531,7 @@ def _checked(path: str, fn: Any) -> Any:
   """Runs `fn`; members of the wrong JSON type (a string for a count, ...) become one clear UserError."""
   try:
     return fn()
-  except (TypeError, ValueError, AttributeError, IndexError, KeyError) as e:
+  except (TypeError, ValueError, AttributeError, IndexError, KeyError, OverflowError) as e:
     raise UserError(f"malformed glTF document ({type(e).__name__}: {e})", path) from None
 
 
@@ -558,7 +577,8 @@ def _regular_rate(times: np.ndarray) -> float | None:
 
 
 def _frame_times(doc: _Document, clip: Clip | None, fps: float | None, start: float | None,
-                 end: float | None) -> tuple[np.ndarray, float]:
+                 end: float | None, max_frames: int | None = None) -> tuple[np.ndarray, float]:
+  """The sample times of a clip (the first `max_frames` of them), within `limits.MAX_FRAMES`."""
   if fps is not None and not (np.isfinite(fps) and fps > 0):
     raise UserError(f"fps must be a positive number, got {fps}", doc.path)
   if clip is None:
@@ -570,8 +590,14 @@ def _frame_times(doc: _Document, clip: Clip | None, fps: float | None, start: fl
   if not (np.isfinite(start) and np.isfinite(end)) or end < start:
     raise UserError(f"time range [{start}, {end}] is empty or not finite", doc.path)
   # The small slack keeps a last key stored in float32 from falling just short of the grid.
-  count = int(np.floor((end - start) * fps + 1e-3)) + 1
-  return start + np.arange(count, dtype=np.float64) / fps, float(fps)
+  frames = np.floor((end - start) * fps + 1e-3) + 1
+  if max_frames is not None:
+    frames = min(frames, max_frames)
+  if not frames <= limits.MAX_FRAMES:
+    raise UserError(
+        f"animation {clip.index} '{clip.name}': [{start:g}, {end:g}] s at {fps:g} fps is {frames:.4g} frames, more "
+        f"than the limit of {limits.MAX_FRAMES}; choose a shorter range (start, end) or a lower fps", doc.path)
+  return start + np.arange(int(frames), dtype=np.float64) / fps, float(fps)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -683,6 +709,7 @@ def _evaluate_clip(doc: _Document, clip: Clip, times_T: np.ndarray) -> dict[int,
   anim = doc.gltf.animations[clip.index]
   result: dict[int, _NodeAnimation] = {}
   widths = {"translation": 3, "rotation": 4, "scale": 3}
+  sampled_numbers = 0
   for c, channel in enumerate(anim.channels or []):
     what = f"animation {clip.index} channel {c}"
     target = channel.target
@@ -713,6 +740,8 @@ def _evaluate_clip(doc: _Document, clip: Clip, times_T: np.ndarray) -> dict[int,
             f"{' (cubic splines need 3 per key)' if per_key == 3 else ''}", doc.path)
     if key_times.size == 0:
       continue
+    sampled_numbers += times_T.size * values.shape[1]
+    _check_budget(doc, sampled_numbers, f"{what}: {c + 1} channels x {times_T.size} frames")
     sampled = _evaluate_sampler(key_times, values, interpolation, times_T, target.path == "rotation")
     setattr(result.setdefault(target.node, _NodeAnimation()), target.path, sampled)
   return result
@@ -736,7 +765,9 @@ def _scene_order(doc: _Document) -> tuple[list[int], list[int]]:
   for i, node in enumerate(nodes):
     for child in node.children or []:
       doc.item(nodes, child, f"node {i} child")
-      if parent[child] != -1 or child == i:
+      if child == i:
+        raise UserError(f"node {i} lists itself as its own child (the node graph must be a forest)", doc.path)
+      if parent[child] != -1:
         raise UserError(f"node {child} has more than one parent (the node graph must be a forest)", doc.path)
       parent[child] = i
   scenes = doc.gltf.scenes or []
@@ -759,12 +790,18 @@ def _scene_order(doc: _Document) -> tuple[list[int], list[int]]:
     order.append(i)
     stack.extend(reversed(nodes[i].children or []))
   # A node graph with a cycle has nodes whose parent chain never reaches -1; find them for a clear error.
+  # Each parent chain is walked once (linear time, however long the chains of a hostile file are).
+  state = [0] * len(nodes)  # 0: not yet walked, 1: on the chain being walked, 2: reaches a root
   for i in range(len(nodes)):
-    j, steps = i, 0
-    while j != -1 and steps <= len(nodes):
-      j, steps = parent[j], steps + 1
-    if j != -1:
-      raise UserError(f"node {i} lies on a cycle of the node hierarchy", doc.path)
+    chain, j = [], i
+    while j != -1 and state[j] == 0:
+      state[j] = 1
+      chain.append(j)
+      j = parent[j]
+    if j != -1 and state[j] == 1:
+      raise UserError(f"node {j} lies on a cycle of the node hierarchy", doc.path)
+    for k in chain:
+      state[k] = 2
   return order, parent
 
 
@@ -895,6 +932,8 @@ def _read_primitive(doc: _Document, node_index: int, mesh_index: int, p_index: i
 
   deltas = None
   if prim.targets:
+    _check_budget(doc, len(prim.targets) * num_verts * 3, f"{what}: {len(prim.targets)} morph targets of {num_verts} "
+                  "vertices")
     deltas = np.zeros((len(prim.targets), num_verts, 3))
     for k, target in enumerate(prim.targets):
       index = target.POSITION
@@ -942,6 +981,34 @@ def _per_vertex(doc: _Document, values: np.ndarray, num_verts: int, what: str) -
   return values
 
 
+def _check_budget(doc: _Document, numbers: int, what: str) -> None:
+  """Refuses work whose size nothing in the file backs (it multiplies counts) past `limits.MAX_BAKE_VALUES`."""
+  if numbers > limits.MAX_BAKE_VALUES:
+    raise UserError(f"{what} are {numbers} numbers to compute, more than the limit of {limits.MAX_BAKE_VALUES}",
+                    doc.path)
+
+
+def _primitive_numbers(prim: _Primitive) -> int:
+  """How many numbers one mesh instance holds (its per-instance arrays)."""
+  arrays = [prim.positions_Vx3, prim.faces_Fx3, prim.deltas_KxVx3, prim.joints_VxI, prim.weights_VxI,
+            prim.colors_Vx4, *prim.uv_sets.values()]
+  return sum(a.size for a in arrays if a is not None)
+
+
+def _num_moving_nodes(parent: list[int], animation: dict[int, Any]) -> int:
+  """How many nodes have a per-frame world transform: the animated ones and everything below them."""
+  moving: list[bool | None] = [None] * len(parent)
+  for i in range(len(parent)):
+    chain, j = [], i
+    while j != -1 and moving[j] is None:
+      chain.append(j)
+      j = parent[j]
+    above = moving[j] if j != -1 else False
+    for k in reversed(chain):
+      above = moving[k] = above or k in animation
+  return sum(moving)
+
+
 def _morph_weights(doc: _Document, node_index: int, mesh: Any, num_targets: int,
                    anim: _NodeAnimation | None) -> np.ndarray:
   """(1|T, K) morph weights: animated, else the node's, else the mesh's defaults, else zeros."""
@@ -953,8 +1020,12 @@ def _morph_weights(doc: _Document, node_index: int, mesh: Any, num_targets: int,
   if weights is None:
     return np.zeros((1, num_targets))
   w = np.asarray(weights, dtype=np.float64).reshape(-1)
-  if w.size != num_targets or not np.all(np.isfinite(w)):
-    raise UserError(f"node {node_index}: {w.size} morph weights for {num_targets} morph targets", doc.path)
+  node = doc.gltf.nodes[node_index]
+  owner = f"node {node_index}" if node.weights is not None else f"mesh {node.mesh}"
+  if w.size != num_targets:
+    raise UserError(f"{owner}: {w.size} morph weights for {num_targets} morph targets", doc.path)
+  if not np.all(np.isfinite(w)):
+    raise UserError(f"{owner}: morph weight {int(np.flatnonzero(~np.isfinite(w))[0])} is NaN or infinite", doc.path)
   return w[None]
 
 
@@ -975,6 +1046,7 @@ def _skin_vertices(doc: _Document, prim: _Primitive, skin_index: int, world: lis
     ibm = ibm[:num_joints].astype(np.float64)
   else:
     ibm = np.broadcast_to(np.eye(4), (num_joints, 4, 4))
+  _check_budget(doc, num_times * num_joints * 16, f"{what}: {num_joints} joints x {num_times} frames")
   joint_world = np.stack([np.broadcast_to(world[j], (num_times, 4, 4)) for j in joint_nodes], axis=1)
   joint_TxJx3x4 = np.matmul(joint_world, ibm)[:, :, :3, :]
 
@@ -1015,10 +1087,13 @@ def _skin_vertices(doc: _Document, prim: _Primitive, skin_index: int, world: lis
 def _bake(doc: _Document, clip: Clip | None, times_T: np.ndarray, fps: float) -> AnimatedMesh:
   order, parent = _scene_order(doc)
   animation = _evaluate_clip(doc, clip, times_T) if clip is not None else {}
-  world = _world_matrices(doc, parent, animation)
   num_times = times_T.size
+  moving = _num_moving_nodes(parent, animation)
+  _check_budget(doc, moving * num_times * 16, f"{moving} animated nodes x {num_times} frames")
+  world = _world_matrices(doc, parent, animation)
 
   prims: list[_Primitive] = []
+  baked_numbers = 0
   for node_index in order:
     node = doc.gltf.nodes[node_index]
     if node.mesh is None:
@@ -1028,6 +1103,10 @@ def _bake(doc: _Document, clip: Clip | None, times_T: np.ndarray, fps: float) ->
       read = _read_primitive(doc, node_index, node.mesh, p_index, prim)
       if read is not None:
         prims.append(read)
+        # Instances of one mesh share its accessors but not what is baked: bound the sum over all of them.
+        baked_numbers += num_times * read.positions_Vx3.size + _primitive_numbers(read)
+        _check_budget(doc, baked_numbers, f"{len(prims)} mesh instances x {num_times} frames (node {node_index} "
+                      f"mesh {node.mesh})")
   if not prims:
     raise UserError("the file has no triangle meshes in its scene", doc.path)
 
@@ -1116,6 +1195,7 @@ def _decode_texture(doc: _Document, texture_index: int) -> np.ndarray | None:
   else:
     doc.notes.append(f"{what} has neither a bufferView nor a uri; texture dropped")
     return None
+  limits.check_image_size(data, what, doc.path)
   decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
   if decoded is None:
     doc.notes.append(f"{what} could not be decoded; texture dropped")
