@@ -595,7 +595,8 @@ def _frame_times(doc: _Document, clip: Clip | None, fps: float | None, start: fl
     frames = min(frames, max_frames)
   if not frames <= limits.MAX_FRAMES:
     raise UserError(
-        f"animation {clip.index} '{clip.name}': [{start:g}, {end:g}] s at {fps:g} fps is {frames:.4g} frames, more "
+        f"animation {clip.index} '{clip.name}': [{start:g}, {end:g}] s at {fps:g} fps is "
+        f"{int(frames) if frames < 1e15 else f'{frames:.3g}'} frames, more "
         f"than the limit of {limits.MAX_FRAMES}; choose a shorter range (start, end) or a lower fps", doc.path)
   return start + np.arange(int(frames), dtype=np.float64) / fps, float(fps)
 
@@ -709,8 +710,11 @@ def _evaluate_clip(doc: _Document, clip: Clip, times_T: np.ndarray) -> dict[int,
   anim = doc.gltf.animations[clip.index]
   result: dict[int, _NodeAnimation] = {}
   widths = {"translation": 3, "rotation": 4, "scale": 3}
+  channels = anim.channels or []
+  _check_budget(doc, len(channels) * times_T.size * 3, f"animation {clip.index}: {len(channels)} channels x "
+                f"{times_T.size} frames")
   sampled_numbers = 0
-  for c, channel in enumerate(anim.channels or []):
+  for c, channel in enumerate(channels):
     what = f"animation {clip.index} channel {c}"
     target = channel.target
     if target is None or target.node is None or target.path not in ("translation", "rotation", "scale", "weights"):
@@ -808,13 +812,14 @@ def _scene_order(doc: _Document) -> tuple[list[int], list[int]]:
 def _local_matrices(doc: _Document, index: int, anim: _NodeAnimation | None) -> np.ndarray:
   """A node's local transform: (1, 4, 4) when static, (T, 4, 4) when animated."""
   node = doc.gltf.nodes[index]
-  if node.matrix is not None and anim is None:
+  if node.matrix is not None:
     m = np.asarray(node.matrix, dtype=np.float64)
     if m.size != 16 or not np.all(np.isfinite(m)):
       raise UserError(f"node {index}: matrix must hold 16 finite numbers", doc.path)
+  if node.matrix is not None and anim is None:
     return m.reshape(4, 4).T[None]  # column-major
   if node.matrix is not None:
-    t, q, s = _decompose(np.asarray(node.matrix, dtype=np.float64).reshape(4, 4).T)
+    t, q, s = _decompose(m.reshape(4, 4).T)
   else:
     t = _vector(doc, node.translation, [0.0, 0.0, 0.0], f"node {index} translation")
     q = _vector(doc, node.rotation, [0.0, 0.0, 0.0, 1.0], f"node {index} rotation")
@@ -1034,9 +1039,10 @@ def _skin_vertices(doc: _Document, prim: _Primitive, skin_index: int, world: lis
   skin = doc.item(doc.gltf.skins, skin_index, f"node {prim.node} skin")
   what = f"skin {skin_index}"
   joint_nodes = list(skin.joints or [])
+  num_joints = len(joint_nodes)
+  _check_budget(doc, num_times * num_joints * 16, f"{what}: {num_joints} joints x {num_times} frames")
   for j in joint_nodes:
     doc.item(doc.gltf.nodes, j, f"{what} joint")
-  num_joints = len(joint_nodes)
   if num_joints == 0:
     raise UserError(f"{what} has no joints", doc.path)
   if skin.inverseBindMatrices is not None:
@@ -1046,7 +1052,6 @@ def _skin_vertices(doc: _Document, prim: _Primitive, skin_index: int, world: lis
     ibm = ibm[:num_joints].astype(np.float64)
   else:
     ibm = np.broadcast_to(np.eye(4), (num_joints, 4, 4))
-  _check_budget(doc, num_times * num_joints * 16, f"{what}: {num_joints} joints x {num_times} frames")
   joint_world = np.stack([np.broadcast_to(world[j], (num_times, 4, 4)) for j in joint_nodes], axis=1)
   joint_TxJx3x4 = np.matmul(joint_world, ibm)[:, :, :3, :]
 
