@@ -322,7 +322,10 @@ class _Document:
     if not os.path.isfile(file):
       raise UserError(f"{what} refers to '{uri}', which does not exist next to the file", self.path)
     with open(file, "rb") as f:
-      return f.read(-1 if max_bytes is None else max_bytes + 1)
+      if max_bytes is None:
+        return f.read()
+      # A declared length far past the file's own must not size the read.
+      return f.read(min(max_bytes, os.fstat(f.fileno()).st_size) + 1)
 
   def buffer(self, index: int, what: str) -> bytes:
     if index in self._buffers:

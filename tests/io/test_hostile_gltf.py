@@ -95,13 +95,15 @@ def _set(path: str, value) -> Callable[[dict], None]:
   return mutate
 
 
-def _external(uri: str, make: Callable[[pathlib.Path, bytes], None] | None = None):
+def _external(uri: str, make: Callable[[pathlib.Path, bytes], None] | None = None, byte_length: int | None = None):
   """A case whose buffer is an external file named by `uri`; `make(folder, blob)` lays out the files first."""
   def write(folder: pathlib.Path) -> pathlib.Path:
     doc, blob = _asset()
     (folder.parent / "outside.bin").write_bytes(blob)
     if make is not None:
       make(folder, blob)
+    if byte_length is not None:
+      doc["buffers"][0]["byteLength"] = byte_length
     doc["buffers"][0]["uri"] = uri
     return _write_gltf(folder / "case.gltf", doc, blob)
   return write
@@ -122,6 +124,10 @@ def _raw(text: bytes):
     path.write_bytes(text)
     return path
   return write
+
+
+def _inside(folder: pathlib.Path, blob: bytes) -> None:
+  (folder / "data.bin").write_bytes(blob)
 
 
 def _link_outside(folder: pathlib.Path, blob: bytes) -> None:
@@ -240,6 +246,7 @@ REFUSED = {
     "file_scheme_uri": (_external("file:///etc/passwd"), "not a relative path"),
     "https_uri": (_external("https://example.com/a.bin"), "not a relative path"),
     "missing_uri_file": (_external("gone.bin"), "does not exist"),
+    "external_byte_length_2_62": (_external("data.bin", _inside, byte_length=2 ** 62), "declares byteLength 4611686018427387904"),
     "nul_in_uri": (_external("a%00.bin"), "NUL"),
     "link_to_a_file_outside": (_external("link.bin", _link_outside), "link", "outside the asset's folder"),
     "link_to_a_folder_outside": (_external("up/outside.bin", _folder_link_outside), "outside the asset's folder"),
