@@ -5,6 +5,10 @@ A model bundle is a folder with
   params.msgpack   the system's parameters (flax.serialization, float32)
 It is what `python -m blarm_jax.infer --checkpoint` reads; a training workdir (with `config.json` and orbax
 `checkpoints/`) is accepted as well and its latest checkpoint is used.
+
+A damaged or hostile bundle gets one error line: config.json is read within the JSON limits of
+`blarm_jax.io.limits`, and params.msgpack is read only when its size is about what the config's parameters need
+(float32, plus the serialization's small overhead), so neither file can make the loader allocate more than that.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import numpy as np
 
 from blarm_jax.data import pipeline
 from blarm_jax.errors import UserError
-from blarm_jax.io import atomic
+from blarm_jax.io import atomic, limits
 from blarm_jax.render.camera import DEFAULT_AZIMUTH_BAND, DEFAULT_ELEVATION_BAND
 from blarm_jax.system import SystemConfig, build_system
 from blarm_jax.train.typed_config import ConfigError, from_config, to_dict
@@ -65,13 +69,12 @@ def views_of_dataset(data_dir: str) -> dict[str, tuple[float, float]] | None:
   bands = []
   for folder in pipeline.data_dirs(data_dir):
     try:
-      with open(os.path.join(folder, "manifest.json")) as f:
-        config = json.load(f)["config"]
+      config = limits.read_json_file(os.path.join(folder, "manifest.json"), "manifest")["config"]
       # A manifest written before the azimuth band existed was rendered from all azimuths.
       bands.append({"azimuth_deg": (float(config.get("azimuth_min", DEFAULT_AZIMUTH_BAND[0])),
                                     float(config.get("azimuth_max", DEFAULT_AZIMUTH_BAND[1]))),
                     "elevation_deg": (float(config["elevation_min"]), float(config["elevation_max"]))})
-    except (OSError, KeyError, TypeError, ValueError):
+    except (UserError, KeyError, TypeError, ValueError):
       return None
   if not bands:
     return None
@@ -114,15 +117,14 @@ def load_model(path: str | None = None) -> tuple[SystemConfig, Any, dict]:
     raise UserError("no such model folder", path)
   if not os.path.isfile(cfg_path):
     raise UserError("not a model bundle or training workdir (no config.json)", path)
-  try:
-    with open(cfg_path) as f:
-      meta = json.load(f)
-  except (OSError, json.JSONDecodeError) as e:
-    raise UserError(f"unreadable config ({e})", cfg_path) from None
+  meta = limits.read_json_file(cfg_path, "model config")
+  if not isinstance(meta, dict):
+    raise UserError("the model config is not a JSON object", cfg_path)
   params_path = os.path.join(path, "params.msgpack")
   if os.path.isfile(params_path):
     system_cfg = _system_config(meta, cfg_path)
     template = _abstract_params(system_cfg)
+    _check_params_size(template, params_path)
     try:
       with open(params_path, "rb") as f:
         state = flax.serialization.msgpack_restore(f.read())
@@ -134,6 +136,15 @@ def load_model(path: str | None = None) -> tuple[SystemConfig, Any, dict]:
   if os.path.isdir(os.path.join(path, "checkpoints")):
     return _load_workdir(path, meta)
   raise UserError("holds neither params.msgpack nor checkpoints/", path)
+
+
+def _check_params_size(template: Any, path: str) -> None:
+  """Refuses a parameter file far larger than the config's parameters (float32) need, before reading it."""
+  needed = sum(int(np.prod(leaf.shape)) * 4 for leaf in jax.tree.leaves(template))
+  size = os.path.getsize(path)
+  # msgpack adds a few dozen bytes per array (its path and header); twice the size plus 1 MiB is ample.
+  if size > 2 * needed + (1 << 20):
+    raise UserError(f"the file has {size} bytes, the config's parameters need about {needed}", path)
 
 
 def _check_shapes(template, params, path):

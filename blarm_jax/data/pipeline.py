@@ -24,19 +24,24 @@ process `p` of `P` reads rows `p*B/P .. (p+1)*B/P - 1` of each global batch, so 
 process order gives the single-process batch. Augmentation is seeded by (seed, stream position), so it too does not
 depend on the process count. Each example carries its stream position as `example_index`. The iterator's
 `get_state()` / `set_state()` restore the exact position, which the training checkpoints save.
+
+Damaged or hostile shards: every array header of a record is checked against the bytes the record holds before
+anything is allocated (and a record decodes to at most `limits.MAX_EXAMPLE_BYTES`); manifests are read within the
+JSON limits of `blarm_jax.io.limits`. Each failure is one UserError.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import io
-import json
 import os
+import zipfile
 from typing import TYPE_CHECKING, Any, Iterator, Mapping
 
 import numpy as np
 
 from blarm_jax.errors import UserError
+from blarm_jax.io import limits
 
 if TYPE_CHECKING:
   import grain  # imported where used: it pulls in jax, which data-preparation workers have no use for
@@ -54,20 +59,43 @@ def encode_example(example: Mapping[str, np.ndarray]) -> bytes:
   return buf.getvalue()
 
 
-def decode_example(record: bytes) -> dict[str, np.ndarray]:
-  with np.load(io.BytesIO(record), allow_pickle=False) as z:
-    return {k: z[k] for k in z.files}
+def decode_example(record: bytes, source: str | None = None) -> dict[str, np.ndarray]:
+  """The arrays of one record; a damaged one (or one whose headers claim more than it holds) is a UserError."""
+  try:
+    _check_record(record)
+    with np.load(io.BytesIO(record), allow_pickle=False) as z:
+      return {k: z[k] for k in z.files}
+  except UserError as e:
+    raise UserError(f"not a readable prepared example ({e.problem})", source) from None
+  except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
+    raise UserError(f"not a readable prepared example ({type(e).__name__}: {e})", source) from None
+
+
+def _check_record(record: bytes) -> None:
+  """Every member's .npy header asks for no more bytes than the member holds, and the whole within the budget."""
+  with zipfile.ZipFile(io.BytesIO(record)) as archive:
+    members = archive.infolist()
+    total = sum(m.file_size for m in members)
+    if total > limits.MAX_EXAMPLE_BYTES:
+      raise UserError(f"its arrays are {total} bytes, more than the limit of {limits.MAX_EXAMPLE_BYTES}")
+    for member in members:
+      with archive.open(member) as f:
+        version = np.lib.format.read_magic(f)
+        shape, _, dtype = (np.lib.format.read_array_header_1_0(f) if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0(f))
+      needed = int(np.prod(shape, dtype=object)) * dtype.itemsize
+      if needed > member.file_size:
+        raise UserError(f"array {member.filename} declares shape {shape} ({needed} bytes), the record holds "
+                        f"{member.file_size}")
 
 
 def read_manifest(data_dir: str | os.PathLike) -> dict[str, Any]:
   path = os.path.join(data_dir, MANIFEST)
   if not os.path.isfile(path):
     raise UserError(f"not a prepared dataset (no {MANIFEST}); run `python -m blarm_jax.data.prepare` first", data_dir)
-  try:
-    with open(path) as f:
-      manifest = json.load(f)
-  except (OSError, json.JSONDecodeError) as e:
-    raise UserError(f"unreadable manifest ({e})", path) from None
+  manifest = limits.read_json_file(path, "manifest")
+  if not isinstance(manifest, dict):
+    raise UserError("the manifest is not a JSON object", path)
   for key in ("shards", "num_examples"):
     if key not in manifest:
       raise UserError(f"manifest has no '{key}'", path)

@@ -8,6 +8,10 @@ from the bottom, are flipped on load.
 
 Surface samples carry their face index and barycentric coordinates, so one sampling of the first frame can be
 carried to every frame of an animation (`interpolate_barycentric`): the trajectories of the paper's training loss.
+
+Hostile files: an OBJ/PLY/OFF/STL file larger than `limits.MAX_MESH_BYTES` is refused, and so is a PLY whose header
+declares more elements than its bytes can hold (checked before trimesh sizes anything by it); a glTF file gives only
+its first frame, whatever the length of its clip.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import numpy as np
 import scipy.sparse
 
 from blarm_jax.errors import UserError
+from blarm_jax.io import limits
 
 _GLTF_SUFFIXES = (".glb", ".gltf")
 _TRIMESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
@@ -63,8 +68,42 @@ def load_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, dict[str
   return _checked(path, verts_Vx3, faces_Fx3), faces_Fx3.astype(np.int32), extras
 
 
+_PLY_BYTES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+def _check_ply_header(path: str, size: int) -> None:
+  """Refuses a PLY whose header declares more elements than the rest of the file can hold."""
+  with open(path, "rb") as f:
+    head = f.read(1 << 16)
+  if not head.startswith(b"ply") or b"end_header" not in head:
+    return  # trimesh reports what is wrong with it
+  header, _, _ = head.partition(b"end_header")
+  lines = header.decode("latin-1").splitlines()
+  binary = any(line.startswith("format binary") for line in lines)
+  elements: list[list] = []  # [name, count, smallest bytes per element]
+  for line in lines:
+    words = line.split()
+    if len(words) >= 3 and words[0] == "element" and words[2].isdigit():
+      elements.append([words[1], int(words[2]), 0])
+    elif len(words) >= 3 and words[0] == "property" and elements:
+      # A list costs at least its count; a scalar its type's size (in ASCII: at least one digit and a separator).
+      elements[-1][2] += _PLY_BYTES.get(words[2], 1) if binary else 2
+  body = size - len(header)
+  for name, count, per_element in elements:
+    if count * max(per_element, 1) > body:
+      raise UserError(f"the PLY header declares {count} {name} elements, more than its {body} bytes of data can "
+                      "hold", path)
+
+
 def _load_with_trimesh(path: str) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
   import trimesh
+
+  size = os.path.getsize(path)
+  if size > limits.MAX_MESH_BYTES:
+    raise UserError(f"the file has {size} bytes, more than the limit of {limits.MAX_MESH_BYTES} for a mesh", path)
+  if path.lower().endswith(".ply"):
+    _check_ply_header(path, size)
 
   try:
     # process=False and maintain_order keep every vertex where the file put it (no merging, no dropping).

@@ -4,6 +4,11 @@ Frames are `(T, H, W, 3) uint8` RGB everywhere. Video files (mp4, mov, avi, webm
 frame folders hold one image per frame (png, jpg, ...), ordered naturally (`frame_2` before `frame_10`); a single
 image file is a one-frame video. RGBA frames keep their alpha through `read_frames_with_alpha`. Previews are
 written as H.264 (libx264, yuv420p) mp4 files that browsers play, atomically.
+
+Bounded memory whatever a file declares (`blarm_jax.io.limits`): an image or a video stream of more than
+`MAX_IMAGE_PIXELS` pixels is refused before it is decoded, and reading stops with one error line once a video or a
+frame folder passes `MAX_FRAMES` frames or `MAX_VIDEO_BYTES` decoded bytes (the frame count a container declares is
+never used to size anything).
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ import cv2
 import numpy as np
 
 from blarm_jax.errors import UserError
-from blarm_jax.io import atomic
+from blarm_jax.io import atomic, limits
 
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".webm", ".mkv", ".m4v")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
@@ -45,6 +50,7 @@ def _read_image(path: str) -> tuple[np.ndarray, np.ndarray | None]:
     data = np.fromfile(path, dtype=np.uint8)
   except OSError as e:
     raise UserError(f"cannot read frame ({e.strerror})", path) from None
+  limits.check_image_size(data.tobytes(), "the image", path)
   image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
   if image is None:
     raise UserError("not a readable image", path)
@@ -64,9 +70,14 @@ def _read_image(path: str) -> tuple[np.ndarray, np.ndarray | None]:
 def _read_folder(folder: str, files: list[str], max_frames: int | None):
   if max_frames is not None:
     files = files[:max_frames]
+  if len(files) > limits.MAX_FRAMES:
+    raise UserError(f"{len(files)} frames, more than the limit of {limits.MAX_FRAMES}", folder)
   frames, alphas = [], []
   for file in files:
     rgb, alpha = _read_image(file)
+    if not frames and rgb.nbytes * len(files) > limits.MAX_VIDEO_BYTES:
+      raise UserError(f"{len(files)} frames of {rgb.shape[1]}x{rgb.shape[0]} are {rgb.nbytes * len(files)} bytes "
+                      f"decoded, more than the limit of {limits.MAX_VIDEO_BYTES}", folder)
     if frames and rgb.shape != frames[0].shape:
       raise UserError(f"frame size {rgb.shape[1]}x{rgb.shape[0]} differs from the first frame's "
                       f"{frames[0].shape[1]}x{frames[0].shape[0]}", file)
@@ -86,6 +97,18 @@ def _reason(error: Exception) -> str:
   return getattr(error, "strerror", None) or type(error).__name__
 
 
+def _check_video_budget(width: int, height: int, num_frames: int, decoded_bytes: int, path: str) -> None:
+  """Refuses the next decoded frame of a video once it passes the budgets of `limits`."""
+  if width * height > limits.MAX_IMAGE_PIXELS:
+    raise UserError(f"a frame is {width}x{height} pixels, more than the limit of {limits.MAX_IMAGE_PIXELS}", path)
+  if num_frames > limits.MAX_FRAMES:
+    raise UserError(f"the video has more than {limits.MAX_FRAMES} frames (the limit); cut it to the part to use",
+                    path)
+  if decoded_bytes + width * height * 3 > limits.MAX_VIDEO_BYTES:
+    raise UserError(f"the video decodes to more than {limits.MAX_VIDEO_BYTES} bytes after {num_frames - 1} frames "
+                    "(the limit); cut it to the part to use", path)
+
+
 def _read_video_file(path: str, max_frames: int | None):
   try:
     container = av.open(path)
@@ -97,14 +120,20 @@ def _read_video_file(path: str, max_frames: int | None):
     stream = container.streams.video[0]
     rate = stream.average_rate or stream.guessed_rate or stream.base_rate
     fps = float(rate) if rate else DEFAULT_FOLDER_FPS
+    width, height = stream.codec_context.width or 0, stream.codec_context.height or 0
+    if width * height > limits.MAX_IMAGE_PIXELS:
+      raise UserError(f"the video is {width}x{height} pixels, more than the limit of {limits.MAX_IMAGE_PIXELS}", path)
     pix_fmt = stream.codec_context.pix_fmt
     has_alpha = False
     if pix_fmt:
       fmt = av.VideoFormat(pix_fmt)
       has_alpha = len(fmt.components) in (2, 4) and not fmt.has_palette
     frames, alphas = [], []
+    decoded_bytes = 0
     try:
       for frame in container.decode(stream):
+        _check_video_budget(frame.width, frame.height, len(frames) + 1, decoded_bytes, path)
+        decoded_bytes += frame.width * frame.height * 3
         if has_alpha:
           rgba = frame.to_ndarray(format="rgba")
           frames.append(np.ascontiguousarray(rgba[..., :3]))
