@@ -89,38 +89,36 @@ def test_image_frame_past_the_pixel_limit(tmp_path):
     video_io.read_video(path)
 
 
-def test_frame_folder_past_the_frame_and_byte_limits(tmp_path, monkeypatch):
-  folder = _frames_folder(tmp_path / "frames", 5)
-  assert video_io.read_video(folder)[0].shape == (5, 8, 8, 3)
+@pytest.mark.parametrize("kind", ["frame folder", "video file"])
+def test_frame_and_byte_limits(tmp_path, monkeypatch, kind):
+  """Reading stops with one line once the frames pass `MAX_FRAMES` or their decoded bytes `MAX_VIDEO_BYTES`."""
+  if kind == "frame folder":
+    path, height, width = str(_frames_folder(tmp_path / "frames", 5)), 8, 8
+    too_many, too_large = "5 frames, more than the limit of 4", "5 frames of 8x8 are 960 bytes decoded"
+  else:
+    path, height, width = str(tmp_path / "v.mp4"), 32, 48
+    video_io.write_mp4(path, it.synthetic_frames(5, height, width), 24.0)
+    too_many, too_large = "more than 4 frames", "decodes to more than 13824 bytes after 3 frames"
+  assert video_io.read_video(path)[0].shape == (5, height, width, 3)
   monkeypatch.setattr(limits, "MAX_FRAMES", 4)
-  with pytest.raises(UserError, match="5 frames, more than the limit of 4"):
-    video_io.read_video(folder)
-  with pytest.raises(UserError, match="5 frames, more than the limit of 4"):
-    video_io.read_masks(folder)
-  assert video_io.read_video(folder, max_frames=4)[0].shape[0] == 4
+  for read in (video_io.read_video, video_io.read_masks):
+    with pytest.raises(UserError, match=too_many) as info:
+      read(path)
+    assert info.value.path == path
+  assert video_io.read_video(path, max_frames=4)[0].shape[0] == 4
   monkeypatch.setattr(limits, "MAX_FRAMES", 100)
-  monkeypatch.setattr(limits, "MAX_VIDEO_BYTES", 4 * 8 * 8 * 3)
-  with pytest.raises(UserError, match="5 frames of 8x8 are 960 bytes decoded"):
-    video_io.read_video(folder)
+  monkeypatch.setattr(limits, "MAX_VIDEO_BYTES", 3 * height * width * 3)
+  with pytest.raises(UserError, match=too_large):
+    video_io.read_video(path)
 
 
-def test_video_past_the_pixel_frame_and_byte_limits(tmp_path, monkeypatch):
+def test_video_past_the_pixel_limit(tmp_path, monkeypatch):
   path = str(tmp_path / "v.mp4")
-  video_io.write_mp4(path, it.synthetic_frames(6, 32, 48), 24.0)
-  assert video_io.read_video(path)[0].shape == (6, 32, 48, 3)
+  video_io.write_mp4(path, it.synthetic_frames(2, 32, 48), 24.0)
   monkeypatch.setattr(limits, "MAX_IMAGE_PIXELS", 32 * 48 - 1)
   with pytest.raises(UserError, match="the video is 48x32 pixels, more than the limit") as info:
     video_io.read_video(path)
   assert info.value.path == path
-  monkeypatch.setattr(limits, "MAX_IMAGE_PIXELS", 1 << 26)
-  monkeypatch.setattr(limits, "MAX_FRAMES", 5)
-  with pytest.raises(UserError, match="more than 5 frames"):
-    video_io.read_video(path)
-  assert video_io.read_video(path, max_frames=5)[0].shape[0] == 5
-  monkeypatch.setattr(limits, "MAX_FRAMES", 100)
-  monkeypatch.setattr(limits, "MAX_VIDEO_BYTES", 3 * 32 * 48 * 3)
-  with pytest.raises(UserError, match="decodes to more than 13824 bytes after 3 frames"):
-    video_io.read_video(path)
 
 
 # ------------------------------------------------------------------------------------------------------ shards
