@@ -4,7 +4,7 @@ Run by `test_fuzz_gltf.py` under an address-space cap. Each case ends as a loade
 mesh), or as a `UserError`; anything else (another exception, a case past its time, an open of a file outside the
 case's folder) is written to the JSON report as a failure, with the mutations that made the case.
 
-  python gltf_fuzz_worker.py ASSET_DIR WORK_DIR REPORT --seed S --cases N [--case-seconds T]
+  python gltf_fuzz_worker.py ASSET_DIR WORK_DIR REPORT --seed S --cases N [--case-seconds T] [--address-space B]
 """
 
 from __future__ import annotations
@@ -267,7 +267,10 @@ def main(argv=None) -> int:
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--cases", type=int, default=1000)
   p.add_argument("--case-seconds", type=float, default=10.0)
+  p.add_argument("--address-space", type=int, default=None, help="bytes: RLIMIT_AS for this process")
   args = p.parse_args(argv)
+  if args.address_space is not None:  # set before the reader is imported: everything it does runs under the cap
+    resource.setrlimit(resource.RLIMIT_AS, (args.address_space, args.address_space))
 
   from blarm_jax.errors import UserError
   from blarm_jax.io import gltf, limits
@@ -366,7 +369,8 @@ def main(argv=None) -> int:
                        "outcome": outcome})
   report = {"seed": args.seed, "cases": args.cases, "seconds": time.perf_counter() - began, **counts,
             "failures": failures,
-            "max_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            "max_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "address_space": resource.getrlimit(resource.RLIMIT_AS)[0]}
   with open(args.report, "w") as f:
     json.dump(report, f, indent=1)
   return 0

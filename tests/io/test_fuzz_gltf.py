@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import resource
 import subprocess
 import sys
 
@@ -23,10 +22,6 @@ REPO = pathlib.Path(__file__).resolve().parents[2]
 ADDRESS_SPACE_CAP = 4 << 30  # bytes: what the budgets of blarm_jax.io.limits must fit in
 CASES_PER_WORKER = 1500
 SEEDS = (17, 18)  # one worker per seed, run side by side
-
-
-def _cap_memory() -> None:
-  resource.setrlimit(resource.RLIMIT_AS, (ADDRESS_SPACE_CAP, ADDRESS_SPACE_CAP))
 
 
 def test_fuzzed_gltf_files_load_or_fail_with_one_line(gltf_dir, tmp_path):
@@ -38,14 +33,15 @@ def test_fuzzed_gltf_files_load_or_fail_with_one_line(gltf_dir, tmp_path):
     work.mkdir()
     report = work / "report.json"
     cmd = [sys.executable, str(WORKER), str(gltf_dir), str(work), str(report), "--seed", str(seed),
-           "--cases", str(CASES_PER_WORKER)]
-    proc = subprocess.Popen(cmd, env=env, preexec_fn=_cap_memory, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+           "--cases", str(CASES_PER_WORKER), "--address-space", str(ADDRESS_SPACE_CAP)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     workers.append((proc, report))
   reports = []
   for proc, report in workers:
     out, _ = proc.communicate(timeout=400)
     assert proc.returncode == 0, out.decode()[-3000:]
     reports.append(json.loads(report.read_text()))
+  assert all(r["address_space"] == ADDRESS_SPACE_CAP for r in reports)
   failures = [f for r in reports for f in r["failures"]]
   assert not failures, json.dumps(failures[:10], indent=1)
   loaded = sum(r["loaded"] for r in reports)
