@@ -22,11 +22,19 @@ import shutil
 import sys
 import tempfile
 import time
-from typing import Any, Callable, Sequence as Seq
+from collections.abc import Sequence
+from typing import Any, Callable
 
 import numpy as np
 
+from blarm_jax import infer
+from blarm_jax.data.sequence import load_sequence
 from blarm_jax.errors import UserError, run_cli
+from blarm_jax.io import atomic, export, video as video_io
+from blarm_jax.model_io import DEFAULT_VIEWS
+from blarm_jax.render import camera as cam
+from blarm_jax.render.renderer import Renderer
+from blarm_jax.runner import Runner
 
 EXAMPLE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "examples", "Fox.glb")
 CLIP = "Walk"
@@ -38,8 +46,6 @@ FOV_DEG = 40.0
 def demo_view(seed: int = VIEW_SEED, views: dict | None = None) -> tuple[float, float]:
   """The seeded (azimuth, elevation) of the demo camera, drawn as the training renders draw theirs: uniformly in
   the model's band (`model_io.training_views`; default: all azimuths, elevations -10..45 degrees)."""
-  from blarm_jax.model_io import DEFAULT_VIEWS
-
   views = DEFAULT_VIEWS if views is None else views
   rng = np.random.default_rng(seed)
   return float(rng.uniform(*views["azimuth_deg"])), float(rng.uniform(*views["elevation_deg"]))
@@ -47,13 +53,9 @@ def demo_view(seed: int = VIEW_SEED, views: dict | None = None) -> tuple[float, 
 
 def render_input_video(seq, size: int, view: tuple[float, float]) -> tuple[np.ndarray, float]:
   """Frames `(T, size, size, 3) uint8` of the sequence, and the camera distance, as `data.prepare` renders."""
-  from blarm_jax.data.prepare import framing_distance
-  from blarm_jax.render import camera as cam
-  from blarm_jax.render.renderer import Renderer
-
   normalized = seq.normalized()
   azimuth, elevation = view
-  distance = framing_distance(normalized.vertices.reshape(-1, 3), azimuth, elevation, FOV_DEG)
+  distance = cam.framing_distance(normalized.vertices.reshape(-1, 3), azimuth, elevation, FOV_DEG)
   camera = cam.orbit(azimuth, elevation, distance, target=(0.0, 0.0, 0.0), fov_deg=FOV_DEG)
   frames, _ = Renderer(size, size).render_sequence(normalized.vertices, normalized.faces, camera,
                                                    vertex_colors=normalized.vertex_colors, uv=normalized.uv,
@@ -69,19 +71,16 @@ def mean_error_percent(pred_TxVx3: np.ndarray, gt_TxVx3: np.ndarray, diagonal: f
 
 def run_demo(out_dir: str = os.path.join("out", "demo"), *, checkpoint: str | None = None, clip: str = CLIP,
              max_frames: int = MAX_FRAMES, seed: int = VIEW_SEED, preview_size: int = 256,
-             log: Callable[[str], None] = print, predictor=None) -> dict[str, Any]:
+             log: Callable[[str], None] = print, runner: Runner | None = None) -> dict[str, Any]:
   """Renders the example, runs the inference into `out_dir` (replacing it) and returns the summary it writes."""
-  from blarm_jax import infer
-  from blarm_jax.io import atomic, export, gltf, video as video_io
-
   t_start = time.perf_counter()
-  if predictor is None:
-    predictor = infer.Predictor.from_checkpoint(checkpoint)
-  fps = predictor.fps
-  seq = gltf.load_sequence(EXAMPLE, clip=clip, fps=fps)
+  if runner is None:
+    runner = Runner.from_checkpoint(checkpoint)
+  fps = runner.fps
+  seq = load_sequence(EXAMPLE, clip=clip, fps=fps)
   seq = seq.window(0, max_frames)
-  view = demo_view(seed, predictor.views)
-  frames, distance = render_input_video(seq, predictor.config.image_size, view)
+  view = demo_view(seed, runner.views)
+  frames, distance = render_input_video(seq, runner.config.image_size, view)
   out_dir = os.path.abspath(out_dir)
   os.makedirs(os.path.dirname(out_dir), exist_ok=True)
   with tempfile.TemporaryDirectory(prefix=".demo-inputs.", dir=os.path.dirname(out_dir)) as staging:
@@ -92,7 +91,7 @@ def run_demo(out_dir: str = os.path.join("out", "demo"), *, checkpoint: str | No
                            uv=seq.uv, texture=seq.texture, name="fox")
     log(f"rendered {seq.num_frames} frames of '{clip}' at {fps:g} fps, {frames.shape[1]} px, azimuth {view[0]:.1f}, "
         f"elevation {view[1]:.1f} degrees")
-    report = infer.run(mesh_path, video_path, out_dir, predictor=predictor, overwrite=True,
+    report = infer.run(mesh_path, video_path, out_dir, runner=runner, overwrite=True,
                        preview_size=preview_size, preview_view=view, log=log)
     for name in ("input.mp4", "input_mesh.glb"):
       with atomic.atomic_path(os.path.join(out_dir, name)) as tmp:
@@ -129,7 +128,7 @@ def run_demo(out_dir: str = os.path.join("out", "demo"), *, checkpoint: str | No
   return summary
 
 
-def main(argv: Seq[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
   p = argparse.ArgumentParser(prog="python -m blarm_jax.demo", description=__doc__.split("\n")[0])
   p.add_argument("--out", default=os.path.join("out", "demo"), help="output folder (replaced; default out/demo)")
   p.add_argument("--checkpoint", default=None, help="model bundle or training workdir (default: the bundled one)")

@@ -43,15 +43,20 @@ import os
 import sys
 from typing import Any, Iterator, Sequence as Seq
 
+from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+import numpy as np
+from tqdm import tqdm
 
+from blarm_jax.backbones import frozen, partfield
+from blarm_jax.backbones.dinov3 import DINOv3Config, target_size
+from blarm_jax.backbones.triposg import TripoSGShapeEncoder
 from blarm_jax.data import pipeline, prepare
+from blarm_jax.data.sequence import Sequence, load_sequence
 from blarm_jax.errors import UserError, run_cli
-from blarm_jax.io import atomic
-from blarm_jax.train import encoders
+from blarm_jax.io import atomic, gltf
 
 TOKEN_DTYPES = ("float16", "float32")
 
@@ -78,24 +83,22 @@ def describe(cfg: FeatureConfig) -> dict[str, Any]:
   record: dict[str, Any] = {"token_dtype": cfg.token_dtype, "compute_dtype": cfg.compute_dtype,
                             "frames_kept": bool(cfg.keep_frames or not cfg.dinov3)}
   if cfg.dinov3:
-    folder = encoders.check_folder(cfg.dinov3, "dinov3", "--dinov3")
-    encoders.check_dinov3_variant(folder, cfg.dinov3_variant)
-    from blarm_jax.backbones.dinov3 import DINOv3Config, target_size  # pylint: disable=g-import-not-at-top
+    folder = frozen.check_folder(cfg.dinov3, "dinov3", "--dinov3")
+    frozen.check_dinov3_variant(folder, cfg.dinov3_variant)
     raw = json.loads((folder / "config.json").read_text(encoding="utf-8"))
     patch = DINOv3Config.from_hf_json(folder / "config.json").patch_size
     side = target_size(cfg.image_size, cfg.image_size, patch, cfg.image_size)[0] // patch
     record["video"] = {"encoder": "dinov3", "path": os.path.abspath(folder),
-                       "config_sha256": encoders.config_sha256(folder, "dinov3"),
+                       "config_sha256": frozen.config_sha256(folder, "dinov3"),
                        "hidden_size": raw.get("hidden_size"), "num_layers": raw.get("num_hidden_layers"),
                        "patch_size": patch, "image_size": cfg.image_size, "grid_hw": [side, side]}
   if cfg.triposg:
-    folder = encoders.check_folder(cfg.triposg, "triposg", "--triposg")
-    raw = json.loads(encoders.triposg_config_path(folder).read_text(encoding="utf-8"))
-    from blarm_jax.backbones.triposg import TripoSGShapeEncoder  # pylint: disable=g-import-not-at-top
+    folder = frozen.check_folder(cfg.triposg, "triposg", "--triposg")
+    raw = json.loads(frozen.triposg_config_path(folder).read_text(encoding="utf-8"))
     defaults = {f.name: f.default for f in dataclasses.fields(TripoSGShapeEncoder) if f.name in
                 ("features", "num_tokens", "seed", "input_scale")}
     record["shape"] = {"encoder": "triposg", "path": os.path.abspath(folder),
-                       "config_sha256": encoders.config_sha256(folder, "triposg"),
+                       "config_sha256": frozen.config_sha256(folder, "triposg"),
                        "width": raw.get("latent_channels"), **defaults}
   if cfg.partfield:
     if not os.path.isdir(cfg.partfield):
@@ -147,12 +150,12 @@ class _Encoders:
     token_dtype = np.dtype(cfg.token_dtype)
     self.video = self.shape = None
     if cfg.dinov3:
-      video_module, params = encoders.open_dinov3(cfg.dinov3, image_size=cfg.image_size,
+      video_module, params = frozen.open_dinov3(cfg.dinov3, image_size=cfg.image_size,
                                                   variant=cfg.dinov3_variant, dtype=dtype, field="--dinov3")
       video_vars = jax.device_put({"params": params}, replicated)
       self.video = functools.partial(_encode_video, video_module, video_vars, dtype=token_dtype)
     if cfg.triposg:
-      shape_module, params = encoders.open_triposg(cfg.triposg, dtype=dtype, field="--triposg")
+      shape_module, params = frozen.open_triposg(cfg.triposg, dtype=dtype, field="--triposg")
       shape_vars = jax.device_put({"params": params}, replicated)
       self.shape = functools.partial(_encode_shape, shape_module, shape_vars, dtype=token_dtype)
 
@@ -184,16 +187,13 @@ class _PartField:
     if not os.path.isfile(label):
       raise UserError("source mesh of the dataset not found (run from the folder data preparation ran in)", label)
     if ext == ".npz":
-      from blarm_jax.data.sequence import Sequence  # pylint: disable=g-import-not-at-top
       seq = Sequence.load_npz(label)
     else:
-      from blarm_jax.io import gltf  # pylint: disable=g-import-not-at-top
-      seq = gltf.load_sequence(label, clip=0 if gltf.list_clips(label) else None, fps=self.prepare_cfg.fps)
+      seq = load_sequence(label, clip=0 if gltf.list_clips(label) else None, fps=self.prepare_cfg.fps)
     return seq.faces, seq.num_vertices
 
   def _features(self, label: str):
     if label not in self._cache:
-      from blarm_jax.backbones import partfield  # pylint: disable=g-import-not-at-top
       stem = os.path.splitext(os.path.basename(label))[0]
       names = (f"part_feat_{stem}_0.npy", f"{stem}.npy")
       found = [os.path.join(self.folder, n) for n in names if os.path.isfile(os.path.join(self.folder, n))]
@@ -204,7 +204,6 @@ class _PartField:
     return self._cache[label]
 
   def at_points(self, label: str, example: dict[str, np.ndarray], record_path: str) -> np.ndarray:
-    from blarm_jax.backbones import partfield  # pylint: disable=g-import-not-at-top
     features, faces_Fx3 = self._features(label)
     face_index_N = example["face_index"]
     if face_index_N.max(initial=0) >= len(faces_Fx3):
@@ -218,7 +217,6 @@ class _PartField:
 
 
 def _read_shard(path: str) -> list[dict[str, np.ndarray]]:
-  from array_record.python.array_record_module import ArrayRecordReader  # pylint: disable=g-import-not-at-top
   reader = ArrayRecordReader(path)
   try:
     return [pipeline.decode_example(r) for r in reader.read_all()]
@@ -249,7 +247,6 @@ def _encode_shard(src_path: str, dst_path: str, label_of: list[str], cfg: Featur
       raise UserError(f"the examples have no {key!r}" + (" (prepare the dataset again: older preparations did not "
                                                           "store it)" if key != "frames" else ""), src_path)
   key_counts: dict[str, int] = {}
-  from array_record.python.array_record_module import ArrayRecordWriter  # pylint: disable=g-import-not-at-top
   with atomic.atomic_path(dst_path) as tmp:
     writer = ArrayRecordWriter(tmp, "group_size:1")
     for run in _batches(examples, encs.batch_size):
@@ -319,7 +316,6 @@ def cache_features(data_dir: str, out_dir: str, cfg: FeatureConfig, progress: bo
     if not done:
       todo.append((shard, src, dst))
   encs = _Encoders(cfg) if todo else None
-  from tqdm import tqdm  # pylint: disable=g-import-not-at-top
   for shard, src, dst in tqdm(todo, desc="features", unit="shard", disable=not progress, file=sys.stderr):
     label_of = (_sidecar(src) or {}).get("inputs", [])
     key_counts = _encode_shard(src, dst, label_of, cfg, encs, part)
@@ -365,7 +361,7 @@ def main(argv: Seq[str] | None = None) -> int:
   p.add_argument("--data", required=True, help="a prepared dataset (python -m blarm_jax.data.prepare)")
   p.add_argument("--out", required=True, help="the new dataset folder with cached features")
   p.add_argument("--dinov3", default="", help="DINOv3 checkpoint folder (config.json + model.safetensors)")
-  p.add_argument("--dinov3-variant", default="", help=f"refuse other sizes: one of {sorted(encoders.DINOV3_VARIANTS)}")
+  p.add_argument("--dinov3-variant", default="", help=f"refuse other sizes: one of {sorted(frozen.DINOV3_VARIANTS)}")
   p.add_argument("--triposg", default="", help="TripoSG folder (holding vae/) or its vae/ folder")
   p.add_argument("--partfield", default="", help="folder of PartField's per-mesh .npy outputs")
   p.add_argument("--batch", type=int, default=4, help="examples per encoder call")

@@ -50,7 +50,7 @@ class SystemConfig:
     num_points: surface points sampled for the shape encoder.
     dinov3_path: folder of the DINOv3 checkpoint for video_encoder "dinov3" (Hugging Face layout: config.json +
       model.safetensors); "" = not used (cached tokens only).
-    dinov3_variant: the DINOv3 the config expects, e.g. "vitl16" (`blarm_jax.train.encoders.DINOV3_VARIANTS`);
+    dinov3_variant: the DINOv3 the config expects, e.g. "vitl16" (`blarm_jax.backbones.frozen.DINOV3_VARIANTS`);
       a checkpoint or cached tokens of another size are refused; "" = any.
     triposg_path: folder of the TripoSG model (holding vae/) or its vae/ folder, for shape_encoder "triposg";
       "" = not used (cached tokens only).

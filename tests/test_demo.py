@@ -6,14 +6,15 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 
+import infer_testing as it
 import numpy as np
 import pytest
 
-import infer_testing as it
 from blarm_jax import demo, model_io
-from blarm_jax.data.prepare import framing_distance
-from blarm_jax.io import gltf, mesh as mesh_io, video as video_io
+from blarm_jax.data.sequence import load_sequence
+from blarm_jax.io import mesh as mesh_io, video as video_io
 from blarm_jax.render import camera as cam, render_sequence
 
 
@@ -37,7 +38,7 @@ def tiny_demo(tmp_path_factory):
 
 def test_demo_reports_errors_against_the_clip(tiny_demo, gltf_dir):
   out, summary = tiny_demo
-  truth = gltf.load_sequence(gltf_dir / "Fox.glb", clip="Walk", fps=24.0).vertices.astype(np.float64)
+  truth = load_sequence(gltf_dir / "Fox.glb", clip="Walk", fps=24.0).vertices.astype(np.float64)
   assert summary["num_frames"] == len(truth) == 18  # the whole Walk clip at 24 fps
   diag = np.linalg.norm(np.ptp(truth[0], axis=0))
   with np.load(os.path.join(out, "animation.npz")) as z:
@@ -63,8 +64,8 @@ def test_demo_video_is_rendered_like_the_training_windows(tiny_demo, gltf_dir):
   out, summary = tiny_demo
   view = summary["view"]
   assert 0 <= view["azimuth_deg"] < 360 and -10 <= view["elevation_deg"] <= 45
-  seq = gltf.load_sequence(gltf_dir / "Fox.glb", clip="Walk", fps=24.0).normalized()
-  distance = framing_distance(seq.vertices.reshape(-1, 3), view["azimuth_deg"], view["elevation_deg"], 40.0)
+  seq = load_sequence(gltf_dir / "Fox.glb", clip="Walk", fps=24.0).normalized()
+  distance = cam.framing_distance(seq.vertices.reshape(-1, 3), view["azimuth_deg"], view["elevation_deg"], 40.0)
   assert view["distance"] == pytest.approx(distance)
   camera = cam.orbit(view["azimuth_deg"], view["elevation_deg"], distance, fov_deg=40.0)
   expected, _ = render_sequence(seq.vertices, seq.faces, camera, width=it.TINY_SIZE, uv=seq.uv, texture=seq.texture)
@@ -76,10 +77,23 @@ def test_demo_video_is_rendered_like_the_training_windows(tiny_demo, gltf_dir):
     assert os.path.isfile(os.path.join(out, name))
 
 
+def _model_card_demo_errors() -> tuple[float, float]:
+  """(model, static) mean vertex errors in percent that the README's model card states for the demo."""
+  with open(os.path.join(it.REPO, "README.md")) as f:
+    text = " ".join(f.read().split())
+  match = re.search(r"On the demo \(Fox, \"Walk\", 18 frames\) its mean vertex error is ([0-9.]+)% of the "
+                    r"bounding-box diagonal against ([0-9.]+)% for the static mesh", text)
+  assert match, "the README's model card no longer states the demo's errors"
+  return float(match.group(1)), float(match.group(2))
+
+
 @pytest.mark.skipif(not os.path.isfile(os.path.join(model_io.BUNDLED_MODEL, "params.msgpack")),
                     reason="the bundled model is not installed")
-def test_demo_runs_with_the_bundled_model(tmp_path):
+def test_demo_with_the_bundled_model_scores_what_the_model_card_says(tmp_path):
   summary = demo.run_demo(str(tmp_path / "out"), preview_size=64, log=lambda s: None)
   assert summary["num_frames"] == 18
-  for key in ("model_error_percent", "static_error_percent", "skinned_topk_error_percent"):
-    assert np.isfinite(summary[key])
+  model, static = _model_card_demo_errors()
+  # The card rounds to two decimals, as the demo prints them.
+  assert round(summary["model_error_percent"], 2) == model
+  assert round(summary["static_error_percent"], 2) == static
+  assert np.isfinite(summary["skinned_topk_error_percent"])

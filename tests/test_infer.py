@@ -12,13 +12,17 @@ import os
 import shutil
 import subprocess
 
+import cv2
+import infer_testing as it
 import jax
 import numpy as np
 import pytest
 
-import infer_testing as it
-from blarm_jax import infer, model_io
-from blarm_jax.io import gltf, mesh as mesh_io, video as video_io
+from blarm_jax import geometry, infer, model_io
+from blarm_jax.io import animation, gltf, mesh as mesh_io, video as video_io
+from blarm_jax.io.inputs import model_frames, read_input_video
+from blarm_jax.render.preview import component_palette
+from blarm_jax.runner import Runner, SAMPLE_SEED
 from blarm_jax.system import build_system
 
 NODE = shutil.which("node")
@@ -43,7 +47,7 @@ def model(tmp_path_factory):
   apply = jax.jit(lambda p, *args: system.apply({"params": p}, *args))
   # Small vertex chunks: the Fox's 1728 vertices take 4 skinning calls, the last one padded.
   return {"bundle": bundle, "cfg": cfg, "params": params, "apply": apply,
-          "predictor": infer.Predictor.from_checkpoint(bundle, vertex_chunk=512)}
+          "runner": Runner.from_checkpoint(bundle, vertex_chunk=512)}
 
 
 @pytest.fixture(scope="module")
@@ -54,9 +58,9 @@ def fox(gltf_dir):
 def _reference_window(model, frames_MxSxSx3, canonical_Vx3, faces_Fx3):
   """The system applied to one window, all vertices at once, mapped back to input coordinates: (verts, rot, trans
   as point maps)."""
-  center, scale = mesh_io.unit_box_transform(canonical_Vx3)
+  center, scale = geometry.unit_box_transform(canonical_Vx3)
   xn = ((canonical_Vx3 - center) * np.float32(scale)).astype(np.float32)
-  points, normals, _, _ = mesh_io.sample_surface(xn, faces_Fx3, model["cfg"].num_points, seed=infer.SAMPLE_SEED)
+  points, normals, _, _ = mesh_io.sample_surface(xn, faces_Fx3, model["cfg"].num_points, seed=SAMPLE_SEED)
   pred = model["apply"](model["params"], frames_MxSxSx3[None], points[None], normals[None], xn[None],
                         mesh_io.vertex_normals(xn, faces_Fx3)[None])
   verts = np.asarray(pred.vertices[0], np.float64) / scale + center
@@ -77,7 +81,7 @@ def run40(model, fox, tmp_path_factory):
   video = str(root / "v40.mp4")
   video_io.write_mp4(video, it.synthetic_frames(40, 48, 64, seed=1), 24.0)
   out = str(root / "out")
-  report = infer.run(fox, video, out, predictor=model["predictor"], preview_size=48, log=lambda s: None)
+  report = infer.run(fox, video, out, runner=model["runner"], preview_size=48, log=lambda s: None)
   with np.load(os.path.join(out, "animation.npz")) as z:
     npz = {k: z[k] for k in z.files}
   return {"out": out, "video": video, "report": report, "npz": npz}
@@ -214,7 +218,6 @@ def test_preview_shows_input_animation_and_components(run40, model):
   assert frames.shape == (40, 48, 144, 3) and fps == pytest.approx(24.0)
   # Left panel: the model's input frames (upscaled), up to compression.
   inputs = _model_input(run40["video"], model["cfg"].image_size)
-  import cv2
   expected = np.stack([cv2.resize(f, (48, 48), interpolation=cv2.INTER_NEAREST) for f in inputs])
   assert np.abs(frames[:, :, :48].astype(float) - expected).mean() < 6
   # Right panel: the palette colors (shaded) of the dominant components, each in proportion to its vertices.
@@ -222,7 +225,7 @@ def test_preview_shows_input_animation_and_components(run40, model):
   drawn = right[right.min(axis=1) < 200]
   assert len(drawn) > 0.005 * len(right)  # the random model moves the mesh around: the camera frames it all
   dominant = np.bincount(np.argmax(run40["npz"]["weights"], axis=1), minlength=3)
-  palette = infer.component_palette(3).astype(float)
+  palette = component_palette(3).astype(float)
   unit = lambda c: c / np.linalg.norm(c, axis=-1, keepdims=True)
   nearest = np.argmax(unit(drawn) @ unit(palette).T, axis=1)
   seen = np.bincount(nearest, minlength=3) / len(drawn)
@@ -234,7 +237,7 @@ def test_preview_shows_input_animation_and_components(run40, model):
 
 
 def _run_small(model, mesh_path, video, out, **kwargs):
-  infer.run(mesh_path, video, out, predictor=model["predictor"], formats=("npz", "morph", "frames"),
+  infer.run(mesh_path, video, out, runner=model["runner"], formats=("npz", "morph", "frames"),
             log=lambda s: None, **kwargs)
   with np.load(os.path.join(out, "animation.npz")) as z:
     return {k: z[k] for k in z.files}
@@ -283,7 +286,6 @@ def test_a_similar_mesh_gives_similar_outputs(model, tmp_path):
 
 def test_masked_frames_are_cropped_to_the_object_on_white(tmp_path):
   """An RGBA frame folder: the square crop centers the object (the alpha's box) and whitens the background."""
-  import cv2
   frames = np.zeros((3, 60, 90, 4), np.uint8)
   frames[..., :3] = 30  # a dark background that must not survive
   frames[:, 20:40, 55:75] = (200, 40, 40, 255)  # the object, off center
@@ -291,8 +293,8 @@ def test_masked_frames_are_cropped_to_the_object_on_white(tmp_path):
   folder.mkdir()
   for i, f in enumerate(frames):
     cv2.imwrite(str(folder / f"f_{i}.png"), cv2.cvtColor(f, cv2.COLOR_RGBA2BGRA))
-  video = infer.read_input_video(str(folder))
-  out = infer.model_frames(video, 32, 24.0)
+  video = read_input_video(str(folder))
+  out = model_frames(video, 32, 24.0)
   assert out.shape == (3, 32, 32, 3)
   red = (out[..., 0] > 150) & (out[..., 1] < 100)
   assert np.all(red == red[0])  # one box for all frames
@@ -315,14 +317,14 @@ def test_replacing_an_output_folder_happens_only_after_success(model, tmp_path, 
   (out / "old.txt").write_text("keep me")
   def broken(*args, **kwargs):
     raise RuntimeError("disk full")
-  monkeypatch.setattr(infer, "render_preview", broken)
+  monkeypatch.setattr(animation, "render_preview", broken)
   with pytest.raises(RuntimeError):
-    infer.run(mesh_path, video, str(out), predictor=model["predictor"], formats=("npz", "preview"),
+    infer.run(mesh_path, video, str(out), runner=model["runner"], formats=("npz", "preview"),
               overwrite=True, log=lambda s: None)
   assert sorted(os.listdir(tmp_path)) == ["m.obj", "out", "v.mp4"]
   assert os.listdir(out) == ["old.txt"]
   monkeypatch.undo()
-  infer.run(mesh_path, video, str(out), predictor=model["predictor"], formats=("npz",), overwrite=True,
+  infer.run(mesh_path, video, str(out), runner=model["runner"], formats=("npz",), overwrite=True,
             log=lambda s: None)
   assert sorted(os.listdir(out)) == ["animation.npz", "report.json"]
   assert sorted(os.listdir(tmp_path)) == ["m.obj", "out", "v.mp4"]

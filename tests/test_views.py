@@ -62,7 +62,7 @@ def test_benchmark_renders_from_the_given_band(azimuth):
   verts = seq.normalized().vertices.astype(np.float64)
 
   def hits(az):
-    distance = prepare.framing_distance(verts.reshape(-1, 3), az, 15.0, prepare.PrepareConfig().fov_deg)
+    distance = cam.framing_distance(verts.reshape(-1, 3), az, 15.0, prepare.PrepareConfig().fov_deg)
     camera = cam.orbit(az, 15.0, distance, fov_deg=prepare.PrepareConfig().fov_deg)
     out = []
     for t in range(4):

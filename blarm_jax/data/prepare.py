@@ -28,13 +28,15 @@ import os
 import sys
 from typing import Iterator, Sequence as Seq
 
+from array_record.python.array_record_module import ArrayRecordWriter
 import numpy as np
+from tqdm import tqdm
 
-from blarm_jax.data import pipeline
-from blarm_jax.data.sequence import Sequence
+from blarm_jax.data import pipeline, synthetic
+from blarm_jax.data.sequence import Sequence, load_sequence
 from blarm_jax.errors import UserError, run_cli
-from blarm_jax.io import atomic
-from blarm_jax.render import camera as cam
+from blarm_jax.io import atomic, gltf, mesh
+from blarm_jax.render import camera as cam, renderer as render_mod
 
 GLTF_EXT = (".glb", ".gltf")
 
@@ -98,16 +100,14 @@ def _kind(name: str) -> str | None:
 
 def load_item(item: Item, cfg: PrepareConfig) -> list[Sequence]:
   if item.kind == "synthetic":
-    from blarm_jax.data import synthetic
     return [synthetic.generate(item.seed, num_frames=cfg.first_frame + cfg.num_frames + cfg.stride * 2,
                                fps=cfg.fps)]
   if item.kind == "npz":
     return [Sequence.load_npz(item.path)]
-  from blarm_jax.io import gltf
   clips = gltf.list_clips(item.path)
   if not clips:
-    return [gltf.load_sequence(item.path, fps=cfg.fps)]
-  return [gltf.load_sequence(item.path, clip=i, fps=cfg.fps) for i in range(len(clips))]
+    return [load_sequence(item.path, fps=cfg.fps)]
+  return [load_sequence(item.path, clip=i, fps=cfg.fps) for i in range(len(clips))]
 
 
 def window_starts(num_frames: int, cfg: PrepareConfig) -> list[int]:
@@ -126,23 +126,8 @@ def _pad_frames(seq: Sequence, length: int) -> Sequence:
   return dataclasses.replace(seq, vertices=np.concatenate([seq.vertices, tail]))
 
 
-def framing_distance(points_Nx3: np.ndarray, azimuth: float, elevation: float, fov_deg: float,
-                     margin: float = 1.08) -> float:
-  """The smallest orbit distance at which every point (all frames of the window) lies inside the view.
-
-  In the camera frame of the same orbit at distance 1, a point at depth z1 and offsets (x, y) stays inside a
-  square frustum of half-angle h at distance D iff D >= 1 + z1 + max(|x|, |y|) / tan(h).
-  """
-  view = cam.orbit(azimuth, elevation, 1.0, target=(0.0, 0.0, 0.0), fov_deg=fov_deg).view_4x4
-  p_cam = points_Nx3 @ view[:3, :3].T + view[:3, 3]
-  need = 1.0 + p_cam[:, 2] + np.abs(p_cam[:, :2]).max(axis=1) / np.tan(np.radians(fov_deg) / 2)
-  return float(need.max() * margin)
-
-
 def make_example(seq: Sequence, cfg: PrepareConfig, rng: np.random.Generator, renderer) -> dict[str, np.ndarray]:
   """One normalized, rendered, sampled window."""
-  from blarm_jax.io import mesh
-
   seq = seq.normalized()
   verts_TxVx3 = seq.vertices
   points_Nx3, normals_Nx3, face_N, bary_Nx3 = mesh.sample_surface(
@@ -150,7 +135,7 @@ def make_example(seq: Sequence, cfg: PrepareConfig, rng: np.random.Generator, re
   traj_TxNx3 = mesh.interpolate_barycentric(verts_TxVx3, seq.faces, face_N, bary_Nx3)
   azimuth = float(rng.uniform(cfg.azimuth_min, cfg.azimuth_max))
   elevation = float(rng.uniform(cfg.elevation_min, cfg.elevation_max))
-  distance = framing_distance(verts_TxVx3.reshape(-1, 3), azimuth, elevation, cfg.fov_deg)
+  distance = cam.framing_distance(verts_TxVx3.reshape(-1, 3), azimuth, elevation, cfg.fov_deg)
   camera = cam.orbit(azimuth, elevation, distance, target=(0.0, 0.0, 0.0), fov_deg=cfg.fov_deg)
   frames, _ = renderer.render_sequence(verts_TxVx3, seq.faces, camera, vertex_colors=seq.vertex_colors,
                                        uv=seq.uv, texture=seq.texture)
@@ -216,8 +201,6 @@ def shard_is_done(out_dir: str, split: str, index: int, inputs: Seq[str] | None 
 def write_shard(args) -> dict:
   """Worker: renders every example of one shard's items into one ArrayRecord file (atomically)."""
   out_dir, split, index, items, first_item_index, cfg = args
-  from array_record.python.array_record_module import ArrayRecordWriter
-  from blarm_jax.render import renderer as render_mod
 
   renderer = render_mod.Renderer(cfg.resolution, cfg.resolution)
   path = os.path.join(out_dir, shard_name(split, index))
@@ -286,7 +269,6 @@ def prepare(out_dir: str, items: list[Item], cfg: PrepareConfig, *, split: str =
     if not shard_is_done(out_dir, split, index, [it.label for it in shard_items], cfg):
       jobs.append((out_dir, split, index, shard_items, start, cfg))
   skipped_shards = len(range(0, len(items), items_per_shard)) - len(jobs)
-  from tqdm import tqdm
   bar = tqdm(total=len(jobs), desc=f"prepare {split}", unit="shard", disable=not progress, file=sys.stderr)
   results = []
   if workers > 1 and len(jobs) > 1:

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 import zipfile
 
 import numpy as np
 
 from blarm_jax.errors import UserError
-from blarm_jax.io import atomic
-from blarm_jax.io.mesh import unit_box_transform
+from blarm_jax.geometry import unit_box_transform
+from blarm_jax.io import atomic, gltf
 
 _ARRAY_FIELDS = ("vertices", "faces", "vertex_colors", "uv", "texture")
 
@@ -116,3 +117,26 @@ class Sequence:
         part_labels=data.get("part_labels"),
     )
     return seq.validate(path)
+
+
+def load_sequence(
+    path: str | os.PathLike,
+    clip: int | str | None = None,
+    fps: float | None = None,
+    start: float | None = None,
+    end: float | None = None,
+) -> Sequence:
+  """Reads an animated glTF file into a `Sequence` (world space, fixed topology); notes become warnings."""
+  baked = gltf.read_gltf(path, clip=clip, fps=fps, start=start, end=end)
+  for note in baked.notes:
+    warnings.warn(f"{os.fspath(path)}: {note}", stacklevel=2)
+  seq = Sequence(
+      vertices=baked.vertices_TxVx3,
+      faces=baked.faces_Fx3,
+      fps=baked.fps,
+      name=baked.name,
+      vertex_colors=baked.vertex_colors,
+      uv=baked.uv,
+      texture=baked.texture,
+  )
+  return seq.validate(path)

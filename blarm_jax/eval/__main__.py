@@ -21,6 +21,10 @@ import sys
 from typing import Sequence as Seq
 
 from blarm_jax.errors import UserError, run_cli
+from blarm_jax.eval import benchmark, metrics
+from blarm_jax.io import atomic
+from blarm_jax.model_io import DEFAULT_VIEWS
+from blarm_jax.render.camera import check_band
 
 
 def _positive(kind):
@@ -45,8 +49,6 @@ def _add_protocol(p: argparse.ArgumentParser) -> None:
 
 
 def _protocol(args):
-  from blarm_jax.eval import benchmark, metrics
-
   base = benchmark.QUICK_PROTOCOL if args.quick else metrics.Protocol()
   overrides = {k: v for k, v in (("num_samples", args.points), ("icp_points", args.icp_points),
                                  ("icp_iters", args.icp_iters), ("num_queries", args.queries)) if v is not None}
@@ -97,8 +99,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Seq[str] | None = None) -> int:
   argv = list(sys.argv[1:] if argv is None else argv)
   args = build_parser().parse_args(argv)
-  from blarm_jax.eval import benchmark
-  from blarm_jax.io import atomic
 
   protocol = _protocol(args)
   if args.command == "score":
@@ -119,9 +119,6 @@ def main(argv: Seq[str] | None = None) -> int:
     raise UserError(f"--oracle-iters must be >= 0, got {oracle_iters}")
   views = None
   if args.azimuth is not None or args.elevation is not None:
-    from blarm_jax.model_io import DEFAULT_VIEWS
-    from blarm_jax.render.camera import check_band
-
     views = dict(DEFAULT_VIEWS)
     for flag, key, band in (("--azimuth", "azimuth_deg", args.azimuth),
                             ("--elevation", "elevation_deg", args.elevation)):

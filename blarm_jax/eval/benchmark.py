@@ -34,27 +34,37 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import functools
+import io as _io
 import json
 import os
 import platform
 import re
 import sys
 import time
+from typing import Any, Callable, Sequence as Seq
 import warnings
 import zlib
-from typing import Any, Callable, Sequence as Seq
 
+import jax
 import numpy as np
+import trimesh
 
-from blarm_jax.data.sequence import Sequence
+from blarm_jax import model_io
+from blarm_jax.data import synthetic as synth
+from blarm_jax.data.prepare import PrepareConfig, discover, make_example
+from blarm_jax.data.sequence import Sequence, load_sequence
 from blarm_jax.errors import UserError
 from blarm_jax.eval import metrics
 from blarm_jax.eval.oracle import OracleConfig, fit_oracle
-from blarm_jax.io import atomic
+from blarm_jax.geometry import unit_box_transform
+from blarm_jax.io import atomic, gltf
+from blarm_jax.io.video import write_mp4
+from blarm_jax.model_io import DEFAULT_VIEWS, training_views
+from blarm_jax.render.renderer import Renderer
+from blarm_jax.runner import Runner
 
 SYNTHETIC_TEST_SEED = 2_000_000  # training uses seeds 0..3999 and 1000000..1000063 (its eval split)
 GT_SEED = 0  # ground-truth surface samples (the prediction's are the protocol's seed)
-MODEL_SAMPLE_SEED = 0  # the model's shape-encoder samples, as inference draws them
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply")
 DISTINCT_TOL = 1e-6  # frames closer than this to frame 0 (in its unit box) are the same frame
 
@@ -107,8 +117,6 @@ def load_surfaces(path: str) -> np.ndarray:
 
 def load_mesh_frames(folder: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
   """`mesh_*` files of a folder, naturally sorted, read with trimesh (process=False): (verts TxVx3, faces, names)."""
-  import trimesh
-
   if not os.path.isdir(folder):
     raise UserError("no prediction folder for this uid", folder)
   names = sorted((f for f in os.listdir(folder) if f.startswith("mesh_") and f.lower().endswith(MESH_SUFFIXES)),
@@ -198,7 +206,6 @@ def distinct_frames(verts_TxVx3: np.ndarray) -> int:
 
 
 def _unit_box(verts_Vx3: np.ndarray) -> tuple[np.ndarray, float]:
-  from blarm_jax.io.mesh import unit_box_transform
   center_3, scale = unit_box_transform(verts_Vx3)
   return center_3.astype(np.float64), float(scale)
 
@@ -231,10 +238,6 @@ def windows_of(seq: Sequence, source: str, clip: str | None, num_frames: int, al
 def collect_windows(paths: Seq[str], synthetic: int, synthetic_seed: int, *, num_frames: int, fps: float,
                     all_windows: bool = False, max_windows: int = 4) -> tuple[list[Window], list[dict[str, str]]]:
   """Every window of the inputs (glTF files and folders, .npz files, synthetic seeds) and the skipped inputs."""
-  from blarm_jax.data import synthetic as synth
-  from blarm_jax.data.prepare import discover
-  from blarm_jax.io import gltf
-
   windows, skipped = [], []
 
   def add(seq: Sequence, source: str, clip: str | None) -> None:
@@ -257,7 +260,7 @@ def collect_windows(paths: Seq[str], synthetic: int, synthetic_seed: int, *, num
             skipped.append({"input": label, "reason": "no animation"})
             continue
           for index, clip in enumerate(clips):
-            add(gltf.load_sequence(item.path, clip=index, fps=fps), label, clip.name or f"clip{index}")
+            add(load_sequence(item.path, clip=index, fps=fps), label, clip.name or f"clip{index}")
     except UserError as e:
       skipped.append({"input": label, "reason": e.problem})
   seen: dict[str, int] = {}
@@ -278,93 +281,41 @@ class MethodOutput:
   weights: np.ndarray | None = None  # (V, K) skinning weights
 
 
-@functools.lru_cache(maxsize=4)
-def _compiled_system(cfg) -> tuple[Callable, Callable, dict[str, Any]]:
-  """Jitted (encode, skin) of a system config and the frozen encoder weights it loads, cached per config: one
-  process that runs several benchmarks (or a model twice) compiles each model once."""
-  import jax
-
-  from blarm_jax.system import BLARMSystem, build_system
-
-  video_encoder = shape_encoder = None
-  frozen: dict[str, Any] = {}
-  if cfg.video_encoder == "dinov3" or cfg.shape_encoder == "triposg":
-    from blarm_jax.train.encoders import load_frozen_encoders
-    video_encoder, shape_encoder, frozen = load_frozen_encoders(cfg)
-  system = build_system(cfg, video_encoder, shape_encoder)
-
-  def encode(params, frames, points, normals):
-    return system.apply({"params": params}, frames, points, normals, method=BLARMSystem.encode)
-
-  def skin(params, latents, points, normals):
-    pred = system.apply({"params": params}, latents, points, normals, method=BLARMSystem.skin)
-    return pred.vertices, pred.weights
-
-  return jax.jit(encode), jax.jit(skin), frozen
-
-
 class ModelMethod:
-  """A trained system (bundle folder or training workdir) run on one window, in the window's unit box.
-
-  The window is one call of the network (the benchmark's windows are no longer than the model's `max_frames`):
-  surface points and normals of the first frame (seeded as inference draws them) feed the shape encoder, the
-  rendered frames the video encoder, and the network is queried at every vertex (area-weighted vertex normals) in
-  blocks of `skin_query_chunk` vertices (the last one padded), so meshes of any size share one compiled shape.
-  Works for both representations ("lbs" with weights, "vertex_offsets" without).
-  """
+  """A trained system (bundle folder or training workdir) run on one window, in the window's unit box: one call of
+  the network (`runner.Runner.predict_window`; the benchmark's windows are no longer than the model's
+  `max_frames`). Works for both representations ("lbs" with weights, "vertex_offsets" without)."""
 
   def __init__(self, path: str | None):
-    from blarm_jax import model_io
-
-    self.path = path or model_io.BUNDLED_MODEL
-    self.config, params, self.meta = model_io.load_model(path)
-    cfg = self.config
-    if cfg.model.use_part_features:
-      raise UserError("the model needs PartField part features, which the benchmark does not compute", self.path)
-    for kind, field in ((cfg.video_encoder, "video_encoder"), (cfg.shape_encoder, "shape_encoder")):
-      if kind == "precomputed":
-        raise UserError(f"system.{field} is 'precomputed': the model cannot run on frames and meshes", self.path)
-    self._encode, self._skin, frozen = _compiled_system(cfg)
-    self.params = {**frozen, **params}  # weights the bundle holds win over freshly loaded ones
+    self.runner = _load_runner(path)
+    self.path = self.runner.source
+    self.config, self.meta = self.runner.config, self.runner.meta
 
   @property
   def representation(self) -> str:
-    return self.config.model.representation
+    return self.runner.representation
 
   @property
   def num_components(self) -> int:
-    return self.config.model.num_components
+    return self.runner.num_components
 
   def check_frames(self, num_frames: int) -> None:
-    if num_frames > self.config.model.max_frames:
-      raise UserError(f"the model sees at most {self.config.model.max_frames} frames at once; benchmark windows "
-                      f"have {num_frames} (use --frames {self.config.model.max_frames})", self.path)
+    if num_frames > self.runner.max_frames:
+      raise UserError(f"the model sees at most {self.runner.max_frames} frames at once; benchmark windows "
+                      f"have {num_frames} (use --frames {self.runner.max_frames})", self.path)
 
   def predict(self, frames_TxSxSx3: np.ndarray, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray) -> MethodOutput:
-    from blarm_jax.io import mesh as mesh_io
+    pred = self.runner.predict_window(frames_TxSxSx3, verts_Vx3, faces_Fx3)
+    return MethodOutput(pred.vertices, pred.weights)
 
-    points_Nx3, normals_Nx3, _, _ = mesh_io.sample_surface(verts_Vx3, faces_Fx3, self.config.num_points,
-                                                           seed=MODEL_SAMPLE_SEED)
-    latents = self._encode(self.params, np.asarray(frames_TxSxSx3, np.uint8)[None], points_Nx3[None],
-                           normals_Nx3[None])
-    num_v = len(verts_Vx3)
-    block = self.config.model.skin_query_chunk
-    pad = -(-num_v // block) * block - num_v
-    query_Vx3 = np.pad(np.asarray(verts_Vx3, np.float32), ((0, pad), (0, 0)), mode="edge")
-    normals_Vx3 = np.pad(mesh_io.vertex_normals(verts_Vx3, faces_Fx3).astype(np.float32), ((0, pad), (0, 0)),
-                         mode="edge")
-    verts, weights = [], []
-    for lo in range(0, num_v, block):
-      v, w = self._skin(self.params, latents, query_Vx3[None, lo:lo + block], normals_Vx3[None, lo:lo + block])
-      verts.append(np.asarray(v[0], np.float32))
-      weights.append(None if w is None else np.asarray(w[0], np.float32))
-    return MethodOutput(np.concatenate(verts, axis=1)[:, :num_v],
-                        None if weights[0] is None else np.concatenate(weights)[:num_v])
+
+@functools.lru_cache(maxsize=4)
+def _load_runner(path: str | None) -> Runner:
+  """One runner per model: a process that runs several benchmarks (or a model twice) loads and compiles it once."""
+  return Runner.from_checkpoint(path)
 
 
 def _model_views(settings: RunSettings, model) -> dict:
-  from blarm_jax.model_io import training_views
-
   return dict(settings.views) if settings.views is not None else training_views(model.meta)
 
 
@@ -372,9 +323,6 @@ def render_window(win: Window, image_size: int, view_seed: int, renderer, views:
   """The window's video as the training data renders it (orbit camera, white background): (T, S, S, 3) uint8.
 
   The camera is drawn in `views` (`model_io.training_views`; default `model_io.DEFAULT_VIEWS`)."""
-  from blarm_jax.data.prepare import PrepareConfig, make_example
-  from blarm_jax.model_io import DEFAULT_VIEWS
-
   views = DEFAULT_VIEWS if views is None else views
   (az_lo, az_hi), (el_lo, el_hi) = views["azimuth_deg"], views["elevation_deg"]
   cfg = PrepareConfig(num_frames=win.sequence.num_frames, resolution=image_size, num_points=16,
@@ -415,8 +363,6 @@ class RunSettings:
 
 
 def _load_methods(settings: RunSettings, notes: list[str]) -> dict[str, ModelMethod]:
-  from blarm_jax import model_io
-
   models: dict[str, ModelMethod] = {}
   if settings.use_model:
     if settings.checkpoint is None and not os.path.isdir(model_io.BUNDLED_MODEL):
@@ -466,8 +412,6 @@ def score_window(pred: MethodOutput, win: Window, gt_surfaces: np.ndarray, proto
 
 
 def _export_mesh_frames(folder: str, verts_TxVx3: np.ndarray, faces_Fx3: np.ndarray) -> None:
-  import trimesh
-
   os.makedirs(folder, exist_ok=True)
   for t, verts in enumerate(verts_TxVx3):
     data = trimesh.Trimesh(np.asarray(verts, np.float32), faces_Fx3, process=False).export(file_type="glb")
@@ -516,7 +460,6 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
       key = (size, tuple(views["azimuth_deg"]), tuple(views["elevation_deg"]))
       if key not in videos:
         if size not in renderers:
-          from blarm_jax.render.renderer import Renderer
           renderers[size] = Renderer(size, size)
         videos[key] = render_window(win, size, settings.view_seed, renderers[size], views)
         frames_by_size.setdefault(size, videos[key])
@@ -570,12 +513,6 @@ def _export_window(export_dir: str, win: Window, gt_surfaces: np.ndarray, frames
                    outputs: dict[str, MethodOutput], center_3: np.ndarray, scale: float) -> None:
   """ActionBench's layout for other tools: gt/<uid>/surfaces.npy, inputs/<uid>/{mesh.glb, video_<S>.mp4},
   <method>/<uid>/mesh_XX.glb (source coordinates)."""
-  import io as _io
-
-  import trimesh
-
-  from blarm_jax.io.video import write_mp4
-
   seq = win.sequence
   gt_folder = os.path.join(export_dir, "gt", win.uid)
   os.makedirs(gt_folder, exist_ok=True)
@@ -597,8 +534,6 @@ def _export_window(export_dir: str, win: Window, gt_surfaces: np.ndarray, frames
 
 
 def machine_description() -> dict[str, Any]:
-  import jax
-
   cpu = platform.processor() or ""
   try:
     with open("/proc/cpuinfo") as f:

@@ -44,7 +44,7 @@ from scipy.spatial import cKDTree
 
 from blarm_jax.errors import UserError
 from blarm_jax.eval.icp import Similarity, icp_align, subset_indices
-from blarm_jax.io.mesh import unit_box_transform
+from blarm_jax.geometry import unit_box_transform
 
 
 @dataclasses.dataclass(frozen=True)

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from blarm_jax.io.mesh import unit_box_transform
+from blarm_jax.geometry import unit_box_transform
 from blarm_jax.ops.rotations import matrix_to_rotation_6d, rotation_6d_to_matrix
 from blarm_jax.ops.skinning import blend_root_relative
 

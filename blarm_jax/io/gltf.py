@@ -1,9 +1,10 @@
 """Animated glTF 2.0 import: node animation, skins and morph targets, baked into one fixed-topology mesh over time.
 
 `read_gltf(path)` evaluates a file the way the glTF 2.0 specification defines it and returns an `AnimatedMesh`
-(plain numpy arrays); `load_sequence(path)` wraps that into the project's `Sequence`. The `Sequence` class lives in
-`blarm_jax.data`, which itself imports `blarm_jax.io`, so it is imported inside `load_sequence` only: `io` stays
-importable on its own and the import graph has no cycle.
+(plain numpy arrays); `blarm_jax.data.sequence.load_sequence(path)` wraps that into the project's `Sequence`.
+
+One module for one specification, above ~500 lines on purpose: the document view, the accessors and the evaluation
+of the scene share one set of checks and one error style, and none of its parts is used without the others.
 
 The JSON is read with the standard library into light attribute views (`_View`): they keep every member of the
 document (node weights included), cost milliseconds even for files with hundreds of accessors, and let every
@@ -46,7 +47,6 @@ import os
 import re
 import struct
 import urllib.parse
-import warnings
 from typing import Any, Iterable
 
 import numpy as np
@@ -168,31 +168,6 @@ def read_gltf(
     return _bake(doc, chosen, times_T[:max_frames], rate)
 
   return _checked(doc.path, run)
-
-
-def load_sequence(
-    path: str | os.PathLike,
-    clip: int | str | None = None,
-    fps: float | None = None,
-    start: float | None = None,
-    end: float | None = None,
-):
-  """Reads an animated glTF file into a `Sequence` (world space, fixed topology); notes become warnings."""
-  from blarm_jax.data.sequence import Sequence  # data imports io: a module-level import would be a cycle.
-
-  baked = read_gltf(path, clip=clip, fps=fps, start=start, end=end)
-  for note in baked.notes:
-    warnings.warn(f"{os.fspath(path)}: {note}", stacklevel=2)
-  seq = Sequence(
-      vertices=baked.vertices_TxVx3,
-      faces=baked.faces_Fx3,
-      fps=baked.fps,
-      name=baked.name,
-      vertex_colors=baked.vertex_colors,
-      uv=baked.uv,
-      texture=baked.texture,
-  )
-  return seq.validate(path)
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Static meshes: loading, the unit-box normalization of the paper (appendix C), surface sampling.
+"""Static meshes: loading, vertex normals, surface sampling.
 
 `load_mesh` keeps the file's vertex order and count (nothing is merged or dropped), so per-vertex results line up
 with the input. glTF files go through our own reader (`blarm_jax.io.gltf`), whose first frame is exactly frame 0 of
@@ -22,20 +22,6 @@ from blarm_jax.errors import UserError
 
 _GLTF_SUFFIXES = (".glb", ".gltf")
 _TRIMESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
-
-
-def unit_box_transform(verts_Vx3: np.ndarray) -> tuple[np.ndarray, float]:
-  """The paper's normalization: center the bounding box at the origin, longest side 1.
-
-  Returns `(center_3, scale)` so that `normalized = (verts - center) * scale`; the same transform is applied to
-  every frame of a sequence. A degenerate (zero-size) box gets scale 1.
-  """
-  verts_Vx3 = np.asarray(verts_Vx3, dtype=np.float64)
-  lo, hi = verts_Vx3.min(axis=0), verts_Vx3.max(axis=0)
-  center_3 = (lo + hi) / 2.0
-  extent = float((hi - lo).max())
-  scale = 1.0 / extent if extent > 0 else 1.0
-  return center_3.astype(np.float32), scale
 
 
 def load_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:

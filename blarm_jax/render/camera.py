@@ -144,6 +144,15 @@ def check_band(flag: str, band, path: str | None = None) -> tuple[float, float]:
   return lo, hi
 
 
-def framing_distance(radius: float, fov_deg: float = _DEFAULT_FOV_DEG, margin: float = 1.05) -> float:
-  """The distance at which a sphere of `radius` fits the vertical field of view, times `margin`."""
-  return margin * radius / math.sin(math.radians(fov_deg) / 2.0)
+def framing_distance(points_Nx3: np.ndarray, azimuth: float, elevation: float, fov_deg: float = _DEFAULT_FOV_DEG,
+                     margin: float = 1.08) -> float:
+  """The smallest orbit distance at which every point (e.g. all frames of a window) lies inside the view, times
+  `margin`.
+
+  In the camera frame of the same orbit at distance 1, a point at depth z1 and offsets (x, y) stays inside a
+  square frustum of half-angle h at distance D iff D >= 1 + z1 + max(|x|, |y|) / tan(h).
+  """
+  view = orbit(azimuth, elevation, 1.0, target=(0.0, 0.0, 0.0), fov_deg=fov_deg).view_4x4
+  p_cam = points_Nx3 @ view[:3, :3].T + view[:3, 3]
+  need = 1.0 + p_cam[:, 2] + np.abs(p_cam[:, :2]).max(axis=1) / np.tan(np.radians(fov_deg) / 2)
+  return float(need.max() * margin)

@@ -37,10 +37,18 @@ import jax
 import numpy as np
 
 from blarm_jax import demo, infer
-from blarm_jax.io import export, gltf, video as video_io
+from blarm_jax.backbones.dinov3 import DINOv3Config, DINOv3VideoEncoder
+from blarm_jax.backbones.triposg import TripoSGConfig, TripoSGShapeEncoder
+from blarm_jax.data.sequence import load_sequence
+from blarm_jax.geometry import pad_frames
+from blarm_jax.io import export, video as video_io
 from blarm_jax.io.atomic import write_text
 from blarm_jax.model.config import ModelConfig
+from blarm_jax.runner import Runner
 from blarm_jax.system import SystemConfig, build_system
+from blarm_jax.train.config import TrainConfig
+from blarm_jax.train.defaults import demo_config
+from blarm_jax.train.typed_config import from_config
 
 RESULTS = pathlib.Path(__file__).resolve().parents[1] / "results" / "infer_speed.json"
 FRAMES = 16
@@ -79,10 +87,6 @@ def count_params(tree: Any) -> int:
 
 
 def demo_setup() -> tuple[SystemConfig, Any, dict[str, Any]]:
-  from blarm_jax.train.config import TrainConfig
-  from blarm_jax.train.defaults import demo_config
-  from blarm_jax.train.typed_config import from_config
-
   cfg = demo_config()
   cfg.data.train_dir = "unused"
   system_cfg = from_config(TrainConfig, cfg).system
@@ -92,9 +96,6 @@ def demo_setup() -> tuple[SystemConfig, Any, dict[str, Any]]:
 
 
 def paper_setup() -> tuple[SystemConfig, Any, dict[str, Any]]:
-  from blarm_jax.backbones.dinov3 import DINOv3Config, DINOv3VideoEncoder
-  from blarm_jax.backbones.triposg import TripoSGConfig, TripoSGShapeEncoder
-
   system_cfg = SystemConfig(model=ModelConfig.paper(), video_encoder="dinov3", shape_encoder="triposg",
                             patch_size=16, image_size=512, num_points=10_000)
   vit = DINOv3Config(patch_size=16, hidden_size=1024, intermediate_size=4096, num_hidden_layers=24,
@@ -109,7 +110,7 @@ def paper_setup() -> tuple[SystemConfig, Any, dict[str, Any]]:
   return system_cfg, system, info
 
 
-def make_predictor(system_cfg: SystemConfig, system, info: dict[str, Any]) -> infer.Predictor:
+def make_runner(system_cfg: SystemConfig, system, info: dict[str, Any]) -> Runner:
   size = system_cfg.image_size
   n = system_cfg.num_points
   shapes = jax.eval_shape(lambda key: system.init(key, frames=np.zeros((1, 2, size, size, 3), np.uint8),
@@ -118,14 +119,13 @@ def make_predictor(system_cfg: SystemConfig, system, info: dict[str, Any]) -> in
                           jax.random.PRNGKey(0))
   info["param_count"] = count_params(shapes)
   info["param_count_by_part"] = {k: count_params(v) for k, v in shapes.items()}
-  return infer.Predictor(system_cfg, random_params(shapes), fps=FPS, system=system)
+  return Runner(system_cfg, random_params(shapes), fps=FPS, system=system)
 
 
 def write_inputs(folder: str, size: int) -> tuple[str, str]:
-  seq = gltf.load_sequence(demo.EXAMPLE, clip="Walk", fps=FPS).window(0, FRAMES)
+  seq = load_sequence(demo.EXAMPLE, clip="Walk", fps=FPS).window(0, FRAMES)
   frames, _ = demo.render_input_video(seq, size, demo.demo_view())
-  if len(frames) < FRAMES:  # hold the last pose: the timings are for exactly 16 frames
-    frames = np.concatenate([frames, np.repeat(frames[-1:], FRAMES - len(frames), axis=0)])
+  frames = pad_frames(frames, FRAMES)  # hold the last pose: the timings are for exactly 16 frames
   video = os.path.join(folder, f"walk_{size}.mp4")
   video_io.write_mp4(video, frames, FPS)
   mesh = os.path.join(folder, "fox.glb")
@@ -135,13 +135,13 @@ def write_inputs(folder: str, size: int) -> tuple[str, str]:
 
 def time_config(name: str, setup, folder: str) -> dict[str, Any]:
   system_cfg, system, info = setup()
-  predictor = make_predictor(system_cfg, system, info)
+  runner = make_runner(system_cfg, system, info)
   mesh, video = write_inputs(folder, system_cfg.image_size)
   runs = {}
   for label in ("cold", "warm"):
     load_before = os.getloadavg()[0]
     cpu0, t0 = time.process_time(), time.perf_counter()
-    report = infer.run(mesh, video, os.path.join(folder, f"{name}_{label}"), predictor=predictor,
+    report = infer.run(mesh, video, os.path.join(folder, f"{name}_{label}"), runner=runner,
                        log=lambda s: None)
     wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     stages = {stage: round(sum(report["seconds"].get(k, 0.0) for k in keys), 3) for stage, keys in STAGES.items()}

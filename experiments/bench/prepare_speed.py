@@ -56,7 +56,7 @@ def stage_times(cfg: prepare.PrepareConfig, seeds, renderer) -> dict[str, float]
     seq = synthetic.generate(seed, num_frames=cfg.num_frames + 2 * cfg.stride, fps=cfg.fps)
     window = seq.window(0, cfg.num_frames).normalized()
     t1 = time.perf_counter()
-    distance = prepare.framing_distance(window.vertices.reshape(-1, 3), 30.0, 20.0, cfg.fov_deg)
+    distance = cam.framing_distance(window.vertices.reshape(-1, 3), 30.0, 20.0, cfg.fov_deg)
     camera = cam.orbit(30.0, 20.0, distance, fov_deg=cfg.fov_deg)
     frames, _ = renderer.render_sequence(window.vertices, window.faces, camera, vertex_colors=window.vertex_colors,
                                          uv=window.uv, texture=window.texture)

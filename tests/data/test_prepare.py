@@ -237,23 +237,6 @@ def test_window_starts_and_padding():
   assert prepare.window_starts(20, cfg) == [0, 3, 6]
 
 
-@pytest.mark.parametrize("elevation", [-75.0, 0.0, 35.0, 89.0])
-def test_framing_distance_is_the_tightest_fit(elevation):
-  """At the returned distance (margin 1) every point projects inside the image and one touches its border."""
-  rng = np.random.default_rng(int(elevation) + 100)
-  points = rng.normal(size=(200, 3)) * np.array([0.6, 0.3, 0.2]) + np.array([0.1, -0.2, 0.05])
-  azimuth, fov, size = float(rng.uniform(0, 360)), 40.0, 64
-  for margin in (1.0, 1.08):
-    distance = prepare.framing_distance(points, azimuth, elevation, fov, margin=margin)
-    pixels, depth = cam.orbit(azimuth, elevation, distance, fov_deg=fov).project(points, size, size)
-    assert (depth > 0).all()
-    offset = np.abs(pixels - size / 2).max() / (size / 2)  # 1 at the image border
-    if margin == 1.0:
-      assert offset == pytest.approx(1.0, abs=1e-9)
-    else:
-      assert 0.85 < offset < 1.0
-
-
 def test_rendered_object_stays_inside_every_frame(tmp_path):
   cfg = prepare.PrepareConfig(num_frames=8, stride=4, resolution=48, num_points=16, elevation_min=-80.0,
                               elevation_max=85.0, max_windows_per_sequence=1, seed=2)
@@ -290,7 +273,7 @@ def test_camera_follows_the_azimuth_and_elevation_bands(tmp_path):
   foreground = (rec["frames"] != 255).any(axis=-1)
 
   def hit_fraction(az: float) -> float:
-    distance = prepare.framing_distance(verts_TxVx3.reshape(-1, 3), az, elevation, cfg.fov_deg)
+    distance = cam.framing_distance(verts_TxVx3.reshape(-1, 3), az, elevation, cfg.fov_deg)
     camera = cam.orbit(az, elevation, distance, fov_deg=cfg.fov_deg)
     hits = []
     for t in range(cfg.num_frames):

@@ -11,12 +11,20 @@ import warnings
 import jax
 import numpy as np
 import pytest
-import trimesh
 from scipy.spatial import cKDTree
+import trimesh
 
+from blarm_jax import model_io
+from blarm_jax.data.sequence import Sequence, load_sequence
 from blarm_jax.errors import run_cli
 from blarm_jax.eval import benchmark, metrics
 from blarm_jax.eval.__main__ import main
+from blarm_jax.io import gltf, mesh as mesh_io
+from blarm_jax.model.config import ModelConfig
+from blarm_jax.model_io import save_bundle
+from blarm_jax.runner import SAMPLE_SEED
+from blarm_jax.system import SystemConfig, build_system
+from blarm_jax.train.typed_config import to_dict
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SCORE_FLAGS = ["--points", "3000", "--icp-points", "256", "--icp-iters", "20", "--queries", "1000"]
@@ -69,8 +77,6 @@ def _cli_error(argv, capsys) -> str:
 
 def _random_params(system_cfg, seed: int):
   """Random parameters of the system's shapes drawn in numpy (no compiled init): kernels N(0, 1/fan_in)."""
-  from blarm_jax.system import build_system
-
   system = build_system(system_cfg)
   s = system_cfg.image_size
   shapes = jax.eval_shape(lambda key: system.init(key, frames=np.zeros((1, 2, s, s, 3), np.uint8),
@@ -93,11 +99,6 @@ def _random_params(system_cfg, seed: int):
 @pytest.fixture(scope="module")
 def tiny_bundles(tmp_path_factory):
   """Tiny random models in the bundle format: one 'lbs' (J = 4) and one 'vertex_offsets'."""
-  from blarm_jax.model.config import ModelConfig
-  from blarm_jax.model_io import save_bundle
-  from blarm_jax.system import SystemConfig
-  from blarm_jax.train.typed_config import to_dict
-
   folder = tmp_path_factory.mktemp("bundles")
   paths = {}
   for seed, representation in enumerate(("lbs", "vertex_offsets")):
@@ -186,8 +187,6 @@ def test_cli_module_exits_with_one_line(tmp_path):
 
 
 def test_windows_skip_static_clips_and_files_without_animation(gltf_dir):
-  from blarm_jax.io import gltf
-
   windows, skipped = benchmark.collect_windows(
       [str(gltf_dir / "MorphPrimitivesTest"), str(gltf_dir / "greenman.glb")], 1, 2_000_000, num_frames=16,
       fps=24.0, all_windows=True, max_windows=2)
@@ -196,7 +195,7 @@ def test_windows_skip_static_clips_and_files_without_animation(gltf_dir):
   assert any("0_pose" in k and v == "fewer than 2 distinct frames" for k, v in reasons.items()), reasons
   with warnings.catch_warnings():
     warnings.simplefilter("ignore")
-    clips = {c.name: gltf.load_sequence(gltf_dir / "greenman.glb", clip=i, fps=24.0)
+    clips = {c.name: load_sequence(gltf_dir / "greenman.glb", clip=i, fps=24.0)
              for i, c in enumerate(gltf.list_clips(gltf_dir / "greenman.glb"))}
   got = {(w.clip, w.start): w for w in windows if w.clip is not None}
   # Stride 16 at most 2 windows: idle (60 frames) 0, 16; move (30) 0; attack (20) 0; pose: skipped.
@@ -209,8 +208,6 @@ def test_windows_skip_static_clips_and_files_without_animation(gltf_dir):
 
 
 def test_short_clip_is_padded_by_holding_its_last_frame():
-  from blarm_jax.data.sequence import Sequence
-
   verts, faces = _bending_box(5, twist=False)
   windows, skipped = benchmark.windows_of(Sequence(verts, faces), "x.npz", None, 8, False, 4)
   assert not skipped and windows[0].padded_frames == 3
@@ -221,16 +218,12 @@ def test_short_clip_is_padded_by_holding_its_last_frame():
 
 
 def test_model_method_matches_the_system_applied_directly(tiny_bundles):
-  from blarm_jax import model_io
-  from blarm_jax.io import mesh as mesh_io
-  from blarm_jax.system import build_system
-
   verts, faces = _bending_box(1, twist=False)  # 386 vertices: padded to 512 queries
   frames = np.random.default_rng(0).integers(0, 256, (8, 32, 32, 3), dtype=np.uint8)
   method = benchmark.ModelMethod(tiny_bundles["lbs"])
   out = method.predict(frames, verts[0], faces)
   cfg, params, _ = model_io.load_model(tiny_bundles["lbs"])
-  points, normals, _, _ = mesh_io.sample_surface(verts[0], faces, cfg.num_points, seed=benchmark.MODEL_SAMPLE_SEED)
+  points, normals, _, _ = mesh_io.sample_surface(verts[0], faces, cfg.num_points, seed=SAMPLE_SEED)
   pred = jax.jit(lambda p: build_system(cfg).apply(
       {"params": p}, frames[None], points[None], normals[None], verts[0][None],
       mesh_io.vertex_normals(verts[0], faces)[None]))(params)
@@ -240,8 +233,6 @@ def test_model_method_matches_the_system_applied_directly(tiny_bundles):
 
 
 def test_run_quick_writes_tables_with_all_methods(tmp_path, gltf_dir, tiny_bundles, capsys):
-  from blarm_jax.io import gltf
-
   results_dir, export_dir = tmp_path / "results", tmp_path / "export"
   argv = ["run", "--inputs", str(gltf_dir / "CesiumMan.glb"), "--synthetic", "1", "--quick", "--frames", "8",
           "--checkpoint", tiny_bundles["lbs"], "--offsets-checkpoint", tiny_bundles["vertex_offsets"],
@@ -267,7 +258,7 @@ def test_run_quick_writes_tables_with_all_methods(tmp_path, gltf_dir, tiny_bundl
   # The static baseline's vertex error, from the asset read here: mean |v_t - v_0| in frame 0's unit box.
   with warnings.catch_warnings():
     warnings.simplefilter("ignore")
-    cesium = gltf.load_sequence(gltf_dir / "CesiumMan.glb", fps=24.0).vertices[:8].astype(np.float64)
+    cesium = load_sequence(gltf_dir / "CesiumMan.glb", fps=24.0).vertices[:8].astype(np.float64)
   extent = (cesium[0].max(0) - cesium[0].min(0)).max()
   expected = np.linalg.norm(cesium - cesium[:1], axis=-1).mean() / extent
   assert results["per_input"]["static"][uids[0]]["vertex_l2"] == pytest.approx(expected, rel=1e-4)

@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from blarm_jax.errors import UserError
 from blarm_jax.eval import icp, metrics
-from blarm_jax.io.mesh import unit_box_transform
+from blarm_jax.geometry import unit_box_transform
 
 # ICP on 200-point subsets, as in test_icp.py: the jitted ICP compiles once for the whole session.
 SMALL = metrics.Protocol(num_samples=600, icp_points=200, num_queries=300)

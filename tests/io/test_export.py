@@ -9,14 +9,17 @@ import shutil
 import subprocess
 
 import cv2
+import jax
 import numpy as np
 import pygltflib
 import pytest
-import trimesh
 from scipy.spatial.transform import Rotation
+import trimesh
 
+from blarm_jax.data.sequence import load_sequence
 from blarm_jax.errors import UserError
-from blarm_jax.io import export
+from blarm_jax.io import export, gltf
+from blarm_jax.ops import skinning
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 TOOLS = REPO / "tests" / "tools"
@@ -517,9 +520,6 @@ def test_refit_is_a_local_minimum_for_blended_weights():
 
 def test_paper_model_through_ops_exports_with_a_root_bone(tmp_path):
   """The paper's root-relative blend (blarm_jax.ops) and the exported rig agree in three.js."""
-  import jax
-  from blarm_jax.ops import skinning
-
   rng = np.random.default_rng(11)
   verts, faces = _mesh()
   num_t, num_j = 4, 5
@@ -543,9 +543,7 @@ def test_paper_model_through_ops_exports_with_a_root_bone(tmp_path):
 
 def test_real_textured_asset_round_trips_through_morph_glb(gltf_dir, tmp_path):
   """CesiumMan (skinned, textured), baked by io.gltf, re-exported as morph targets: three.js gives its frames."""
-  from blarm_jax.io import gltf
-
-  seq = gltf.load_sequence(gltf_dir / "CesiumMan.glb", fps=10.0, end=0.6)
+  seq = load_sequence(gltf_dir / "CesiumMan.glb", fps=10.0, end=0.6)
   assert seq.texture is not None and seq.uv is not None
   path = tmp_path / "cesium_morph.glb"
   export.write_morph_glb(path, seq.vertices, seq.faces, seq.fps, uv=seq.uv, texture=seq.texture)
@@ -553,17 +551,15 @@ def test_real_textured_asset_round_trips_through_morph_glb(gltf_dir, tmp_path):
   assert report["numErrors"] == 0, report["issues"][:5]
   got = _three_vertices(path, np.arange(seq.num_frames) / seq.fps, tmp_path)
   assert np.abs(got - seq.vertices).max() <= 1e-6 * _diag(seq.vertices)
-  again = gltf.load_sequence(path)
+  again = load_sequence(path)
   np.testing.assert_array_equal(again.texture, seq.texture)
   np.testing.assert_allclose(again.uv, seq.uv, atol=0)
 
 
 def test_skinned_glb_reads_back_through_io_gltf_with_eight_influences(skinned_files):
   """The project's own glTF importer (which reads every JOINTS_n/WEIGHTS_n set) sees the exact blend."""
-  from blarm_jax.io import gltf
-
   f = skinned_files["files"]["all8_root"]
   exact = _reference_blend(skinned_files["rot"], skinned_files["trans"], f["weights"], skinned_files["verts"])
-  seq = gltf.load_sequence(f["path"], fps=10.0)
+  seq = load_sequence(f["path"], fps=10.0)
   assert seq.num_frames == 5
   assert np.linalg.norm(seq.vertices - exact, axis=-1).max() <= 2e-6 * _diag(exact)

@@ -18,7 +18,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from blarm_jax.data.sequence import Sequence
+from blarm_jax.data.sequence import Sequence, load_sequence
 from blarm_jax.errors import UserError
 from blarm_jax.io import gltf
 
@@ -102,7 +102,7 @@ def test_every_asset_imports(gltf_dir):
   for path, name in zip(assets, names):
     with warnings.catch_warnings(record=True) as caught:
       warnings.simplefilter("always")
-      seq = gltf.load_sequence(path)
+      seq = load_sequence(path)
     # Two assets give their primitives different textured materials; the import says it kept the first.
     textures_note = any("several base-color textures" in str(w.message) for w in caught)
     assert textures_note == (name in ("MorphPrimitivesTest/MorphPrimitivesTest.gltf", "MorphStressTest.gltf"))
@@ -298,7 +298,7 @@ def test_speed(gltf_dir):
   for name in ("Fox.glb", "CesiumMan.glb"):
     began = time.perf_counter()
     for clip in gltf.list_clips(gltf_dir / name):
-      gltf.load_sequence(gltf_dir / name, clip=clip.index)
+      load_sequence(gltf_dir / name, clip=clip.index)
     assert time.perf_counter() - began < 1.0, name
 
 

@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 import trimesh
 
+from blarm_jax import geometry
+from blarm_jax.data.sequence import load_sequence
 from blarm_jax.errors import UserError
-from blarm_jax.io import gltf, mesh
+from blarm_jax.io import mesh
 
 
 def _random_mesh(rng: np.random.Generator, num_verts: int = 30, num_faces: int = 40) -> tuple[np.ndarray, np.ndarray]:
@@ -86,7 +88,7 @@ def test_load_gltf(tmp_path, gltf_dir):
   np.testing.assert_array_equal(f, faces)
   # An animated asset: the first frame of the animated import, in the same vertex order.
   v, f, extras = mesh.load_mesh(gltf_dir / "CesiumMan.glb")
-  seq = gltf.load_sequence(gltf_dir / "CesiumMan.glb")
+  seq = load_sequence(gltf_dir / "CesiumMan.glb")
   np.testing.assert_array_equal(v, seq.vertices[0])
   np.testing.assert_array_equal(f, seq.faces)
   assert extras["texture"].shape == (1024, 1024, 3) and extras["uv"].shape == (len(v), 2)
@@ -191,7 +193,7 @@ def test_trajectories_follow_every_frame(gltf_dir):
   np.testing.assert_allclose(traj, np.einsum("tij,nj->tni", a, p0) + t[:, None], atol=1e-4)
 
   # A skinned asset: every trajectory point lies on that frame's deformed surface.
-  seq = gltf.load_sequence(gltf_dir / "Fox.glb", clip="Walk")
+  seq = load_sequence(gltf_dir / "Fox.glb", clip="Walk")
   frames = seq.vertices[::4]
   _, _, face, bary = mesh.sample_surface(frames[0], seq.faces, 200, seed=3)
   traj = mesh.interpolate_barycentric(frames, seq.faces, face, bary)
@@ -232,6 +234,6 @@ def test_vertex_normals():
 
 def test_unit_box_transform_closed_form():
   verts = np.array([[1, 2, 3], [3, 3, 3], [2, 2, 7]], float)
-  center, scale = mesh.unit_box_transform(verts)
+  center, scale = geometry.unit_box_transform(verts)
   np.testing.assert_allclose(center, [2, 2.5, 5])
   assert scale == pytest.approx(1 / 4)

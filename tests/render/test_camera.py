@@ -82,10 +82,21 @@ def test_project_pixels_follow_image_convention():
   np.testing.assert_allclose(pixels[1], [100.0 + f * 0.5 / 3.0 * 50.0, 50.0 - f * 0.25 / 3.0 * 50.0])
 
 
-def test_framing_distance_fits_sphere():
-  d = cam_lib.framing_distance(0.5, 40.0, margin=1.0)
-  # The tangent from the eye to the sphere makes half the field of view with the axis.
-  assert math.asin(0.5 / d) == pytest.approx(math.radians(20.0))
+@pytest.mark.parametrize("elevation", [-75.0, 0.0, 35.0, 89.0])
+def test_framing_distance_is_the_tightest_fit(elevation):
+  """At the returned distance (margin 1) every point projects inside the image and one touches its border."""
+  rng = np.random.default_rng(int(elevation) + 100)
+  points = rng.normal(size=(200, 3)) * np.array([0.6, 0.3, 0.2]) + np.array([0.1, -0.2, 0.05])
+  azimuth, fov, size = float(rng.uniform(0, 360)), 40.0, 64
+  for margin in (1.0, 1.08):
+    distance = cam_lib.framing_distance(points, azimuth, elevation, fov, margin=margin)
+    pixels, depth = cam_lib.orbit(azimuth, elevation, distance, fov_deg=fov).project(points, size, size)
+    assert (depth > 0).all()
+    offset = np.abs(pixels - size / 2).max() / (size / 2)  # 1 at the image border
+    if margin == 1.0:
+      assert offset == pytest.approx(1.0, abs=1e-9)
+    else:
+      assert 0.85 < offset < 1.0
 
 
 def test_bad_cameras_raise_user_errors():
