@@ -13,7 +13,7 @@ their first `--points` points (what periodic evaluation sees), in the unit box o
 - `best single motion`: one best affine map of the whole object per frame: how far the global motion alone gets;
   `best single translation`: the same with a translation only (the mean displacement), so the gap between the
   two is what the global rotation (and scale and shear, which the data does not have) is worth.
-- global motion, per frame t >= 1 (Kabsch fits of the whole point set, `eval.oracle.rigid_fit`): the ground
+- global motion, per frame t >= 1 (Kabsch fits of the whole point set, `geometry.rigid_fit`): the ground
   truth's rotation angle since frame 0 and translation, and the angle between the model's global rotation and the
   ground truth's, and the distance between their translations.
 """
@@ -27,7 +27,7 @@ import os
 import jax
 import numpy as np
 
-from blarm_jax import model_io
+from blarm_jax import geometry, model_io
 from blarm_jax.data import pipeline
 from blarm_jax.eval import oracle
 from blarm_jax.errors import run_cli
@@ -62,8 +62,8 @@ def diagnose(model_path: str, examples: list[dict[str, np.ndarray]], batch_size:
              "best_single_translation": err(rest_Nx3 + (gt_TxNx3 - rest_Nx3).mean(axis=1, keepdims=True))}
       if weights is not None:
         row["weights_best_motions"] = err(oracle.affine_motion_fit(weights[b], rest_Nx3, gt_TxNx3))
-      rot_gt, trans_gt = oracle.rigid_fit(rest_Nx3, gt_TxNx3[1:])
-      rot_pred, trans_pred = oracle.rigid_fit(rest_Nx3, verts[b, 1:])
+      rot_gt, trans_gt = geometry.rigid_fit(rest_Nx3, gt_TxNx3[1:])
+      rot_pred, trans_pred = geometry.rigid_fit(rest_Nx3, verts[b, 1:])
       row["gt_rotation_deg"] = float(_angle_deg(rot_gt).mean())
       row["rotation_error_deg"] = float(_angle_deg(np.swapaxes(rot_pred, -1, -2) @ rot_gt).mean())
       row["gt_translation"] = float(np.linalg.norm(trans_gt, axis=-1).mean())

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from blarm_jax.geometry import unit_box_transform
+from blarm_jax.geometry import rigid_fit, unit_box_transform
 from blarm_jax.ops.rotations import matrix_to_rotation_6d, rotation_6d_to_matrix
 from blarm_jax.ops.skinning import blend_root_relative
 
@@ -110,29 +110,6 @@ class OracleFit:
 
 
 # ----------------------------------------------------------------------------------------------- closed forms
-
-
-def rigid_fit(source_Nx3: np.ndarray, target_TxNx3: np.ndarray,
-              weights_N: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-  """Weighted least-squares rigid motions (Kabsch) taking `source` to each frame of `target`.
-
-  Returns (rotations Tx3x3, translations Tx3) minimizing sum_n w_n |R x_n + t - y_tn|^2 with det R = +1.
-  """
-  source_Nx3 = np.asarray(source_Nx3, np.float64)
-  target_TxNx3 = np.asarray(target_TxNx3, np.float64)
-  w_N = np.ones(len(source_Nx3)) if weights_N is None else np.asarray(weights_N, np.float64)
-  w_N = w_N / w_N.sum()
-  mu_src_3 = w_N @ source_Nx3
-  mu_tgt_Tx3 = np.einsum("n,tnd->td", w_N, target_TxNx3)
-  cov_Tx3x3 = np.einsum("n,ni,tnj->tij", w_N, source_Nx3 - mu_src_3, target_TxNx3 - mu_tgt_Tx3[:, None])
-  u, _, vt = np.linalg.svd(cov_Tx3x3)
-  # The reflection fix: flip the last singular direction where V U^T would have det -1.
-  sign_T = np.sign(np.linalg.det(np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)))
-  sign_T = np.where(sign_T == 0, 1.0, sign_T)
-  diag_Tx3 = np.stack([np.ones_like(sign_T), np.ones_like(sign_T), sign_T], axis=-1)
-  rot_Tx3x3 = np.swapaxes(vt, -1, -2) @ (diag_Tx3[:, :, None] * np.swapaxes(u, -1, -2))
-  trans_Tx3 = mu_tgt_Tx3 - np.einsum("tij,j->ti", rot_Tx3x3, mu_src_3)
-  return rot_Tx3x3, trans_Tx3
 
 
 def affine_motion_fit(weights_NxK: np.ndarray, source_Nx3: np.ndarray,

@@ -67,7 +67,7 @@ def skinned_bones(anim: Animation, rest_Vx3: np.ndarray) -> tuple[tuple, tuple, 
   rest = np.asarray(rest_Vx3, np.float64)
 
   def frame_errors(rot, trans, frames):
-    blended = export.blend_world(rot, trans, anim.weights, rest)
+    blended = geometry.blend_world(rot, trans, anim.weights, rest)
     return np.linalg.norm(blended - anim.vertices[frames], axis=-1).max(axis=1)
 
   num_t = anim.num_frames
@@ -77,7 +77,7 @@ def skinned_bones(anim: Animation, rest_Vx3: np.ndarray) -> tuple[tuple, tuple, 
   if first_end < num_t:
     later = slice(first_end, num_t)
     composed_err = frame_errors(world_rot[later], world_trans[later], later)
-    refit_rot, refit_trans = export.refit_bone_transforms(rest, anim.weights, anim.vertices[later])
+    refit_rot, refit_trans = geometry.refit_bone_transforms(rest, anim.weights, anim.vertices[later])
     refit_err = frame_errors(refit_rot, refit_trans, later)
     better = refit_err < composed_err
     idx = np.arange(first_end, num_t)[better]

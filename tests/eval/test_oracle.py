@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from blarm_jax import geometry
 from blarm_jax.eval import oracle
 
 NUM_FRAMES = 8  # the fit compiles once per (J, frames, vertex bucket): every test here shares these sizes
@@ -53,12 +54,12 @@ def test_rigid_fit_recovers_a_known_motion_and_never_reflects():
   rots = np.stack([_rodrigues(rng.normal(size=3), a) for a in (0.3, 2.0, np.pi - 1e-3)])
   trans = rng.normal(size=(3, 3))
   dst = np.einsum("tij,nj->tni", rots, src) + trans[:, None]
-  got_rot, got_trans = oracle.rigid_fit(src, dst)
+  got_rot, got_trans = geometry.rigid_fit(src, dst)
   np.testing.assert_allclose(got_rot, rots, atol=1e-9)
   np.testing.assert_allclose(got_trans, trans, atol=1e-9)
   # A mirrored target has no rotation reaching it: the fit stays a proper rotation.
   mirrored = dst * np.array([1.0, 1.0, -1.0])
-  np.testing.assert_allclose(np.linalg.det(oracle.rigid_fit(src, mirrored)[0]), 1.0, atol=1e-9)
+  np.testing.assert_allclose(np.linalg.det(geometry.rigid_fit(src, mirrored)[0]), 1.0, atol=1e-9)
 
 
 def test_affine_motion_fit_is_exact_for_blended_affine_motions_and_least_squares_otherwise():

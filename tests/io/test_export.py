@@ -16,6 +16,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 import trimesh
 
+from blarm_jax import geometry
 from blarm_jax.data.sequence import load_sequence
 from blarm_jax.errors import UserError
 from blarm_jax.io import export, gltf
@@ -159,11 +160,11 @@ def test_quaternion_conversion_matches_scipy_including_half_turns():
       Rotation.from_rotvec(np.pi * np.eye(3)).as_matrix(),             # half turns about the axes
       Rotation.from_rotvec(np.array([[np.pi - 1e-7, 0, 0], [0, 0, 1e-9]])).as_matrix(),
   ])
-  q = export.rotation_to_quaternion(rots)
+  q = geometry.rotation_to_quaternion(rots)
   ref = Rotation.from_matrix(rots).as_quat()  # (x, y, z, w)
   sign = np.sign(np.sum(q * ref, axis=-1, keepdims=True))
   np.testing.assert_allclose(q, sign * ref, atol=1e-12)
-  np.testing.assert_allclose(export.quaternion_to_rotation(q), rots, atol=1e-12)
+  np.testing.assert_allclose(geometry.quaternion_to_rotation(q), rots, atol=1e-12)
 
 
 def test_top_k_weights_brute_force():
@@ -470,7 +471,7 @@ def test_refit_recovers_known_bone_transforms(kind):
   rot, trans = _rig(rng, num_t=4, num_k=num_k)
   rot[0, 0] = Rotation.from_rotvec([np.pi, 0, 0]).as_matrix()  # a half turn
   target = _reference_blend(rot, trans, w, verts)
-  got_rot, got_trans = export.refit_bone_transforms(verts, w, target)
+  got_rot, got_trans = geometry.refit_bone_transforms(verts, w, target)
   np.testing.assert_allclose(got_rot, rot, atol=1e-6)
   np.testing.assert_allclose(got_trans, trans, atol=1e-6)
 
@@ -482,7 +483,7 @@ def test_refit_is_rigid_and_at_least_as_good_as_the_truth_under_noise():
   w = np.concatenate([w, np.zeros((verts.shape[0], 1))], axis=1)  # bone 4 drives nothing
   rot, trans = _rig(rng, num_t=3, num_k=5)
   target = _reference_blend(rot, trans, w, verts) + rng.normal(size=(3, verts.shape[0], 3)) * 0.02
-  got_rot, got_trans = export.refit_bone_transforms(verts, w, target)
+  got_rot, got_trans = geometry.refit_bone_transforms(verts, w, target)
   np.testing.assert_allclose(np.einsum("tkji,tkjl->tkil", got_rot, got_rot), np.broadcast_to(np.eye(3), got_rot.shape),
                              atol=1e-9)
   np.testing.assert_allclose(np.linalg.det(got_rot), 1.0, atol=1e-9)
@@ -502,7 +503,7 @@ def test_refit_is_a_local_minimum_for_blended_weights():
   w = _dense_weights(rng, verts.shape[0], 4, sharp=1.0)
   rot, trans = _rig(rng, num_t=1, num_k=4)
   target = _reference_blend(rot, trans, w, verts) + rng.normal(size=(1, verts.shape[0], 3)) * 0.3
-  got_rot, got_trans = export.refit_bone_transforms(verts, w, target)
+  got_rot, got_trans = geometry.refit_bone_transforms(verts, w, target)
 
   def cost(r, t):
     return float(np.sum((_reference_blend(r, t, w, verts) - target) ** 2))

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import trimesh
 
-from blarm_jax import geometry
 from blarm_jax.data.sequence import load_sequence
 from blarm_jax.errors import UserError
 from blarm_jax.io import mesh
@@ -230,10 +229,3 @@ def test_vertex_normals():
   flat_v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0], [2, 1, 0]], float)
   flat_f = np.array([[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2]])
   np.testing.assert_allclose(mesh.vertex_normals(flat_v, flat_f), np.tile([0, 0, 1.0], (6, 1)), atol=1e-7)
-
-
-def test_unit_box_transform_closed_form():
-  verts = np.array([[1, 2, 3], [3, 3, 3], [2, 2, 7]], float)
-  center, scale = geometry.unit_box_transform(verts)
-  np.testing.assert_allclose(center, [2, 2.5, 5])
-  assert scale == pytest.approx(1 / 4)

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 
+import chex
 import jax
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ import pytest
 import trainutil
 from blarm_jax.data import pipeline
 from blarm_jax.system import build_system
-from blarm_jax.train import loop, parallel
+from blarm_jax.train import loop, parallel, step
 from blarm_jax.train.config import TrainConfig
 from blarm_jax.train.state import make_optimizer
 from blarm_jax.train.typed_config import ConfigError, from_config
@@ -68,6 +69,14 @@ def test_overfits_a_fixed_batch_better_than_the_static_mesh(toy_data):
   assert last < 0.5 * first, (first, last)
   # The learned animation tracks the trajectories better than holding the first frame.
   assert history[-1]["l2"] < 0.5 * history[-1]["l2_static"], history[-1]
+
+
+def test_the_step_is_traced_once_over_steps(toy_data, monkeypatch):
+  """Batches of one shape and the donated state of the previous step reuse one compiled step."""
+  monkeypatch.setattr(loop, "train_step", chex.assert_max_traces(step.train_step, n=1))
+  batch = _fixed_batch(toy_data, 4)
+  _, history = _train_fixed(trainutil.tiny_config(toy_data, steps=3, dropout=0.0), batch, jax.devices()[:1], 3)
+  assert len(history) == 3 and all(np.isfinite(h["rec"]) for h in history)
 
 
 def test_one_device_and_four_devices_give_the_same_parameters(toy_data):
