@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from blarm_jax.backbones.fps import farthest_point_sampling
+from blarm_jax.backbones.sampling import farthest_point_sampling
 from blarm_jax.errors import UserError
 
 Features = Literal["latent_mean", "tokens"]

@@ -92,11 +92,6 @@ def _sources(spec: str | os.PathLike, split: str) -> tuple[list[str], bool]:
   return paths, labels_somewhere
 
 
-def shard_paths(data_dir: str | os.PathLike, split: str = "train") -> list[str]:
-  manifest = read_manifest(data_dir)
-  return _shard_paths(data_dir, manifest, split)
-
-
 def _shard_paths(data_dir: str | os.PathLike, manifest: Mapping[str, Any], split: str) -> list[str]:
   paths = [os.path.join(data_dir, s["file"]) for s in manifest["shards"] if s.get("split", "train") == split]
   if not paths:

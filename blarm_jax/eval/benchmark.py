@@ -312,7 +312,9 @@ class ModelMethod:
 @functools.lru_cache(maxsize=4)
 def _load_runner(path: str | None) -> Runner:
   """One runner per model: a process that runs several benchmarks (or a model twice) loads and compiles it once."""
-  return Runner.from_checkpoint(path)
+  # Skinning in blocks of the model's own `skin_query_chunk` (a chunk of 1 is rounded up to it): the result of a
+  # vertex depends on the block size in the last bits, and the benchmark's figures were made with these blocks.
+  return Runner.from_checkpoint(path, vertex_chunk=1)
 
 
 def _model_views(settings: RunSettings, model) -> dict:

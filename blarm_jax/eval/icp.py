@@ -58,11 +58,6 @@ class Similarity(NamedTuple):
   loss: jax.Array  # ...
 
 
-def identity_similarity(dtype=jnp.float32) -> Similarity:
-  """The similarity that leaves points where they are (loss NaN: it was not fitted)."""
-  return Similarity(jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype), jnp.ones(3, dtype), jnp.array(jnp.nan, dtype))
-
-
 def axis_aligned_rotations() -> np.ndarray:
   """The 24 rotations of the cube (signed permutation matrices with det +1), identity first: 24x3x3 float32."""
   mats = []

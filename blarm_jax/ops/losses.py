@@ -120,26 +120,6 @@ class ContrastivePairs(NamedTuple):
   negatives_b_AxM: jax.Array  # int32 (A, M), in N(positive), same layout
   valid_A: jax.Array          # bool (A,): the anchor has a positive and both it and the positive have negatives
 
-  @property
-  def anchor(self) -> jax.Array:
-    return self.anchor_A
-
-  @property
-  def positive(self) -> jax.Array:
-    return self.positive_A
-
-  @property
-  def negatives(self) -> jax.Array:
-    return self.negatives_AxM
-
-  @property
-  def negatives_b(self) -> jax.Array:
-    return self.negatives_b_AxM
-
-  @property
-  def valid(self) -> jax.Array:
-    return self.valid_A
-
 
 def _rows(desc_SxNx7: jax.Array, canon_Nx3: jax.Array, idx_A: jax.Array) -> tuple[jax.Array, jax.Array]:
   """Motion similarity and canonical distance of points idx to all points: (AxN, AxN)."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from blarm_jax.backbones.fps import farthest_point_sampling
+from blarm_jax.backbones.sampling import farthest_point_sampling
 
 
 def numpy_fps(points_Nx3: np.ndarray, num_samples: int, start: int = 0) -> np.ndarray:
