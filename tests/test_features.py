@@ -17,7 +17,7 @@ from blarm_jax import features
 from blarm_jax.data import pipeline, prepare
 from blarm_jax.data.sequence import Sequence
 from blarm_jax.errors import UserError
-from blarm_jax.backbones import frozen
+from blarm_jax.backbones import frozen as frozen_encoders
 from blarm_jax.train import encoders, loop
 from blarm_jax.train.config import TrainConfig
 from blarm_jax.train.typed_config import from_config
@@ -113,8 +113,8 @@ def test_training_on_cached_features_gives_the_loss_of_encoding_in_the_step(raw_
   # and the optimizer keeps moments for the trainable parameters only.
   assert set(cached.params) == {"network"}
   assert set(online.params) == {"network", "video_encoder", "shape_encoder"}
-  _, video_params = frozen.open_dinov3(dinov3_folder[0], image_size=IMAGE)
-  _, shape_params = frozen.open_triposg(TRIPOSG)
+  _, video_params = frozen_encoders.open_dinov3(dinov3_folder[0], image_size=IMAGE)
+  _, shape_params = frozen_encoders.open_triposg(TRIPOSG)
   for got, want in ((online.params["video_encoder"], video_params), (online.params["shape_encoder"], shape_params)):
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), got, want)
   size = lambda tree: sum(np.size(x) for x in jax.tree.leaves(tree))
