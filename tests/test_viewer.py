@@ -2,7 +2,7 @@
 weight colours, looks as it did, and says what is missing; `python -m blarm_jax.view` serves it.
 
 The result folder is the demo's kind (the bundled Fox, textured, with a root and four components), written by
-`infer.export_all` from a known motion, so the tests know every frame and every bone independently of the page.
+`animation.export_all` from a known motion, so the tests know every frame and every bone independently of the page.
 """
 
 from __future__ import annotations
@@ -21,7 +21,9 @@ import numpy as np
 import pytest
 
 import browser_testing as bt
-from blarm_jax import infer
+from blarm_jax import geometry
+from blarm_jax.io import animation, inputs
+from blarm_jax.render.preview import component_palette
 from blarm_jax.errors import UserError
 from blarm_jax.io import export, viewer
 
@@ -33,7 +35,7 @@ VIEWPORT = (900, 560)
 READY = "window.viewerState.ready || window.viewerState.error"
 
 
-def known_motion(verts_Vx3: np.ndarray) -> infer.Animation:
+def known_motion(verts_Vx3: np.ndarray) -> animation.Animation:
   """A root that turns and slides, and four components along the long axis that swing about their centroids."""
   lo, hi = verts_Vx3.min(axis=0), verts_Vx3.max(axis=0)
   axis = int(np.argmax(hi - lo))
@@ -62,9 +64,9 @@ def known_motion(verts_Vx3: np.ndarray) -> infer.Animation:
       r = swing(0.5 * np.sin(phase + k))
       rot[t, k + 1] = r
       trans[t, k + 1] = centroids_Kx3[k] - r @ centroids_Kx3[k]
-  (_, _), (world_rot, world_trans) = infer.world_from_relative(rot, trans)
+  (_, _), (world_rot, world_trans) = geometry.world_from_relative(rot, trans)
   verts = export.blend_world(world_rot, world_trans, weights, verts_Vx3.astype(np.float64)).astype(np.float32)
-  return infer.Animation(vertices=verts, rotations=rot, translations=trans, weights=weights,
+  return animation.Animation(vertices=verts, rotations=rot, translations=trans, weights=weights,
                          window_starts=np.array([0]), window_weights=weights[None], fps=FPS)
 
 
@@ -82,15 +84,15 @@ def known_frames() -> np.ndarray:
 
 
 def write_result(folder: str, formats: tuple[str, ...], **viewer_kwargs) -> dict:
-  mesh = infer.load_input_mesh(FOX)
+  mesh = inputs.load_input_mesh(FOX)
   anim = known_motion(mesh.verts)
   frames = known_frames()
   from blarm_jax.io.mesh import unit_box_transform
   os.makedirs(folder)
-  written = infer.export_all(folder, anim, mesh, formats, input_frames=frames,
+  written = animation.export_all(folder, anim, mesh, formats, input_frames=frames,
                              normalization=unit_box_transform(mesh.verts), log=lambda line: None)
   if viewer_kwargs:
-    viewer.write_viewer(folder, frames, anim.weights, infer.component_palette(NUM_K), fps=FPS, **viewer_kwargs)
+    viewer.write_viewer(folder, frames, anim.weights, component_palette(NUM_K), fps=FPS, **viewer_kwargs)
   return {"folder": folder, "anim": anim, "frames": frames, "mesh": mesh, "written": written}
 
 
@@ -147,7 +149,7 @@ def npz_skin_matrices(npz_path: str, k: int) -> np.ndarray:
   """(J, 4, 4): the root's transform and each component's world transform (root o relative) at frame k."""
   with np.load(npz_path) as z:
     rot, trans = z["rotations"][k].astype(np.float64), z["translations"][k].astype(np.float64)
-  (root_rot, root_trans), (world_rot, world_trans) = infer.world_from_relative(rot, trans)
+  (root_rot, root_trans), (world_rot, world_trans) = geometry.world_from_relative(rot, trans)
   mats = np.tile(np.eye(4), (rot.shape[0], 1, 1))
   mats[0, :3, :3], mats[0, :3, 3] = root_rot, root_trans
   mats[1:, :3, :3], mats[1:, :3, 3] = world_rot, world_trans
@@ -214,7 +216,7 @@ def test_weight_colours_change_the_pixels(chromium, server):
   # The painted pixels carry the palette's hues (white light keeps a hue), and every component shows.
   def hues(rgb_Nx3):
     return cv2.cvtColor(rgb_Nx3.reshape(-1, 1, 3).astype(np.uint8), cv2.COLOR_RGB2HSV)[:, 0, 0].astype(int) * 2
-  palette_hues = hues(infer.component_palette(NUM_K))
+  palette_hues = hues(component_palette(NUM_K))
   shown = painted[changed & object_px]
   saturated = shown.max(axis=1).astype(int) - shown.min(axis=1) > 40
   gap = np.abs(hues(shown[saturated])[:, None] - palette_hues[None])

@@ -273,7 +273,8 @@ def main(argv=None) -> int:
     resource.setrlimit(resource.RLIMIT_AS, (args.address_space, args.address_space))
 
   from blarm_jax.errors import UserError
-  from blarm_jax.io import gltf, limits
+  from blarm_jax.data.sequence import load_sequence
+  from blarm_jax.io import limits
   from blarm_jax.io import mesh as mesh_io
 
   warnings.simplefilter("ignore")  # notes become warnings; showing them would read source files
@@ -293,7 +294,7 @@ def main(argv=None) -> int:
     case_dirs[a.name] = os.path.realpath(d)
   # Warm up: every lazy import (OpenCV, PIL plugins, the Sequence class) happens before opens are watched.
   for a in assets:
-    gltf.load_sequence(a.path)
+    load_sequence(a.path)
   limits.check_image_size(b"not an image", "warm-up", None)
 
   watch = {"dir": None, "outside": []}
@@ -343,7 +344,7 @@ def main(argv=None) -> int:
       if first_frame:
         mesh_io.load_mesh(path)
       else:
-        gltf.load_sequence(path)
+        load_sequence(path)
       outcome = "loaded"
     except UserError as e:
       outcome = "user_error"

@@ -9,14 +9,18 @@ import shutil
 import subprocess
 
 import cv2
+import jax
 import numpy as np
 import pygltflib
 import pytest
-import trimesh
 from scipy.spatial.transform import Rotation
+import trimesh
 
+from blarm_jax import geometry
+from blarm_jax.data.sequence import load_sequence
 from blarm_jax.errors import UserError
-from blarm_jax.io import export
+from blarm_jax.io import export, gltf
+from blarm_jax.ops import skinning
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 TOOLS = REPO / "tests" / "tools"
@@ -156,11 +160,11 @@ def test_quaternion_conversion_matches_scipy_including_half_turns():
       Rotation.from_rotvec(np.pi * np.eye(3)).as_matrix(),             # half turns about the axes
       Rotation.from_rotvec(np.array([[np.pi - 1e-7, 0, 0], [0, 0, 1e-9]])).as_matrix(),
   ])
-  q = export.rotation_to_quaternion(rots)
+  q = geometry.rotation_to_quaternion(rots)
   ref = Rotation.from_matrix(rots).as_quat()  # (x, y, z, w)
   sign = np.sign(np.sum(q * ref, axis=-1, keepdims=True))
   np.testing.assert_allclose(q, sign * ref, atol=1e-12)
-  np.testing.assert_allclose(export.quaternion_to_rotation(q), rots, atol=1e-12)
+  np.testing.assert_allclose(geometry.quaternion_to_rotation(q), rots, atol=1e-12)
 
 
 def test_top_k_weights_brute_force():
@@ -467,7 +471,7 @@ def test_refit_recovers_known_bone_transforms(kind):
   rot, trans = _rig(rng, num_t=4, num_k=num_k)
   rot[0, 0] = Rotation.from_rotvec([np.pi, 0, 0]).as_matrix()  # a half turn
   target = _reference_blend(rot, trans, w, verts)
-  got_rot, got_trans = export.refit_bone_transforms(verts, w, target)
+  got_rot, got_trans = geometry.refit_bone_transforms(verts, w, target)
   np.testing.assert_allclose(got_rot, rot, atol=1e-6)
   np.testing.assert_allclose(got_trans, trans, atol=1e-6)
 
@@ -479,7 +483,7 @@ def test_refit_is_rigid_and_at_least_as_good_as_the_truth_under_noise():
   w = np.concatenate([w, np.zeros((verts.shape[0], 1))], axis=1)  # bone 4 drives nothing
   rot, trans = _rig(rng, num_t=3, num_k=5)
   target = _reference_blend(rot, trans, w, verts) + rng.normal(size=(3, verts.shape[0], 3)) * 0.02
-  got_rot, got_trans = export.refit_bone_transforms(verts, w, target)
+  got_rot, got_trans = geometry.refit_bone_transforms(verts, w, target)
   np.testing.assert_allclose(np.einsum("tkji,tkjl->tkil", got_rot, got_rot), np.broadcast_to(np.eye(3), got_rot.shape),
                              atol=1e-9)
   np.testing.assert_allclose(np.linalg.det(got_rot), 1.0, atol=1e-9)
@@ -499,7 +503,7 @@ def test_refit_is_a_local_minimum_for_blended_weights():
   w = _dense_weights(rng, verts.shape[0], 4, sharp=1.0)
   rot, trans = _rig(rng, num_t=1, num_k=4)
   target = _reference_blend(rot, trans, w, verts) + rng.normal(size=(1, verts.shape[0], 3)) * 0.3
-  got_rot, got_trans = export.refit_bone_transforms(verts, w, target)
+  got_rot, got_trans = geometry.refit_bone_transforms(verts, w, target)
 
   def cost(r, t):
     return float(np.sum((_reference_blend(r, t, w, verts) - target) ** 2))
@@ -517,9 +521,6 @@ def test_refit_is_a_local_minimum_for_blended_weights():
 
 def test_paper_model_through_ops_exports_with_a_root_bone(tmp_path):
   """The paper's root-relative blend (blarm_jax.ops) and the exported rig agree in three.js."""
-  import jax
-  from blarm_jax.ops import skinning
-
   rng = np.random.default_rng(11)
   verts, faces = _mesh()
   num_t, num_j = 4, 5
@@ -543,9 +544,7 @@ def test_paper_model_through_ops_exports_with_a_root_bone(tmp_path):
 
 def test_real_textured_asset_round_trips_through_morph_glb(gltf_dir, tmp_path):
   """CesiumMan (skinned, textured), baked by io.gltf, re-exported as morph targets: three.js gives its frames."""
-  from blarm_jax.io import gltf
-
-  seq = gltf.load_sequence(gltf_dir / "CesiumMan.glb", fps=10.0, end=0.6)
+  seq = load_sequence(gltf_dir / "CesiumMan.glb", fps=10.0, end=0.6)
   assert seq.texture is not None and seq.uv is not None
   path = tmp_path / "cesium_morph.glb"
   export.write_morph_glb(path, seq.vertices, seq.faces, seq.fps, uv=seq.uv, texture=seq.texture)
@@ -553,17 +552,15 @@ def test_real_textured_asset_round_trips_through_morph_glb(gltf_dir, tmp_path):
   assert report["numErrors"] == 0, report["issues"][:5]
   got = _three_vertices(path, np.arange(seq.num_frames) / seq.fps, tmp_path)
   assert np.abs(got - seq.vertices).max() <= 1e-6 * _diag(seq.vertices)
-  again = gltf.load_sequence(path)
+  again = load_sequence(path)
   np.testing.assert_array_equal(again.texture, seq.texture)
   np.testing.assert_allclose(again.uv, seq.uv, atol=0)
 
 
 def test_skinned_glb_reads_back_through_io_gltf_with_eight_influences(skinned_files):
   """The project's own glTF importer (which reads every JOINTS_n/WEIGHTS_n set) sees the exact blend."""
-  from blarm_jax.io import gltf
-
   f = skinned_files["files"]["all8_root"]
   exact = _reference_blend(skinned_files["rot"], skinned_files["trans"], f["weights"], skinned_files["verts"])
-  seq = gltf.load_sequence(f["path"], fps=10.0)
+  seq = load_sequence(f["path"], fps=10.0)
   assert seq.num_frames == 5
   assert np.linalg.norm(seq.vertices - exact, axis=-1).max() <= 2e-6 * _diag(exact)

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from blarm_jax.errors import UserError
+from blarm_jax.data.sequence import load_sequence
 from blarm_jax.io import gltf, limits
 from blarm_jax.io import mesh as mesh_io
 
@@ -318,7 +319,7 @@ def test_refused_with_one_line(name, tmp_path):
   path = write(folder)
   began = time.perf_counter()
   with pytest.raises(UserError) as info:
-    gltf.load_sequence(path)
+    load_sequence(path)
   assert time.perf_counter() - began < 5.0, name
   message = str(info.value)
   assert info.value.path == str(path) and message.startswith(str(path)), message
@@ -331,11 +332,11 @@ def test_the_asset_itself_loads(tmp_path):
   """The cases above start from files that load: each refusal is the mutation's doing."""
   for asset in ({}, {"morph": True}, {"skin": True}):
     doc, blob = _asset(**asset)
-    seq = gltf.load_sequence(_write_gltf(tmp_path / "ok.gltf", doc, blob))
+    seq = load_sequence(_write_gltf(tmp_path / "ok.gltf", doc, blob))
     assert seq.num_frames == 25 and seq.num_vertices == 3
   path = tmp_path / "ok.glb"
   path.write_bytes(_glb_bytes(*_asset()))
-  assert gltf.load_sequence(path).num_frames == 25
+  assert load_sequence(path).num_frames == 25
 
 
 def test_a_link_inside_the_folder_is_read(tmp_path):
@@ -343,7 +344,7 @@ def test_a_link_inside_the_folder_is_read(tmp_path):
   (tmp_path / "data.bin").write_bytes(blob)
   os.symlink(tmp_path / "data.bin", tmp_path / "link.bin")
   doc["buffers"][0]["uri"] = "link.bin"
-  assert gltf.load_sequence(_write_gltf(tmp_path / "linked.gltf", doc, blob)).num_vertices == 3
+  assert load_sequence(_write_gltf(tmp_path / "linked.gltf", doc, blob)).num_vertices == 3
 
 
 def test_a_refused_link_is_never_opened(tmp_path):
@@ -359,7 +360,7 @@ def test_a_refused_link_is_never_opened(tmp_path):
   sys.addaudithook(hook)
   try:
     with pytest.raises(UserError):
-      gltf.load_sequence(path)
+      load_sequence(path)
   finally:
     hook_active[0] = False
   assert not [p for p in opened if isinstance(p, str) and "outside.bin" in p], opened
@@ -377,7 +378,7 @@ def test_one_frame_of_a_clip_of_1e9_seconds(tmp_path):
   np.testing.assert_allclose(verts, [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
   assert baked.vertices_TxVx3.shape == (1, 3, 3) and faces.shape == (1, 3)
   # A window of the clip is within the limit.
-  assert gltf.load_sequence(path, start=0.0, end=10.0).num_frames == 241
+  assert load_sequence(path, start=0.0, end=10.0).num_frames == 241
 
 
 def test_frame_limit_is_the_documented_one(tmp_path):
@@ -398,7 +399,7 @@ def test_long_node_chain_is_linear(tmp_path):
   doc["animations"][0]["channels"][0]["target"]["node"] = 0
   path = _write_gltf(tmp_path / "chain.gltf", doc, blob)
   began = time.perf_counter()
-  seq = gltf.load_sequence(path)
+  seq = load_sequence(path)
   assert time.perf_counter() - began < 5.0
   np.testing.assert_allclose(seq.vertices[-1, 0], [1, 1, 1], atol=1e-6)  # the root's translation reaches the leaf
 
