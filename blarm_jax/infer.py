@@ -10,7 +10,11 @@
 2. Mesh (`io.inputs`): any format `io.mesh.load_mesh` reads; its vertex order, coordinates and appearance are kept.
 3. The model (`runner.Runner`): overlapping windows of the model's `max_frames`, each in the unit box of its
    canonical mesh, composed into one `Animation` in the input mesh's coordinates.
-4. Outputs (`io.animation.export_all`): skinned GLB, morph-target GLB, one mesh per frame, `animation.npz`, a preview
+4. The fit (`fit.stage`, unless `--no-fit`): the video's frames at the model's rate (longer side at most
+   `fit.observe.MAX_SIDE` pixels) decide the motion: the camera (`--camera` or estimated), the whole object
+   tracked from frame 0, then every component and one weight set for the whole video; the model, no motion and
+   the fits compete on image evidence alone. See docs/FITTING.md.
+5. Outputs (`io.animation.export_all`): skinned GLB, morph-target GLB, one mesh per frame, `animation.npz`, a preview
    video, `viewer.html`, and `report.json` (the settings, the skinned export's errors and the seconds each stage
    took). The folder is staged beside OUT and renamed into place at the end (`io.atomic.staging_folder`), so a
    failure leaves nothing.
@@ -19,6 +23,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -26,9 +31,14 @@ import time
 from collections.abc import Sequence
 from typing import Any, Callable
 
+import numpy as np
+
 from blarm_jax.errors import UserError, run_cli
-from blarm_jax.io import atomic
-from blarm_jax.io.animation import FORMATS, export_all
+from blarm_jax.fit import observe
+from blarm_jax.fit.camera import read_camera
+from blarm_jax.fit.stage import FitSettings, fit_animation
+from blarm_jax.io import atomic, video as video_io
+from blarm_jax.io.animation import FORMATS, Animation, export_all
 from blarm_jax.io.inputs import load_input_mesh, model_frames, read_input_video
 from blarm_jax.render.preview import DEFAULT_PREVIEW_VIEW
 from blarm_jax.runner import Runner
@@ -48,6 +58,7 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
         formats: Sequence[str] = FORMATS, fps: float | None = None, start: float | None = None, end: float | None = None,
         overwrite: bool = False, mask_dir: str | None = None, max_influences: int = 4, preview_size: int = 256,
         preview_view: tuple[float, float] = DEFAULT_PREVIEW_VIEW, runner: Runner | None = None,
+        fit: bool = True, fit_steps: int | None = None, camera_path: str | None = None,
         log: Callable[[str], None] = print) -> dict[str, Any]:
   """The whole command: returns the report it also writes as `report.json`."""
   t_start, cpu_start = time.perf_counter(), time.process_time()
@@ -59,7 +70,10 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
     raise UserError(f"--influences must be 4 or 8, got {max_influences}")
   if start is not None and end is not None and end < start:
     raise UserError(f"--end {end} lies before --start {start}")
+  if fit_steps is not None and not 0 <= fit_steps <= 100_000:
+    raise UserError(f"--fit-steps must lie in [0, 100000], got {fit_steps}")
   atomic.check_output_folder(os.path.abspath(out_dir), overwrite)
+  camera = read_camera(camera_path) if (fit and camera_path is not None) else None
   if runner is None:
     checkpoint_label = os.path.abspath(checkpoint) if checkpoint else "bundled"
   else:
@@ -76,15 +90,44 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
   log(f"{len(frames)} frames at {runner.fps:g} fps (video at {video.fps:g} fps), mesh of {len(mesh.verts)} "
       f"vertices and {len(mesh.faces)} faces")
   anim = runner.predict(frames, mesh.verts, mesh.faces, timings=timings, log=log)
+  fitted, shown_frames, export_extra = None, frames, {}
+  if fit:
+    with timings("fit"):
+      index = video_io.resample_indices(video.frames.shape[0], video.fps, runner.fps)
+      fit_frames, fit_masks = observe.fit_resolution(video.frames[index],
+                                                     None if video.masks is None else video.masks[index])
+      settings = FitSettings()
+      if fit_steps is not None:
+        settings = dataclasses.replace(settings, articulation=dataclasses.replace(settings.articulation,
+                                                                                  steps=fit_steps))
+      fitted = fit_animation(mesh.verts, mesh.faces, fit_frames, fit_masks, anim.rotations, anim.translations,
+                             anim.weights, camera=camera, views=runner.views, settings=settings,
+                             source=mask_dir or video_path, log=log)
+    model_anim = anim
+    anim = Animation(vertices=fitted.vertices, rotations=fitted.rotations, translations=fitted.translations,
+                     weights=fitted.weights, window_starts=np.zeros(1, np.int64), window_weights=fitted.weights[None],
+                     fps=anim.fps)
+    shown_frames = fit_frames
+    export_extra = dict(
+        npz_extra={"camera_world_to_camera": fitted.camera.view_4x4.astype(np.float32),
+                   "camera_fov_y_deg": np.float64(fitted.camera.fov_y_deg),
+                   "camera_size": np.asarray([fitted.camera.width, fitted.camera.height], np.int64),
+                   "model_vertices": model_anim.vertices, "model_weights": model_anim.weights,
+                   "fit_iou_model": fitted.iou_model.astype(np.float32),
+                   "fit_iou": fitted.iou_fitted.astype(np.float32)},
+        silhouettes=fitted.silhouettes, silhouette_iou=fitted.iou_fitted)
+    log(f"fit: silhouette IoU {fitted.iou_model.mean():.3f} (model) -> {fitted.iou_fitted.mean():.3f} "
+        f"('{fitted.choice}'), {timings.wall['fit']:.1f} s")
   with atomic.staging_folder(out_dir, overwrite) as folder:
-    written = export_all(folder, anim, mesh, formats, input_frames=frames, max_influences=max_influences, preview_size=preview_size, preview_view=preview_view,
-                         timings=timings, log=log)
+    written = export_all(folder, anim, mesh, formats, input_frames=shown_frames, max_influences=max_influences,
+                         preview_size=preview_size, preview_view=preview_view, timings=timings, log=log,
+                         **export_extra)
     report = {
         "mesh": os.path.abspath(mesh_path), "video": os.path.abspath(video_path), "checkpoint": checkpoint_label,
         "num_frames": anim.num_frames, "fps": anim.fps, "input_fps": video.fps,
         "num_vertices": int(mesh.verts.shape[0]), "num_faces": int(mesh.faces.shape[0]),
         "num_components": int(anim.rotations.shape[1]), "window_starts": anim.window_starts.tolist(),
-        "outputs": written,
+        "outputs": written, "fit": None if fitted is None else fitted.report(),
         "seconds": {k: round(v, 4) for k, v in timings.wall.items()},
         "cpu_seconds": {k: round(v, 4) for k, v in timings.cpu.items()},
     }
@@ -126,6 +169,13 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--mask-dir", default=None, help="folder of object masks, one image per video frame (white or "
                                                   "opaque = object): frames are cropped to the object and the "
                                                   "background is made white")
+  p.add_argument("--no-fit", action="store_true", help="skip the fitting stage: write the model's prediction "
+                                                       "as it is")
+  p.add_argument("--fit-steps", type=int, default=None, help="optimizer steps of the articulation fit (default "
+                                                              f"{FitSettings().articulation.steps})")
+  p.add_argument("--camera", default=None, help="camera file (JSON: fov_y_deg or fy, width, height, "
+                                                "world_to_camera in the mesh's coordinates; see docs/FITTING.md); "
+                                                "default: estimated from the first frame")
   p.add_argument("--influences", type=int, default=4, choices=(4, 8), help="bone influences per vertex in the "
                                                                            "skinned GLB (default 4)")
   p.add_argument("--preview-size", type=int, default=256, help="side in pixels of each preview panel")
@@ -143,6 +193,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   run(args.mesh, args.video, args.out, checkpoint=args.checkpoint, formats=parse_formats(args.formats),
       fps=args.fps, start=args.start, end=args.end, overwrite=args.overwrite, mask_dir=args.mask_dir,
       max_influences=args.influences, preview_size=args.preview_size, preview_view=tuple(args.preview_view),
+      fit=not args.no_fit, fit_steps=args.fit_steps, camera_path=args.camera,
       log=lambda line: print(line, file=sys.stderr))
   return 0
 

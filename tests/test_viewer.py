@@ -87,10 +87,8 @@ def write_result(folder: str, formats: tuple[str, ...], **viewer_kwargs) -> dict
   mesh = inputs.load_input_mesh(FOX)
   anim = known_motion(mesh.verts)
   frames = known_frames()
-  from blarm_jax.io.mesh import unit_box_transform
   os.makedirs(folder)
-  written = animation.export_all(folder, anim, mesh, formats, input_frames=frames,
-                             normalization=unit_box_transform(mesh.verts), log=lambda line: None)
+  written = animation.export_all(folder, anim, mesh, formats, input_frames=frames, log=lambda line: None)
   if viewer_kwargs:
     viewer.write_viewer(folder, frames, anim.weights, component_palette(NUM_K), fps=FPS, **viewer_kwargs)
   return {"folder": folder, "anim": anim, "frames": frames, "mesh": mesh, "written": written}

@@ -31,7 +31,7 @@ from blarm_jax.io import export, video as video_io
 from blarm_jax.io.inputs import MeshInput
 from blarm_jax.geometry import unit_box_transform
 from blarm_jax.io.viewer import write_viewer
-from blarm_jax.render.preview import DEFAULT_PREVIEW_VIEW, component_palette, render_preview
+from blarm_jax.render.preview import DEFAULT_PREVIEW_VIEW, component_palette, outline_overlay, render_preview
 from blarm_jax.timings import Timings
 
 FORMATS = ("skinned", "morph", "frames", "npz", "preview", "viewer")
@@ -91,9 +91,14 @@ def skinned_bones(anim: Animation, rest_Vx3: np.ndarray) -> tuple[tuple, tuple, 
 def export_all(folder: str, anim: Animation, mesh: MeshInput, formats: Sequence[str], *,
                input_frames: np.ndarray | None = None, max_influences: int = 4, preview_size: int = 256,
                preview_view: tuple[float, float] = DEFAULT_PREVIEW_VIEW, timings: Timings | None = None,
-               log: Callable[[str], None] = print) -> dict[str, Any]:
+               npz_extra: dict[str, np.ndarray] | None = None, silhouettes: np.ndarray | None = None,
+               silhouette_iou: Sequence[float] | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
   """Writes the requested `FORMATS` of `anim` (on `mesh`'s faces and appearance) into `folder`; returns what was
-  written and the skinned export's errors. The preview needs `input_frames` (T', H, W, 3) uint8."""
+  written and the skinned export's errors. The preview and the viewer need `input_frames` (T', H, W, 3) uint8.
+
+  `npz_extra` adds arrays to `animation.npz`; `silhouettes` (T, H, W) bool, the animation's outline in each input
+  frame (from a fit to the video), is drawn over the preview's frames and shown by the viewer with
+  `silhouette_iou` (T,)."""
   unknown = [f for f in formats if f not in FORMATS]
   if unknown:
     raise ValueError(f"unknown formats {unknown} (choose from {FORMATS})")
@@ -115,7 +120,8 @@ def export_all(folder: str, anim: Animation, mesh: MeshInput, formats: Sequence[
     timed("npz", lambda: export.write_animation_npz(
         path, anim.rotations.astype(np.float32), anim.translations.astype(np.float32), anim.weights,
         anim.vertices, mesh.faces, anim.fps, window_starts=anim.window_starts, window_weights=anim.window_weights,
-        normalization_center=np.asarray(center_3, np.float32), normalization_scale=np.float64(scale)))
+        normalization_center=np.asarray(center_3, np.float32), normalization_scale=np.float64(scale),
+        **(npz_extra or {})))
     written["npz"] = "animation.npz"
   if "morph" in formats:
     timed("morph", lambda: export.write_morph_glb(os.path.join(folder, "animated_morph.glb"), anim.vertices,
@@ -149,13 +155,15 @@ def export_all(folder: str, anim: Animation, mesh: MeshInput, formats: Sequence[
           f"rig's exact blend from the predicted vertices {refit:.3g} ({100 * refit / max(diagonal, 1e-30):.3g}%)")
   if "preview" in formats:
     def preview():
-      frames = render_preview(anim.vertices, mesh.faces, anim.weights, input_frames, preview_size, preview_view,
+      shown = input_frames if silhouettes is None else outline_overlay(input_frames, silhouettes)
+      frames = render_preview(anim.vertices, mesh.faces, anim.weights, shown, preview_size, preview_view,
                               center_3=center_3, scale=scale, **appearance)
       video_io.write_mp4(os.path.join(folder, "preview.mp4"), frames, anim.fps)
     timed("preview", preview)
     written["preview"] = "preview.mp4"
   if "viewer" in formats:  # after the skinned GLB, which the page shows
     palette_Kx3 = component_palette(anim.weights.shape[1])
-    written["viewer"] = timed("viewer", lambda: write_viewer(folder, input_frames, anim.weights, palette_Kx3,
-                                                             fps=anim.fps))
+    written["viewer"] = timed("viewer", lambda: write_viewer(
+        folder, input_frames, anim.weights, palette_Kx3, fps=anim.fps, fit_masks_TxHxW=silhouettes,
+        fit_iou_T=None if silhouette_iou is None else [float(v) for v in silhouette_iou]))
   return written

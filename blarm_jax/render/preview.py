@@ -46,3 +46,12 @@ def render_preview(verts_TxVx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: 
   interp = cv2.INTER_NEAREST if size >= input_frames.shape[1] else cv2.INTER_AREA
   inputs = np.stack([cv2.resize(f, (size, size), interpolation=interp) for f in input_frames])
   return np.concatenate([inputs, np.asarray(appearance, np.uint8), np.asarray(components, np.uint8)], axis=2)
+
+
+def outline_overlay(frames_TxHxWx3: np.ndarray, masks_TxHxW: np.ndarray, color=(0, 200, 0)) -> np.ndarray:
+  """The frames with the outline of each frame's mask drawn over them (one pixel wide)."""
+  out = np.array(frames_TxHxWx3, np.uint8, copy=True)
+  for frame, mask in zip(out, masks_TxHxW):
+    contours, _ = cv2.findContours(np.asarray(mask, np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(frame, contours, -1, color, 1)
+  return out

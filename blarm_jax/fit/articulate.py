@@ -1,0 +1,208 @@
+"""Articulation: every component's motion in every frame and the skinning weights, fitted to the video.
+
+The unknowns are, per frame t and component k, a world rigid transform G_tk (root-relative transforms are
+read off at the end: the root is the global track, each component root^-1 G_tk), and one set of skinning logits
+per welded vertex (softmax over components), starting from the network's. Vertices are x_tv = sum_k w_vk G_tk X_v.
+All frames are optimized together with Adam, the objective the sum of:
+- tracks: surface points followed by optical flow must project onto their tracks (robust);
+- inside: every surface sample (visible or not) must project inside the observed mask (a hinge on the mask's
+  signed distance): the silhouette is the projection of the whole object, so this needs no visibility;
+- coverage: every point of the observed outline must have a projected surface sample within a pixel;
+- colour: tracked points keep the colour they had where they were seeded;
+- in vertex space: closeness to the starting animation and temporal smoothness (second differences), and the
+  logits' closeness to the network's. Regularizing vertices, not parameters: two components (or root and
+  component) can trade a motion without moving any vertex.
+Frame 0 is held at the identity (the mesh is frame 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from blarm_jax.fit.camera import FitCamera
+from blarm_jax.fit.observe import Observations
+from blarm_jax.fit.rigid import RigidTrack
+from blarm_jax.io import mesh as mesh_io
+from blarm_jax.ops import fitting
+from blarm_jax.ops import projection as proj
+
+
+@dataclasses.dataclass(frozen=True)
+class ArticulationSettings:
+  steps: int = 150
+  learning_rate: float = 0.01
+  logit_learning_rate: float = 0.05
+  num_samples: int = 1024  # surface samples of the inside and coverage terms
+  num_outline: int = 256  # observed outline points per frame of the coverage term
+  track_scale_px: float = 2.0  # per 256 px of image height
+  track_weight: float = 1.0
+  inside_weight: float = 1.0
+  coverage_weight: float = 1.0
+  coverage_tolerance_px: float = 0.75
+  colour_weight: float = 20.0
+  colour_scale: float = 0.1
+  prior_weight: float = 1e3  # per unit-box unit^2 of vertex displacement from the start, per vertex and frame
+  smooth_weight: float = 1e4
+  logit_weight: float = 0.1
+  edge_weight: float = 1e5  # per unit-box unit^2 of edge length change, per edge and frame
+  max_tracks: int = 2048
+
+
+@dataclasses.dataclass
+class Articulation:
+  rotations: np.ndarray  # (T, K, 3, 3) world transform of each component
+  translations: np.ndarray  # (T, K, 3)
+  weights: np.ndarray  # (V, K) softmax of the fitted logits
+  vertices: np.ndarray  # (T, V, 3)
+  losses: dict
+
+
+def blend(rot_TxKx3x3, trans_TxKx3, weights_VxK, verts_Vx3):
+  moved = jnp.einsum("tkij,vj->tkvi", rot_TxKx3x3, verts_Vx3) + trans_TxKx3[:, :, None, :]
+  return jnp.einsum("vk,tkvi->tvi", weights_VxK, moved)
+
+
+def _outline_points(mask_HxW: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
+  m = mask_HxW
+  inner = m.copy()
+  inner[1:] &= m[:-1]
+  inner[:-1] &= m[1:]
+  inner[:, 1:] &= m[:, :-1]
+  inner[:, :-1] &= m[:, 1:]
+  rows, cols = np.nonzero(m & ~inner)
+  if len(rows) > limit:
+    keep = np.sort(rng.choice(len(rows), limit, replace=False))
+    rows, cols = rows[keep], cols[keep]
+  out = np.zeros((limit, 2), np.float32)
+  out[:len(rows)] = np.stack([cols + 0.5, rows + 0.5], axis=-1)
+  weights = np.zeros(limit, np.float32)
+  weights[:len(rows)] = 1.0
+  return out, weights
+
+
+def data_terms(verts_TxVx3, data: dict, hyper: dict) -> dict:
+  """The image terms of a vertex animation (module docstring): a dict of scalars. Frame 0 counts for tracks only."""
+  faces = data["faces"]
+  frame_mask = (jnp.arange(verts_TxVx3.shape[0]) > 0).astype(jnp.float32)
+
+  def surface(face, bary):
+    return jnp.einsum("nc,tncd->tnd", bary, verts_TxVx3[:, faces[face]])
+  pix = jax.vmap(lambda p: fitting.pixels_of(data["view"], data["intrinsics"], p))
+  tracked = pix(surface(data["track_face"], data["track_bary"]))
+  samples = pix(surface(data["sample_face"], data["sample_bary"]))
+  r_track = jnp.sum(jnp.square(tracked - data["track_pixels"]), axis=-1)
+  track = jnp.sum(data["track_w"] * proj.geman_mcclure(r_track, hyper["track_scale"])) * hyper["track_weight"]
+  colours = jax.vmap(proj.bilinear)(data["images"], tracked)
+  r_colour = jnp.sum(jnp.square(colours - data["track_template"][None]), axis=-1)
+  colour = jnp.sum(data["track_w"] * proj.geman_mcclure(r_colour, hyper["colour_scale"])) * hyper["colour_weight"]
+  inside_d = jax.vmap(lambda f, p: proj.bilinear(f[..., None], p)[:, 0])(data["sdf"], samples)
+  inside = jnp.sum(frame_mask[:, None] * jnp.square(jax.nn.relu(inside_d + 0.5))) * hyper["inside_weight"]
+  d2 = jnp.sum(jnp.square(data["outline"][:, :, None, :] - samples[:, None, :, :]), axis=-1)
+  nearest = jnp.sqrt(jnp.min(d2, axis=-1) + 1e-6)
+  coverage = jnp.sum(data["outline_w"] * frame_mask[:, None]
+                     * jnp.square(jax.nn.relu(nearest - hyper["coverage_tol"]))) * hyper["coverage_weight"]
+  return {"track": track, "colour": colour, "inside": inside, "coverage": coverage}
+
+
+@functools.partial(jax.jit, static_argnames=("steps",))
+def _optimize(xi0_TxKx6, logits0_VxK, start_rot, start_trans, verts, data, hyper, steps: int):
+  start_verts = blend(start_rot, start_trans, jax.nn.softmax(logits0_VxK, axis=-1), verts)
+  num_t = start_rot.shape[0]
+  frame_mask = (jnp.arange(num_t) > 0).astype(jnp.float32)  # frame 0 is fixed
+
+  def transforms(xi):
+    rot_d, tau = proj.pose_from_vector(xi * frame_mask[:, None, None])
+    center = jnp.mean(verts, axis=0)
+    rot = rot_d @ start_rot
+    trans = jnp.einsum("tkij,tkj->tki", rot_d, start_trans - center) + center + tau * frame_mask[:, None, None]
+    return rot, trans
+
+  def loss_terms(params):
+    rot, trans = transforms(params["xi"])
+    verts_t = blend(rot, trans, jax.nn.softmax(params["logits"], axis=-1), verts)
+    terms = data_terms(verts_t, data, hyper)
+    accel = verts_t[2:] - 2.0 * verts_t[1:-1] + verts_t[:-2]
+    terms["prior"] = hyper["prior_weight"] * jnp.sum(jnp.square(verts_t - start_verts))
+    terms["smooth"] = hyper["smooth_weight"] * jnp.sum(jnp.square(accel))
+    edges = data["edges"]
+    lengths = jnp.linalg.norm(verts_t[:, edges[:, 0]] - verts_t[:, edges[:, 1]], axis=-1)
+    rest_lengths = jnp.linalg.norm(verts[edges[:, 0]] - verts[edges[:, 1]], axis=-1)
+    terms["edge"] = hyper["edge_weight"] * jnp.sum(jnp.square(lengths - rest_lengths[None]))
+    terms["logit"] = hyper["logit_weight"] * jnp.sum(jnp.square(params["logits"] - logits0_VxK))
+    return terms
+
+  def total(params):
+    terms = loss_terms(params)
+    return sum(terms.values()), terms
+
+  optimizer = optax.multi_transform({"xi": optax.adam(hyper["lr"]), "logits": optax.adam(hyper["logit_lr"])},
+                                    {"xi": "xi", "logits": "logits"})
+  params = {"xi": xi0_TxKx6, "logits": logits0_VxK}
+  state = optimizer.init(params)
+
+  def step(carry, _):
+    params, state = carry
+    (value, _), grads = jax.value_and_grad(total, has_aux=True)(params)
+    updates, state = optimizer.update(grads, state, params)
+    return (optax.apply_updates(params, updates), state), value
+
+  _, first_terms = total(params)
+  (params, _), values = jax.lax.scan(step, (params, state), None, length=steps)
+  _, final_terms = total(params)
+  rot, trans = transforms(params["xi"])
+  weights = jax.nn.softmax(params["logits"], axis=-1)
+  return rot, trans, weights, blend(rot, trans, weights, verts), first_terms, final_terms, values
+
+
+def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: RigidTrack,
+            settings: ArticulationSettings, seed: int = 0) -> tuple[dict, dict]:
+  """The observation arrays and the weights of the terms, as the jitted functions take them."""
+  rng = np.random.default_rng(seed)
+  px = camera.height / 256.0
+  _, _, sample_face, sample_bary = mesh_io.sample_surface(verts_Vx3, faces_Fx3, settings.num_samples, seed=seed)
+  # Tracks seeded in frame 0 are tied to the mesh exactly; later ones only as well as the rigid pose was.
+  keep = np.nonzero(track.track_born == 0)[0][:settings.max_tracks]
+  outline = [_outline_points(m, settings.num_outline, rng) for m in obs.masks]
+  faces = np.asarray(faces_Fx3, np.int64)
+  edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1), axis=0)
+  data = {
+      "faces": jnp.asarray(faces_Fx3, jnp.int32), "edges": jnp.asarray(edges, jnp.int32), "sample_face": jnp.asarray(sample_face, jnp.int32),
+      "sample_bary": jnp.asarray(sample_bary), "track_face": jnp.asarray(track.tracks.face[keep], jnp.int32),
+      "track_bary": jnp.asarray(track.tracks.bary[keep], jnp.float32),
+      "track_pixels": jnp.asarray(track.track_pixels[:, keep]),
+      "track_w": jnp.asarray(track.track_alive[:, keep], jnp.float32),
+      "track_template": jnp.asarray(track.tracks.template[keep], jnp.float32),
+      "images": jnp.asarray(obs.frames, jnp.float32) / 255.0, "sdf": jnp.asarray(obs.signed_distance),
+      "outline": jnp.asarray(np.stack([o[0] for o in outline])),
+      "outline_w": jnp.asarray(np.stack([o[1] for o in outline])),
+      "view": jnp.asarray(camera.view_4x4, jnp.float32), "intrinsics": jnp.asarray(camera.intrinsics, jnp.float32)}
+  hyper = {"track_scale": settings.track_scale_px * px, "track_weight": settings.track_weight,
+           "inside_weight": settings.inside_weight, "coverage_weight": settings.coverage_weight,
+           "coverage_tol": settings.coverage_tolerance_px * px, "colour_weight": settings.colour_weight,
+           "colour_scale": settings.colour_scale, "prior_weight": settings.prior_weight,
+           "smooth_weight": settings.smooth_weight, "edge_weight": settings.edge_weight, "logit_weight": settings.logit_weight,
+           "lr": settings.learning_rate, "logit_lr": settings.logit_learning_rate}
+  return data, {k: jnp.float32(v) for k, v in hyper.items()}
+
+
+def articulate(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, obs: Observations,
+               track: RigidTrack, start_rot_TxKx3x3: np.ndarray, start_trans_TxKx3: np.ndarray,
+               start_weights_VxK: np.ndarray, settings: ArticulationSettings = ArticulationSettings(),
+               seed: int = 0) -> Articulation:
+  """Fits components and weights (module docstring) from a start (world transforms per component, weights)."""
+  data, hyper = prepare(verts_Vx3, faces_Fx3, camera, obs, track, settings, seed)
+  logits0 = np.log(np.clip(start_weights_VxK, 1e-4, 1.0)).astype(np.float32)
+  num_t, num_k = start_rot_TxKx3x3.shape[:2]
+  rot, trans, weights, verts_t, first, final, values = _optimize(
+      jnp.zeros((num_t, num_k, 6), jnp.float32), jnp.asarray(logits0), jnp.asarray(start_rot_TxKx3x3, jnp.float32),
+      jnp.asarray(start_trans_TxKx3, jnp.float32), jnp.asarray(verts_Vx3, jnp.float32), data, hyper,
+      steps=settings.steps)
+  losses = {"start": {k: float(v) for k, v in first.items()}, "final": {k: float(v) for k, v in final.items()}}
+  return Articulation(rotations=np.asarray(rot, np.float64), translations=np.asarray(trans, np.float64),
+                      weights=np.asarray(weights), vertices=np.asarray(verts_t), losses=losses)

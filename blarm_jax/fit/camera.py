@@ -1,0 +1,213 @@
+"""The camera of the video, relative to the mesh: read from a file, or estimated from the first frame.
+
+A camera file is JSON:
+
+    {"fov_y_deg": 40.0,                 # vertical field of view (or "fy": focal length in pixels)
+     "width": 256, "height": 256,       # the video frame size the intrinsics are for
+     "world_to_camera": [[...4 numbers...] x 4]}   # rigid, mesh coordinates -> eye space (OpenGL: looks down -z)
+
+The principal point is the image centre. Mesh coordinates are those of the `--mesh` file. The fitting stage
+works in the mesh's unit box (centre c, scale s: x_n = (x - c) s), where the same camera is the rigid
+`[R, s (R c + t)]` (a projection does not change when eye space is scaled).
+
+Estimation (`estimate_camera`): the mesh is the object as it stands in frame 0. For each start of a grid of
+orbit directions (the model's training band of views, or all directions), the camera looks at the mesh from that
+direction, at the distance and image offset that match the observed silhouette's extent and centre; the start of
+best silhouette IoU is refined by a local search over rotation, offset and distance on the IoU. The IoU reached
+is reported: below `MIN_IOU` the estimate is not trusted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+
+from blarm_jax.errors import UserError
+from blarm_jax.render import camera as cam
+from blarm_jax.render.face_ids import render_face_ids
+
+DEFAULT_FOV_DEG = 40.0
+MIN_IOU = 0.6
+
+
+@dataclasses.dataclass(frozen=True)
+class FitCamera:
+  """A pinhole camera over a `width` x `height` image, in the coordinates the fit works in."""
+
+  view_4x4: np.ndarray  # rigid world -> eye (OpenGL)
+  fov_y_deg: float
+  width: int
+  height: int
+
+  @property
+  def intrinsics(self) -> np.ndarray:
+    """(fx, fy, cx, cy) in pixels (see `ops.projection`)."""
+    f = self.height / (2.0 * math.tan(math.radians(self.fov_y_deg) / 2.0))
+    return np.array([f, f, self.width / 2.0, self.height / 2.0])
+
+  def render_camera(self, near: float = 0.01, far: float = 100.0) -> cam.Camera:
+    return cam.Camera(self.view_4x4, fov_deg=self.fov_y_deg, near=near, far=far)
+
+  def to_mesh_coordinates(self, center_3: np.ndarray, scale: float) -> FitCamera:
+    """The same camera for mesh coordinates, given the unit-box transform x_n = (x - c) s it is expressed in."""
+    view = np.array(self.view_4x4, np.float64)
+    rot, trans = view[:3, :3], view[:3, 3]
+    view[:3, 3] = trans / scale - rot @ np.asarray(center_3, np.float64)
+    return dataclasses.replace(self, view_4x4=view)
+
+  def to_unit_box(self, center_3: np.ndarray, scale: float) -> FitCamera:
+    """The inverse of `to_mesh_coordinates`: `[R, s (R c + t)]`."""
+    view = np.array(self.view_4x4, np.float64)
+    rot, trans = view[:3, :3], view[:3, 3]
+    view[:3, 3] = scale * (rot @ np.asarray(center_3, np.float64) + trans)
+    return dataclasses.replace(self, view_4x4=view)
+
+  def to_json(self) -> dict:
+    return {"fov_y_deg": float(self.fov_y_deg), "width": int(self.width), "height": int(self.height),
+            "world_to_camera": np.asarray(self.view_4x4, np.float64).tolist()}
+
+
+def _finite_number(value, name: str, path: str) -> float:
+  if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    raise UserError(f"camera file: {name} must be a finite number, got {value!r}", path)
+  return float(value)
+
+
+def read_camera(path: str) -> FitCamera:
+  """A camera file (module docstring), checked: one `UserError` line for anything malformed."""
+  try:
+    with open(path, "rb") as f:
+      raw = f.read(1 << 20)
+    data = json.loads(raw.decode("utf-8"))
+  except FileNotFoundError:
+    raise UserError("camera file not found", path) from None
+  except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+    raise UserError(f"camera file is not valid JSON ({type(e).__name__})", path) from None
+  if not isinstance(data, dict):
+    raise UserError("camera file must hold a JSON object", path)
+  for key in ("width", "height"):
+    if not isinstance(data.get(key), int) or isinstance(data.get(key), bool) or not 0 < data[key] <= 16384:
+      raise UserError(f"camera file: {key} must be a positive integer, got {data.get(key)!r}", path)
+  width, height = data["width"], data["height"]
+  if "fov_y_deg" in data:
+    fov = _finite_number(data["fov_y_deg"], "fov_y_deg", path)
+  elif "fy" in data:
+    fy = _finite_number(data["fy"], "fy", path)
+    if fy <= 0:
+      raise UserError(f"camera file: fy must be positive, got {fy}", path)
+    fov = math.degrees(2.0 * math.atan(height / (2.0 * fy)))
+  else:
+    raise UserError("camera file: needs fov_y_deg or fy", path)
+  if not 1.0 <= fov <= 170.0:
+    raise UserError(f"camera file: field of view {fov:.3g} degrees lies outside [1, 170]", path)
+  view = data.get("world_to_camera")
+  try:
+    view = np.asarray(view, np.float64)
+  except (TypeError, ValueError):
+    raise UserError("camera file: world_to_camera must be a 4x4 matrix of numbers", path) from None
+  if view.shape != (4, 4) or not np.all(np.isfinite(view)):
+    raise UserError(f"camera file: world_to_camera must be a finite 4x4 matrix, got shape {view.shape}", path)
+  rot = view[:3, :3]
+  if (np.abs(rot @ rot.T - np.eye(3)).max() > 1e-4 or np.linalg.det(rot) < 0
+      or np.abs(view[3] - (0, 0, 0, 1)).max() > 1e-9):
+    raise UserError("camera file: world_to_camera must be a rigid transform (rotation + translation, last row "
+                    "0 0 0 1)", path)
+  return FitCamera(view_4x4=view, fov_y_deg=fov, width=width, height=height)
+
+
+def resized(camera: FitCamera, width: int, height: int, path: str | None = None) -> FitCamera:
+  """The camera for frames of another size with the same aspect (the field of view is kept)."""
+  if abs(camera.width * height - camera.height * width) > max(width, height):
+    raise UserError(f"camera file is for {camera.width}x{camera.height} frames, the video is {width}x{height}",
+                    path)
+  return dataclasses.replace(camera, width=width, height=height)
+
+
+def silhouette_iou(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, mask_HxW: np.ndarray) -> float:
+  face, _ = render_face_ids(verts_Vx3[None], faces_Fx3, camera.render_camera(), camera.width, camera.height)
+  drawn = face[0] >= 0
+  union = np.logical_or(drawn, mask_HxW).sum()
+  return float(np.logical_and(drawn, mask_HxW).sum() / max(union, 1))
+
+
+def _look_from(direction_3: np.ndarray, up_3=(0.0, 1.0, 0.0)) -> np.ndarray:
+  """The rotation (world -> eye) of a camera on `direction` (from the origin) looking at the origin."""
+  back = direction_3 / np.linalg.norm(direction_3)
+  up = np.asarray(up_3, np.float64)
+  if abs(back @ up) > 0.99:
+    up = np.array([0.0, 0.0, 1.0])
+  right = np.cross(up, back)
+  right /= np.linalg.norm(right)
+  return np.stack([right, np.cross(back, right), back])
+
+
+def _placed(rot_3x3: np.ndarray, verts_Vx3: np.ndarray, mask_HxW: np.ndarray, fov_y_deg: float) -> np.ndarray:
+  """A view with rotation `rot` whose projection of the mesh matches the mask's box centre and height."""
+  height, width = mask_HxW.shape
+  f = height / (2.0 * math.tan(math.radians(fov_y_deg) / 2.0))
+  rows, cols = np.nonzero(mask_HxW)
+  eye = verts_Vx3 @ rot.T
+  center = 0.5 * (eye.min(axis=0) + eye.max(axis=0))
+  extent_px = max(rows.max() - rows.min() + 1, (cols.max() - cols.min() + 1)) / f
+  extent = max(eye[:, 1].max() - eye[:, 1].min(), eye[:, 0].max() - eye[:, 0].min())
+  depth = extent / max(extent_px, 1e-6) + (eye[:, 2].max() - center[2])
+  mx, my = 0.5 * (cols.min() + cols.max() + 1), 0.5 * (rows.min() + rows.max() + 1)
+  trans = np.array([(mx - width / 2.0) / f * depth, -(my - height / 2.0) / f * depth, 0.0]) - center
+  trans[2] = -depth - center[2]
+  view = np.eye(4)
+  view[:3, :3], view[:3, 3] = rot, trans
+  return view
+
+
+def estimate_camera(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, mask_HxW: np.ndarray, *,
+                    fov_y_deg: float = DEFAULT_FOV_DEG, azimuth_band=(0.0, 360.0), elevation_band=(-30.0, 60.0),
+                    num_azimuths: int = 24, num_elevations: int = 5, refine_rounds: int = 4,
+                    search_size: int = 128) -> tuple[FitCamera, float]:
+  """The camera that best explains frame 0's silhouette (module docstring): `(camera, IoU)`."""
+  mask = np.asarray(mask_HxW, bool)
+  if not mask.any():
+    raise UserError("frame 0: the object mask is empty")
+  height, width = mask.shape
+  scale = search_size / max(height, width)
+  small_hw = (max(8, round(height * scale)), max(8, round(width * scale)))
+  import cv2  # noqa: PLC0415  (only the estimate needs a resize)
+  small = cv2.resize(mask.astype(np.uint8), (small_hw[1], small_hw[0]), interpolation=cv2.INTER_NEAREST) > 0
+
+  def score(view: np.ndarray, target: np.ndarray, size_hw) -> float:
+    c = FitCamera(view, fov_y_deg, size_hw[1], size_hw[0])
+    return silhouette_iou(verts_Vx3, faces_Fx3, c, target)
+
+  az_lo, az_hi = azimuth_band
+  full_circle = az_hi - az_lo >= 360.0 - 1e-9
+  azimuths = np.linspace(az_lo, az_hi, num_azimuths, endpoint=not full_circle)
+  elevations = np.linspace(*elevation_band, num_elevations)
+  starts = []
+  for az in azimuths:
+    for el in elevations:
+      a, e = math.radians(az), math.radians(el)
+      direction = np.array([math.cos(e) * math.sin(a), math.sin(e), math.cos(e) * math.cos(a)])
+      view = _placed(_look_from(direction), verts_Vx3, small, fov_y_deg)
+      starts.append((score(view, small, small_hw), view))
+  starts.sort(key=lambda s: -s[0])
+  best_iou, best_view = starts[0]
+  # Local search: small rotations about the eye axes, then offsets re-placed from the mask.
+  step_deg = 0.5 * max((az_hi - az_lo) / max(num_azimuths, 1), 5.0)
+  for _ in range(refine_rounds):
+    improved = True
+    while improved:
+      improved = False
+      for axis in range(3):
+        for sign in (-1.0, 1.0):
+          rotvec = np.zeros(3)
+          rotvec[axis] = sign * math.radians(step_deg)
+          delta = cv2.Rodrigues(rotvec)[0]
+          view = _placed(delta @ best_view[:3, :3], verts_Vx3, small, fov_y_deg)
+          s = score(view, small, small_hw)
+          if s > best_iou + 1e-6:
+            best_iou, best_view, improved = s, view, True
+    step_deg *= 0.5
+  camera = FitCamera(_placed(best_view[:3, :3], verts_Vx3, mask, fov_y_deg), fov_y_deg, width, height)
+  return camera, score(camera.view_4x4, mask, (height, width))

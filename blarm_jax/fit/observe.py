@@ -1,0 +1,145 @@
+"""What the fitting stage reads off the video, at the video's own resolution: object masks, dense flow, tracks.
+
+- Masks come from the user (RGBA frames, `--mask-dir`) or, where the background is plain, from a colour model of
+  the frame's border: pixels far from every border colour are the object, cleaned by OpenCV morphology, the
+  largest connected parts kept and their holes filled. A frame whose border is not plain (no colour holds most
+  of it) has no usable model: the stage stops with one line naming the frame.
+- Dense flow is OpenCV's DIS (Kroeger et al. 2016) between consecutive frames, forward and backward; a pixel's
+  flow counts only where the backward flow brings it back within `FB_TOLERANCE_PX` (forward-backward check).
+- `signed_distance` turns a mask into the distance to its outline (positive outside, negative inside), the field
+  the silhouette terms are sampled in.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+from blarm_jax.errors import UserError
+
+FB_TOLERANCE_PX = 1.0  # forward-backward disagreement (pixels, per 256 px of image height) beyond which flow is dropped
+BORDER_PX = 2  # width of the frame border the background colour model is built from
+PLAIN_FRACTION = 0.9  # share of border pixels the background colours must explain for a background to be "plain"
+
+
+@dataclasses.dataclass
+class Observations:
+  """Per-frame evidence at the video's resolution (T frames of H x W)."""
+
+  frames: np.ndarray  # (T, H, W, 3) uint8
+  masks: np.ndarray  # (T, H, W) bool, the object
+  signed_distance: np.ndarray  # (T, H, W) float32 pixels to the mask outline, positive outside
+  flow_forward: np.ndarray  # (T-1, H, W, 2) float32, frame t -> t+1, (dx, dy) pixels
+  flow_valid: np.ndarray  # (T-1, H, W) bool, forward-backward consistent
+
+  @property
+  def size(self) -> tuple[int, int]:
+    return int(self.frames.shape[1]), int(self.frames.shape[2])
+
+
+def _colour_distance(frame_HxWx3: np.ndarray, colours_Kx3: np.ndarray) -> np.ndarray:
+  diff = frame_HxWx3[:, :, None, :].astype(np.float32) - colours_Kx3[None, None].astype(np.float32)
+  return np.sqrt(np.square(diff).sum(-1)).min(axis=-1)
+
+
+def background_mask(frame_HxWx3: np.ndarray, index: int, source: str | None = None,
+                    threshold: float = 30.0) -> np.ndarray:
+  """The object in one frame of plain background: `(H, W) bool`.
+
+  The background colours are the k-means centres (k = 3) of the border pixels; the background is plain when
+  `PLAIN_FRACTION` of the border lies within `threshold` (RGB units) of them. Raises `UserError` otherwise or
+  when nothing stands out from the background.
+  """
+  frame = np.asarray(frame_HxWx3, np.uint8)
+  border = np.concatenate([frame[:BORDER_PX].reshape(-1, 3), frame[-BORDER_PX:].reshape(-1, 3),
+                           frame[:, :BORDER_PX].reshape(-1, 3), frame[:, -BORDER_PX:].reshape(-1, 3)])
+  samples = border.astype(np.float32)
+  k = min(3, len(np.unique(border, axis=0)))
+  criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.5)
+  _, _, centres = cv2.kmeans(samples, k, None, criteria, 2, cv2.KMEANS_PP_CENTERS, )
+  explained = _colour_distance(border[None], centres)[0] <= threshold
+  if explained.mean() < PLAIN_FRACTION:
+    raise UserError(f"frame {index}: the background is not plain enough to find the object ("
+                    f"{100 * explained.mean():.0f}% of the border matches its colours); pass --mask-dir with "
+                    "object masks, or --no-fit", source)
+  mask = _colour_distance(frame, centres) > threshold
+  kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+  mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, kernel)
+  mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel)
+  count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+  if count <= 1:
+    raise UserError(f"frame {index}: no object stands out from the plain background; pass --mask-dir with object "
+                    "masks, or --no-fit", source)
+  areas = stats[1:, cv2.CC_STAT_AREA]
+  keep = 1 + np.nonzero(areas >= 0.05 * areas.max())[0]
+  mask = np.isin(labels, keep).astype(np.uint8)
+  # Holes: background regions not connected to the image border.
+  flood = np.pad(1 - mask, 1, constant_values=1)
+  cv2.floodFill(flood, None, (0, 0), 2)
+  return (mask > 0) | (flood[1:-1, 1:-1] == 1)
+
+
+def signed_distance(mask_HxW: np.ndarray) -> np.ndarray:
+  """Distance in pixels from each pixel centre to the mask's outline: positive outside, negative inside."""
+  inside = np.asarray(mask_HxW, np.uint8)
+  outside_dist = cv2.distanceTransform(1 - inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+  inside_dist = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+  # The outline lies between pixel centres: half a pixel off both distance transforms.
+  return np.where(inside > 0, 0.5 - inside_dist, outside_dist - 0.5).astype(np.float32)
+
+
+def dense_flow(frames_TxHxWx3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """DIS flow between consecutive frames and its forward-backward check: `((T-1,H,W,2), (T-1,H,W) bool)`."""
+  grey = [cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2GRAY) for f in frames_TxHxWx3]
+  num_t, height, width = len(grey), grey[0].shape[0], grey[0].shape[1]
+  dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+  forward = np.zeros((max(num_t - 1, 0), height, width, 2), np.float32)
+  valid = np.zeros((max(num_t - 1, 0), height, width), bool)
+  grid_x, grid_y = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+  tolerance = FB_TOLERANCE_PX * height / 256.0
+  for t in range(num_t - 1):
+    fwd = dis.calc(grey[t], grey[t + 1], None)
+    bwd = dis.calc(grey[t + 1], grey[t], None)
+    back = cv2.remap(bwd, grid_x + fwd[..., 0], grid_y + fwd[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+    forward[t] = fwd
+    valid[t] = np.linalg.norm(fwd + back, axis=-1) <= tolerance
+  return forward, valid
+
+
+def observe(frames_TxHxWx3: np.ndarray, masks_TxHxW: np.ndarray | None = None,
+            source: str | None = None) -> Observations:
+  """Masks (given, or from the plain background), signed distances and flow of every frame."""
+  frames = np.asarray(frames_TxHxWx3, np.uint8)
+  if masks_TxHxW is None:
+    masks = np.stack([background_mask(f, t, source) for t, f in enumerate(frames)])
+  else:
+    masks = np.asarray(masks_TxHxW, bool)
+    if masks.shape != frames.shape[:3]:
+      raise UserError(f"{masks.shape[0]} masks of {masks.shape[1:]} for {frames.shape[0]} frames of "
+                      f"{frames.shape[1:3]}", source)
+    empty = np.nonzero(~masks.reshape(len(masks), -1).any(axis=1))[0]
+    if len(empty):
+      raise UserError(f"frame {int(empty[0])}: the object mask is empty", source)
+  sdf = np.stack([signed_distance(m) for m in masks])
+  flow, valid = dense_flow(frames)
+  return Observations(frames=frames, masks=masks, signed_distance=sdf, flow_forward=flow, flow_valid=valid)
+
+
+MAX_SIDE = 512  # the fit works on frames whose longer side is at most this many pixels
+
+
+def fit_resolution(frames_TxHxWx3: np.ndarray, masks_TxHxW: np.ndarray | None, max_side: int = MAX_SIDE):
+  """Frames (area-averaged) and masks (nearest) shrunk so that the longer side is at most `max_side`."""
+  height, width = frames_TxHxWx3.shape[1:3]
+  factor = max_side / max(height, width)
+  if factor >= 1.0:
+    return np.asarray(frames_TxHxWx3, np.uint8), masks_TxHxW
+  size = (max(1, round(width * factor)), max(1, round(height * factor)))
+  frames = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames_TxHxWx3])
+  if masks_TxHxW is None:
+    return frames, None
+  masks = np.stack([cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0 for m in masks_TxHxW])
+  return frames, masks

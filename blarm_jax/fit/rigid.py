@@ -1,0 +1,310 @@
+"""Global tracking: the whole object's rigid pose in every frame, frame after frame from frame 0.
+
+Frame 0's pose is known (the mesh is the object as frame 0 shows it: the identity). Each later frame starts
+from the previous frame's pose and minimizes, by robust Gauss-Newton (Levenberg-Marquardt with Geman-McClure
+IRLS weights) over 6 numbers, the sum of:
+- tracks: surface points seen in an earlier frame (face id + barycentrics of a face-id render, so the point
+  is exact) followed in 2D by the video's dense flow with a forward-backward check; their projections must
+  land on their tracks. Tracks start in frame 0, where the pose is exact, so their 3D points do not drift;
+  new ones are seeded from the current pose when fewer than half are left.
+- silhouette: points of the rendered outline at the current pose must lie on the observed mask's outline
+  (its signed distance, sampled at sub-pixel positions).
+- colour: each tracked point's colour in this frame must match its colour where it was first seen.
+Contours and visibility depend on the pose: they are recomputed from a face-id render `outer_rounds` times.
+An update is kept only where it lowers the objective against staying put (the previous pose).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from blarm_jax.fit.camera import FitCamera
+from blarm_jax.fit.observe import Observations
+from blarm_jax.ops import fitting
+from blarm_jax.ops import projection as proj
+from blarm_jax.render.face_ids import render_face_ids
+
+
+@dataclasses.dataclass(frozen=True)
+class RigidSettings:
+  track_stride_px: float = 2.0  # grid spacing of seeded tracks, per 256 px of image height
+  max_tracks: int = 2048
+  max_contour: int = 1024
+  track_scale_px: float = 2.0  # Geman-McClure scales, per 256 px of image height
+  contour_scale_px: float = 2.0
+  colour_scale: float = 0.1  # RGB in [0, 1]
+  track_weight: float = 1.0
+  contour_weight: float = 1.0
+  colour_weight: float = 100.0  # (pixels / colour unit)^2: a colour error of 0.1 counts as 1 px
+  # Depth along the viewing axis is the least observed motion: a frame's move in depth costs as much as this many
+  # tracks each off by the lateral pixels that the same move would make sideways.
+  depth_weight: float = 0.0
+  iterations: int = 10
+  outer_rounds: int = 3
+  reseed_fraction: float = 0.5
+
+
+@dataclasses.dataclass
+class Tracks:
+  face: np.ndarray  # (N,) int
+  bary: np.ndarray  # (N, 3)
+  pixels: np.ndarray  # (N, 2) where each point is in the current frame
+  template: np.ndarray  # (N, 3) colour in [0, 1] where it was seeded
+  alive: np.ndarray  # (N,) bool
+
+  @property
+  def count(self) -> int:
+    return int(self.alive.sum())
+
+
+def surface_points(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, face_N: np.ndarray, bary_Nx3: np.ndarray):
+  return np.einsum("nk,nkd->nd", bary_Nx3, verts_Vx3[faces_Fx3[face_N]])
+
+
+def posed(rot_3x3: np.ndarray, trans_3: np.ndarray, verts_Vx3: np.ndarray) -> np.ndarray:
+  return (verts_Vx3 @ np.asarray(rot_3x3).T + trans_3).astype(np.float32)
+
+
+def _sample(image_HxWxC: np.ndarray, pixels_Nx2: np.ndarray) -> np.ndarray:
+  return np.asarray(proj.bilinear(jnp.asarray(image_HxWxC, jnp.float32), jnp.asarray(pixels_Nx2, jnp.float32)))
+
+
+def seed_tracks(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, frame_HxWx3: np.ndarray,
+                mask_HxW: np.ndarray, stride_px: float, limit: int, rng: np.random.Generator) -> Tracks:
+  """Tracks at the visible surface points on a pixel grid where the render and the observed mask agree."""
+  face, bary = render_face_ids(verts_Vx3[None], faces_Fx3, camera.render_camera(), camera.width, camera.height)
+  face, bary = face[0], bary[0]
+  step = max(1, int(round(stride_px)))
+  grid = np.zeros_like(mask_HxW)
+  grid[step // 2::step, step // 2::step] = True
+  interior = _eroded(face >= 0) & _eroded(mask_HxW)
+  rows, cols = np.nonzero(grid & interior)
+  if len(rows) > limit:
+    keep = np.sort(rng.choice(len(rows), limit, replace=False))
+    rows, cols = rows[keep], cols[keep]
+  pixels = np.stack([cols + 0.5, rows + 0.5], axis=-1).astype(np.float32)
+  template = frame_HxWx3[rows, cols].astype(np.float32) / 255.0
+  return Tracks(face=face[rows, cols], bary=bary[rows, cols], pixels=pixels, template=template,
+                alive=np.ones(len(rows), bool))
+
+
+def _eroded(mask_HxW: np.ndarray) -> np.ndarray:
+  m = mask_HxW
+  out = m.copy()
+  out[1:] &= m[:-1]
+  out[:-1] &= m[1:]
+  out[:, 1:] &= m[:, :-1]
+  out[:, :-1] &= m[:, 1:]
+  return out
+
+
+def advect(tracks: Tracks, flow_HxWx2: np.ndarray, valid_HxW: np.ndarray) -> Tracks:
+  """Moves every live track by the flow at its position; tracks leaving the image or failing the check die."""
+  height, width = valid_HxW.shape
+  moved = tracks.pixels + _sample(flow_HxWx2, tracks.pixels)
+  rows = np.clip(np.floor(tracks.pixels[:, 1]).astype(int), 0, height - 1)
+  cols = np.clip(np.floor(tracks.pixels[:, 0]).astype(int), 0, width - 1)
+  inside = (moved[:, 0] >= 0) & (moved[:, 0] < width) & (moved[:, 1] >= 0) & (moved[:, 1] < height)
+  alive = tracks.alive & valid_HxW[rows, cols] & inside
+  return dataclasses.replace(tracks, pixels=moved.astype(np.float32), alive=alive)
+
+
+def visible(tracks: Tracks, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
+            face_HxW: np.ndarray, bary_HxWx3: np.ndarray, tolerance: float = 0.02) -> np.ndarray:
+  """Whether each track's surface point is what the render sees at its projection (depth within tolerance)."""
+  points = surface_points(verts_Vx3, faces_Fx3, tracks.face, tracks.bary)
+  eye = points @ camera.view_4x4[:3, :3].T + camera.view_4x4[:3, 3]
+  pix, depth = proj.project(jnp.asarray(eye), jnp.asarray(camera.intrinsics, jnp.float32))
+  pix, depth = np.asarray(pix), np.asarray(depth)
+  height, width = face_HxW.shape
+  rows = np.clip(np.floor(pix[:, 1]).astype(int), 0, height - 1)
+  cols = np.clip(np.floor(pix[:, 0]).astype(int), 0, width - 1)
+  seen_face = face_HxW[rows, cols]
+  seen = surface_points(verts_Vx3, faces_Fx3, np.maximum(seen_face, 0), bary_HxWx3[rows, cols])
+  seen_depth = -(seen @ camera.view_4x4[:3, :3].T + camera.view_4x4[:3, 3])[:, 2]
+  return (seen_face >= 0) & (np.abs(seen_depth - depth) < tolerance)
+
+
+def outline(face_HxW: np.ndarray, bary_HxWx3: np.ndarray, limit: int, rng: np.random.Generator):
+  """(face, bary) of the rendered silhouette's outline pixels (drawn pixels with a 4-neighbour not drawn)."""
+  drawn = face_HxW >= 0
+  rows, cols = np.nonzero(drawn & ~_eroded(drawn))
+  if len(rows) > limit:
+    keep = np.sort(rng.choice(len(rows), limit, replace=False))
+    rows, cols = rows[keep], cols[keep]
+  return face_HxW[rows, cols], bary_HxWx3[rows, cols]
+
+
+def _pad(array: np.ndarray, size: int) -> np.ndarray:
+  out = np.zeros((size,) + array.shape[1:], np.float32)
+  out[:len(array)] = array[:size]
+  return out
+
+
+@functools.partial(jax.jit, static_argnames=("iterations",))
+def solve_pose(rot0, trans0, center, track_points, track_targets, track_w, track_templates, contour_points,
+               contour_w, sdf, image, view, intrinsics, scales, term_weights, depth_weight, iterations: int):
+  """Robust Levenberg-Marquardt over a rigid update about `center`: returns (rotation, translation, cost0, cost).
+
+  The pose is x -> R(w) (R0 x + t0 - c) + c + tau for canonical points x; the update (w, tau) starts at zero.
+  """
+  track_scale, contour_scale, colour_scale = scales[0], scales[1], scales[2]
+  w_track, w_contour, w_colour = term_weights[0], term_weights[1], term_weights[2]
+
+  def blocks(xi):
+    rot_d, tau = proj.pose_from_vector(xi)
+    rot = rot_d @ rot0
+    trans = rot_d @ (trans0 - center) + center + tau
+
+    def pose(points):
+      return proj.apply_rigid(rot, trans, points)
+    tp = fitting.pixels_of(view, intrinsics, pose(track_points))
+    cp = fitting.pixels_of(view, intrinsics, pose(contour_points))
+    r_track = fitting.track_residuals(tp, track_targets, track_w * w_track)
+    r_contour = fitting.contour_residuals(cp, sdf, contour_w * w_contour)
+    r_colour = fitting.colour_residuals(tp, image, track_templates, track_w * w_colour)
+    depth = -(view[:3, :3] @ center + view[:3, 3])[2]
+    r_depth = jnp.sqrt(depth_weight) * intrinsics[1] / depth * (view[2, :3] @ tau)[None]
+    return r_track, r_contour, r_colour, r_depth
+
+  # A term of weight 0 has residuals 0: its scale is floored so that 0 / 0 never appears.
+  block_scales = tuple(jnp.maximum(s * jnp.sqrt(w), 1e-6) for s, w in (
+      (track_scale, w_track), (contour_scale, w_contour), (colour_scale, w_colour))) + (jnp.asarray(1e6),)
+
+  def cost(xi):
+    return sum(jnp.sum(proj.geman_mcclure(jnp.square(r), s)) for r, s in zip(blocks(xi), block_scales))
+
+  def step(_, carry):
+    xi, lam, current = carry
+    rs = blocks(xi)
+    jacs = jax.jacfwd(blocks)(xi)
+    hess = jnp.zeros((6, 6))
+    grad = jnp.zeros(6)
+    for r, jac, s in zip(rs, jacs, block_scales):
+      w = fitting.robust_weights(r, s)
+      hess = hess + jac.T @ (w[:, None] * jac)
+      grad = grad + jac.T @ (w * r)
+    damped = hess + lam * (jnp.diag(jnp.diag(hess)) + 1e-6 * jnp.eye(6))
+    candidate = xi - jnp.linalg.solve(damped, grad)
+    new = cost(candidate)
+    better = new < current
+    return (jnp.where(better, candidate, xi), jnp.where(better, lam / 3.0, lam * 4.0),
+            jnp.where(better, new, current))
+
+  xi0 = jnp.zeros(6)
+  cost0 = cost(xi0)
+  xi, _, final = jax.lax.fori_loop(0, iterations, step, (xi0, jnp.asarray(1e-3), cost0))
+  rot_d, tau = proj.pose_from_vector(xi)
+  return rot_d @ rot0, rot_d @ (trans0 - center) + center + tau, cost0, final
+
+
+@dataclasses.dataclass
+class RigidTrack:
+  rotations: np.ndarray  # (T, 3, 3) pose of the whole mesh per frame (unit box coordinates)
+  translations: np.ndarray  # (T, 3)
+  costs: np.ndarray  # (T,) final objective per frame
+  track_counts: np.ndarray  # (T,) live tracks per frame
+  tracks: Tracks  # every track ever seeded (`alive` is meaningless here)
+  track_pixels: np.ndarray  # (T, N, 2) where each track is in each frame
+  track_alive: np.ndarray  # (T, N) bool: the track exists and is trusted in that frame
+  track_born: np.ndarray  # (N,) the frame each track was seeded in
+
+
+def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, obs: Observations,
+                settings: RigidSettings = RigidSettings(), seed: int = 0,
+                initial: tuple[np.ndarray, np.ndarray] | None = None) -> RigidTrack:
+  """The rigid pose of the mesh in every frame (module docstring); frame 0 is `initial` (default identity)."""
+  rng = np.random.default_rng(seed)
+  num_t = obs.frames.shape[0]
+  height = camera.height
+  px = height / 256.0
+  verts = np.asarray(verts_Vx3, np.float32)
+  faces = np.asarray(faces_Fx3, np.int64)
+  view = jnp.asarray(camera.view_4x4, jnp.float32)
+  intrinsics = jnp.asarray(camera.intrinsics, jnp.float32)
+  scales = jnp.asarray([settings.track_scale_px * px, settings.contour_scale_px * px, settings.colour_scale])
+  term_weights = jnp.asarray([settings.track_weight, settings.contour_weight, settings.colour_weight])
+  rot = np.eye(3) if initial is None else np.asarray(initial[0], np.float64)
+  trans = np.zeros(3) if initial is None else np.asarray(initial[1], np.float64)
+  rotations, translations = [rot], [trans]
+  costs, counts = [0.0], []
+  tracks = seed_tracks(posed(rot, trans, verts), faces, camera, obs.frames[0], obs.masks[0],
+                       settings.track_stride_px * px, settings.max_tracks, rng)
+  initial_count = max(tracks.count, 1)
+  counts.append(tracks.count)
+  # The bank: every track seeded, and per frame the positions of the live ones (`slot` maps live -> bank).
+  bank = [tracks]
+  born = [np.zeros(tracks.face.shape[0], int)]
+  slot = np.arange(tracks.face.shape[0])
+  history = [(slot.copy(), tracks.pixels.copy())]
+  for t in range(1, num_t):
+    tracks = advect(tracks, obs.flow_forward[t - 1], obs.flow_valid[t - 1])
+    image = jnp.asarray(obs.frames[t], jnp.float32) / 255.0
+    sdf = jnp.asarray(obs.signed_distance[t])
+    cur_rot, cur_trans = rot, trans
+    best = None
+    for _ in range(settings.outer_rounds):
+      posed_verts = posed(cur_rot, cur_trans, verts)
+      face, bary = render_face_ids(posed_verts[None], faces, camera.render_camera(), camera.width, height)
+      seen = tracks.alive & visible(tracks, posed_verts, faces, camera, face[0], bary[0])
+      idx = np.nonzero(seen)[0][:settings.max_tracks]
+      canon_track = surface_points(verts, faces, tracks.face[idx], tracks.bary[idx])
+      c_face, c_bary = outline(face[0], bary[0], settings.max_contour, rng)
+      canon_contour = surface_points(verts, faces, c_face, c_bary)
+      center = posed_verts.mean(axis=0)
+      args = (jnp.asarray(cur_rot, jnp.float32), jnp.asarray(cur_trans, jnp.float32),
+              jnp.asarray(center, jnp.float32),
+              jnp.asarray(_pad(canon_track, settings.max_tracks)),
+              jnp.asarray(_pad(tracks.pixels[idx], settings.max_tracks)),
+              jnp.asarray(_pad(np.ones(len(idx)), settings.max_tracks)),
+              jnp.asarray(_pad(tracks.template[idx], settings.max_tracks)),
+              jnp.asarray(_pad(canon_contour, settings.max_contour)),
+              jnp.asarray(_pad(np.ones(len(c_face)), settings.max_contour)),
+              sdf, image, view, intrinsics, scales, term_weights, jnp.float32(settings.depth_weight))
+      new_rot, new_trans, cost0, cost = solve_pose(*args, iterations=settings.iterations)
+      if best is None:
+        best = float(cost0)
+      cur_rot, cur_trans = np.asarray(new_rot, np.float64), np.asarray(new_trans, np.float64)
+      best = float(cost)
+    rot, trans = cur_rot, cur_trans
+    rotations.append(rot)
+    translations.append(trans)
+    costs.append(best)
+    # Tracks hidden at the new pose die; new ones are seeded when too few are left.
+    posed_verts = posed(rot, trans, verts)
+    face, bary = render_face_ids(posed_verts[None], faces, camera.render_camera(), camera.width, height)
+    tracks.alive &= visible(tracks, posed_verts, faces, camera, face[0], bary[0])
+    history.append((slot[tracks.alive], tracks.pixels[tracks.alive]))
+    if tracks.count < settings.reseed_fraction * initial_count:
+      fresh = seed_tracks(posed_verts, faces, camera, obs.frames[t], obs.masks[t], settings.track_stride_px * px,
+                          settings.max_tracks, rng)
+      keep = np.nonzero(tracks.alive)[0]
+      first = sum(b.face.shape[0] for b in bank)
+      bank.append(fresh)
+      born.append(np.full(fresh.face.shape[0], t))
+      slot = np.concatenate([slot[keep], first + np.arange(fresh.face.shape[0])])
+      history[-1] = (slot.copy(), np.concatenate([tracks.pixels[keep], fresh.pixels]))
+      tracks = Tracks(face=np.concatenate([tracks.face[keep], fresh.face]),
+                      bary=np.concatenate([tracks.bary[keep], fresh.bary]),
+                      pixels=np.concatenate([tracks.pixels[keep], fresh.pixels]),
+                      template=np.concatenate([tracks.template[keep], fresh.template]),
+                      alive=np.ones(len(keep) + fresh.count, bool))
+      initial_count = max(tracks.count, 1)
+    counts.append(tracks.count)
+  total = sum(b.face.shape[0] for b in bank)
+  pixels_TxNx2 = np.zeros((num_t, total, 2), np.float32)
+  alive_TxN = np.zeros((num_t, total), bool)
+  for t, (ids, pix) in enumerate(history):
+    pixels_TxNx2[t, ids] = pix
+    alive_TxN[t, ids] = True
+  everything = Tracks(face=np.concatenate([b.face for b in bank]), bary=np.concatenate([b.bary for b in bank]),
+                      pixels=pixels_TxNx2[0], template=np.concatenate([b.template for b in bank]),
+                      alive=alive_TxN[0])
+  return RigidTrack(rotations=np.stack(rotations), translations=np.stack(translations), costs=np.asarray(costs),
+                    track_counts=np.asarray(counts), tracks=everything, track_pixels=pixels_TxNx2,
+                    track_alive=alive_TxN, track_born=np.concatenate(born))

@@ -1,0 +1,207 @@
+"""The fitting stage: the network proposes the rig and its articulation, the video decides the motion.
+
+`fit_animation` takes the input mesh, the video frames at their own resolution (resampled to the model's frame
+rate), optional object masks, the camera if known, and the model's animation (root-relative transforms and
+skinning weights in the mesh's coordinates). In the mesh's unit box, on the welded mesh (`fit.weld`):
+1. observations: masks (given or from the plain background), signed distances, dense flow (`fit.observe`);
+2. the camera: given (`--camera`), or estimated from frame 0's silhouette (`fit.camera`), its IoU reported;
+3. global tracking: the whole object's rigid pose per frame, frame by frame from frame 0 (`fit.rigid`);
+4. articulation: every component and the skinning weights (from the network's) refined against the video, all
+   frames at once (`fit.articulate`), from two starts: all components on the tracked pose, and no motion;
+5. the choice: among no motion, the model alone, the tracked rigid motion and the two articulated fits, the one
+   whose image terms (tracks, silhouette, colour) are lowest; the video is the only evidence used.
+The result is one weight set for the whole video, shared by copies of a vertex, and root-relative transforms
+(root = the tracked pose) in the mesh's coordinates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from blarm_jax.errors import UserError
+from blarm_jax.fit import articulate, observe, rigid, weld
+from blarm_jax.fit.camera import MIN_IOU, FitCamera, estimate_camera, resized
+from blarm_jax.render.face_ids import render_face_ids
+
+CHOICES = ("static", "model", "rigid", "fitted", "fitted_from_static")
+
+
+@dataclasses.dataclass(frozen=True)
+class FitSettings:
+  rigid: rigid.RigidSettings = rigid.RigidSettings()
+  articulation: articulate.ArticulationSettings = articulate.ArticulationSettings()
+  seed: int = 0
+
+
+@dataclasses.dataclass
+class FitResult:
+  rotations: np.ndarray  # (T, J, 3, 3) root-relative, component 0 the root, mesh coordinates
+  translations: np.ndarray  # (T, J, 3)
+  weights: np.ndarray  # (V, J-1) for every input vertex (copies of a position share theirs)
+  vertices: np.ndarray  # (T, V, 3) mesh coordinates
+  camera: FitCamera  # mesh coordinates
+  camera_source: str  # "given" or "estimated"
+  camera_iou: float  # frame 0 silhouette IoU of the static mesh under the camera
+  iou_model: np.ndarray  # (T,) silhouette IoU per frame of the model alone
+  iou_fitted: np.ndarray  # (T,) of the chosen result
+  silhouettes: np.ndarray  # (T, H, W) bool: the chosen result drawn by the camera
+  masks: np.ndarray  # (T, H, W) bool: the object masks the fit used
+  choice: str
+  costs: dict  # image terms of every candidate
+  losses: dict  # the articulation's terms at its start and end
+  seconds: dict
+
+  def report(self) -> dict:
+    return {"choice": self.choice, "camera": self.camera.to_json(), "camera_source": self.camera_source,
+            "camera_iou": self.camera_iou, "iou_model": [round(float(v), 4) for v in self.iou_model],
+            "iou_fitted": [round(float(v), 4) for v in self.iou_fitted],
+            "costs": {k: {t: round(float(x), 3) for t, x in v.items()} for k, v in self.costs.items()},
+            "losses": self.losses, "seconds": {k: round(v, 3) for k, v in self.seconds.items()}}
+
+
+def to_unit_box(rot, trans, center_3, scale):
+  """x -> R x + t in mesh coordinates as a transform of the unit box x_n = (x - c) s: t_n = s (R c + t - c)."""
+  return rot, scale * (np.einsum("...ij,j->...i", rot, center_3) + trans - center_3)
+
+
+def from_unit_box(rot, trans, center_3, scale):
+  """The inverse of `to_unit_box`: t = t_n / s + c - R c."""
+  return rot, trans / scale + center_3 - np.einsum("...ij,j->...i", rot, center_3)
+
+
+def blend_world(rot_TxKx3x3, trans_TxKx3, weights_VxK, verts_Vx3):
+  moved = np.einsum("tkij,vj->tkvi", rot_TxKx3x3, verts_Vx3) + trans_TxKx3[:, :, None, :]
+  return np.einsum("vk,tkvi->tvi", weights_VxK, moved)
+
+
+def silhouettes(verts_TxVx3, faces_Fx3, camera: FitCamera) -> np.ndarray:
+  face, _ = render_face_ids(np.asarray(verts_TxVx3, np.float32), faces_Fx3, camera.render_camera(), camera.width,
+                            camera.height)
+  return face >= 0
+
+
+def ious(drawn_TxHxW: np.ndarray, masks_TxHxW: np.ndarray) -> np.ndarray:
+  inter = np.logical_and(drawn_TxHxW, masks_TxHxW).reshape(len(drawn_TxHxW), -1).sum(1)
+  union = np.logical_or(drawn_TxHxW, masks_TxHxW).reshape(len(drawn_TxHxW), -1).sum(1)
+  return inter / np.maximum(union, 1)
+
+
+def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: np.ndarray,
+                  masks_TxHxW: np.ndarray | None, model_rotations: np.ndarray, model_translations: np.ndarray,
+                  model_weights: np.ndarray, *, camera: FitCamera | None = None, views: dict | None = None,
+                  settings: FitSettings = FitSettings(), source: str | None = None,
+                  log: Callable[[str], None] | None = None) -> FitResult:
+  """The fitted animation (module docstring). Transforms in and out are root-relative, in mesh coordinates."""
+  log = log or (lambda _: None)
+  seconds: dict[str, float] = {}
+  clock = time.perf_counter()
+
+  def lap(name):
+    nonlocal clock
+    now = time.perf_counter()
+    seconds[name] = seconds.get(name, 0.0) + now - clock
+    clock = now
+
+  verts = np.asarray(verts_Vx3, np.float64)
+  lo, hi = verts.min(axis=0), verts.max(axis=0)
+  center, scale = (lo + hi) / 2.0, 1.0 / float(np.max(hi - lo))
+  welded = weld.weld((verts - center) * scale, faces_Fx3)
+  rest = welded.verts.astype(np.float64)
+  num_t = frames_TxHxWx3.shape[0]
+  height, width = frames_TxHxWx3.shape[1:3]
+  obs = observe.observe(frames_TxHxWx3, masks_TxHxW, source)
+  lap("observe")
+
+  if camera is not None:
+    cam_box = resized(camera, width, height, source).to_unit_box(center, scale)
+    cam_source = "given"
+    face, _ = render_face_ids(rest[None].astype(np.float32), welded.faces, cam_box.render_camera(), width, height)
+    drawn = face[0] >= 0
+    cam_iou = float((drawn & obs.masks[0]).sum() / max((drawn | obs.masks[0]).sum(), 1))
+  else:
+    band = views or {}
+    cam_box, cam_iou = estimate_camera(rest, welded.faces, obs.masks[0],
+                                       azimuth_band=tuple(band.get("azimuth_deg", (0.0, 360.0))),
+                                       elevation_band=tuple(band.get("elevation_deg", (-30.0, 60.0))))
+    cam_source = "estimated"
+  log(f"fit: camera {cam_source}, frame 0 silhouette IoU {cam_iou:.3f}"
+      + ("" if cam_iou >= MIN_IOU else f" (below {MIN_IOU}: the camera is doubtful; --camera gives it)"))
+  lap("camera")
+
+  track = rigid.track_rigid(rest, welded.faces, cam_box, obs, settings.rigid, seed=settings.seed)
+  log(f"fit: tracked the whole object over {num_t} frames ({int(track.track_counts.min())}+ tracks a frame)")
+  lap("rigid")
+
+  # The model in the unit box, its weights shared by copies of a vertex.
+  m_rot, m_trans = to_unit_box(np.asarray(model_rotations, np.float64), np.asarray(model_translations, np.float64),
+                               center, scale)
+  net_weights = welded.average(np.asarray(model_weights, np.float64))
+  net_weights /= net_weights.sum(axis=1, keepdims=True)
+  num_k = net_weights.shape[1]
+  model_world_rot = np.einsum("tij,tkjl->tkil", m_rot[:, 0], m_rot[:, 1:])
+  model_world_trans = np.einsum("tij,tkj->tki", m_rot[:, 0], m_trans[:, 1:]) + m_trans[:, :1]
+  identity_rot = np.broadcast_to(np.eye(3), (num_t, num_k, 3, 3)).copy()
+  rigid_rot = np.repeat(track.rotations[:, None], num_k, axis=1)
+  rigid_trans = np.repeat(track.translations[:, None], num_k, axis=1)
+  # Two starts of the articulation: every component on the tracked pose, and no motion at all (the rigid stage can
+  # take an articulated object's part motion for a global one, mostly in depth; the image terms then decide).
+  fits = {}
+  for name, (srot, strans) in (("fitted", (rigid_rot, rigid_trans)),
+                               ("fitted_from_static", (identity_rot, np.zeros((num_t, num_k, 3))))):
+    fits[name] = articulate.articulate(rest.astype(np.float32), welded.faces, cam_box, obs, track, srot, strans,
+                                       net_weights.astype(np.float32), settings.articulation, seed=settings.seed)
+  log(f"fit: articulated {num_k} components over {num_t} frames from two starts "
+      f"({settings.articulation.steps} steps each)")
+  lap("articulate")
+
+  candidates = {
+      "static": (identity_rot, np.zeros((num_t, num_k, 3)), net_weights),
+      "model": (model_world_rot, model_world_trans, net_weights),
+      "rigid": (rigid_rot, rigid_trans, net_weights),
+      **{name: (f.rotations, f.translations, f.weights.astype(np.float64)) for name, f in fits.items()},
+  }
+  data, hyper = articulate.prepare(rest.astype(np.float32), welded.faces, cam_box, obs, track, settings.articulation,
+                                   seed=settings.seed)
+  terms_of = jax.jit(articulate.data_terms)
+  costs, welded_verts = {}, {}
+  for name, (rot, trans, w) in candidates.items():
+    welded_verts[name] = blend_world(rot, trans, w, rest)
+    terms = terms_of(jnp.asarray(welded_verts[name], jnp.float32), data, hyper)
+    costs[name] = {k: float(v) for k, v in terms.items()}
+    costs[name]["total"] = float(sum(terms.values()))
+  choice = min(CHOICES, key=lambda name: costs[name]["total"])
+  log("fit: image terms " + ", ".join(f"{n} {costs[n]['total']:.4g}" for n in CHOICES) + f": keeping '{choice}'")
+  lap("choose")
+
+  rot_w, trans_w, weights_w = candidates[choice]
+  # The root: the tracked pose where the choice moved from it, the model's own root, or none.
+  root_rot = track.rotations if choice in ("rigid", "fitted") else (
+      m_rot[:, 0] if choice == "model" else np.broadcast_to(np.eye(3), (num_t, 3, 3)))
+  root_trans = track.translations if choice in ("rigid", "fitted") else (
+      m_trans[:, 0] if choice == "model" else np.zeros((num_t, 3)))
+  inv_rot = np.swapaxes(root_rot, -1, -2)
+  rel_rot = np.einsum("tij,tkjl->tkil", inv_rot, rot_w)
+  rel_trans = np.einsum("tij,tkj->tki", inv_rot, trans_w - root_trans[:, None])
+  all_rot = np.concatenate([root_rot[:, None], rel_rot], axis=1)
+  all_trans = np.concatenate([root_trans[:, None], rel_trans], axis=1)
+  out_rot, out_trans = from_unit_box(all_rot, all_trans, center, scale)
+  weights = welded.gather(weights_w).astype(np.float32)
+  out_verts = (welded.gather(welded_verts[choice]) / scale + center).astype(np.float32)
+  iou_model = ious(silhouettes(welded_verts["model"], welded.faces, cam_box), obs.masks)
+  drawn = silhouettes(welded_verts[choice], welded.faces, cam_box)
+  iou_fitted = ious(drawn, obs.masks)
+  lap("outputs")
+  if not np.all(np.isfinite(out_verts)):
+    raise UserError("the fit diverged (non-finite vertices); run with --no-fit", source)
+  return FitResult(rotations=out_rot, translations=out_trans, weights=weights, vertices=out_verts,
+                   camera=cam_box.to_mesh_coordinates(center, scale), camera_source=cam_source, camera_iou=cam_iou,
+                   iou_model=iou_model, iou_fitted=iou_fitted, silhouettes=drawn, masks=obs.masks, choice=choice,
+                   costs=costs,
+                   losses={name: f.losses for name, f in fits.items()},
+                   seconds=seconds)

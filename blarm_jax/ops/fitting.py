@@ -1,0 +1,61 @@
+"""The fitting objective's terms as jitted JAX functions of posed surface points.
+
+Each term takes surface points already posed in the camera's world (unit box of the mesh) and returns a
+residual vector, so that Gauss-Newton (rigid stage) and gradient descent (articulation) share them:
+
+- `track_residuals`: the projection of each tracked surface point minus where its 2D track is in the frame
+  (pixels), weighted; a track is a surface point of known face and barycentrics whose image position was
+  followed by optical flow from the frame where it was seen.
+- `contour_residuals`: the observed mask's signed distance (pixels) at the projection of points of the
+  rendered silhouette's outline, minus the half pixel that an outline pixel's centre lies inside the outline.
+- `colour_residuals`: the frame's colour at the projection of each tracked point minus the colour it had where
+  it was first seen (direct alignment to the template frame).
+- `coverage_residuals`: for points of the observed outline, the distance (pixels) to the nearest projected
+  outline point of the mesh (the other side of the silhouette chamfer).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from blarm_jax.ops import projection as proj
+
+
+def to_eye(view_4x4: jax.Array, points_Nx3: jax.Array) -> jax.Array:
+  return proj.apply_rigid(view_4x4[:3, :3], view_4x4[:3, 3], points_Nx3)
+
+
+def pixels_of(view_4x4: jax.Array, intrinsics_4: jax.Array, points_Nx3: jax.Array) -> jax.Array:
+  pixels, _ = proj.project(to_eye(view_4x4, points_Nx3), intrinsics_4)
+  return pixels
+
+
+def track_residuals(pixels_Nx2: jax.Array, targets_Nx2: jax.Array, weights_N: jax.Array) -> jax.Array:
+  return ((pixels_Nx2 - targets_Nx2) * jnp.sqrt(weights_N)[:, None]).reshape(-1)
+
+
+def contour_residuals(pixels_Cx2: jax.Array, sdf_HxW: jax.Array, weights_C: jax.Array) -> jax.Array:
+  values = proj.bilinear(sdf_HxW[..., None], pixels_Cx2)[:, 0]
+  return (values + 0.5) * jnp.sqrt(weights_C)
+
+
+def colour_residuals(pixels_Nx2: jax.Array, image_HxWxC: jax.Array, template_NxC: jax.Array,
+                     weights_N: jax.Array) -> jax.Array:
+  values = proj.bilinear(image_HxWxC, pixels_Nx2)
+  return ((values - template_NxC) * jnp.sqrt(weights_N)[:, None]).reshape(-1)
+
+
+def coverage_residuals(pixels_Cx2: jax.Array, weights_C: jax.Array, outline_Bx2: jax.Array,
+                       outline_weights_B: jax.Array) -> jax.Array:
+  """Distance from each observed outline point to the nearest weighted projected outline point."""
+  d2 = jnp.sum(jnp.square(outline_Bx2[:, None, :] - pixels_Cx2[None, :, :]), axis=-1)
+  d2 = jnp.where(weights_C[None, :] > 0, d2, 1e12)
+  nearest = jnp.min(d2, axis=1)
+  return jnp.sqrt(nearest + 1e-6) * jnp.sqrt(outline_weights_B)
+
+
+def robust_weights(residuals_x2: jax.Array, scale: float) -> jax.Array:
+  """IRLS weights of the Geman-McClure penalty for residual pairs/scalars: `(s^2 / (r^2 + s^2))^2`."""
+  sq = jnp.square(residuals_x2)
+  return jnp.square(scale * scale / (sq + scale * scale))

@@ -1,0 +1,86 @@
+"""Observations, welding and the face-id render: against the renderer's own coverage, brute force and closed forms."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from blarm_jax.data import synthetic
+from blarm_jax.errors import UserError
+from blarm_jax.fit import observe, weld
+from blarm_jax.render import camera as cam
+from blarm_jax.render import render_sequence
+from blarm_jax.render.face_ids import render_face_ids
+
+
+@pytest.fixture(scope="module")
+def rendered():
+  seq = synthetic.generate(2000003, num_frames=3).normalized()
+  camera = cam.orbit(20.0, 15.0, 2.6)
+  frames, coverage = render_sequence(seq.vertices, seq.faces, camera, width=96, vertex_colors=seq.vertex_colors,
+                                     uv=seq.uv, texture=seq.texture, samples=0)
+  return seq, camera, np.asarray(frames), np.asarray(coverage) > 0.5
+
+
+def test_face_ids_see_the_surface_point_at_each_pixel_centre(rendered):
+  seq, camera, _, coverage = rendered
+  face, bary = render_face_ids(seq.vertices[:1], seq.faces, camera, 96, 96)
+  assert np.array_equal(face[0] >= 0, coverage[0])  # the same rasterization as the colour render
+  rows, cols = np.nonzero(face[0] >= 0)
+  points = np.einsum("nk,nkd->nd", bary[0][rows, cols], seq.vertices[0][seq.faces[face[0][rows, cols]]])
+  pixels, _ = camera.project(points, 96, 96)
+  np.testing.assert_allclose(pixels, np.stack([cols + 0.5, rows + 0.5], axis=1), atol=2e-3)
+
+
+def test_background_mask_finds_the_rendered_object(rendered):
+  _, _, frames, coverage = rendered
+  for frame, truth in zip(frames, coverage):
+    mask = observe.background_mask(frame, 0)
+    assert (mask & truth).sum() / (mask | truth).sum() > 0.95
+
+
+def test_background_mask_refuses_a_busy_background():
+  rng = np.random.default_rng(0)
+  noise = rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)
+  with pytest.raises(UserError, match="frame 7: the background is not plain"):
+    observe.background_mask(noise, 7, "clip.mp4")
+  with pytest.raises(UserError, match="no object stands out"):
+    observe.background_mask(np.full((64, 64, 3), 255, np.uint8), 0)
+
+
+def test_signed_distance_against_brute_force():
+  mask = np.zeros((20, 20), bool)
+  mask[5:12, 4:15] = True
+  sdf = observe.signed_distance(mask)
+  centres = np.stack(np.meshgrid(np.arange(20), np.arange(20), indexing="ij"), -1).reshape(-1, 2)
+  inside = centres[mask.reshape(-1)]
+  outside = centres[~mask.reshape(-1)]
+  d_out = np.sqrt(((outside[:, None] - inside[None]) ** 2).sum(-1)).min(1)
+  d_in = np.sqrt(((inside[:, None] - outside[None]) ** 2).sum(-1)).min(1)
+  np.testing.assert_allclose(sdf[~mask], d_out - 0.5, atol=1e-3)
+  np.testing.assert_allclose(sdf[mask], 0.5 - d_in, atol=1e-3)
+
+
+def test_flow_of_a_shifted_image_is_the_shift():
+  rng = np.random.default_rng(3)
+  base = (np.kron(rng.integers(0, 255, (12, 12)), np.ones((8, 8)))).astype(np.uint8)
+  import cv2  # noqa: PLC0415
+  base = cv2.GaussianBlur(base, (5, 5), 1.5)
+  shifted = np.roll(base, (2, 3), axis=(0, 1))
+  frames = np.stack([np.repeat(base[..., None], 3, -1), np.repeat(shifted[..., None], 3, -1)])
+  flow, valid = observe.dense_flow(frames)
+  core = (slice(16, 80), slice(16, 80))
+  assert valid[0][core].mean() > 0.9
+  np.testing.assert_allclose(np.median(flow[0][core][valid[0][core]], axis=0), [3.0, 2.0], atol=0.1)
+
+
+def test_weld_merges_copies_and_scatters_back():
+  verts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32)
+  faces = np.array([[0, 1, 2], [3, 4, 5]])
+  w = weld.weld(verts, faces)
+  assert len(w.verts) == 4
+  np.testing.assert_array_equal(w.verts[w.faces], verts[faces])
+  values = np.array([[1.0], [2.0], [3.0], [4.0], [5.0], [6.0]])
+  averaged = w.average(values)
+  np.testing.assert_allclose(w.gather(averaged)[[1, 3]], [[3.0], [3.0]])
+  np.testing.assert_allclose(w.gather(averaged)[[2, 5]], [[4.5], [4.5]])

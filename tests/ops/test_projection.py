@@ -1,0 +1,85 @@
+"""Projection, sampling and the fitting terms: against render.camera, OpenCV's remap and finite differences."""
+
+from __future__ import annotations
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.test_util import check_grads
+
+from blarm_jax.ops import fitting
+from blarm_jax.ops import projection as proj
+from blarm_jax.render import camera as cam
+
+
+def test_project_matches_render_camera():
+  camera = cam.orbit(30.0, 20.0, 3.0, fov_deg=45.0)
+  rng = np.random.default_rng(0)
+  points = rng.uniform(-0.5, 0.5, (50, 3))
+  want, want_depth = camera.project(points, 320, 240)
+  f = 240 / (2 * np.tan(np.radians(45.0) / 2))
+  eye = points @ camera.view_4x4[:3, :3].T + camera.view_4x4[:3, 3]
+  got, depth = proj.project(jnp.asarray(eye), jnp.asarray([f, f, 160.0, 120.0]))
+  np.testing.assert_allclose(np.asarray(got), want, atol=1e-3)
+  np.testing.assert_allclose(np.asarray(depth), want_depth, rtol=1e-5)
+
+
+def test_bilinear_matches_opencv_remap():
+  rng = np.random.default_rng(1)
+  image = rng.uniform(0, 1, (20, 30, 3)).astype(np.float32)
+  pixels = rng.uniform(1.0, 19.0, (100, 2)).astype(np.float32) * np.array([1.4, 1.0], np.float32)
+  got = np.asarray(proj.bilinear(jnp.asarray(image), jnp.asarray(pixels)))
+  # OpenCV's remap samples at pixel-centre coordinates (x - 0.5, y - 0.5).
+  want = cv2.remap(image, pixels[:, 0:1] - 0.5, pixels[:, 1:2] - 0.5, cv2.INTER_LINEAR)[:, 0]
+  np.testing.assert_allclose(got, want, atol=1e-4)
+
+
+def test_pose_from_vector_is_a_rotation_about_the_axis():
+  xi = jnp.asarray([0.0, 0.0, np.pi / 2, 1.0, 2.0, 3.0])
+  rot, trans = proj.pose_from_vector(xi)
+  np.testing.assert_allclose(np.asarray(rot) @ np.array([1.0, 0, 0]), [0, 1, 0], atol=1e-6)
+  np.testing.assert_allclose(np.asarray(trans), [1, 2, 3])
+
+
+def test_robust_penalties_closed_forms():
+  r2 = jnp.asarray([0.0, 1.0, 4.0, 1e6])
+  np.testing.assert_allclose(np.asarray(proj.geman_mcclure(r2, 2.0)), [0.0, 0.8, 2.0, 4.0 * 1e6 / (1e6 + 4)],
+                             rtol=1e-6)
+  np.testing.assert_allclose(np.asarray(proj.huber(jnp.asarray([0.5, 3.0]), 1.0)), [0.125, 2.5])
+
+
+def test_gradients_of_every_term_match_finite_differences():
+  with jax.enable_x64(True):
+    rng = np.random.default_rng(2)
+    image = jnp.asarray(cv2.GaussianBlur(rng.uniform(0, 1, (24, 24, 3)), (5, 5), 2.0))
+    sdf = jnp.asarray(cv2.GaussianBlur(rng.uniform(-3, 3, (24, 24)), (5, 5), 2.0))
+    view = jnp.asarray(cam.orbit(10.0, 10.0, 3.0).view_4x4)
+    intr = jnp.asarray([30.0, 30.0, 12.0, 12.0])
+    points = jnp.asarray(rng.uniform(-0.3, 0.3, (6, 3)))
+    targets = jnp.asarray(rng.uniform(5, 19, (6, 2)))
+    template = jnp.asarray(rng.uniform(0, 1, (6, 3)))
+    w = jnp.asarray(rng.uniform(0.5, 1.0, 6))
+    outline = jnp.asarray(rng.uniform(5, 19, (5, 2)))
+
+    def pix(xi):
+      rot, trans = proj.pose_from_vector(xi)
+      # Pixels off the lattice of the bilinear kinks: a finite difference must not straddle one.
+      return fitting.pixels_of(view, intr, proj.apply_rigid(rot, trans, points)) + 0.123
+
+    xi = jnp.asarray([0.05, -0.02, 0.03, 0.01, 0.02, -0.01])
+    for term in (lambda x: fitting.track_residuals(pix(x), targets, w),
+                 lambda x: fitting.contour_residuals(pix(x), sdf, w),
+                 lambda x: fitting.colour_residuals(pix(x), image, template, w),
+                 lambda x: fitting.coverage_residuals(pix(x), w, outline, jnp.ones(5)),
+                 lambda x: proj.geman_mcclure(jnp.square(fitting.track_residuals(pix(x), targets, w)), 2.0)):
+      check_grads(term, (xi,), order=1, modes=("fwd", "rev"), atol=1e-4, rtol=1e-4, eps=1e-6)
+
+
+def test_robust_weights_are_the_irls_weights_of_geman_mcclure():
+  # IRLS: the weight w(r) with d rho / d r = w(r) r for rho = GM(r^2); rho'(r) = 2 r s^4 / (r^2 + s^2)^2.
+  r = jnp.asarray([0.3, 1.0, 5.0])
+  s = 2.0
+  drho = jax.vmap(jax.grad(lambda x: proj.geman_mcclure(x * x, s)))(r)
+  np.testing.assert_allclose(np.asarray(fitting.robust_weights(r, s)) * 2 * np.asarray(r), np.asarray(drho),
+                             rtol=1e-5)
