@@ -4,13 +4,15 @@
    at the model's frame rate (at most 32 frames) and rendered the way training videos are made
    (`data.prepare.make_example`): the window normalized by its first frame (unit box), an orbit camera at a seeded
    azimuth and elevation drawn from the band of the model's training renders (`model_io.training_views`), framed
-   to hold every frame, `image_size` pixels, white background, the model's own texture. The video goes to
-   `OUT/input.mp4`, the clip's first frame (the static mesh to animate, in the file's coordinates) to
-   `OUT/input_mesh.glb`.
-2. `blarm_jax.infer` runs on them with the bundled checkpoint (or `--checkpoint`) and writes its outputs into OUT.
-3. The prediction is compared with the clip itself: mean vertex L2 error over frames and vertices, in percent of
-   the bounding-box diagonal of the first frame, for the model and for the static mesh (no motion at all), and the
-   skinned export's top-k error. The numbers are printed and written to `OUT/demo.json`.
+   to hold every frame, `VIDEO_SIZE` pixels (the model sees it at its own `image_size`), white background, the
+   model's own texture. The video goes to `OUT/input.mp4`, the clip's first frame (the static mesh to animate, in
+   the file's coordinates) to `OUT/input_mesh.glb`.
+2. `blarm_jax.infer` runs on them with the bundled checkpoint (or `--checkpoint`) and writes its outputs into OUT:
+   the model's prediction, then the fit to the video (`blarm_jax.fit`, with the camera estimated from the video as
+   for any user's clip; `--no-fit` skips it).
+3. The result is compared with the clip itself: mean vertex L2 error over frames and vertices, in percent of the
+   bounding-box diagonal of the first frame, for the model alone, the fitted animation and the static mesh (no
+   motion at all), and the skinned export's top-k error. The numbers are printed and written to `OUT/demo.json`.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ CLIP = "Walk"
 MAX_FRAMES = 32
 VIEW_SEED = 0
 FOV_DEG = 40.0
+VIDEO_SIZE = 256
 
 
 def demo_view(seed: int = VIEW_SEED, views: dict | None = None) -> tuple[float, float]:
@@ -71,7 +74,8 @@ def mean_error_percent(pred_TxVx3: np.ndarray, gt_TxVx3: np.ndarray, diagonal: f
 
 def run_demo(out_dir: str = os.path.join("out", "demo"), *, checkpoint: str | None = None, clip: str = CLIP,
              max_frames: int = MAX_FRAMES, seed: int = VIEW_SEED, preview_size: int = 256,
-             log: Callable[[str], None] = print, runner: Runner | None = None) -> dict[str, Any]:
+             log: Callable[[str], None] = print, runner: Runner | None = None, fit: bool = True,
+             video_size: int | None = None) -> dict[str, Any]:
   """Renders the example, runs the inference into `out_dir` (replacing it) and returns the summary it writes."""
   t_start = time.perf_counter()
   if runner is None:
@@ -80,7 +84,7 @@ def run_demo(out_dir: str = os.path.join("out", "demo"), *, checkpoint: str | No
   seq = load_sequence(EXAMPLE, clip=clip, fps=fps)
   seq = seq.window(0, max_frames)
   view = demo_view(seed, runner.views)
-  frames, distance = render_input_video(seq, runner.config.image_size, view)
+  frames, distance = render_input_video(seq, VIDEO_SIZE if video_size is None else video_size, view)
   out_dir = os.path.abspath(out_dir)
   os.makedirs(os.path.dirname(out_dir), exist_ok=True)
   with tempfile.TemporaryDirectory(prefix=".demo-inputs.", dir=os.path.dirname(out_dir)) as staging:
@@ -92,13 +96,14 @@ def run_demo(out_dir: str = os.path.join("out", "demo"), *, checkpoint: str | No
     log(f"rendered {seq.num_frames} frames of '{clip}' at {fps:g} fps, {frames.shape[1]} px, azimuth {view[0]:.1f}, "
         f"elevation {view[1]:.1f} degrees")
     report = infer.run(mesh_path, video_path, out_dir, runner=runner, overwrite=True,
-                       preview_size=preview_size, preview_view=view, log=log)
+                       preview_size=preview_size, preview_view=view, fit=fit, log=log)
     for name in ("input.mp4", "input_mesh.glb"):
       with atomic.atomic_path(os.path.join(out_dir, name)) as tmp:
         shutil.copyfile(os.path.join(staging, name), tmp)
 
   with np.load(os.path.join(out_dir, "animation.npz")) as z:
     pred_TxVx3 = z["vertices"]
+    model_TxVx3 = z["model_vertices"] if "model_vertices" in z.files else pred_TxVx3
   gt_TxVx3 = seq.vertices
   if pred_TxVx3.shape != gt_TxVx3.shape:
     raise UserError(f"the prediction has shape {pred_TxVx3.shape}, the example {gt_TxVx3.shape}", out_dir)
@@ -110,7 +115,9 @@ def run_demo(out_dir: str = os.path.join("out", "demo"), *, checkpoint: str | No
       "image_size": int(frames.shape[1]), "view": {"seed": seed, "azimuth_deg": view[0], "elevation_deg": view[1],
                                                    "distance": distance, "fov_deg": FOV_DEG},
       "checkpoint": os.path.abspath(checkpoint) if checkpoint else "bundled", "bbox_diagonal": diagonal,
-      "model_error_percent": mean_error_percent(pred_TxVx3, gt_TxVx3, diagonal),
+      "model_error_percent": mean_error_percent(model_TxVx3, gt_TxVx3, diagonal),
+      "fitted_error_percent": mean_error_percent(pred_TxVx3, gt_TxVx3, diagonal) if fit else None,
+      "fit": report.get("fit") and {k: report["fit"][k] for k in ("choice", "camera_source", "camera_iou")},
       "static_error_percent": mean_error_percent(np.broadcast_to(gt_TxVx3[:1], gt_TxVx3.shape), gt_TxVx3, diagonal),
       "skinned_topk_error_percent": 100.0 * skinned["topk_max_error"] / diagonal,
       "skinned_max_error_bound_percent": 100.0 * skinned["max_error_bound"] / diagonal,
@@ -120,7 +127,9 @@ def run_demo(out_dir: str = os.path.join("out", "demo"), *, checkpoint: str | No
   log(f"wrote {out_dir}: input.mp4, input_mesh.glb, animated_skinned.glb, animated_morph.glb, mesh_00.glb.., "
       "animation.npz, preview.mp4, report.json, demo.json")
   log(f"mean vertex error vs the example's ground truth ({seq.num_frames} frames, % of the bounding-box diagonal): "
-      f"model {summary['model_error_percent']:.2f}%, static mesh {summary['static_error_percent']:.2f}%")
+      f"model alone {summary['model_error_percent']:.2f}%, "
+      + (f"fitted {summary['fitted_error_percent']:.2f}%, " if fit else "")
+      + f"static mesh {summary['static_error_percent']:.2f}%")
   log(f"skinned export: top-{skinned['max_influences']} error {summary['skinned_topk_error_percent']:.3g}% "
       f"(max, vs exact blending of its bones); bound vs the predicted vertices "
       f"{summary['skinned_max_error_bound_percent']:.3g}%")
@@ -134,8 +143,9 @@ def main(argv: Sequence[str] | None = None) -> int:
   p.add_argument("--checkpoint", default=None, help="model bundle or training workdir (default: the bundled one)")
   p.add_argument("--clip", default=CLIP, help=f"animation of the example (Survey, Walk, Run; default {CLIP})")
   p.add_argument("--seed", type=int, default=VIEW_SEED, help="seed of the camera viewpoint")
+  p.add_argument("--no-fit", action="store_true", help="the model's prediction alone, without the fit to the video")
   args = p.parse_args(argv)
-  run_demo(args.out, checkpoint=args.checkpoint, clip=args.clip, seed=args.seed,
+  run_demo(args.out, checkpoint=args.checkpoint, clip=args.clip, seed=args.seed, fit=not args.no_fit,
            log=lambda line: print(line, file=sys.stdout, flush=True))
   return 0
 

@@ -12,9 +12,9 @@ works in the mesh's unit box (centre c, scale s: x_n = (x - c) s), where the sam
 
 Estimation (`estimate_camera`): the mesh is the object as it stands in frame 0. For each start of a grid of
 orbit directions (the model's training band of views, or all directions), the camera looks at the mesh from that
-direction, at the distance and image offset that match the observed silhouette's extent and centre; the start of
-best silhouette IoU is refined by a local search over rotation, offset and distance on the IoU. The IoU reached
-is reported: below `MIN_IOU` the estimate is not trusted.
+direction, at the distance and image offset that match the observed silhouette's box; the start of best
+silhouette IoU is refined by a local search over rotations on the IoU, then by Gauss-Newton on the silhouette's
+outline (`fit.rigid.refine_camera`). The IoU reached is reported: below `MIN_IOU` the estimate is not trusted.
 """
 
 from __future__ import annotations
@@ -144,19 +144,32 @@ def _look_from(direction_3: np.ndarray, up_3=(0.0, 1.0, 0.0)) -> np.ndarray:
   return np.stack([right, np.cross(back, right), back])
 
 
-def _placed(rot_3x3: np.ndarray, verts_Vx3: np.ndarray, mask_HxW: np.ndarray, fov_y_deg: float) -> np.ndarray:
-  """A view with rotation `rot` whose projection of the mesh matches the mask's box centre and height."""
+def _placed(rot: np.ndarray, verts_Vx3: np.ndarray, mask_HxW: np.ndarray, fov_y_deg: float,
+            rounds: int = 4) -> np.ndarray:
+  """A view with rotation `rot` (3x3) whose projection of the mesh matches the mask's box: its size sets the
+  depth and its centre the offset, refined a few times under perspective."""
   height, width = mask_HxW.shape
   f = height / (2.0 * math.tan(math.radians(fov_y_deg) / 2.0))
   rows, cols = np.nonzero(mask_HxW)
+  box_size = math.sqrt((rows.max() - rows.min() + 1) * (cols.max() - cols.min() + 1))
+  box_centre = np.array([0.5 * (cols.min() + cols.max() + 1), 0.5 * (rows.min() + rows.max() + 1)])
   eye = verts_Vx3 @ rot.T
-  center = 0.5 * (eye.min(axis=0) + eye.max(axis=0))
-  extent_px = max(rows.max() - rows.min() + 1, (cols.max() - cols.min() + 1)) / f
-  extent = max(eye[:, 1].max() - eye[:, 1].min(), eye[:, 0].max() - eye[:, 0].min())
-  depth = extent / max(extent_px, 1e-6) + (eye[:, 2].max() - center[2])
-  mx, my = 0.5 * (cols.min() + cols.max() + 1), 0.5 * (rows.min() + rows.max() + 1)
-  trans = np.array([(mx - width / 2.0) / f * depth, -(my - height / 2.0) / f * depth, 0.0]) - center
-  trans[2] = -depth - center[2]
+  trans = -0.5 * (eye.min(axis=0) + eye.max(axis=0))
+  extent = float(np.linalg.norm(eye.max(axis=0) - eye.min(axis=0)))
+  trans[2] -= max(extent, 1e-6) * f / max(box_size, 1.0)
+  for _ in range(rounds):
+    p = eye + trans
+    depth = np.maximum(-p[:, 2], 1e-6)
+    px = np.stack([width / 2.0 + f * p[:, 0] / depth, height / 2.0 - f * p[:, 1] / depth], axis=-1)
+    size = math.sqrt(max(np.ptp(px[:, 0]) * np.ptp(px[:, 1]), 1e-12))
+    centre = 0.5 * (px.min(axis=0) + px.max(axis=0))
+    mid_depth = float(np.median(depth))
+    # Move laterally by the centre's offset at the object's depth, then in depth by the size ratio.
+    trans[0] += (box_centre[0] - centre[0]) * mid_depth / f
+    trans[1] -= (box_centre[1] - centre[1]) * mid_depth / f
+    new_depth = mid_depth * size / max(box_size, 1.0)
+    trans[2] -= new_depth - mid_depth
+    trans[:2] *= new_depth / mid_depth
   view = np.eye(4)
   view[:3, :3], view[:3, 3] = rot, trans
   return view

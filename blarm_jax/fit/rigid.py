@@ -308,3 +308,41 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   return RigidTrack(rotations=np.stack(rotations), translations=np.stack(translations), costs=np.asarray(costs),
                     track_counts=np.asarray(counts), tracks=everything, track_pixels=pixels_TxNx2,
                     track_alive=alive_TxN, track_born=np.concatenate(born))
+
+
+def refine_camera(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, mask_HxW: np.ndarray,
+                  sdf_HxW: np.ndarray, rounds: int = 6, iterations: int = 10, seed: int = 0) -> FitCamera:
+  """The camera moved so that the mesh's outline lies on the mask's (silhouette term only, Gauss-Newton)."""
+  rng = np.random.default_rng(seed)
+  settings = RigidSettings()
+  verts = np.asarray(verts_Vx3, np.float32)
+  faces = np.asarray(faces_Fx3, np.int64)
+  px = camera.height / 256.0
+  rot, trans = np.eye(3), np.zeros(3)
+  view = jnp.asarray(camera.view_4x4, jnp.float32)
+  zeros_n = jnp.zeros((1, 3), jnp.float32)
+  for _ in range(rounds):
+    posed_verts = posed(rot, trans, verts)
+    face, bary = render_face_ids(posed_verts[None], faces, camera.render_camera(), camera.width, camera.height)
+    c_face, c_bary = outline(face[0], bary[0], settings.max_contour, rng)
+    if len(c_face) == 0:
+      break
+    canon = surface_points(verts, faces, c_face, c_bary)
+    new_rot, new_trans, _, _ = solve_pose(
+        jnp.asarray(rot, jnp.float32), jnp.asarray(trans, jnp.float32), jnp.asarray(posed_verts.mean(axis=0)),
+        zeros_n, jnp.zeros((1, 2)), jnp.zeros(1), zeros_n, jnp.asarray(_pad(canon, settings.max_contour)),
+        jnp.asarray(_pad(np.ones(len(c_face)), settings.max_contour)), jnp.asarray(sdf_HxW),
+        jnp.zeros((camera.height, camera.width, 3)), view, jnp.asarray(camera.intrinsics, jnp.float32),
+        jnp.asarray([settings.track_scale_px * px, settings.contour_scale_px * px, settings.colour_scale]),
+        jnp.asarray([0.0, 1.0, 0.0]), jnp.float32(0.0), iterations=iterations)
+    rot, trans = np.asarray(new_rot, np.float64), np.asarray(new_trans, np.float64)
+  pose = np.eye(4)
+  pose[:3, :3], pose[:3, 3] = rot, trans
+  refined = camera.view_4x4 @ pose
+  refined[:3, :3] = _orthonormal(refined[:3, :3])
+  return dataclasses.replace(camera, view_4x4=refined)
+
+
+def _orthonormal(rot_3x3: np.ndarray) -> np.ndarray:
+  u, _, vt = np.linalg.svd(rot_3x3)
+  return u @ vt

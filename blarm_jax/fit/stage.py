@@ -129,6 +129,11 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
     cam_box, cam_iou = estimate_camera(rest, welded.faces, obs.masks[0],
                                        azimuth_band=tuple(band.get("azimuth_deg", (0.0, 360.0))),
                                        elevation_band=tuple(band.get("elevation_deg", (-30.0, 60.0))))
+    cam_box = rigid.refine_camera(rest, welded.faces, cam_box, obs.masks[0], obs.signed_distance[0],
+                                  seed=settings.seed)
+    face, _ = render_face_ids(rest[None].astype(np.float32), welded.faces, cam_box.render_camera(), width, height)
+    drawn = face[0] >= 0
+    cam_iou = float((drawn & obs.masks[0]).sum() / max((drawn | obs.masks[0]).sum(), 1))
     cam_source = "estimated"
   log(f"fit: camera {cam_source}, frame 0 silhouette IoU {cam_iou:.3f}"
       + ("" if cam_iou >= MIN_IOU else f" (below {MIN_IOU}: the camera is doubtful; --camera gives it)"))
