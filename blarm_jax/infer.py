@@ -537,7 +537,7 @@ def render_preview(anim: Animation, mesh: MeshInput, input_frames: np.ndarray, s
 def export_all(folder: str, anim: Animation, mesh: MeshInput, formats: Seq[str], *, input_frames: np.ndarray,
                normalization: tuple[np.ndarray, float], max_influences: int = 4, preview_size: int = 256,
                preview_view: tuple[float, float] = DEFAULT_PREVIEW_VIEW, timings: Timings | None = None,
-               log: Callable[[str], None] = print) -> dict[str, Any]:
+               log: Callable[[str], None] = print, rig: str = "flat") -> dict[str, Any]:
   """Writes the requested formats into `folder`; returns what was written and the skinned export's errors."""
   from blarm_jax.io import export, video as video_io
 
@@ -570,6 +570,11 @@ def export_all(folder: str, anim: Animation, mesh: MeshInput, formats: Seq[str],
   if "skinned" in formats:
     def skinned():
       (root_rot, root_trans), (world_rot, world_trans), errors_T = skinned_bones(anim, mesh.verts)
+      if rig == "tree":  # bones at the joints, in a hierarchy (blarm_jax.rig); "flat": one bone per component
+        from blarm_jax.io.rig_export import write_rig_glb
+        return write_rig_glb(os.path.join(folder, "animated_skinned.glb"), mesh.verts, mesh.faces, anim.weights,
+                             world_rot, world_trans, anim.fps, max_influences=max_influences, name="blarm",
+                             **appearance)[0], errors_T
       report = export.write_skinned_glb(
           os.path.join(folder, "animated_skinned.glb"), mesh.verts, mesh.faces, anim.weights, world_rot,
           world_trans, anim.fps, max_influences=max_influences, root_rot_Tx3x3=root_rot,
@@ -619,7 +624,7 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
         formats: Seq[str] = FORMATS, fps: float | None = None, start: float | None = None, end: float | None = None,
         overwrite: bool = False, mask_dir: str | None = None, max_influences: int = 4, preview_size: int = 256,
         preview_view: tuple[float, float] = DEFAULT_PREVIEW_VIEW, predictor: Predictor | None = None,
-        log: Callable[[str], None] = print) -> dict[str, Any]:
+        log: Callable[[str], None] = print, rig: str = "tree") -> dict[str, Any]:
   """The whole command: returns the report it also writes as `report.json`."""
   from blarm_jax.io import atomic
   from blarm_jax.io.mesh import unit_box_transform
@@ -631,6 +636,8 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
     raise UserError(f"no output format chosen (choose from {','.join(FORMATS)})")
   if max_influences not in (4, 8):
     raise UserError(f"--influences must be 4 or 8, got {max_influences}")
+  if rig not in ("tree", "flat"):
+    raise UserError(f"--rig must be tree or flat, got {rig!r}")
   if start is not None and end is not None and end < start:
     raise UserError(f"--end {end} lies before --start {start}")
   check_output_folder(os.path.abspath(out_dir), overwrite)
@@ -654,7 +661,7 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
   with staging_folder(out_dir, overwrite) as folder:
     written = export_all(folder, anim, mesh, formats, input_frames=frames, normalization=normalization,
                          max_influences=max_influences, preview_size=preview_size, preview_view=preview_view,
-                         timings=timings, log=log)
+                         timings=timings, log=log, rig=rig)
     report = {
         "mesh": os.path.abspath(mesh_path), "video": os.path.abspath(video_path), "checkpoint": checkpoint_label,
         "num_frames": anim.num_frames, "fps": anim.fps, "input_fps": video.fps,
@@ -705,6 +712,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                   "background is made white")
   p.add_argument("--influences", type=int, default=4, choices=(4, 8), help="bone influences per vertex in the "
                                                                            "skinned GLB (default 4)")
+  p.add_argument("--rig", default="tree", choices=("tree", "flat"), help="bones of the skinned GLB: tree (default: "
+                 "bones at the joints, in a hierarchy, only those that deform) or flat (one bone per component)")
   p.add_argument("--preview-size", type=int, default=256, help="side in pixels of each preview panel")
   p.add_argument("--preview-view", type=float, nargs=2, default=DEFAULT_PREVIEW_VIEW,
                  metavar=("AZIMUTH", "ELEVATION"), help="orbit camera of the preview, in degrees "
@@ -720,7 +729,7 @@ def main(argv: Seq[str] | None = None) -> int:
   run(args.mesh, args.video, args.out, checkpoint=args.checkpoint, formats=parse_formats(args.formats),
       fps=args.fps, start=args.start, end=args.end, overwrite=args.overwrite, mask_dir=args.mask_dir,
       max_influences=args.influences, preview_size=args.preview_size, preview_view=tuple(args.preview_view),
-      log=lambda line: print(line, file=sys.stderr))
+      log=lambda line: print(line, file=sys.stderr), rig=args.rig)
   return 0
 
 
