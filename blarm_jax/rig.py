@@ -21,9 +21,9 @@ diagonal `diag`):
    a linear least squares (Le and Deng 2014). The second term pulls q towards q0, the centre of the pair's boundary
    (the vertices both weight, or dominated by one and within `touch_distance` of the other): where the relative
    rotation is below about angle0 the motion cannot tell (a prismatic joint, a nearly still joint) and q stays at
-   the boundary; along a hinge's axis it picks the axis point nearest the boundary. A q farther than
-   `touch_distance * diag` from every vertex of the pair is replaced by q0, and every head is clipped into the rest
-   pose's bounding box. The joint's residual, sqrt(mean_t |G_a(t) q - G_b(t) q|^2), measures how far the pair is
+   the boundary; along a hinge's axis it picks the axis point nearest the boundary. A q outside the bounding box of
+   the pair's vertices (grown by `touch_distance * diag`) or farther than `joint_reach * diag` from q0 is replaced
+   by q0, and every head is clipped into the rest pose's bounding box. The joint's residual, sqrt(mean_t |G_a(t) q - G_b(t) q|^2), measures how far the pair is
    from sharing a joint. A pair may instead slide (a prismatic joint): when b's motion relative to a, seen at q0,
    is closer to a translation along one fixed axis (`slide_residual`) than any point is to fixed, the joint is q0
    and the residual the sliding one.
@@ -64,11 +64,12 @@ class RigConfig:
   merge_tolerance: float = 2e-3
   touch_distance: float = 0.02
   joint_min_angle_deg: float = 2.0
+  joint_reach: float = 0.1
   slide_tolerance: float = 1e-4
 
   def validate(self) -> RigConfig:
     for name in ("min_influence", "min_mass_fraction", "merge_tolerance", "touch_distance", "joint_min_angle_deg",
-                 "slide_tolerance"):
+                 "joint_reach", "slide_tolerance"):
       value = getattr(self, name)
       if not (np.isfinite(value) and value >= 0):
         raise ValueError(f"RigConfig.{name}={value}: must be a finite number >= 0")
@@ -405,7 +406,9 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
     prior = boundary_point(rest, w, near_VxM, a, b)
     q, _, from_motion = fit_joint(rot[:, a], trans[:, a], rot[:, b], trans[:, b], prior, min_angle)
     pair = rest[(w[:, a] > 0) | (w[:, b] > 0)]
-    if cKDTree(pair).query(q)[0] > cfg.touch_distance * diag:
+    margin = cfg.touch_distance * diag
+    inside = np.all(q >= pair.min(axis=0) - margin) and np.all(q <= pair.max(axis=0) + margin)
+    if not inside or np.linalg.norm(q - prior) > cfg.joint_reach * diag:
       q, from_motion = prior, False
     q = np.clip(q, lo, hi)
     residual = joint_residual(rot[:, a] - rot[:, b], trans[:, a] - trans[:, b], q)

@@ -1,0 +1,205 @@
+"""Does the rig builder (`blarm_jax.rig`) find the true skeleton of procedural objects?
+
+  .venv/bin/python experiments/rig_recovery.py --objects 64 --name rig_recovery
+
+For each of `--objects` procedural objects (`data.synthetic`, seeds 0..N-1, `--frames` frames), two rigs are built
+from the same object, with frame 0 as the rest pose (the oracle's convention):
+- `oracle`: from the ground-truth motion fitted as `--components` components by the oracle (`eval.oracle`, a cheap
+  configuration: `--iters` Adam steps after its rigid-cluster init);
+- `truth`: from the generator's own weights and part motions (what the builder does given perfect components).
+
+Against the generator's `parents` and `pivots` (pivots moved to frame 0 by their parent's motion):
+- The distinguishable tree: a true joint whose child moves with its parent within the builder's merge tolerance
+  (folding the child's weights into the parent moves no vertex by more than `merge_tolerance` of the diagonal in
+  any frame) cannot be told from the video and is contracted; its parts form one group.
+- Each bone is labelled with the group whose true weights it overlaps most. The built tree, bones of one label
+  contracted, is `recovered` when every group has exactly one connected set of bones and every group's parent is
+  the true one; `edges` is the fraction of non-root groups whose parent is right; `exact` counts objects with one
+  bone per group.
+- Joint error: for every non-root group whose parent is right, the distance of its top bone's head from the true
+  pivot, as a fraction of the bounding-box diagonal of frame 0.
+- Export: the top-4 error of the tree GLB (`io.rig_export`) and of the flat GLB (`io.export.write_skinned_glb`)
+  against the exact blend of the fitted components, as a fraction of the diagonal; and checks that every bone
+  weights some vertex and every head lies in the mesh's bounding box.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from blarm_jax import rig as rig_lib
+from blarm_jax.data import synthetic
+from blarm_jax.errors import run_cli
+from blarm_jax.eval import oracle
+from blarm_jax.io import export, rig_export
+from tables import command_line, write_table
+
+
+def true_groups(truth: synthetic.SyntheticRig, rest_Vx3: np.ndarray, world_TxPx4x4: np.ndarray,
+                tolerance: float) -> np.ndarray:
+  """(P,) the group (its topmost part) of each part after contracting the joints that do not move."""
+  group = np.arange(len(truth.parents))
+  for c in range(1, len(truth.parents)):  # parents come before children
+    p = truth.parents[c]
+    cost = rig_lib.fold_cost(truth.weights[:, c], rest_Vx3, world_TxPx4x4[:, c, :3, :3], world_TxPx4x4[:, c, :3, 3],
+                             world_TxPx4x4[:, p, :3, :3], world_TxPx4x4[:, p, :3, 3])
+    if cost <= tolerance:
+      group[c] = group[p]
+  return group
+
+
+def score(rig: rig_lib.Rig, truth: synthetic.SyntheticRig, group_P: np.ndarray, pivots0_Px3: np.ndarray,
+          diag: float) -> dict:
+  groups = np.unique(group_P)
+  true_parent = {int(g): (-1 if truth.parents[g] < 0 else int(group_P[truth.parents[g]])) for g in groups}
+  group_w_VxG = np.stack([truth.weights[:, group_P == g].sum(axis=1) for g in groups], axis=1)
+  label_B = groups[np.argmax(rig.weights.T @ group_w_VxG, axis=1)]
+  found_parent, joint_err, joint_type = {}, [], []
+  for g in groups:
+    bones = np.flatnonzero(label_B == g)
+    tops = [b for b in bones if rig.parents[b] < 0 or label_B[rig.parents[b]] != g]
+    if len(tops) != 1:
+      continue
+    top = tops[0]
+    found_parent[int(g)] = -1 if rig.parents[top] < 0 else int(label_B[rig.parents[top]])
+    if g != groups[0] and found_parent[int(g)] == true_parent[int(g)]:
+      joint_err.append(float(np.linalg.norm(rig.heads[top] - pivots0_Px3[g]) / diag))
+      joint_type.append(truth.joint_types[g])
+  non_root = [int(g) for g in groups if true_parent[int(g)] >= 0]
+  correct = sum(found_parent.get(g, -2) == true_parent[g] for g in non_root)
+  return dict(parts=len(truth.parents), groups=len(groups), bones=rig.num_bones,
+              recovered=bool(len(found_parent) == len(groups) and all(found_parent[g] == true_parent[g]
+                                                                      for g in true_parent)),
+              exact=bool(rig.num_bones == len(groups)), edges_correct=int(correct), edges=len(non_root),
+              joint_errors=joint_err, joint_types=joint_type)
+
+
+def run_object(seed: int, args, cfg: rig_lib.RigConfig, tmp: str) -> dict:
+  seq, truth = synthetic.generate_with_rig(seed, num_frames=args.frames)
+  rest_Vx3 = seq.vertices[0].astype(np.float64)
+  diag = float(np.linalg.norm(rest_Vx3.max(axis=0) - rest_Vx3.min(axis=0)))
+  world_TxPx4x4 = truth.transforms @ np.linalg.inv(truth.transforms[0])[None]  # frame 0 -> frame t
+  parent_of_P = np.maximum(truth.parents, 0)
+  frame0_TxPx4x4 = truth.transforms[0][parent_of_P]
+  pivots0_Px3 = np.einsum("pij,pj->pi", frame0_TxPx4x4[:, :3, :3], truth.pivots) + frame0_TxPx4x4[:, :3, 3]
+  group_P = true_groups(truth, rest_Vx3, world_TxPx4x4, cfg.merge_tolerance * diag)
+
+  start = time.perf_counter()
+  fit = oracle.fit_oracle(seq.vertices, oracle.OracleConfig(num_components=args.components, num_iters=args.iters))
+  fit_seconds = time.perf_counter() - start
+  rot, trans = fit.rotations.astype(np.float64), fit.translations.astype(np.float64)
+  world_rot = np.einsum("tij,tkjl->tkil", rot[:, 0], rot[:, 1:])  # root o component
+  world_trans = np.einsum("tij,tkj->tki", rot[:, 0], trans[:, 1:]) + trans[:, :1]
+
+  out = dict(seed=seed, fit_error=fit.error, fit_seconds=fit_seconds,
+             joints_true=[t for t, g, c in zip(truth.joint_types, group_P, range(len(group_P))) if g == c][1:])
+  start = time.perf_counter()
+  report, rig = rig_export.write_rig_glb(os.path.join(tmp, "tree.glb"), rest_Vx3, seq.faces, fit.weights, world_rot,
+                                         world_trans, seq.fps, config=cfg)
+  out["build_seconds"] = time.perf_counter() - start
+  flat = export.write_skinned_glb(os.path.join(tmp, "flat.glb"), rest_Vx3, seq.faces, fit.weights, world_rot,
+                                  world_trans, seq.fps, root_rot_Tx3x3=rot[:, 0], root_trans_Tx3=trans[:, 0])
+  lo, hi = rest_Vx3.min(axis=0), rest_Vx3.max(axis=0)
+  out["oracle"] = score(rig, truth, group_P, pivots0_Px3, diag)
+  out["oracle"].update(tree_topk_error=report.relative_error, flat_topk_error=flat.relative_error,
+                       flat_bones=flat.num_bones, unweighted_bones=int(np.sum(rig.weights.max(axis=0) <= 0)),
+                       heads_outside_box=int(np.sum(np.any((rig.heads < lo - 1e-9) | (rig.heads > hi + 1e-9), -1))))
+  if seed == 0:
+    out["oracle_tree_text"] = rig_lib.describe(rig)
+  truth_rig = rig_lib.build_rig(rest_Vx3, seq.faces, truth.weights, world_TxPx4x4[..., :3, :3],
+                                world_TxPx4x4[..., :3, 3], cfg)
+  out["truth"] = score(truth_rig, truth, group_P, pivots0_Px3, diag)
+  return out
+
+
+def summarize(rows: list[dict], key: str) -> dict:
+  s = [r[key] for r in rows]
+  errors = np.concatenate([r["joint_errors"] for r in s]) if any(r["joint_errors"] for r in s) else np.zeros(0)
+  types = sum((r["joint_types"] for r in s), [])
+  summary = dict(
+      objects=len(s), recovered=int(sum(r["recovered"] for r in s)), exact=int(sum(r["exact"] for r in s)),
+      edge_accuracy=float(sum(r["edges_correct"] for r in s) / max(1, sum(r["edges"] for r in s))),
+      joints=len(errors), mean_parts=float(np.mean([r["parts"] for r in s])),
+      mean_groups=float(np.mean([r["groups"] for r in s])), mean_bones=float(np.mean([r["bones"] for r in s])))
+  for name, sel in (("all", np.ones(len(errors), bool)), ("revolute", np.array([t == "revolute" for t in types])),
+                    ("prismatic", np.array([t == "prismatic" for t in types]))):
+    e = errors[sel] if len(errors) else errors
+    summary[f"joint_error_{name}"] = dict(
+        count=int(len(e)), median=float(np.median(e)) if len(e) else None,
+        p90=float(np.percentile(e, 90)) if len(e) else None,
+        within_5pct=float(np.mean(e <= 0.05)) if len(e) else None,
+        within_10pct=float(np.mean(e <= 0.10)) if len(e) else None)
+  if key == "oracle":
+    tree = np.array([r["tree_topk_error"] for r in s])
+    flat = np.array([r["flat_topk_error"] for r in s])
+    summary.update(tree_topk_error_median=float(np.median(tree)), tree_topk_error_max=float(tree.max()),
+                   flat_topk_error_median=float(np.median(flat)), flat_topk_error_max=float(flat.max()),
+                   mean_flat_bones=float(np.mean([r["flat_bones"] for r in s])),
+                   unweighted_bones=int(sum(r["unweighted_bones"] for r in s)),
+                   heads_outside_box=int(sum(r["heads_outside_box"] for r in s)))
+  return summary
+
+
+def main(argv=None) -> int:
+  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  parser.add_argument("--objects", type=int, default=64)
+  parser.add_argument("--frames", type=int, default=24)
+  parser.add_argument("--components", type=int, default=12, help="the oracle's J (the root included)")
+  parser.add_argument("--iters", type=int, default=100, help="the oracle's Adam steps")
+  parser.add_argument("--name", default="rig_recovery")
+  parser.add_argument("--results-dir", default=os.path.join(os.path.dirname(__file__), "results"))
+  args = parser.parse_args(argv)
+  cfg = rig_lib.RigConfig()
+  rows = []
+  with tempfile.TemporaryDirectory() as tmp:
+    for seed in range(args.objects):
+      rows.append(run_object(seed, args, cfg, tmp))
+      r = rows[-1]["oracle"]
+      print(f"object {seed}: {r['parts']} parts, {r['groups']} groups, {r['bones']} bones, recovered "
+            f"{r['recovered']}, truth-built recovered {rows[-1]['truth']['recovered']}, fit "
+            f"{rows[-1]['fit_seconds']:.1f} s", file=sys.stderr, flush=True)
+  results = dict(command=command_line("experiments/rig_recovery.py", argv), rig_config=vars(cfg) if hasattr(cfg, "__dict__") else {},
+                 oracle_config=dict(num_components=args.components, num_iters=args.iters), frames=args.frames,
+                 oracle=summarize(rows, "oracle"), truth=summarize(rows, "truth"), objects=rows)
+  import dataclasses
+  results["rig_config"] = dataclasses.asdict(cfg)
+  lines = [f"# Rig recovery on {args.objects} procedural objects", "", f"`{results['command']}`", "",
+           f"Oracle: {args.components} components, {args.iters} Adam steps; {args.frames} frames; "
+           f"rig thresholds {results['rig_config']}.", "",
+           "| components from | tree recovered | one bone per group | parent right | joints within 5% / 10% of the "
+           "diagonal | median joint error | p90 | mean parts / groups / bones |",
+           "|---|---|---|---|---|---|---|---|"]
+  for key in ("oracle", "truth"):
+    s = results[key]
+    j = s["joint_error_all"]
+    lines.append(f"| {key} | {s['recovered']}/{s['objects']} | {s['exact']}/{s['objects']} | "
+                 f"{100 * s['edge_accuracy']:.1f}% | {100 * (j['within_5pct'] or 0):.0f}% / "
+                 f"{100 * (j['within_10pct'] or 0):.0f}% ({j['count']} joints) | "
+                 f"{100 * (j['median'] or 0):.2f}% | {100 * (j['p90'] or 0):.2f}% | "
+                 f"{s['mean_parts']:.1f} / {s['mean_groups']:.1f} / {s['mean_bones']:.1f} |")
+  lines += ["", "| joint type (oracle) | joints | median error | p90 | within 5% |", "|---|---|---|---|---|"]
+  for name in ("revolute", "prismatic"):
+    j = results["oracle"][f"joint_error_{name}"]
+    if j["count"]:
+      lines.append(f"| {name} | {j['count']} | {100 * j['median']:.2f}% | {100 * j['p90']:.2f}% | "
+                   f"{100 * j['within_5pct']:.0f}% |")
+  o = results["oracle"]
+  lines += ["", f"Top-4 export error vs the exact blend of the oracle's components (fraction of the diagonal): tree "
+            f"median {100 * o['tree_topk_error_median']:.3f}%, max {100 * o['tree_topk_error_max']:.3f}%; flat median "
+            f"{100 * o['flat_topk_error_median']:.3f}%, max {100 * o['flat_topk_error_max']:.3f}% "
+            f"({o['mean_bones']:.1f} tree bones vs {o['mean_flat_bones']:.1f} flat bones on average). "
+            f"Bones without weighted vertices: {o['unweighted_bones']}; heads outside the bounding box: "
+            f"{o['heads_outside_box']}.", "", "The oracle's rig of object 0:", "", "```", rows[0]["oracle_tree_text"],
+            "```"]
+  write_table(args.results_dir, args.name, results, lines)
+  return 0
+
+
+if __name__ == "__main__":
+  run_cli(main)

@@ -1,0 +1,219 @@
+"""The rig builder against known skeletons: the generator's true trees and pivots, hand-made hinges and slides."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from blarm_jax import rig as rig_lib
+from blarm_jax.data import synthetic
+
+MOVING = synthetic.SyntheticConfig(static_joint_prob=0.0, root_static_prob=0.0, static_sequence_prob=0.0)
+
+
+def _frame0_relative(truth: synthetic.SyntheticRig):
+  """Part motions from frame 0 (the rest pose of a fit) and the true pivots at frame 0."""
+  world = truth.transforms @ np.linalg.inv(truth.transforms[0])[None]
+  carrier = truth.transforms[0][np.maximum(truth.parents, 0)]
+  pivots0 = np.einsum("pij,pj->pi", carrier[:, :3, :3], truth.pivots) + carrier[:, :3, 3]
+  return world, pivots0
+
+
+def _bone_parts(rig: rig_lib.Rig, truth_weights_VxP: np.ndarray) -> np.ndarray:
+  """The true part each bone overlaps most (by weight)."""
+  return np.argmax(rig.weights.T @ truth_weights_VxP, axis=1)
+
+
+def _box_points(lo, hi, n, rng):
+  return rng.uniform(lo, hi, size=(n, 3))
+
+
+def _two_parts(rng, child_motion_Tx4x4, num_v=400):
+  """Bar A on x in [0, 1], bar B on x in [1, 2], weights blending over x in [0.9, 1.1]; A still, B moved."""
+  rest = np.concatenate([_box_points([0, 0, 0], [1, 0.2, 0.2], num_v // 2, rng),
+                         _box_points([1, 0, 0], [2, 0.2, 0.2], num_v // 2, rng)])
+  wb = np.clip((rest[:, 0] - 0.9) / 0.2, 0, 1)
+  weights = np.stack([1 - wb, wb], axis=1)
+  num_t = child_motion_Tx4x4.shape[0]
+  world = np.tile(np.eye(4), (num_t, 2, 1, 1))
+  world[:, 1] = child_motion_Tx4x4
+  return rest, weights, world
+
+
+def _about(pivot, rot_Tx3x3):
+  out = np.tile(np.eye(4), (len(rot_Tx3x3), 1, 1))
+  out[:, :3, :3] = rot_Tx3x3
+  out[:, :3, 3] = pivot - rot_Tx3x3 @ pivot
+  return out
+
+
+# ----------------------------------------------------------------------------------------------- true skeletons
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_true_components_give_the_true_tree_and_joints_near_the_true_pivots(seed):
+  seq, truth = synthetic.generate_with_rig(seed, num_frames=24, config=MOVING)
+  world, pivots0 = _frame0_relative(truth)
+  rest = seq.vertices[0].astype(np.float64)
+  rig = rig_lib.build_rig(rest, seq.faces, truth.weights, world[..., :3, :3], world[..., :3, 3])
+  part_B = _bone_parts(rig, truth.weights)
+  # One bone per part, and each bone's parent is its part's true parent.
+  assert sorted(part_B) == list(range(len(truth.parents)))
+  assert part_B[0] == 0 and rig.names[0] == "root"
+  np.testing.assert_array_equal([truth.parents[p] for p in part_B[1:]], part_B[rig.parents[1:]])
+  diag = np.linalg.norm(rest.max(0) - rest.min(0))
+  for b in range(1, rig.num_bones):
+    error = np.linalg.norm(rig.heads[b] - pivots0[part_B[b]]) / diag
+    # A ball or two-hinge joint is a point the motion fixes; a hinge fixes only its axis (the head is the axis point
+    # nearest the parts' contact); a slide fixes nothing and its head sits at the contact of the two parts.
+    kind, dofs = truth.joint_types[part_B[b]], truth.joint_dofs[part_B[b]]
+    bound = 0.06 if kind == "prismatic" else 0.025 if dofs == 1 else 0.002
+    assert error < bound, (b, kind, dofs, error)
+
+
+def test_a_still_joint_merges_its_parts_into_one_bone():
+  rng = np.random.default_rng(0)
+  rest, weights, world = _two_parts(rng, _about(np.array([1, 0.1, 0.1]), np.tile(np.eye(3), (6, 1, 1))))
+  world[:, :, :3, 3] += rng.normal(size=(6, 1, 3)) * 0.3  # both move together
+  rig = rig_lib.build_rig(rest, np.zeros((0, 3), int), weights, world[..., :3, :3], world[..., :3, 3])
+  assert rig.names == ("root",) and rig.num_bones == 1
+  np.testing.assert_allclose(rig.weights, 1.0)
+
+
+def test_a_rigid_object_gives_one_bone_whatever_its_components():
+  rng = np.random.default_rng(1)
+  rest = rng.normal(size=(300, 3))
+  logits = rng.normal(size=(300, 7)) * 3
+  weights = np.exp(logits) / np.exp(logits).sum(1, keepdims=True)
+  rot = Rotation.random(10, random_state=2).as_matrix()
+  trans = rng.normal(size=(10, 3))
+  rig = rig_lib.build_rig(rest, np.zeros((0, 3), int), weights, np.repeat(rot[:, None], 7, 1),
+                          np.repeat(trans[:, None], 7, 1))
+  assert rig.num_bones == 1 and rig.parents.tolist() == [-1]
+  assert sorted(rig.components[0]) == list(range(7))
+  np.testing.assert_allclose(rig.world_rot[:, 0], rot, atol=1e-12)
+  assert np.all(rig.heads >= rest.min(0)) and np.all(rig.heads <= rest.max(0))
+
+
+# ----------------------------------------------------------------------------------------------- joints
+
+
+def test_a_ball_joint_head_is_its_pivot():
+  rng = np.random.default_rng(2)
+  pivot = np.array([1.0, 0.1, 0.1])
+  rot = Rotation.from_rotvec(rng.normal(size=(12, 3)) * 0.5).as_matrix()
+  rest, weights, world = _two_parts(rng, _about(pivot, rot))
+  rig = rig_lib.build_rig(rest, np.zeros((0, 3), int), weights, world[..., :3, :3], world[..., :3, 3])
+  assert rig.num_bones == 2 and rig.parents.tolist() == [-1, 0]
+  assert rig.joint_from_motion[1]
+  np.testing.assert_allclose(rig.heads[1], pivot, atol=1e-3)
+  assert rig.joint_residual[1] < 1e-3
+
+
+def test_a_hinge_head_lies_on_its_axis_at_the_boundary():
+  rng = np.random.default_rng(3)
+  pivot, axis = np.array([1.0, 0.1, 0.1]), np.array([0.0, 0.0, 1.0])
+  rot = Rotation.from_rotvec(np.linspace(-0.8, 0.8, 12)[:, None] * axis).as_matrix()
+  rest, weights, world = _two_parts(rng, _about(pivot, rot))
+  rig = rig_lib.build_rig(rest, np.zeros((0, 3), int), weights, world[..., :3, :3], world[..., :3, 3])
+  head = rig.heads[1]
+  off_axis = (head - pivot) - ((head - pivot) @ axis) * axis
+  assert np.linalg.norm(off_axis) < 1e-3
+  # Along the axis: the height of the vertices the two parts share (the bars span z in [0, 0.2]).
+  shared = rest[(weights > 0.01).all(axis=1)]
+  assert abs(head[2] - shared[:, 2].mean()) < 0.01
+
+
+def test_a_slide_keeps_its_head_at_the_contact_and_gets_translation_keys():
+  rng = np.random.default_rng(4)
+  num_t = 10
+  slide = np.tile(np.eye(4), (num_t, 1, 1))
+  slide[:, 0, 3] = np.linspace(0, 0.3, num_t)
+  rest, weights, world = _two_parts(rng, slide)
+  rig = rig_lib.build_rig(rest, np.zeros((0, 3), int), weights, world[..., :3, :3], world[..., :3, 3])
+  assert rig.num_bones == 2 and not rig.joint_from_motion[1]
+  assert abs(rig.heads[1, 0] - 1.0) < 0.05  # the contact of the two bars, x = 1
+  motion = rig_lib.local_motion(rig.parents, rig.rest_world, rig.world_rot, rig.world_trans, 1e-6)
+  assert motion.slides.tolist() == [True, True]
+  # A hinge does not slide: its local translation is its rest value.
+  rest, weights, world = _two_parts(rng, _about(np.array([1, 0.1, 0.1]), Rotation.from_rotvec(
+      np.linspace(0, 1, num_t)[:, None] * [0, 1, 0]).as_matrix()))
+  rig = rig_lib.build_rig(rest, np.zeros((0, 3), int), weights, world[..., :3, :3], world[..., :3, 3])
+  diag = np.linalg.norm(rest.max(0) - rest.min(0))
+  motion = rig_lib.local_motion(rig.parents, rig.rest_world, rig.world_rot, rig.world_trans, 1e-4 * diag)
+  assert motion.slides.tolist() == [True, False]
+
+
+def test_local_motion_composes_back_to_the_world_motion():
+  rng = np.random.default_rng(5)
+  parents = np.array([-1, 0, 1, 1, 0])
+  rest_world = np.tile(np.eye(4), (5, 1, 1))
+  rest_world[:, :3, :3] = Rotation.random(5, random_state=6).as_matrix()
+  rest_world[:, :3, 3] = rng.normal(size=(5, 3))
+  rot = Rotation.random(8 * 5, random_state=7).as_matrix().reshape(8, 5, 3, 3)
+  trans = rng.normal(size=(8, 5, 3))
+  motion = rig_lib.local_motion(parents, rest_world, rot, trans, slide_tolerance=0.0)
+  skin = motion.joint_world @ np.linalg.inv(rest_world)[None]
+  np.testing.assert_allclose(skin[..., :3, :3], rot, atol=1e-12)
+  np.testing.assert_allclose(skin[..., :3, 3], trans, atol=1e-12)
+  # The hierarchy by hand: world = parent's world @ local.
+  local = np.tile(np.eye(4), (8, 5, 1, 1))
+  local[..., :3, :3], local[..., :3, 3] = motion.local_rot, motion.local_trans
+  np.testing.assert_allclose(motion.joint_world[:, 2], motion.joint_world[:, 1] @ local[:, 2], atol=1e-12)
+  np.testing.assert_allclose(motion.joint_world[:, 1], local[:, 0] @ local[:, 1], atol=1e-12)
+
+
+# ----------------------------------------------------------------------------------------------- pruning, names
+
+
+def test_negligible_components_and_influences_are_pruned():
+  seq, truth = synthetic.generate_with_rig(3, num_frames=12, config=MOVING)
+  world, _ = _frame0_relative(truth)
+  rest = seq.vertices[0].astype(np.float64)
+  num_p = len(truth.parents)
+  rng = np.random.default_rng(8)
+  # Two extra components: one with no weight, one with only tiny influences; and tiny noise everywhere.
+  weights = np.concatenate([truth.weights, np.zeros((len(rest), 1)), rng.uniform(0, 0.004, (len(rest), 1))], 1)
+  weights[:, :num_p] += rng.uniform(0, 0.002, (len(rest), num_p))
+  weights /= weights.sum(1, keepdims=True)
+  extra = np.concatenate([world, world[:, :2] @ _about(np.zeros(3), Rotation.random(
+      2 * len(world), random_state=9).as_matrix()).reshape(len(world), 2, 4, 4)], axis=1)
+  rig = rig_lib.build_rig(rest, seq.faces, weights, extra[..., :3, :3], extra[..., :3, 3])
+  used = {c for group in rig.components for c in group}
+  assert num_p not in used and num_p + 1 not in used
+  assert rig.num_bones == num_p
+  assert np.all(rig.weights.max(axis=0) > 0)  # every bone weights some vertex
+  nonzero = rig.weights[rig.weights > 0]
+  assert nonzero.min() >= rig_lib.RigConfig().min_influence
+  np.testing.assert_allclose(rig.weights.sum(1), 1.0)
+  lo, hi = rest.min(0), rest.max(0)
+  assert np.all((rig.heads >= lo) & (rig.heads <= hi))
+
+
+def test_names_follow_the_tree():
+  seq, truth = synthetic.generate_with_rig(0, num_frames=12, config=MOVING)
+  world, _ = _frame0_relative(truth)
+  rig = rig_lib.build_rig(seq.vertices[0], seq.faces, truth.weights, world[..., :3, :3], world[..., :3, 3])
+  assert rig.names[0] == "root" and rig.parents[0] == -1
+  for i in range(1, rig.num_bones):
+    assert rig.parents[i] < i
+    assert rig.names[i] == f"bone_{rig.parents[i]:02d}_{i:02d}"
+  assert rig_lib.bone_names(np.array([-1] + [0] * 120))[-1] == "bone_000_120"
+  text = rig_lib.describe(rig)
+  assert text.splitlines()[0].startswith("root") and len(text.splitlines()) == rig.num_bones
+
+
+def test_rest_frames_point_y_along_the_bone():
+  rng = np.random.default_rng(10)
+  heads = rng.normal(size=(6, 3))
+  tails = heads + rng.normal(size=(6, 3))
+  tails[4] = heads[4] + [0, -2.0, 0]  # straight down: the half turn
+  tails[5] = heads[5] + [0, 3.0, 0]
+  frames = rig_lib.rest_frames(heads, tails)
+  for i in range(6):
+    direction = (tails[i] - heads[i]) / np.linalg.norm(tails[i] - heads[i])
+    np.testing.assert_allclose(frames[i, :3, 1], direction, atol=1e-12)
+    np.testing.assert_allclose(frames[i, :3, :3] @ frames[i, :3, :3].T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(frames[i, :3, :3]) == pytest.approx(1.0)
+    np.testing.assert_allclose(frames[i, :3, 3], heads[i])
