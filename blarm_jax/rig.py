@@ -8,9 +8,9 @@ diagonal `diag`):
 
 1. Influences. Weights below `min_influence` are dropped and each vertex renormalized over the rest (its largest
    weight is always kept).
-2. Negligible components. A component whose total weight is below `min_mass_fraction * V` is dropped; its share of
-   each vertex goes to the vertex's remaining components (renormalized). A vertex left with no weight goes wholly to
-   the kept component whose motion follows the vertex's blended trajectory best (least squares over the clip).
+2. Negligible components. A component whose total weight is below `min_mass_fraction * V` is dropped: its weights
+   go to the kept component whose motion follows its own best on its vertices (least squares over the clip), so
+   each vertex's weights still sum to one and move it nearly as before.
 3. Components that move together. Component b is folded into a touching component a (weights added, a's motion
    kept) while that moves no vertex in any frame by more than `merge_tolerance * diag`; the cost of the fold is
    exactly  max_{t,v} w_vb |G_b(t) x_v - G_a(t) x_v|,  cheapest fold first. Two components touch when one vertex
@@ -60,7 +60,7 @@ class RigConfig:
   """Thresholds of `build_rig` (see the module docstring); lengths are fractions of the bounding-box diagonal."""
 
   min_influence: float = 0.01
-  min_mass_fraction: float = 1e-3
+  min_mass_fraction: float = 0.01
   merge_tolerance: float = 2e-3
   touch_distance: float = 0.02
   joint_min_angle_deg: float = 2.0
@@ -135,22 +135,21 @@ def prune_weights(weights_VxK: np.ndarray, min_influence: float) -> np.ndarray:
 
 def drop_components(weights_VxK: np.ndarray, keep_K: np.ndarray, rest_Vx3: np.ndarray, world_rot_TxKx3x3: np.ndarray,
                     world_trans_TxKx3: np.ndarray) -> np.ndarray:
-  """Step 2: the weights with the columns of `~keep_K` zeroed, rows renormalized; a vertex left without weight goes
-  to the kept component whose motion best follows its blended trajectory (sum_t |G_k(t) x - y_t|^2)."""
-  w = np.asarray(weights_VxK, np.float64)
-  out = np.where(keep_K[None], w, 0.0)
-  total = out.sum(axis=1)
-  orphans = np.flatnonzero(total <= 0)
-  if orphans.size:
-    x = rest_Vx3[orphans]
-    per_comp_TxKxOx3 = np.einsum("tkij,oj->tkoi", world_rot_TxKx3x3, x) + world_trans_TxKx3[:, :, None]
-    blend_TxOx3 = np.einsum("ok,tkoi->toi", w[orphans], per_comp_TxKxOx3)
-    cost_KxO = np.sum(np.square(per_comp_TxKxOx3 - blend_TxOx3[:, None]), axis=(0, 3))
-    cost_KxO[~keep_K] = np.inf
-    out[orphans] = 0.0
-    out[orphans, np.argmin(cost_KxO, axis=0)] = 1.0
-    total = out.sum(axis=1)
-  return out / total[:, None]
+  """Step 2: each component of `~keep_K` hands its weights to the kept component whose motion follows its own best
+  on the vertices it weights (least squares: sum_v w_v sum_t |G_k(t) x_v - G_c(t) x_v|^2)."""
+  out = np.asarray(weights_VxK, np.float64).copy()
+  kept = np.flatnonzero(keep_K)
+  for c in np.flatnonzero(~keep_K):
+    on = np.flatnonzero(out[:, c] > 0)
+    if on.size == 0:
+      continue
+    x = rest_Vx3[on]
+    own_TxOx3 = np.einsum("tij,oj->toi", world_rot_TxKx3x3[:, c], x) + world_trans_TxKx3[:, c, None]
+    kept_TxKxOx3 = (np.einsum("tkij,oj->tkoi", world_rot_TxKx3x3[:, kept], x) + world_trans_TxKx3[:, kept, None])
+    cost_K = np.einsum("o,tkoi->k", out[on, c], np.square(kept_TxKxOx3 - own_TxOx3[:, None]))
+    out[on, kept[np.argmin(cost_K)]] += out[on, c]
+    out[:, c] = 0.0
+  return out
 
 
 # ----------------------------------------------------------------------------------------------- step 3

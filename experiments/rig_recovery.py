@@ -21,11 +21,14 @@ Against the generator's `parents` and `pivots` (pivots moved to frame 0 by their
 - Export: the top-4 error of the tree GLB (`io.rig_export`) and of the flat GLB (`io.export.write_skinned_glb`)
   against the exact blend of the fitted components, as a fraction of the diagonal; and checks that every bone
   weights some vertex and every head lies in the mesh's bounding box.
+The oracle's rigs are also built with other `min_mass_fraction` values (`--mass-fractions`): pruning fewer small
+components keeps the export closer to the blend and recovers fewer trees.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import tempfile
@@ -80,7 +83,7 @@ def score(rig: rig_lib.Rig, truth: synthetic.SyntheticRig, group_P: np.ndarray, 
               joint_errors=joint_err, joint_types=joint_type)
 
 
-def run_object(seed: int, args, cfg: rig_lib.RigConfig, tmp: str) -> dict:
+def run_object(seed: int, args, configs: dict[str, rig_lib.RigConfig], tmp: str) -> dict:
   seq, truth = synthetic.generate_with_rig(seed, num_frames=args.frames)
   rest_Vx3 = seq.vertices[0].astype(np.float64)
   diag = float(np.linalg.norm(rest_Vx3.max(axis=0) - rest_Vx3.min(axis=0)))
@@ -88,6 +91,7 @@ def run_object(seed: int, args, cfg: rig_lib.RigConfig, tmp: str) -> dict:
   parent_of_P = np.maximum(truth.parents, 0)
   frame0_TxPx4x4 = truth.transforms[0][parent_of_P]
   pivots0_Px3 = np.einsum("pij,pj->pi", frame0_TxPx4x4[:, :3, :3], truth.pivots) + frame0_TxPx4x4[:, :3, 3]
+  cfg = configs["default"]
   group_P = true_groups(truth, rest_Vx3, world_TxPx4x4, cfg.merge_tolerance * diag)
 
   start = time.perf_counter()
@@ -99,19 +103,21 @@ def run_object(seed: int, args, cfg: rig_lib.RigConfig, tmp: str) -> dict:
 
   out = dict(seed=seed, fit_error=fit.error, fit_seconds=fit_seconds,
              joints_true=[t for t, g, c in zip(truth.joint_types, group_P, range(len(group_P))) if g == c][1:])
-  start = time.perf_counter()
-  report, rig = rig_export.write_rig_glb(os.path.join(tmp, "tree.glb"), rest_Vx3, seq.faces, fit.weights, world_rot,
-                                         world_trans, seq.fps, config=cfg)
-  out["build_seconds"] = time.perf_counter() - start
   flat = export.write_skinned_glb(os.path.join(tmp, "flat.glb"), rest_Vx3, seq.faces, fit.weights, world_rot,
                                   world_trans, seq.fps, root_rot_Tx3x3=rot[:, 0], root_trans_Tx3=trans[:, 0])
   lo, hi = rest_Vx3.min(axis=0), rest_Vx3.max(axis=0)
-  out["oracle"] = score(rig, truth, group_P, pivots0_Px3, diag)
-  out["oracle"].update(tree_topk_error=report.relative_error, flat_topk_error=flat.relative_error,
-                       flat_bones=flat.num_bones, unweighted_bones=int(np.sum(rig.weights.max(axis=0) <= 0)),
-                       heads_outside_box=int(np.sum(np.any((rig.heads < lo - 1e-9) | (rig.heads > hi + 1e-9), -1))))
-  if seed == 0:
-    out["oracle_tree_text"] = rig_lib.describe(rig)
+  for key, config in configs.items():
+    start = time.perf_counter()
+    report, rig = rig_export.write_rig_glb(os.path.join(tmp, "tree.glb"), rest_Vx3, seq.faces, fit.weights,
+                                           world_rot, world_trans, seq.fps, config=config)
+    name = "oracle" if key == "default" else f"oracle_{key}"
+    out[name] = score(rig, truth, group_P, pivots0_Px3, diag)
+    out[name].update(tree_topk_error=report.relative_error, flat_topk_error=flat.relative_error,
+                     flat_bones=flat.num_bones, unweighted_bones=int(np.sum(rig.weights.max(axis=0) <= 0)),
+                     heads_outside_box=int(np.sum(np.any((rig.heads < lo - 1e-9) | (rig.heads > hi + 1e-9), -1))),
+                     build_seconds=time.perf_counter() - start)
+    if seed == 0 and key == "default":
+      out["oracle_tree_text"] = rig_lib.describe(rig)
   truth_rig = rig_lib.build_rig(rest_Vx3, seq.faces, truth.weights, world_TxPx4x4[..., :3, :3],
                                 world_TxPx4x4[..., :3, 3], cfg)
   out["truth"] = score(truth_rig, truth, group_P, pivots0_Px3, diag)
@@ -135,7 +141,7 @@ def summarize(rows: list[dict], key: str) -> dict:
         p90=float(np.percentile(e, 90)) if len(e) else None,
         within_5pct=float(np.mean(e <= 0.05)) if len(e) else None,
         within_10pct=float(np.mean(e <= 0.10)) if len(e) else None)
-  if key == "oracle":
+  if key.startswith("oracle"):
     tree = np.array([r["tree_topk_error"] for r in s])
     flat = np.array([r["flat_topk_error"] for r in s])
     summary.update(tree_topk_error_median=float(np.median(tree)), tree_topk_error_max=float(tree.max()),
@@ -152,30 +158,34 @@ def main(argv=None) -> int:
   parser.add_argument("--frames", type=int, default=24)
   parser.add_argument("--components", type=int, default=12, help="the oracle's J (the root included)")
   parser.add_argument("--iters", type=int, default=100, help="the oracle's Adam steps")
+  parser.add_argument("--mass-fractions", default="0.001", help="other values of RigConfig.min_mass_fraction to "
+                      "build the oracle's rigs with (comma-separated), beside the default")
   parser.add_argument("--name", default="rig_recovery")
   parser.add_argument("--results-dir", default=os.path.join(os.path.dirname(__file__), "results"))
   args = parser.parse_args(argv)
   cfg = rig_lib.RigConfig()
+  configs = {"default": cfg}
+  for value in filter(None, args.mass_fractions.split(",")):
+    configs[f"mass_{value}"] = dataclasses.replace(cfg, min_mass_fraction=float(value))
   rows = []
   with tempfile.TemporaryDirectory() as tmp:
     for seed in range(args.objects):
-      rows.append(run_object(seed, args, cfg, tmp))
+      rows.append(run_object(seed, args, configs, tmp))
       r = rows[-1]["oracle"]
       print(f"object {seed}: {r['parts']} parts, {r['groups']} groups, {r['bones']} bones, recovered "
             f"{r['recovered']}, truth-built recovered {rows[-1]['truth']['recovered']}, fit "
             f"{rows[-1]['fit_seconds']:.1f} s", file=sys.stderr, flush=True)
-  results = dict(command=command_line("experiments/rig_recovery.py", argv), rig_config=vars(cfg) if hasattr(cfg, "__dict__") else {},
+  keys = ["oracle"] + [f"oracle_{k}" for k in configs if k != "default"] + ["truth"]
+  results = dict(command=command_line("experiments/rig_recovery.py", argv), rig_config=dataclasses.asdict(cfg),
                  oracle_config=dict(num_components=args.components, num_iters=args.iters), frames=args.frames,
-                 oracle=summarize(rows, "oracle"), truth=summarize(rows, "truth"), objects=rows)
-  import dataclasses
-  results["rig_config"] = dataclasses.asdict(cfg)
+                 **{k: summarize(rows, k) for k in keys}, objects=rows)
   lines = [f"# Rig recovery on {args.objects} procedural objects", "", f"`{results['command']}`", "",
            f"Oracle: {args.components} components, {args.iters} Adam steps; {args.frames} frames; "
            f"rig thresholds {results['rig_config']}.", "",
            "| components from | tree recovered | one bone per group | parent right | joints within 5% / 10% of the "
            "diagonal | median joint error | p90 | mean parts / groups / bones |",
            "|---|---|---|---|---|---|---|---|"]
-  for key in ("oracle", "truth"):
+  for key in keys:
     s = results[key]
     j = s["joint_error_all"]
     lines.append(f"| {key} | {s['recovered']}/{s['objects']} | {s['exact']}/{s['objects']} | "
@@ -189,6 +199,14 @@ def main(argv=None) -> int:
     if j["count"]:
       lines.append(f"| {name} | {j['count']} | {100 * j['median']:.2f}% | {100 * j['p90']:.2f}% | "
                    f"{100 * j['within_5pct']:.0f}% |")
+  lines += ["", "| components from | tree export error median / max | flat export error median / max | bones tree / flat |"
+            " bones without weights | heads outside the box |", "|---|---|---|---|---|---|"]
+  for key in keys[:-1]:
+    o = results[key]
+    lines.append(f"| {key} | {100 * o['tree_topk_error_median']:.3f}% / {100 * o['tree_topk_error_max']:.3f}% | "
+                 f"{100 * o['flat_topk_error_median']:.3f}% / {100 * o['flat_topk_error_max']:.3f}% | "
+                 f"{o['mean_bones']:.1f} / {o['mean_flat_bones']:.1f} | {o['unweighted_bones']} | "
+                 f"{o['heads_outside_box']} |")
   o = results["oracle"]
   lines += ["", f"Top-4 export error vs the exact blend of the oracle's components (fraction of the diagonal): tree "
             f"median {100 * o['tree_topk_error_median']:.3f}%, max {100 * o['tree_topk_error_max']:.3f}%; flat median "
