@@ -16,17 +16,20 @@ diagonal `diag`):
    exactly  max_{t,v} w_vb |G_b(t) x_v - G_a(t) x_v|,  cheapest fold first. Two components touch when one vertex
    carries both (above `min_influence`), a face joins vertices dominated by each, or vertices dominated by each lie
    within `touch_distance * diag` of each other (parts may be separate pieces of one mesh).
-4. Joints. For a pair (a, b) the joint is the rest-pose point q that moves least between them over the clip:
-      min_q  sum_t |G_a(t) q - G_b(t) q|^2 + T angle0^2 |q - q0|^2,      angle0 = `joint_min_angle_deg`,
-   a linear least squares (Le and Deng 2014). The second term pulls q towards q0, the centre of the pair's boundary
-   (the vertices both weight, or dominated by one and within `touch_distance` of the other): where the relative
-   rotation is below about angle0 the motion cannot tell (a prismatic joint, a nearly still joint) and q stays at
-   the boundary; along a hinge's axis it picks the axis point nearest the boundary. A q outside the bounding box of
-   the pair's vertices (grown by `touch_distance * diag`) or farther than `joint_reach * diag` from q0 is replaced
-   by q0, and every head is clipped into the rest pose's bounding box. The joint's residual, sqrt(mean_t |G_a(t) q - G_b(t) q|^2), measures how far the pair is
-   from sharing a joint. A pair may instead slide (a prismatic joint): when b's motion relative to a, seen at q0,
-   is closer to a translation along one fixed axis (`slide_residual`) than any point is to fixed, the joint is q0
-   and the residual the sliding one.
+4. Joints. For a pair (a, b) the joint is the rest-pose point q that moves least between them over the clip,
+      min_q  sum_t |G_a(t) q - G_b(t) q|^2,
+   a linear least squares (Le and Deng 2014) solved in the directions the motion determines: the eigenvectors of
+   its normal matrix whose eigenvalue per frame exceeds angle0^2 (angle0 = `joint_min_angle_deg`; the eigenvalues
+   are about the squared relative rotation angles). In the other directions q keeps the coordinates of q0, the
+   centre of the pair's boundary (the vertices both weight, or dominated by one and within `touch_distance` of the
+   other): where the relative rotation stays below about angle0 the motion cannot tell (a prismatic joint, a nearly
+   still joint) and q is the boundary point; along a hinge's axis q is the axis point nearest the boundary. A q
+   outside the bounding box of the pair's vertices (grown by `touch_distance * diag`) or farther than
+   `joint_reach * diag` from q0 is replaced by q0, and every head is clipped into the rest pose's bounding box. The
+   joint's residual, sqrt(mean_t |G_a(t) q - G_b(t) q|^2), measures how far the pair is from sharing a joint. A
+   pair may instead slide (a prismatic joint): when b's motion relative to a, seen at q0, is closer to a
+   translation along one fixed axis (`slide_residual`) than any point is to fixed, the joint is q0 and the
+   residual the sliding one.
 5. Tree. A minimum spanning tree over the touching pairs, weighted by those residuals (pairs that do not touch join
    only where the mesh's pieces leave the touching graph disconnected). Its top, the bone named `root`, is the
    heaviest component (most total weight: the body); it carries the whole motion, the root component's included,
@@ -198,7 +201,7 @@ def fold_cost(weights_V: np.ndarray, rest_Vx3: np.ndarray, rot_b_Tx3x3: np.ndarr
 
 def fit_joint(rot_a_Tx3x3: np.ndarray, trans_a_Tx3: np.ndarray, rot_b_Tx3x3: np.ndarray, trans_b_Tx3: np.ndarray,
               prior_3: np.ndarray, min_angle_rad: float) -> tuple[np.ndarray, float, bool]:
-  """The point that moves least between two motions, pulled towards `prior_3` (module docstring, step 4).
+  """The point that moves least between two motions, `prior_3` where they do not tell (module docstring, step 4).
 
   Returns `(q, residual, from_motion)`: `residual` is sqrt(mean_t |G_a(t) q - G_b(t) q|^2) and `from_motion`
   whether the relative rotation (mean square of |R_a - R_b|) is large enough to place q (above `min_angle_rad`).
@@ -208,11 +211,15 @@ def fit_joint(rot_a_Tx3x3: np.ndarray, trans_a_Tx3: np.ndarray, rot_b_Tx3x3: np.
   num_t = m_Tx3x3.shape[0]
   normal_3x3 = np.einsum("tji,tjk->ik", m_Tx3x3, m_Tx3x3)
   rhs_3 = -np.einsum("tji,tj->i", m_Tx3x3, d_Tx3)
-  lam = num_t * min_angle_rad ** 2
-  q = np.linalg.solve(normal_3x3 + lam * np.eye(3), rhs_3 + lam * np.asarray(prior_3, np.float64))
-  # |R_a - R_b|_2 = 2 sin(angle / 2): the largest eigenvalue of the normal matrix per frame is about angle^2.
-  from_motion = bool(np.linalg.eigvalsh(normal_3x3)[-1] / num_t > min_angle_rad ** 2)
-  return q, joint_residual(m_Tx3x3, d_Tx3, q), from_motion
+  # The least squares in the directions the motion determines (eigenvalues of the normal matrix per frame above
+  # angle0^2: |R_a - R_b|_2 = 2 sin(angle / 2)); the prior's coordinates in the others.
+  prior_3 = np.asarray(prior_3, np.float64)
+  eigval_3, eigvec_3x3 = np.linalg.eigh(normal_3x3)
+  determined_3 = eigval_3 / num_t > min_angle_rad ** 2
+  coords_3 = eigvec_3x3.T @ prior_3
+  coords_3[determined_3] = (eigvec_3x3.T @ rhs_3)[determined_3] / eigval_3[determined_3]
+  q = eigvec_3x3 @ coords_3
+  return q, joint_residual(m_Tx3x3, d_Tx3, q), bool(determined_3.any())
 
 
 def joint_residual(m_Tx3x3: np.ndarray, d_Tx3: np.ndarray, q_3: np.ndarray) -> float:
