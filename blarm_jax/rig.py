@@ -187,7 +187,8 @@ def touching(weights_VxK: np.ndarray, faces_Fx3: np.ndarray, rest_Vx3: np.ndarra
 
 def fold_cost(weights_V: np.ndarray, rest_Vx3: np.ndarray, rot_b_Tx3x3: np.ndarray, trans_b_Tx3: np.ndarray,
               rot_a_Tx3x3: np.ndarray, trans_a_Tx3: np.ndarray) -> float:
-  """The largest vertex displacement (any frame) from giving b's weights to a: max_{t,v} w_v |G_b(t) x_v - G_a(t) x_v|."""
+  """The largest vertex displacement (any frame) from giving b's weights to a:
+  max_{t,v} w_v |G_b(t) x_v - G_a(t) x_v|."""
   on = np.flatnonzero(weights_V > 0)
   if on.size == 0:
     return 0.0

@@ -321,6 +321,16 @@ def _bone_centers(rest_Vx3: np.ndarray, weights_Vxk: np.ndarray, idx_Vxk: np.nda
   return centers_Kx3
 
 
+def _add_skin(builder: _GlbBuilder, name: str, mesh: int, armature: int, bone_nodes: list[int],
+              ibm_Jx4x4: np.ndarray) -> None:
+  """The skin (joints `bone_nodes`, inverse bind matrices `ibm_Jx4x4`) and the skinned mesh node at the scene root."""
+  # glTF matrices are column-major: the transpose of numpy's row-major flattening.
+  ibm_acc = builder.accessor(np.swapaxes(ibm_Jx4x4, -1, -2).reshape(len(bone_nodes), 16), _FLOAT)
+  builder.gltf.skins.append(pygltflib.Skin(name=f"{name}_skin", joints=bone_nodes, inverseBindMatrices=ibm_acc,
+                                           skeleton=armature))
+  builder.node(pygltflib.Node(name=f"{name}_mesh", mesh=mesh, skin=0), root=True)
+
+
 def write_skinned_glb(path: str | os.PathLike, rest_verts_Vx3: np.ndarray, faces_Fx3: np.ndarray,
                       weights_VxK: np.ndarray, world_rot_TxKx3x3: np.ndarray, world_trans_TxKx3: np.ndarray,
                       fps: float, *, vertex_colors: np.ndarray | None = None, uv: np.ndarray | None = None,
@@ -424,12 +434,8 @@ def write_skinned_glb(path: str | os.PathLike, rest_verts_Vx3: np.ndarray, faces
     builder.gltf.nodes[parent].children.append(node)
     bone_nodes.append(node)
   all_centers = np.concatenate([root_center_3[None], centers_Kx3]) if has_root else centers_Kx3
-  ibm_Jx4x4 = _trs_matrix(np.tile(np.eye(3), (num_joints, 1, 1)), -all_centers)
-  # glTF matrices are column-major: the transpose of numpy's row-major flattening.
-  ibm_acc = builder.accessor(np.swapaxes(ibm_Jx4x4, -1, -2).reshape(num_joints, 16), _FLOAT)
-  builder.gltf.skins.append(pygltflib.Skin(name=f"{name}_skin", joints=bone_nodes, inverseBindMatrices=ibm_acc,
-                                           skeleton=armature))
-  builder.node(pygltflib.Node(name=f"{name}_mesh", mesh=mesh, skin=0), root=True)
+  _add_skin(builder, name, mesh, armature, bone_nodes,
+            _trs_matrix(np.tile(np.eye(3), (num_joints, 1, 1)), -all_centers))
 
   # One animation: LINEAR translation and rotation keys per bone, sharing one time accessor.
   time_acc = builder.accessor(times_T, _FLOAT, bounds=True)

@@ -24,7 +24,7 @@ from blarm_jax import rig as rig_lib
 from blarm_jax.errors import UserError
 from blarm_jax.io import atomic
 from blarm_jax.io.export import (ExportReport, _ARRAY_BUFFER, _FLOAT, _UBYTE, _USHORT, _GlbBuilder, _add_mesh,
-                                 _check_mesh, _float32_weights, _key_times, blend_world, nearest_rotation,
+                                 _add_skin, _check_mesh, _float32_weights, _key_times, blend_world, nearest_rotation,
                                  quaternion_to_rotation, rotation_to_quaternion, sign_continuous, top_k_weights)
 
 
@@ -106,10 +106,7 @@ def write_rig_glb(path: str | os.PathLike, rest_verts_Vx3: np.ndarray, faces_Fx3
     builder.gltf.nodes[parent].children.append(node)
     bone_nodes.append(node)
   ibm_Bx4x4 = np.linalg.inv(motion.rest_world)
-  ibm_acc = builder.accessor(np.swapaxes(ibm_Bx4x4, -1, -2).reshape(num_b, 16), _FLOAT)
-  builder.gltf.skins.append(pygltflib.Skin(name=f"{name}_skin", joints=bone_nodes, inverseBindMatrices=ibm_acc,
-                                           skeleton=armature))
-  builder.node(pygltflib.Node(name=f"{name}_mesh", mesh=mesh, skin=0), root=True)
+  _add_skin(builder, name, mesh, armature, bone_nodes, ibm_Bx4x4)
 
   time_acc = builder.accessor(times_T, _FLOAT, bounds=True)
   samplers, channels = [], []
