@@ -58,7 +58,7 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
         formats: Sequence[str] = FORMATS, fps: float | None = None, start: float | None = None, end: float | None = None,
         overwrite: bool = False, mask_dir: str | None = None, max_influences: int = 4, preview_size: int = 256,
         preview_view: tuple[float, float] = DEFAULT_PREVIEW_VIEW, runner: Runner | None = None,
-        fit: bool = True, fit_steps: int | None = None, camera_path: str | None = None,
+        fit: bool = True, fit_steps: int | None = None, camera_path: str | None = None, rig: str = "tree",
         log: Callable[[str], None] = print) -> dict[str, Any]:
   """The whole command: returns the report it also writes as `report.json`."""
   t_start, cpu_start = time.perf_counter(), time.process_time()
@@ -68,6 +68,8 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
     raise UserError(f"no output format chosen (choose from {','.join(FORMATS)})")
   if max_influences not in (4, 8):
     raise UserError(f"--influences must be 4 or 8, got {max_influences}")
+  if rig not in ("tree", "flat"):
+    raise UserError(f"--rig must be tree or flat, got {rig!r}")
   if start is not None and end is not None and end < start:
     raise UserError(f"--end {end} lies before --start {start}")
   if fit_steps is not None and not 0 <= fit_steps <= 100_000:
@@ -121,7 +123,7 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
   with atomic.staging_folder(out_dir, overwrite) as folder:
     written = export_all(folder, anim, mesh, formats, input_frames=shown_frames, max_influences=max_influences,
                          preview_size=preview_size, preview_view=preview_view, timings=timings, log=log,
-                         **export_extra)
+                         rig=rig, **export_extra)
     report = {
         "mesh": os.path.abspath(mesh_path), "video": os.path.abspath(video_path), "checkpoint": checkpoint_label,
         "num_frames": anim.num_frames, "fps": anim.fps, "input_fps": video.fps,
@@ -178,6 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                 "default: estimated from the first frame")
   p.add_argument("--influences", type=int, default=4, choices=(4, 8), help="bone influences per vertex in the "
                                                                            "skinned GLB (default 4)")
+  p.add_argument("--rig", default="tree", choices=("tree", "flat"), help="bones of the skinned GLB: tree (default: "
+                 "bones at the joints, in a hierarchy, only those that deform) or flat (one bone per component)")
   p.add_argument("--preview-size", type=int, default=256, help="side in pixels of each preview panel")
   p.add_argument("--preview-view", type=float, nargs=2, default=DEFAULT_PREVIEW_VIEW,
                  metavar=("AZIMUTH", "ELEVATION"), help="orbit camera of the preview, in degrees "
@@ -193,7 +197,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   run(args.mesh, args.video, args.out, checkpoint=args.checkpoint, formats=parse_formats(args.formats),
       fps=args.fps, start=args.start, end=args.end, overwrite=args.overwrite, mask_dir=args.mask_dir,
       max_influences=args.influences, preview_size=args.preview_size, preview_view=tuple(args.preview_view),
-      fit=not args.no_fit, fit_steps=args.fit_steps, camera_path=args.camera,
+      fit=not args.no_fit, fit_steps=args.fit_steps, camera_path=args.camera, rig=args.rig,
       log=lambda line: print(line, file=sys.stderr))
   return 0
 

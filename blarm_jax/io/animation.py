@@ -30,6 +30,7 @@ from blarm_jax import geometry
 from blarm_jax.io import export, video as video_io
 from blarm_jax.io.inputs import MeshInput
 from blarm_jax.geometry import unit_box_transform
+from blarm_jax.io.rig_export import write_rig_glb
 from blarm_jax.io.viewer import write_viewer
 from blarm_jax.render.preview import DEFAULT_PREVIEW_VIEW, component_palette, outline_overlay, render_preview
 from blarm_jax.timings import Timings
@@ -92,13 +93,15 @@ def export_all(folder: str, anim: Animation, mesh: MeshInput, formats: Sequence[
                input_frames: np.ndarray | None = None, max_influences: int = 4, preview_size: int = 256,
                preview_view: tuple[float, float] = DEFAULT_PREVIEW_VIEW, timings: Timings | None = None,
                npz_extra: dict[str, np.ndarray] | None = None, silhouettes: np.ndarray | None = None,
-               silhouette_iou: Sequence[float] | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
+               silhouette_iou: Sequence[float] | None = None, rig: str = "flat",
+               log: Callable[[str], None] = print) -> dict[str, Any]:
   """Writes the requested `FORMATS` of `anim` (on `mesh`'s faces and appearance) into `folder`; returns what was
   written and the skinned export's errors. The preview and the viewer need `input_frames` (T', H, W, 3) uint8.
 
   `npz_extra` adds arrays to `animation.npz`; `silhouettes` (T, H, W) bool, the animation's outline in each input
   frame (from a fit to the video), is drawn over the preview's frames and shown by the viewer with
-  `silhouette_iou` (T,)."""
+  `silhouette_iou` (T,). `rig` "tree" writes the skinned GLB's bones at the joints, in a hierarchy
+  (`blarm_jax.rig`); "flat" one bone per component."""
   unknown = [f for f in formats if f not in FORMATS]
   if unknown:
     raise ValueError(f"unknown formats {unknown} (choose from {FORMATS})")
@@ -134,6 +137,10 @@ def export_all(folder: str, anim: Animation, mesh: MeshInput, formats: Sequence[
   if "skinned" in formats:
     def skinned():
       (root_rot, root_trans), (world_rot, world_trans), errors_T = skinned_bones(anim, mesh.verts)
+      if rig == "tree":  # bones at the joints, in a hierarchy (blarm_jax.rig); "flat": one bone per component
+        return write_rig_glb(os.path.join(folder, "animated_skinned.glb"), mesh.verts, mesh.faces, anim.weights,
+                             world_rot, world_trans, anim.fps, max_influences=max_influences, name="blarm",
+                             **appearance)[0], errors_T
       report = export.write_skinned_glb(
           os.path.join(folder, "animated_skinned.glb"), mesh.verts, mesh.faces, anim.weights, world_rot,
           world_trans, anim.fps, max_influences=max_influences, root_rot_Tx3x3=root_rot,
