@@ -32,7 +32,8 @@ def tiny_demo(tmp_path_factory):
   root = tmp_path_factory.mktemp("demo")
   bundle = it.make_tiny_bundle(str(root / "bundle"))
   out = str(root / "out")
-  summary = demo.run_demo(out, checkpoint=bundle, preview_size=48, log=lambda s: None)
+  summary = demo.run_demo(out, checkpoint=bundle, preview_size=48, fit=False, video_size=it.TINY_SIZE,
+                          log=lambda s: None)
   return out, summary
 
 
@@ -77,14 +78,15 @@ def test_demo_video_is_rendered_like_the_training_windows(tiny_demo, gltf_dir):
     assert os.path.isfile(os.path.join(out, name))
 
 
-def _model_card_demo_errors() -> tuple[float, float]:
-  """(model, static) mean vertex errors in percent that the README's model card states for the demo."""
+def _model_card_demo_errors() -> tuple[float, float, float]:
+  """(model alone, fitted, static) mean vertex errors in percent that the README's model card states for the demo."""
   with open(os.path.join(it.REPO, "README.md")) as f:
     text = " ".join(f.read().split())
-  match = re.search(r"On the demo \(Fox, \"Walk\", 18 frames\) its mean vertex error is ([0-9.]+)% of the "
-                    r"bounding-box diagonal against ([0-9.]+)% for the static mesh", text)
+  match = re.search(r"On the demo \(Fox, \"Walk\", 18 frames, 256 px\) its mean vertex error is ([0-9.]+)% of the "
+                    r"bounding-box diagonal alone and ([0-9.]+)% fitted to the video, against ([0-9.]+)% for the "
+                    r"static mesh", text)
   assert match, "the README's model card no longer states the demo's errors"
-  return float(match.group(1)), float(match.group(2))
+  return float(match.group(1)), float(match.group(2)), float(match.group(3))
 
 
 @pytest.mark.skipif(not os.path.isfile(os.path.join(model_io.BUNDLED_MODEL, "params.msgpack")),
@@ -92,8 +94,9 @@ def _model_card_demo_errors() -> tuple[float, float]:
 def test_demo_with_the_bundled_model_scores_what_the_model_card_says(tmp_path):
   summary = demo.run_demo(str(tmp_path / "out"), preview_size=64, log=lambda s: None)
   assert summary["num_frames"] == 18
-  model, static = _model_card_demo_errors()
+  model, fitted, static = _model_card_demo_errors()
   # The card rounds to two decimals, as the demo prints them.
   assert round(summary["model_error_percent"], 2) == model
+  assert round(summary["fitted_error_percent"], 2) == fitted
   assert round(summary["static_error_percent"], 2) == static
   assert np.isfinite(summary["skinned_topk_error_percent"])

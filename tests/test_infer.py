@@ -81,7 +81,7 @@ def run40(model, fox, tmp_path_factory):
   video = str(root / "v40.mp4")
   video_io.write_mp4(video, it.synthetic_frames(40, 48, 64, seed=1), 24.0)
   out = str(root / "out")
-  report = infer.run(fox, video, out, runner=model["runner"], preview_size=48, log=lambda s: None)
+  report = infer.run(fox, video, out, runner=model["runner"], preview_size=48, fit=False, log=lambda s: None)
   with np.load(os.path.join(out, "animation.npz")) as z:
     npz = {k: z[k] for k in z.files}
   return {"out": out, "video": video, "report": report, "npz": npz}
@@ -237,7 +237,7 @@ def test_preview_shows_input_animation_and_components(run40, model):
 
 
 def _run_small(model, mesh_path, video, out, **kwargs):
-  infer.run(mesh_path, video, out, runner=model["runner"], formats=("npz", "morph", "frames"),
+  infer.run(mesh_path, video, out, runner=model["runner"], formats=("npz", "morph", "frames"), fit=False,
             log=lambda s: None, **kwargs)
   with np.load(os.path.join(out, "animation.npz")) as z:
     return {k: z[k] for k in z.files}
@@ -319,12 +319,12 @@ def test_replacing_an_output_folder_happens_only_after_success(model, tmp_path, 
     raise RuntimeError("disk full")
   monkeypatch.setattr(animation, "render_preview", broken)
   with pytest.raises(RuntimeError):
-    infer.run(mesh_path, video, str(out), runner=model["runner"], formats=("npz", "preview"),
+    infer.run(mesh_path, video, str(out), runner=model["runner"], formats=("npz", "preview"), fit=False,
               overwrite=True, log=lambda s: None)
   assert sorted(os.listdir(tmp_path)) == ["m.obj", "out", "v.mp4"]
   assert os.listdir(out) == ["old.txt"]
   monkeypatch.undo()
-  infer.run(mesh_path, video, str(out), runner=model["runner"], formats=("npz",), overwrite=True,
+  infer.run(mesh_path, video, str(out), runner=model["runner"], formats=("npz",), overwrite=True, fit=False,
             log=lambda s: None)
   assert sorted(os.listdir(out)) == ["animation.npz", "report.json"]
   assert sorted(os.listdir(tmp_path)) == ["m.obj", "out", "v.mp4"]

@@ -5,7 +5,11 @@ from __future__ import annotations
 
 import os
 
+import json
+
 import av
+import cv2
+import numpy as np
 import pytest
 
 import infer_testing as it
@@ -33,17 +37,28 @@ def inputs(tmp_path_factory):
   with open(files["no_faces"], "w") as f:
     f.write("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
             "end_header\n0 0 0\n1 0 0\n0 1 0\n")
+  # The fit's inputs: a noise video (no plain background), masks of the wrong count, a malformed camera file.
+  rng = np.random.default_rng(0)
+  files["noise_video"] = str(root / "noise.mp4")
+  video_io.write_mp4(files["noise_video"], rng.integers(0, 256, (3, 32, 32, 3), dtype=np.uint8), 24.0)
+  files["masks"] = str(root / "masks")
+  os.makedirs(files["masks"])
+  for k in range(2):
+    cv2.imwrite(os.path.join(files["masks"], f"m{k}.png"), np.full((32, 32), 255, np.uint8))
+  files["bad_camera"] = str(root / "camera.json")
+  with open(files["bad_camera"], "w") as f:
+    json.dump({"fov_y_deg": 40, "width": 32, "height": 32, "world_to_camera": [[1, 0, 0], [0, 1, 0]]}, f)
   files["nan_mesh"] = str(root / "nan.obj")
   with open(files["nan_mesh"], "w") as f:
     f.write("v 0 0 0\nv 1 0 nan\nv 0 1 0\nv 1 1 1\nf 1 2 3\nf 2 3 4\n")
   return files
 
 
-def _args(inputs, out, **overrides):
+def _args(inputs, out, fit=False, **overrides):
   values = {"mesh": inputs["mesh"], "video": inputs["video"], "out": out, "checkpoint": inputs["bundle"],
             "formats": "npz"}
   values.update(overrides)
-  args = []
+  args = [] if fit else ["--no-fit"]
   for key, value in values.items():
     args += [f"--{key}", value]
   return args
@@ -75,6 +90,27 @@ def test_bad_input_gives_one_error_line_and_leaves_nothing(inputs, case, tmp_pat
   assert os.listdir(tmp_path) == []  # neither the output folder nor a temporary sibling
 
 
+FIT_CASES = {
+    "camera file": (dict(camera="{bad_camera}"), ("camera.json", "world_to_camera must be a finite 4x4")),
+    "no findable object": (dict(video="{noise_video}"), ("noise.mp4", "frame 0: the background is not plain")),
+    "mask count": (dict(**{"mask-dir": "{masks}"}), ("masks", "2 masks for 3 video frames")),
+}
+
+
+@pytest.mark.parametrize("case", sorted(FIT_CASES))
+def test_bad_fit_input_gives_one_error_line_and_leaves_nothing(inputs, case, tmp_path):
+  out = tmp_path / "out"
+  overrides, (name, problem) = FIT_CASES[case]
+  overrides = {k: v.format(**{n: str(p) for n, p in inputs.items()}) for k, v in overrides.items()}
+  result = it.run_cli(*_args(inputs, str(out), fit=True, **overrides))
+  assert result.returncode == 2, result.stderr
+  lines = result.stderr.strip().splitlines()
+  errors = [line for line in lines if line.startswith("error: ")]
+  assert len(errors) == 1 and lines[-1] == errors[0], result.stderr
+  assert name in errors[0] and problem in errors[0], errors[0]
+  assert os.listdir(tmp_path) == []
+
+
 def test_existing_output_folder_is_kept_without_overwrite(inputs, tmp_path):
   out = tmp_path / "out"
   out.mkdir()
@@ -97,7 +133,7 @@ def test_help_explains_every_option():
   result = it.run_cli("--help")
   assert result.returncode == 0
   for option in ("--mesh", "--video", "--out", "--checkpoint", "--formats", "--fps", "--start", "--end",
-                 "--overwrite", "--mask-dir"):
+                 "--overwrite", "--mask-dir", "--no-fit", "--fit-steps", "--camera", "--rig"):
     assert option in result.stdout
   for fmt in ("skinned", "morph", "frames", "npz", "preview"):
     assert fmt in result.stdout

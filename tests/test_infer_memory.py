@@ -73,7 +73,7 @@ def test_two_million_vertices_in_bounded_memory(tmp_path):
   out = tmp_path / "out"
   env = dict(os.environ, PYTHONPATH=it.REPO, JAX_PLATFORMS="cpu")
   result = subprocess.run([sys.executable, "-c", _MEASURE, "--mesh", str(tmp_path / "grid.ply"), "--video", video,
-                           "--out", str(out), "--checkpoint", bundle, "--formats", "npz"],
+                           "--out", str(out), "--checkpoint", bundle, "--formats", "npz", "--no-fit"],
                           capture_output=True, text=True, timeout=300, env=env, cwd=it.REPO)
   assert result.returncode == 0, result.stderr
   peak_mb = int(result.stdout.split("PEAK_RSS_KB")[-1].split()[0]) / 1024

@@ -88,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
                  help="band of camera azimuths in degrees (default: the model's training band)")
   r.add_argument("--elevation", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
                  help="band of camera elevations in degrees (default: the model's training band)")
+  r.add_argument("--fit", action="store_true", help="also the fitting methods: model+fit (estimated camera), "
+                 "model+fit known camera, static+fit, global oracle (videos at 256 px with masks)")
   r.add_argument("--name", default="benchmark", help="results file name (without extension)")
   r.add_argument("--results-dir", default=os.path.join("experiments", "results"))
   r.add_argument("--export", default=None, metavar="DIR", help="also write gt/, inputs/ (mesh + video) and one "
@@ -131,7 +133,7 @@ def main(argv: Seq[str] | None = None) -> int:
       checkpoint=args.checkpoint, use_model=not args.no_model, offsets_checkpoint=args.offsets_checkpoint,
       oracle_components=args.oracle_components, oracle_iters=oracle_iters, oracle_init=args.oracle_init,
       protocol=protocol, view_seed=args.view_seed, views=views, name=args.name,
-      results_dir=args.results_dir, export_dir=args.export,
+      results_dir=args.results_dir, export_dir=args.export, fit=args.fit,
       command="python -m blarm_jax.eval " + shlex.join(argv))
   if args.no_model and args.checkpoint:
     raise UserError("--no-model and --checkpoint contradict each other")

@@ -54,7 +54,7 @@ from blarm_jax.data import synthetic as synth
 from blarm_jax.data.prepare import PrepareConfig, discover, make_example
 from blarm_jax.data.sequence import Sequence, load_sequence
 from blarm_jax.errors import UserError
-from blarm_jax.eval import metrics
+from blarm_jax.eval import fit_methods, metrics
 from blarm_jax.eval.oracle import OracleConfig, fit_oracle
 from blarm_jax.geometry import unit_box_transform
 from blarm_jax.io import atomic, gltf
@@ -64,6 +64,7 @@ from blarm_jax.render.renderer import Renderer
 from blarm_jax.runner import Runner
 
 SYNTHETIC_TEST_SEED = 2_000_000  # training uses seeds 0..3999 and 1000000..1000063 (its eval split)
+FIT_VIDEO_SIZE = fit_methods.VIDEO_SIZE
 GT_SEED = 0  # ground-truth surface samples (the prediction's are the protocol's seed)
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply")
 DISTINCT_TOL = 1e-6  # frames closer than this to frame 0 (in its unit box) are the same frame
@@ -306,6 +307,7 @@ class ModelMethod:
 
   def predict(self, frames_TxSxSx3: np.ndarray, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray) -> MethodOutput:
     pred = self.runner.predict_window(frames_TxSxSx3, verts_Vx3, faces_Fx3)
+    self.last_prediction = pred  # the transforms too, for the fitting methods
     return MethodOutput(pred.vertices, pred.weights)
 
 
@@ -361,6 +363,7 @@ class RunSettings:
   name: str = "benchmark"
   results_dir: str = os.path.join("experiments", "results")
   export_dir: str | None = None
+  fit: bool = False  # also the fitting methods (`eval.fit_methods`), from the model's prediction
   command: str = ""
 
 
@@ -437,9 +440,14 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
                     + (f" ({len(skipped)} input(s) skipped: {skipped[0]['input']}: {skipped[0]['reason']})"
                        if skipped else ""))
   method_names = ["static", "oracle"] + list(models)
+  if settings.fit:
+    if "model" not in models:
+      raise UserError("--fit needs the model (it starts from its prediction)")
+    method_names += list(fit_methods.METHODS)
   renderers: dict[int, Any] = {}
   per_method: dict[str, dict[str, dict[str, float]]] = {m: {} for m in method_names}
   seconds: dict[str, float] = {m: 0.0 for m in method_names}
+  fit_seconds: dict[str, list[float]] = {}
   inputs = []
   for i, win in enumerate(windows):
     seq = win.sequence
@@ -468,6 +476,16 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
       t0 = time.perf_counter()
       outputs[name] = model.predict(videos[key], norm_TxVx3[0], seq.faces)
       seconds[name] += time.perf_counter() - t0
+    if settings.fit:
+      model = models["model"]
+      if FIT_VIDEO_SIZE not in renderers:
+        renderers[FIT_VIDEO_SIZE] = Renderer(FIT_VIDEO_SIZE, FIT_VIDEO_SIZE)
+      fitted = fit_methods.run(win.uid, norm_TxVx3, seq.faces, model.last_prediction, model.num_components - 1,
+                               settings.view_seed, _model_views(settings, model), renderers[FIT_VIDEO_SIZE])
+      for name, (verts, weights, spent) in fitted.items():
+        outputs[name] = MethodOutput(verts, weights)
+        seconds[name] += spent
+        fit_seconds.setdefault(name, []).append(spent)
     for name in method_names:
       per_method[name][win.uid] = score_window(outputs[name], win, gt_surfaces, settings.protocol)
     log(f"[{i + 1}/{len(windows)}] {win.uid}: " + ", ".join(
@@ -500,6 +518,7 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
       "skipped": skipped,
       "notes": notes,
       "seconds": {k: round(v, 3) for k, v in seconds.items()},
+      "seconds_per_window": {k: round(v / max(len(windows), 1), 3) for k, v in seconds.items()},
       "per_input": per_method,
       "mean": {name: mean_scores(per_method[name], RUN_KEYS) for name in method_names},
   }
@@ -592,7 +611,12 @@ def markdown_report(results: dict[str, Any]) -> str:
       f"J = {oracle['num_components']} rigid components + softmax weights fitted to the ground-truth vertices "
       f"({oracle['num_iters']} Adam iterations, {oracle['init']} init; the representation's upper bound)"
       + "".join(f"; `{name}` = {info['representation']} model at {info['path']} (J = {info['num_components']}, "
-                f"{info['image_size']} px, step {info['step']})" for name, info in s["models"].items()) + ".", "",
+                f"{info['image_size']} px, step {info['step']})" for name, info in s["models"].items())
+      + ("; `model+fit` = the model's prediction fitted to the window's video (256 px, the render's masks, camera "
+         "estimated from the video), `model+fit known camera` = the same with the true camera, `static+fit` = the "
+         "fit from no motion with k-means parts as weights, `global oracle` = the L2-optimal rigid motion per frame "
+         "(see `blarm_jax.eval.fit_methods`)" if any(m in results["methods"] for m in fit_methods.METHODS) else "")
+      + ".", "",
       f"## Mean over {len(results['inputs'])} inputs", "",
   ]
   lines += _table([([name], results["mean"][name]) for name in results["methods"]], ["method"])
@@ -611,7 +635,8 @@ def markdown_report(results: dict[str, Any]) -> str:
   if results["notes"]:
     lines += ["", "## Notes", ""] + [f"- {n}" for n in results["notes"]]
   lines += ["", "Seconds per method (all inputs): " + ", ".join(f"{k} {v:.1f}" for k, v in results["seconds"].items()),
-            ""]
+            "", "Seconds per window: " + ", ".join(f"{k} {v:.2f}" for k, v in
+                                                  results.get("seconds_per_window", {}).items()), ""]
   return "\n".join(lines)
 
 

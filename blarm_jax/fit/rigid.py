@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -47,6 +48,7 @@ class RigidSettings:
   iterations: int = 10
   outer_rounds: int = 3
   reseed_fraction: float = 0.5
+  lk_tolerance_px: float = 0.5  # Lucas-Kanade forward-backward tolerance, per 256 px of image height
 
 
 @dataclasses.dataclass
@@ -103,15 +105,32 @@ def _eroded(mask_HxW: np.ndarray) -> np.ndarray:
   return out
 
 
-def advect(tracks: Tracks, flow_HxWx2: np.ndarray, valid_HxW: np.ndarray) -> Tracks:
-  """Moves every live track by the flow at its position; tracks leaving the image or failing the check die."""
+def advect(tracks: Tracks, flow_HxWx2: np.ndarray, valid_HxW: np.ndarray, grey_from: np.ndarray | None = None,
+           grey_to: np.ndarray | None = None, fb_tolerance_px: float = 1.0) -> Tracks:
+  """Moves every live track to the next frame: by the dense flow at its position, refined by pyramidal
+  Lucas-Kanade where the two grey frames are given (forward and backward: a track whose backward track misses
+  its start by more than `fb_tolerance_px` dies). Tracks leaving the image or failing a check die."""
   height, width = valid_HxW.shape
   moved = tracks.pixels + _sample(flow_HxWx2, tracks.pixels)
   rows = np.clip(np.floor(tracks.pixels[:, 1]).astype(int), 0, height - 1)
   cols = np.clip(np.floor(tracks.pixels[:, 0]).astype(int), 0, width - 1)
+  alive = tracks.alive & valid_HxW[rows, cols]
+  if grey_from is not None and alive.any():
+    live = np.nonzero(alive)[0]
+    # OpenCV's points are pixel coordinates of pixel centres at integers: ours are at +0.5.
+    start = (tracks.pixels[live] - 0.5).astype(np.float32).reshape(-1, 1, 2)
+    guess = (moved[live] - 0.5).astype(np.float32).reshape(-1, 1, 2)
+    lk = dict(winSize=(11, 11), maxLevel=2, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+    forward, ok_f, _ = cv2.calcOpticalFlowPyrLK(grey_from, grey_to, start, guess.copy(),
+                                               flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+    backward, ok_b, _ = cv2.calcOpticalFlowPyrLK(grey_to, grey_from, forward, start.copy(),
+                                                flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+    good = (ok_f[:, 0] > 0) & (ok_b[:, 0] > 0) & (np.linalg.norm((backward - start)[:, 0], axis=-1)
+                                                  <= fb_tolerance_px)
+    moved[live] = np.where(good[:, None], forward[:, 0] + 0.5, moved[live])
+    alive[live] &= good
   inside = (moved[:, 0] >= 0) & (moved[:, 0] < width) & (moved[:, 1] >= 0) & (moved[:, 1] < height)
-  alive = tracks.alive & valid_HxW[rows, cols] & inside
-  return dataclasses.replace(tracks, pixels=moved.astype(np.float32), alive=alive)
+  return dataclasses.replace(tracks, pixels=moved.astype(np.float32), alive=alive & inside)
 
 
 def visible(tracks: Tracks, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
@@ -233,6 +252,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   trans = np.zeros(3) if initial is None else np.asarray(initial[1], np.float64)
   rotations, translations = [rot], [trans]
   costs, counts = [0.0], []
+  grey = [cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2GRAY) for f in obs.frames]
   tracks = seed_tracks(posed(rot, trans, verts), faces, camera, obs.frames[0], obs.masks[0],
                        settings.track_stride_px * px, settings.max_tracks, rng)
   initial_count = max(tracks.count, 1)
@@ -243,7 +263,8 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   slot = np.arange(tracks.face.shape[0])
   history = [(slot.copy(), tracks.pixels.copy())]
   for t in range(1, num_t):
-    tracks = advect(tracks, obs.flow_forward[t - 1], obs.flow_valid[t - 1])
+    tracks = advect(tracks, obs.flow_forward[t - 1], obs.flow_valid[t - 1], grey[t - 1], grey[t],
+                    settings.lk_tolerance_px * px)
     image = jnp.asarray(obs.frames[t], jnp.float32) / 255.0
     sdf = jnp.asarray(obs.signed_distance[t])
     cur_rot, cur_trans = rot, trans

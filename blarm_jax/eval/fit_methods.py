@@ -1,0 +1,89 @@
+"""The benchmark's methods with the fitting stage (`blarm_jax.fit`), run on one window in its unit box.
+
+- `model+fit`: the model's prediction, fitted to the window's video with the camera estimated from it (the
+  headline: what `python -m blarm_jax.infer` does);
+- `model+fit known camera`: the same with the video's true camera;
+- `static+fit`: the same stages from no motion, with skinning weights that are not the network's (k-means parts
+  of the mesh's vertex positions, as many as the model's components): what the network adds to the fit;
+- `global oracle`: the L2-optimal rigid motion of the whole object per frame, fitted to the ground truth: the
+  bound of the fit's global stage.
+The video is the model's (same camera, drawn as `benchmark.render_window` draws it) rendered at `VIDEO_SIZE`
+pixels, and the fit is given the render's object masks.
+"""
+
+from __future__ import annotations
+
+import time
+import zlib
+
+import numpy as np
+
+from blarm_jax.data.prepare import PrepareConfig
+from blarm_jax.geometry import rigid_fit
+from blarm_jax.fit.camera import FitCamera
+from blarm_jax.fit.stage import FitSettings, fit_animation
+from blarm_jax.fit.weld import weld
+from blarm_jax.render import camera as cam
+
+VIDEO_SIZE = 256
+METHODS = ("model+fit", "model+fit known camera", "static+fit", "global oracle")
+
+
+def window_camera(uid: str, verts_TxVx3: np.ndarray, view_seed: int, views: dict) -> cam.Camera:
+  """The camera of the window's model video (`benchmark.render_window` -> `prepare.make_example`)."""
+  rng = np.random.default_rng([view_seed, zlib.crc32(uid.encode())])
+  rng.integers(2**31)  # make_example draws its surface-sample seed first
+  azimuth = float(rng.uniform(*views["azimuth_deg"]))
+  elevation = float(rng.uniform(*views["elevation_deg"]))
+  fov = PrepareConfig.fov_deg
+  distance = cam.framing_distance(verts_TxVx3.reshape(-1, 3), azimuth, elevation, fov)
+  return cam.orbit(azimuth, elevation, distance, target=(0.0, 0.0, 0.0), fov_deg=fov)
+
+
+def kmeans_weights(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, num_parts: int, seed: int = 0,
+                   iters: int = 20) -> np.ndarray:
+  """One-hot (softened) weights of k-means parts of the welded vertex positions: `(V, num_parts)`."""
+  welded = weld(verts_Vx3, faces_Fx3)
+  points = welded.verts.astype(np.float64)
+  rng = np.random.default_rng(seed)
+  k = min(num_parts, len(points))
+  centres = points[rng.choice(len(points), k, replace=False)]
+  for _ in range(iters):
+    labels = np.argmin(((points[:, None] - centres[None]) ** 2).sum(-1), axis=1)
+    for j in range(k):
+      if np.any(labels == j):
+        centres[j] = points[labels == j].mean(axis=0)
+  weights = np.full((len(points), num_parts), 1e-3)
+  weights[np.arange(len(points)), labels] = 1.0
+  weights /= weights.sum(axis=1, keepdims=True)
+  return welded.gather(weights)
+
+
+def run(uid: str, norm_TxVx3: np.ndarray, faces_Fx3: np.ndarray, model_pred, num_components: int, view_seed: int,
+        views: dict, renderer, settings: FitSettings = FitSettings()) -> dict[str, tuple[np.ndarray, np.ndarray | None,
+                                                                                       float]]:
+  """Every method of `METHODS` on one window: name -> (vertices (T,V,3) unit box, weights or None, seconds).
+
+  `model_pred` is the model's `runner.WindowPrediction` on its own video (root-relative transforms, unit box)."""
+  camera = window_camera(uid, norm_TxVx3, view_seed, views)
+  frames, coverage = renderer.render_sequence(norm_TxVx3, faces_Fx3, camera, width=VIDEO_SIZE, height=VIDEO_SIZE)
+  masks = np.asarray(coverage) > 0.5
+  rest = norm_TxVx3[0]
+  num_t = norm_TxVx3.shape[0]
+  out = {}
+  known = FitCamera(camera.view_4x4, camera.fov_deg, VIDEO_SIZE, VIDEO_SIZE)
+  for name, given in (("model+fit", None), ("model+fit known camera", known)):
+    t0 = time.perf_counter()
+    fitted = fit_animation(rest, faces_Fx3, np.asarray(frames), masks, model_pred.rotations,
+                           model_pred.translations, model_pred.weights, camera=given, views=views, settings=settings)
+    out[name] = (fitted.vertices, fitted.weights, time.perf_counter() - t0)
+  t0 = time.perf_counter()
+  identity_rot = np.broadcast_to(np.eye(3), (num_t, num_components + 1, 3, 3))
+  fitted = fit_animation(rest, faces_Fx3, np.asarray(frames), masks, identity_rot,
+                         np.zeros((num_t, num_components + 1, 3)), kmeans_weights(rest, faces_Fx3, num_components),
+                         views=views, settings=settings)
+  out["static+fit"] = (fitted.vertices, fitted.weights, time.perf_counter() - t0)
+  t0 = time.perf_counter()
+  rot, trans = rigid_fit(rest, norm_TxVx3)
+  out["global oracle"] = (np.einsum("tij,vj->tvi", rot, rest) + trans[:, None], None, time.perf_counter() - t0)
+  return out

@@ -1,0 +1,113 @@
+"""The fitting stage against rendered ground truth: rigid tracking, the objective's minimum, the camera search, the
+articulation's image terms, and the welded exports of `python -m blarm_jax.infer`."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from blarm_jax.data import synthetic
+from blarm_jax.fit import articulate, camera as fit_camera, observe, rigid, weld
+from blarm_jax.render import camera as cam
+from blarm_jax.render import render_sequence
+
+SIZE = 128
+TRACK_SIZE = 256  # the turning object: the fit's tracks are sub-pixel at the resolution the demo renders
+FOV = 40.0
+
+
+def _angle_deg(rot_a: np.ndarray, rot_b: np.ndarray) -> float:
+  return float(np.degrees(Rotation.from_matrix(rot_a @ rot_b.T).magnitude()))
+
+
+@pytest.fixture(scope="module")
+def turning():
+  """An asymmetric textured object turning about a tilted axis by 2.5 degrees a frame, seen by a known camera."""
+  seq = synthetic.generate(2000003, num_frames=2).normalized()
+  rest = seq.vertices[0].astype(np.float64)
+  axis = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
+  rots = Rotation.from_rotvec(np.radians(2.5) * np.arange(7)[:, None] * axis).as_matrix()
+  shifts = np.arange(7)[:, None] * np.array([0.01, 0.0, 0.005])
+  verts = np.einsum("tij,vj->tvi", rots, rest) + shifts[:, None]
+  view = cam.orbit(25.0, 15.0, 2.4, fov_deg=FOV)
+  frames, coverage = render_sequence(verts.astype(np.float32), seq.faces, view, width=TRACK_SIZE, uv=seq.uv,
+                                     texture=seq.texture)
+  camera = fit_camera.FitCamera(view.view_4x4, FOV, TRACK_SIZE, TRACK_SIZE)
+  return seq, rest, rots, shifts, camera, np.asarray(frames), np.asarray(coverage) > 0.5
+
+
+def test_a_turning_rigid_object_is_tracked_within_two_degrees(turning):
+  seq, rest, rots, shifts, camera, frames, masks = turning
+  obs = observe.observe(frames, masks)
+  track = rigid.track_rigid(rest, seq.faces, camera, obs)
+  errors = [_angle_deg(track.rotations[t], rots[t]) for t in range(len(rots))]
+  assert max(errors) < 2.0, errors
+  moved = np.einsum("tij,vj->tvi", track.rotations, rest) + track.translations[:, None]
+  truth = np.einsum("tij,vj->tvi", rots, rest) + shifts[:, None]
+  assert np.linalg.norm(moved - truth, axis=-1).mean() < 0.01
+
+
+def test_the_objective_prefers_the_truth(turning):
+  """From the exact pose, a static clip's next frame stays within 0.5 degrees and 0.5% of the box."""
+  seq, rest, rots, _, camera, frames, masks = turning
+  still = np.stack([frames[3], frames[3]])
+  obs = observe.observe(still, np.stack([masks[3], masks[3]]))
+  initial = (rots[3], np.array([0.03, 0.0, 0.015]))
+  track = rigid.track_rigid(rest, seq.faces, camera, obs, initial=initial)
+  assert _angle_deg(track.rotations[1], rots[3]) < 0.5
+  assert np.linalg.norm(track.translations[1] - initial[1]) < 0.005
+
+
+def test_the_camera_search_recovers_a_rendered_camera(turning):
+  seq, rest, _, _, camera, _, masks = turning
+  sdf = observe.signed_distance(masks[0])
+  estimate, iou = fit_camera.estimate_camera(rest, seq.faces, masks[0], azimuth_band=(-45.0, 90.0),
+                                             elevation_band=(0.0, 30.0))
+  refined = rigid.refine_camera(rest, seq.faces, estimate, masks[0], sdf)
+  assert _angle_deg(refined.view_4x4[:3, :3], camera.view_4x4[:3, :3]) < 5.0
+  assert fit_camera.silhouette_iou(rest, seq.faces, refined, masks[0]) > 0.9
+
+
+def test_camera_file_round_trip_and_coordinates(tmp_path):
+  view = cam.orbit(30.0, 10.0, 3.0, fov_deg=35.0).view_4x4
+  path = tmp_path / "camera.json"
+  path.write_text(json.dumps({"fy": 256 / (2 * np.tan(np.radians(35.0) / 2)), "width": 320, "height": 256,
+                              "world_to_camera": view.tolist()}))
+  camera = fit_camera.read_camera(str(path))
+  assert camera.fov_y_deg == pytest.approx(35.0)
+  # A camera given in mesh coordinates sees the unit-box copy of a point where it sees the point itself.
+  center, scale = np.array([1.0, -2.0, 0.5]), 0.25
+  boxed = camera.to_unit_box(center, scale)
+  point = np.array([1.5, -1.0, 0.0])
+  eye = camera.view_4x4[:3, :3] @ point + camera.view_4x4[:3, 3]
+  eye_box = boxed.view_4x4[:3, :3] @ ((point - center) * scale) + boxed.view_4x4[:3, 3]
+  np.testing.assert_allclose(eye_box[:2] / eye_box[2], eye[:2] / eye[2], atol=1e-12)
+  np.testing.assert_allclose(boxed.to_mesh_coordinates(center, scale).view_4x4, camera.view_4x4, atol=1e-12)
+
+
+def test_the_articulation_terms_prefer_the_true_motion():
+  seq = synthetic.generate(2000000, num_frames=5).normalized()
+  view = cam.orbit(10.0, 20.0, 2.6, fov_deg=FOV)
+  frames, coverage = render_sequence(seq.vertices, seq.faces, view, width=SIZE, uv=seq.uv, texture=seq.texture)
+  camera = fit_camera.FitCamera(view.view_4x4, FOV, SIZE, SIZE)
+  welded = weld.weld(seq.vertices[0], seq.faces)
+  first = np.unique(welded.inverse, return_index=True)[1]
+  truth = seq.vertices[:, first]
+  obs = observe.observe(np.asarray(frames), np.asarray(coverage) > 0.5)
+  track = rigid.track_rigid(welded.verts, welded.faces, camera, obs)
+  data, hyper = articulate.prepare(welded.verts, welded.faces, camera, obs, track, articulate.ArticulationSettings())
+  terms = jax.jit(articulate.data_terms)
+
+  def total(verts):
+    return float(sum(terms(jnp.asarray(verts, jnp.float32), data, hyper).values()))
+  rng = np.random.default_rng(0)
+  static = np.broadcast_to(truth[:1], truth.shape)
+  perturbed = truth + rng.normal(0.0, 0.01, truth.shape) * (np.arange(len(truth)) > 0)[:, None, None]
+  assert total(truth) < 0.5 * total(static)
+  assert total(truth) < total(perturbed)
