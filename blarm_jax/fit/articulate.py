@@ -118,7 +118,7 @@ def _optimize(xi0_TxKx6, logits0_VxK, start_rot, start_trans, verts, data, hyper
 
   def transforms(xi):
     rot_d, tau = proj.pose_from_vector(xi * frame_mask[:, None, None])
-    center = jnp.mean(verts, axis=0)
+    center = jnp.mean(verts, axis=0)[None, None]
     rot = rot_d @ start_rot
     trans = jnp.einsum("tkij,tkj->tki", rot_d, start_trans - center) + center + tau * frame_mask[:, None, None]
     return rot, trans
