@@ -5,7 +5,9 @@
 Windows: the demo's Fox "Walk" (the demo's camera) and synthetic test objects (seeds from 2000000, 16 frames,
 a camera drawn in the bundled model's band of views). Mean vertex L2 in the unit box of frame 0, per window:
 static mesh, the bundled model alone, the global rigid bound (the L2-optimal rigid motion per frame), the
-tracked rigid motion (known camera, and estimated camera), and the articulated fit.
+tracked rigid motion (known camera, and estimated camera), and the articulation from its two starts (the
+tracked pose, no motion), each with the network's weights. `python -m blarm_jax.eval run --fit` measures the whole
+stage (with its choice) in the benchmark's metrics.
 """
 
 from __future__ import annotations
@@ -97,11 +99,9 @@ def main(argv=None):
     t3 = time.perf_counter()
     rigid_rot = np.repeat(track.rotations[:, None], num_k, axis=1)
     rigid_trans = np.repeat(track.translations[:, None], num_k, axis=1)
-    # The network's articulation on the tracked root.
-    rel_rot, rel_trans = anim.rotations[:, 1:], anim.translations[:, 1:]
-    net_rot = np.einsum("tij,tkjl->tkil", track.rotations, rel_rot)
-    net_trans = np.einsum("tij,tkj->tki", track.rotations, rel_trans) + track.translations[:, None]
-    for label, (srot, strans) in (("art_from_rigid", (rigid_rot, rigid_trans)), ("art_from_net", (net_rot, net_trans))):
+    identity_rot = np.broadcast_to(np.eye(3), rigid_rot.shape).copy()
+    for label, (srot, strans) in (("art_from_rigid", (rigid_rot, rigid_trans)),
+                                  ("art_from_static", (identity_rot, np.zeros_like(rigid_trans)))):
       ta = time.perf_counter()
       art = articulate.articulate(welded.verts, welded.faces, camera, obs, track, srot, strans, net_w, articulate.ArticulationSettings(steps=args.steps))
       print(label, 'seconds', time.perf_counter() - ta, flush=True)
@@ -111,6 +111,8 @@ def main(argv=None):
     if args.estimate_camera:
       est, iou = fit_camera.estimate_camera(rest, seq.faces, obs.masks[0], azimuth_band=predictor.views["azimuth_deg"],
                                             elevation_band=predictor.views["elevation_deg"])
+      est = rigid.refine_camera(rest, seq.faces, est, obs.masks[0], obs.signed_distance[0])
+      iou = fit_camera.silhouette_iou(rest, seq.faces, est, obs.masks[0])
       r_err = np.degrees(np.arccos(np.clip((np.trace(est.view_4x4[:3, :3] @ camera.view_4x4[:3, :3].T) - 1) / 2, -1, 1)))
       row["camera_iou"], row["camera_rot_err_deg"] = iou, float(r_err)
       track_e = rigid.track_rigid(rest, seq.faces, est, obs)

@@ -1,0 +1,68 @@
+"""Seconds of the fitting stage per 16-frame window, and where they go.
+
+The input is a 16-frame window rendered at 256 px (the demo's size): the bundled Fox's "Walk" (1,728 vertices,
+290 after welding) and a synthetic test object (seed 2000000), each with the bundled model's prediction as the
+start and the camera estimated from the video, as `python -m blarm_jax.infer` runs it. Each runs twice: the
+first includes compilation (`cold`), the second is the steady state (`warm`). Stages: observations (masks from
+the plain background, DIS flow), camera (search + refinement), rigid tracking, articulation (two starts), the
+choice and the outputs. The load average is recorded: the cores are shared, so wall time depends on other load.
+
+  .venv/bin/python experiments/bench/fit_speed.py    # writes experiments/results/fit_speed.json
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from blarm_jax import demo
+from blarm_jax.data import synthetic
+from blarm_jax.data.sequence import load_sequence
+from blarm_jax.fit.stage import fit_animation
+from blarm_jax.io import atomic, video as video_io
+from blarm_jax.render import camera as cam
+from blarm_jax.render.renderer import Renderer
+from blarm_jax.runner import Runner
+
+SIZE = 256
+FRAMES = 16
+
+
+def main() -> int:
+  runner = Runner.from_checkpoint(None)
+  renderer = Renderer(SIZE, SIZE)
+  windows = {"fox_walk": load_sequence(demo.EXAMPLE, clip=demo.CLIP, fps=runner.fps).window(0, FRAMES),
+             "synthetic_2000000": synthetic.generate(2000000, num_frames=FRAMES, fps=runner.fps)}
+  results = {"command": " ".join([os.path.basename(sys.executable), *sys.argv]), "size": SIZE, "frames": FRAMES,
+             "runs": {}}
+  for name, seq in windows.items():
+    seq = seq.normalized()
+    view = demo.demo_view(demo.VIEW_SEED, runner.views)
+    camera = cam.orbit(*view, cam.framing_distance(seq.vertices.reshape(-1, 3), *view, 40.0), fov_deg=40.0)
+    frames, _ = renderer.render_sequence(seq.vertices, seq.faces, camera, vertex_colors=seq.vertex_colors, uv=seq.uv,
+                                         texture=seq.texture)
+    frames = np.asarray(frames)
+    model_in = video_io.center_square_crop(frames, runner.config.image_size)
+    anim = runner.predict(model_in, seq.vertices[0], seq.faces)
+    for run in ("cold", "warm"):
+      load = os.getloadavg()[0]
+      t0, c0 = time.perf_counter(), time.process_time()
+      result = fit_animation(seq.vertices[0], seq.faces, frames, None, anim.rotations, anim.translations,
+                             anim.weights, views=runner.views)
+      entry = {"seconds": round(time.perf_counter() - t0, 2), "cpu_seconds": round(time.process_time() - c0, 2),
+               "stages": {k: round(v, 2) for k, v in result.seconds.items()}, "load_average": round(load, 2),
+               "choice": result.choice}
+      results["runs"][f"{name}/{run}"] = entry
+      print(f"{name} {run}: {entry}", flush=True)
+  path = os.path.join("experiments", "results", "fit_speed.json")
+  atomic.write_text(path, json.dumps(results, indent=1))
+  print(f"wrote {path}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
