@@ -23,6 +23,7 @@ import dataclasses
 import json
 import math
 
+import cv2
 import numpy as np
 
 from blarm_jax.errors import UserError
@@ -186,7 +187,7 @@ def estimate_camera(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, mask_HxW: np.n
   height, width = mask.shape
   scale = search_size / max(height, width)
   small_hw = (max(8, round(height * scale)), max(8, round(width * scale)))
-  import cv2  # noqa: PLC0415  (only the estimate needs a resize)
+
   small = cv2.resize(mask.astype(np.uint8), (small_hw[1], small_hw[0]), interpolation=cv2.INTER_NEAREST) > 0
 
   def score(view: np.ndarray, target: np.ndarray, size_hw) -> float:

@@ -4,7 +4,6 @@ articulation's image terms, and the welded exports of `python -m blarm_jax.infer
 from __future__ import annotations
 
 import json
-import os
 
 import jax
 import jax.numpy as jnp

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -64,7 +65,7 @@ def test_signed_distance_against_brute_force():
 def test_flow_of_a_shifted_image_is_the_shift():
   rng = np.random.default_rng(3)
   base = (np.kron(rng.integers(0, 255, (12, 12)), np.ones((8, 8)))).astype(np.uint8)
-  import cv2  # noqa: PLC0415
+
   base = cv2.GaussianBlur(base, (5, 5), 1.5)
   shifted = np.roll(base, (2, 3), axis=(0, 1))
   frames = np.stack([np.repeat(base[..., None], 3, -1), np.repeat(shifted[..., None], 3, -1)])
