@@ -73,20 +73,7 @@ def decode_example(record: bytes, source: str | None = None) -> dict[str, np.nda
 
 def _check_record(record: bytes) -> None:
   """Every member's .npy header asks for no more bytes than the member holds, and the whole within the budget."""
-  with zipfile.ZipFile(io.BytesIO(record)) as archive:
-    members = archive.infolist()
-    total = sum(m.file_size for m in members)
-    if total > limits.MAX_EXAMPLE_BYTES:
-      raise UserError(f"its arrays are {total} bytes, more than the limit of {limits.MAX_EXAMPLE_BYTES}")
-    for member in members:
-      with archive.open(member) as f:
-        version = np.lib.format.read_magic(f)
-        shape, _, dtype = (np.lib.format.read_array_header_1_0(f) if version == (1, 0)
-                           else np.lib.format.read_array_header_2_0(f))
-      needed = int(np.prod(shape, dtype=object)) * dtype.itemsize
-      if needed > member.file_size:
-        raise UserError(f"array {member.filename} declares shape {shape} ({needed} bytes), the record holds "
-                        f"{member.file_size}")
+  limits.check_npz(record, limits.MAX_EXAMPLE_BYTES)
 
 
 def read_manifest(data_dir: str | os.PathLike) -> dict[str, Any]:

@@ -15,7 +15,7 @@ import numpy as np
 
 from blarm_jax.errors import UserError
 from blarm_jax.geometry import unit_box_transform
-from blarm_jax.io import atomic, gltf
+from blarm_jax.io import atomic, gltf, limits
 
 _ARRAY_FIELDS = ("vertices", "faces", "vertex_colors", "uv", "texture")
 
@@ -99,9 +99,12 @@ class Sequence:
     if not os.path.isfile(path):
       raise UserError("no such file", path)
     try:
+      limits.check_npz(path, limits.MAX_NPZ_BYTES)
       with np.load(path, allow_pickle=False) as z:
         data = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+    except UserError as e:
+      raise UserError(f"not a readable sequence .npz ({e.problem})", path) from None
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
       raise UserError(f"not a readable sequence .npz ({e})", path) from None
     for key in ("vertices", "faces"):
       if key not in data:

@@ -18,6 +18,7 @@ with one line that names the file, the element and the limit:
                                       of 1080p video)
   MAX_MESH_BYTES            2**31     size of an OBJ/PLY/OFF/STL file
   MAX_EXAMPLE_BYTES         2**31     one prepared training example, decoded
+  MAX_NPZ_BYTES             2**33     the arrays of one sequence .npz file, decoded (8 GiB)
 
 Commands that need one frame of a clip (`infer --mesh`, `io.mesh.load_mesh`) sample one, so a clip's length never
 matters to them.
@@ -25,9 +26,13 @@ matters to them.
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import zipfile
 from typing import Any
+
+import numpy as np
 
 from blarm_jax.errors import UserError
 
@@ -40,6 +45,7 @@ MAX_IMAGE_PIXELS = 1 << 26
 MAX_VIDEO_BYTES = 1 << 32
 MAX_MESH_BYTES = 1 << 31
 MAX_EXAMPLE_BYTES = 1 << 31
+MAX_NPZ_BYTES = 1 << 33
 
 
 def json_depth_exceeds(value: Any, limit: int = MAX_JSON_DEPTH) -> bool:
@@ -109,3 +115,22 @@ def check_image_size(data: bytes, what: str, path: str | os.PathLike | None) -> 
     return
   if size[0] * size[1] > MAX_IMAGE_PIXELS:
     raise UserError(f"{what} is {size[0]}x{size[1]} pixels, more than the limit of {MAX_IMAGE_PIXELS}", path)
+
+
+def check_npz(source: bytes | str | os.PathLike, budget: int) -> None:
+  """Every member's .npy header of an .npz (bytes or a path) asks for no more bytes than the member holds, and all
+  of them together for at most `budget`: raises `UserError` (without the file, which the caller names) otherwise."""
+  with zipfile.ZipFile(io.BytesIO(source) if isinstance(source, bytes) else source) as archive:
+    members = archive.infolist()
+    total = sum(m.file_size for m in members)
+    if total > budget:
+      raise UserError(f"its arrays are {total} bytes, more than the limit of {budget}")
+    for member in members:
+      with archive.open(member) as f:
+        version = np.lib.format.read_magic(f)
+        shape, _, dtype = (np.lib.format.read_array_header_1_0(f) if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0(f))
+      needed = int(np.prod(shape, dtype=object)) * dtype.itemsize
+      if needed > member.file_size:
+        raise UserError(f"array {member.filename} declares shape {shape} ({needed} bytes), the file holds "
+                        f"{member.file_size}")

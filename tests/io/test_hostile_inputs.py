@@ -18,6 +18,7 @@ import pytest
 import infer_testing as it
 from blarm_jax import model_io
 from blarm_jax.data import pipeline
+from blarm_jax.data.sequence import Sequence
 from blarm_jax.errors import UserError
 from blarm_jax.io import limits
 from blarm_jax.io import mesh as mesh_io
@@ -142,6 +143,21 @@ def test_prepared_record_declaring_a_terabyte():
     pipeline.decode_example(_record_with_header((10 ** 12,)))
   with pytest.raises(UserError, match="not a readable prepared example"):
     pipeline.decode_example(b"PK\x03\x04 truncated")
+
+
+def test_sequence_npz_declaring_a_terabyte(tmp_path):
+  good = tmp_path / "good.npz"
+  Sequence(vertices=np.zeros((2, 3, 3), np.float32), faces=np.array([[0, 1, 2]], np.int32)).save_npz(good)
+  assert Sequence.load_npz(good).num_frames == 2
+  bomb = tmp_path / "bomb.npz"
+  with zipfile.ZipFile(good) as src, zipfile.ZipFile(bomb, "w") as dst:
+    for name in src.namelist():
+      if name != "vertices.npy":
+        dst.writestr(name, src.read(name))
+    dst.writestr("vertices.npy", zipfile.ZipFile(io.BytesIO(_record_with_header((10 ** 6, 10 ** 6, 3)))).read(
+        "points.npy"))
+  with pytest.raises(UserError, match=r"bomb.npz: not a readable sequence .npz \(array vertices.npy declares"):
+    Sequence.load_npz(bomb)
 
 
 def test_manifest_nested_too_deep(tmp_path):
