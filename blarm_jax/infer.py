@@ -59,7 +59,8 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
         overwrite: bool = False, mask_dir: str | None = None, max_influences: int = 4, preview_size: int = 256,
         preview_view: tuple[float, float] = DEFAULT_PREVIEW_VIEW, runner: Runner | None = None,
         fit: bool = True, fit_steps: int | None = None, camera_path: str | None = None, rig: str = "tree",
-        log: Callable[[str], None] = print) -> dict[str, Any]:
+        log: Callable[[str], None] = print, progress: Callable[[str, int, int], None] | None = None
+        ) -> dict[str, Any]:
   """The whole command: returns the report it also writes as `report.json`."""
   t_start, cpu_start = time.perf_counter(), time.process_time()
   timings = Timings()
@@ -104,7 +105,7 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
                                                                                   steps=fit_steps))
       fitted = fit_animation(mesh.verts, mesh.faces, fit_frames, fit_masks, anim.rotations, anim.translations,
                              anim.weights, camera=camera, views=runner.views, settings=settings,
-                             source=mask_dir or video_path, log=log)
+                             source=mask_dir or video_path, log=log, progress=progress)
     model_anim = anim
     anim = Animation(vertices=fitted.vertices, rotations=fitted.rotations, translations=fitted.translations,
                      weights=fitted.weights, window_starts=np.zeros(1, np.int64), window_weights=fitted.weights[None],
@@ -190,6 +191,15 @@ def build_parser() -> argparse.ArgumentParser:
   return p
 
 
+def progress_bar(stage: str, done: int, total: int, width: int = 30) -> None:
+  """A one-line progress bar on the terminal (stderr), redrawn in place; a new line when a stage completes."""
+  filled = int(width * done / max(total, 1))
+  sys.stderr.write(f"\rfit: {stage:<12} [{'#' * filled}{'.' * (width - filled)}] {done}/{total}")
+  if done >= total:
+    sys.stderr.write("\n")
+  sys.stderr.flush()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
   args = build_parser().parse_args(argv)
   if args.preview_size < 16:
@@ -198,7 +208,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       fps=args.fps, start=args.start, end=args.end, overwrite=args.overwrite, mask_dir=args.mask_dir,
       max_influences=args.influences, preview_size=args.preview_size, preview_view=tuple(args.preview_view),
       fit=not args.no_fit, fit_steps=args.fit_steps, camera_path=args.camera, rig=args.rig,
-      log=lambda line: print(line, file=sys.stderr))
+      log=lambda line: print(line, file=sys.stderr), progress=progress_bar if sys.stderr.isatty() else None)
   return 0
 
 

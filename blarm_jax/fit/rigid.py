@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import Callable
 
 import cv2
 import jax
@@ -236,7 +237,8 @@ class RigidTrack:
 
 def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, obs: Observations,
                 settings: RigidSettings = RigidSettings(), seed: int = 0,
-                initial: tuple[np.ndarray, np.ndarray] | None = None) -> RigidTrack:
+                initial: tuple[np.ndarray, np.ndarray] | None = None,
+                progress: Callable[[int, int], None] | None = None) -> RigidTrack:
   """The rigid pose of the mesh in every frame (module docstring); frame 0 is `initial` (default identity)."""
   rng = np.random.default_rng(seed)
   num_t = obs.frames.shape[0]
@@ -301,6 +303,8 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
     face, bary = render_face_ids(posed_verts[None], faces, camera.render_camera(), camera.width, height)
     tracks.alive &= visible(tracks, posed_verts, faces, camera, face[0], bary[0])
     history.append((slot[tracks.alive], tracks.pixels[tracks.alive]))
+    if progress is not None:
+      progress(t, num_t - 1)
     if tracks.count < settings.reseed_fraction * initial_count:
       fresh = seed_tracks(posed_verts, faces, camera, obs.frames[t], obs.masks[t], settings.track_stride_px * px,
                           settings.max_tracks, rng)

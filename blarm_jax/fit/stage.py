@@ -96,8 +96,11 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                   masks_TxHxW: np.ndarray | None, model_rotations: np.ndarray, model_translations: np.ndarray,
                   model_weights: np.ndarray, *, camera: FitCamera | None = None, views: dict | None = None,
                   settings: FitSettings = FitSettings(), source: str | None = None,
-                  log: Callable[[str], None] | None = None) -> FitResult:
-  """The fitted animation (module docstring). Transforms in and out are root-relative, in mesh coordinates."""
+                  log: Callable[[str], None] | None = None,
+                  progress: Callable[[str, int, int], None] | None = None) -> FitResult:
+  """The fitted animation (module docstring). Transforms in and out are root-relative, in mesh coordinates.
+
+  `progress(stage, done, total)` is called as the tracking goes through the frames and after each articulation."""
   log = log or (lambda _: None)
   seconds: dict[str, float] = {}
   clock = time.perf_counter()
@@ -139,7 +142,8 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
       + ("" if cam_iou >= MIN_IOU else f" (below {MIN_IOU}: the camera is doubtful; --camera gives it)"))
   lap("camera")
 
-  track = rigid.track_rigid(rest, welded.faces, cam_box, obs, settings.rigid, seed=settings.seed)
+  track = rigid.track_rigid(rest, welded.faces, cam_box, obs, settings.rigid, seed=settings.seed,
+                            progress=None if progress is None else (lambda t, n: progress("tracking", t, n)))
   log(f"fit: tracked the whole object over {num_t} frames ({int(track.track_counts.min())}+ tracks a frame)")
   lap("rigid")
 
@@ -161,6 +165,8 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                                ("fitted_from_static", (identity_rot, np.zeros((num_t, num_k, 3))))):
     fits[name] = articulate.articulate(rest.astype(np.float32), welded.faces, cam_box, obs, track, srot, strans,
                                        net_weights.astype(np.float32), settings.articulation, seed=settings.seed)
+    if progress is not None:
+      progress("articulation", len(fits), 2)
   log(f"fit: articulated {num_k} components over {num_t} frames from two starts "
       f"({settings.articulation.steps} steps each)")
   lap("articulate")
