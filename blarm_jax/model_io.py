@@ -26,7 +26,7 @@ from blarm_jax.errors import UserError
 from blarm_jax.io import atomic, limits
 from blarm_jax.render.camera import DEFAULT_AZIMUTH_BAND, DEFAULT_ELEVATION_BAND
 from blarm_jax.system import SystemConfig, build_system
-from blarm_jax.train.typed_config import ConfigError, from_config, to_dict
+from blarm_jax.typed_config import ConfigError, from_config, to_dict
 
 BUNDLED_MODEL = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "demo_model")
 
@@ -155,6 +155,8 @@ def _check_shapes(template, params, path):
 
 
 def _load_workdir(workdir: str, meta: dict) -> tuple[SystemConfig, Any, dict]:
+  # A workdir is read with training's own config, state and checkpoint code (and orbax). Imported here, not at the
+  # top: `runner` and `eval` import this module and must not depend on `train` (which imports `eval`).
   from blarm_jax.train.checkpoint import Checkpoints
   from blarm_jax.train.config import TrainConfig
   try:

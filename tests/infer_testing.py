@@ -56,7 +56,7 @@ def tiny_params(cfg: SystemConfig, seed: int = 0):
 
 def make_tiny_bundle(folder: str, max_frames: int = 8, fps: float = 24.0, seed: int = 0) -> str:
   from blarm_jax.model_io import save_bundle
-  from blarm_jax.train.typed_config import to_dict
+  from blarm_jax.typed_config import to_dict
 
   cfg = tiny_system_config(max_frames)
   save_bundle(folder, to_dict(cfg), tiny_params(cfg, seed), extra={"fps": fps})

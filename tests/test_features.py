@@ -20,7 +20,7 @@ from blarm_jax.errors import UserError
 from blarm_jax.backbones import frozen as frozen_encoders
 from blarm_jax.train import encoders, loop
 from blarm_jax.train.config import TrainConfig
-from blarm_jax.train.typed_config import from_config
+from blarm_jax.typed_config import from_config
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE / "train"))

@@ -16,7 +16,7 @@ from blarm_jax.errors import UserError
 from blarm_jax.model.config import ModelConfig
 from blarm_jax.train import loop
 from blarm_jax.train.config import TrainConfig
-from blarm_jax.train.typed_config import from_config, to_dict
+from blarm_jax.typed_config import from_config, to_dict
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "experiments" / "configs"

@@ -26,14 +26,14 @@ def main(argv):
   logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
   from blarm_jax.errors import UserError
   from blarm_jax.train import parallel
-  from blarm_jax.train.typed_config import ConfigError
+  from blarm_jax.typed_config import ConfigError
 
   if _CONFIG.value is None or not _WORKDIR.value:
     print("error: --config and --workdir are required", file=sys.stderr)
     sys.exit(2)
   try:
     from blarm_jax.train.config import TrainConfig
-    from blarm_jax.train.typed_config import from_config
+    from blarm_jax.typed_config import from_config
     cfg = from_config(TrainConfig, _CONFIG.value)
   except ConfigError as e:
     print(f"error: {flags.FLAGS['config'].config_filename}: {e}", file=sys.stderr)

@@ -6,7 +6,7 @@ import ml_collections
 
 from blarm_jax.system import SystemConfig
 from blarm_jax.train.config import DataConfig, LossConfig, OptimConfig, TrainConfig
-from blarm_jax.train.typed_config import to_dict
+from blarm_jax.typed_config import to_dict
 
 
 def base_config() -> ml_collections.ConfigDict:

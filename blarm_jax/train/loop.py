@@ -30,7 +30,7 @@ from blarm_jax.train.checkpoint import Checkpoints, abstract_like
 from blarm_jax.train.config import TrainConfig
 from blarm_jax.train.state import TrainState, make_optimizer, new_state
 from blarm_jax.train.step import eval_step, model_inputs, train_step
-from blarm_jax.train.typed_config import to_dict
+from blarm_jax.typed_config import to_dict
 
 
 class NonFiniteLoss(RuntimeError):

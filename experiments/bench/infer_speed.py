@@ -48,7 +48,7 @@ from blarm_jax.runner import Runner
 from blarm_jax.system import SystemConfig, build_system
 from blarm_jax.train.config import TrainConfig
 from blarm_jax.train.defaults import demo_config
-from blarm_jax.train.typed_config import from_config
+from blarm_jax.typed_config import from_config
 
 RESULTS = pathlib.Path(__file__).resolve().parents[1] / "results" / "infer_speed.json"
 FRAMES = 16

@@ -112,7 +112,7 @@ def matmul_peak(size: int, repeats: int) -> dict[str, Any]:
 def demo_system_config() -> SystemConfig:
   from blarm_jax.train.config import TrainConfig
   from blarm_jax.train.defaults import demo_config
-  from blarm_jax.train.typed_config import from_config
+  from blarm_jax.typed_config import from_config
   cfg = demo_config()
   cfg.data.train_dir = "unused"
   return from_config(TrainConfig, cfg).system

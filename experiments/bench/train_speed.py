@@ -39,7 +39,7 @@ from blarm_jax.train import loop, parallel
 from blarm_jax.train.config import TrainConfig
 from blarm_jax.train.defaults import demo_config, paper_config
 from blarm_jax.train.state import make_optimizer
-from blarm_jax.train.typed_config import from_config, to_dict
+from blarm_jax.typed_config import from_config, to_dict
 
 RESULTS = pathlib.Path(__file__).resolve().parents[1] / "results" / "train_speed.json"
 FRAMES = 16

@@ -24,7 +24,7 @@ from blarm_jax.model.config import ModelConfig
 from blarm_jax.model_io import save_bundle
 from blarm_jax.runner import SAMPLE_SEED
 from blarm_jax.system import SystemConfig, build_system
-from blarm_jax.train.typed_config import to_dict
+from blarm_jax.typed_config import to_dict
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SCORE_FLAGS = ["--points", "3000", "--icp-points", "256", "--icp-iters", "20", "--queries", "1000"]

@@ -20,7 +20,7 @@ def main():
   import trainutil
   from blarm_jax.train.config import TrainConfig
   from blarm_jax.train.loop import train
-  from blarm_jax.train.typed_config import from_config
+  from blarm_jax.typed_config import from_config
 
   cfg = trainutil.tiny_config(data_dir, steps=steps)
   cfg.checkpoint_every = every

@@ -13,7 +13,7 @@ from blarm_jax.system import build_system
 from blarm_jax.train import loop, parallel
 from blarm_jax.train.config import TrainConfig
 from blarm_jax.train.step import eval_step
-from blarm_jax.train.typed_config import from_config
+from blarm_jax.typed_config import from_config
 
 
 def _brute_chamfer(a_Nx3: np.ndarray, b_Mx3: np.ndarray) -> float:

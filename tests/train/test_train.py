@@ -21,7 +21,7 @@ from blarm_jax.system import build_system
 from blarm_jax.train import loop, parallel, step
 from blarm_jax.train.config import TrainConfig
 from blarm_jax.train.state import make_optimizer
-from blarm_jax.train.typed_config import ConfigError, from_config
+from blarm_jax.typed_config import ConfigError, from_config
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(os.path.dirname(HERE))
