@@ -14,7 +14,9 @@ are all the same (or a file without animation) is skipped and listed. Every wind
     window's view),
   * given to the methods: `static` (the first frame repeated), `oracle` (`eval.oracle`: J rigid components and
     softmax weights fitted to the ground-truth vertices, the representation's upper bound), `model` (a model
-    bundle, default the bundled one) and `offsets` (a per-vertex-offset model, when given),
+    bundle, default the bundled one), `offsets` (a per-vertex-offset model, when given) and, with `fit`, the
+    fitting stage's methods (`eval.fit_methods`: `model+fit`, `model+fit known camera`, `static+fit`,
+    `global oracle`; their videos are rendered at `FIT_VIDEO_SIZE` with masks),
   * scored in the source's own coordinates: each prediction is mapped back from the unit box, the ground truth is
     the tracked surface (`metrics.surfaces_from_mesh`, `num_samples` points) of the window, and
     `metrics.score_sequence` gives both conventions. The mean vertex L2 error is taken in the unit box of the
@@ -24,8 +26,9 @@ The results go to `<results_dir>/<name>.json` and `<name>.md` (written whole or 
 
 The benchmark set: every animated asset of the shared glTF folder (the first 16-frame window of each clip, sampled
 at 24 fps; clips without animation or without motion in the window are skipped and listed) plus the synthetic
-test split, seeds from `SYNTHETIC_TEST_SEED` (training uses 0..3999 and 1000000..1000063). Any animated mesh saved
-as a sequence `.npz` joins it by being named in `--inputs`:
+test split, seeds from `SYNTHETIC_TEST_SEED` (disjoint from the bundled model's data: training seeds 0..11999,
+evaluation seeds 1000000..1000063). Any animated mesh saved as a sequence `.npz` joins it by being named in
+`--inputs`:
   python -m blarm_jax.eval run --inputs ../shared/data/gltf --synthetic 16 --name bench
 """
 
@@ -63,7 +66,7 @@ from blarm_jax.model_io import DEFAULT_VIEWS, training_views
 from blarm_jax.render.renderer import Renderer
 from blarm_jax.runner import Runner
 
-SYNTHETIC_TEST_SEED = 2_000_000  # training uses seeds 0..3999 and 1000000..1000063 (its eval split)
+SYNTHETIC_TEST_SEED = 2_000_000  # the bundled model's data: training seeds 0..11999, evaluation 1000000..1000063
 FIT_VIDEO_SIZE = fit_methods.VIDEO_SIZE
 GT_SEED = 0  # ground-truth surface samples (the prediction's are the protocol's seed)
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply")

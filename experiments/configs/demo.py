@@ -16,28 +16,31 @@ Train (resumes automatically from the workdir's latest checkpoint):
 
   make train CONFIG=experiments/configs/demo.py WORKDIR=workdirs/demo
 
-The bundled model is this run (2,400 steps, one cosine schedule, about 40 minutes) continued in three more
-resumed runs, each a warm restart in a copy of the previous workdir. The second runs to step 6,000 under a 6,000-step
-cosine schedule (its learning rate is that schedule's at step 2,400, 6.7e-4, decaying to 1e-5 at step 6,000):
+That run is 2,400 steps under one cosine schedule, about 40 minutes. The bundled model is four runs, each resuming
+a copy of the previous workdir under a new cosine schedule (a warm restart: from the resumed step the learning
+rate is the new schedule's):
 
-  cp -r workdirs/demo workdirs/demo_long
-  .venv/bin/python -m blarm_jax.train --config experiments/configs/demo.py --workdir workdirs/demo_long \
-      --config.steps=6000 --config.eval_every=200 --config.checkpoint_every=200
+  1. the run above, 2,400 steps on `data/demo`;
+  2. to step 6,000 under a 6,000-step schedule (learning rate 6.7e-4 at step 2,400, decaying to 1e-5):
 
-The third and fourth train on 12,000 objects: the same data command with `--out data/demo_12k --synthetic 12000`.
-It makes seeds 0-11999, a superset of the first 4,000. Both runs keep the 64 held-out objects of `data/demo` for
-the periodic evaluation. The third runs under a 20,000-step schedule and was stopped at step 10,101. The fourth
-resumes it under a 16,000-step schedule (its learning rate drops from 5.0e-4 to that schedule's 3.1e-4 at the
-restart) and runs to step 16,000, about 2 hours for the two:
+       cp -r workdirs/demo workdirs/demo_long
+       .venv/bin/python -m blarm_jax.train --config experiments/configs/demo.py --workdir workdirs/demo_long \
+           --config.steps=6000 --config.eval_every=200 --config.checkpoint_every=200
 
-  cp -r workdirs/demo_long workdirs/demo_more
-  .venv/bin/python -m blarm_jax.train --config experiments/configs/demo.py --workdir workdirs/demo_more \
-      --config.data.train_dir=data/demo_12k --config.data.eval_dir=data/demo --config.steps=20000 \
-      --config.eval_every=250 --config.checkpoint_every=250    # stopped at step 10,101
-  (the same command with --config.steps=16000)
+  3. on 12,000 objects (the data command above with `--out data/demo_12k --synthetic 12000`: seeds 0-11999, a
+     superset of the first 4,000), still evaluated on the 64 held-out objects of `data/demo`, under a 20,000-step
+     schedule, stopped at step 10,101:
 
-The bundle's `config.json` records these commands as they were run, with the folder names used then
-(data/demo_front, data/demo_front12k, workdirs/front_fd, front_long, front_more).
+       cp -r workdirs/demo_long workdirs/demo_more
+       .venv/bin/python -m blarm_jax.train --config experiments/configs/demo.py --workdir workdirs/demo_more \
+           --config.data.train_dir=data/demo_12k --config.data.eval_dir=data/demo --config.steps=20000 \
+           --config.eval_every=250 --config.checkpoint_every=250
+
+  4. the same command with `--config.steps=16000`, to step 16,000 (learning rate 5.0e-4 before the restart,
+     3.1e-4 after); runs 3 and 4 take about 2 hours together.
+
+The bundle's `config.json` holds these commands with other folder names (data/demo_front, data/demo_front12k,
+workdirs/front_fd, front_long, front_more).
 
 A run of a few minutes: `--config=experiments/configs/demo.py:quick`.
 """
