@@ -35,13 +35,14 @@ Encoding runs data-parallel over the local devices (the batch is rounded up to a
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence as Seq  # Seq: a sequence type (`Sequence` is the data class)
 import dataclasses
 import functools
 import hashlib
 import json
 import os
 import sys
-from typing import Any, Iterator, Sequence as Seq
+from typing import Any, Iterator
 
 from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
 import jax

@@ -20,13 +20,14 @@ on its way to examples) is reported and skipped whole; the others are written.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence as Seq  # Seq: a sequence type (`Sequence` is the data class)
 import dataclasses
 import hashlib
 import json
 import multiprocessing
 import os
 import sys
-from typing import Iterator, Sequence as Seq
+from typing import Iterator
 
 from array_record.python.array_record_module import ArrayRecordWriter
 import numpy as np

@@ -13,12 +13,12 @@ shrinks everything for smoke tests (its numbers mean little).
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 import dataclasses
 import json
 import os
 import shlex
 import sys
-from typing import Sequence as Seq
 
 from blarm_jax.errors import UserError, run_cli
 from blarm_jax.eval import benchmark, metrics
@@ -98,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
   return p
 
 
-def main(argv: Seq[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
   argv = list(sys.argv[1:] if argv is None else argv)
   args = build_parser().parse_args(argv)
 

@@ -34,6 +34,7 @@ evaluation seeds 1000000..1000063). Any animated mesh saved as a sequence `.npz`
 
 from __future__ import annotations
 
+from collections.abc import Sequence as Seq  # Seq: a sequence type (`Sequence` is the data class)
 import dataclasses
 import datetime
 import functools
@@ -44,7 +45,7 @@ import platform
 import re
 import sys
 import time
-from typing import Any, Callable, Sequence as Seq
+from typing import Any, Callable
 import warnings
 import zlib
 

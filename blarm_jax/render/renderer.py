@@ -28,10 +28,10 @@ Image formation (camera conventions in `render/camera.py`):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 import dataclasses
 import os
 import threading
-from typing import Sequence as SequenceType
 
 import numpy as np
 
@@ -430,7 +430,7 @@ def _render_sequence(renderer: Renderer, verts_TxVx3, faces_Fx3, cameras, *, wid
   return (frames, masks, depths) if return_depth else (frames, masks)
 
 
-def render_sequence(verts_TxVx3, faces_Fx3, cameras: Camera | SequenceType[Camera], *, width: int = 256,
+def render_sequence(verts_TxVx3, faces_Fx3, cameras: Camera | Sequence[Camera], *, width: int = 256,
                     height: int | None = None, vertex_colors=None, uv=None, texture=None,
                     color=(0.7, 0.7, 0.7), background=(1.0, 1.0, 1.0), ambient: float = 0.35,
                     diffuse: float = 0.65, light_dir=None, shading: str = "smooth", samples: int = 4,
