@@ -145,6 +145,20 @@ def window_starts(num_frames: int, max_frames: int) -> list[int]:
   return [w * stride for w in range(-(-(num_frames - 1) // stride))]
 
 
+def strided_window_starts(num_frames: int, window: int, stride: int, *, first_frame: int = 0,
+                          max_windows: int | None = None) -> list[int]:
+  """Starts of whole `window`-frame cuts every `stride` frames from `first_frame`, at most `max_windows` of them.
+
+  The cuts of a dataset or a benchmark, unlike `window_starts` (the model's windows, which share a frame so that
+  their motions compose). From frame 0, a sequence no longer than a window gives one window (padded by its user:
+  `pad_frames`); from a later frame only whole windows count, so a short sequence gives none.
+  """
+  if first_frame == 0 and num_frames <= window:
+    return [0]
+  starts = list(range(first_frame, num_frames - window + 1, stride))
+  return starts if max_windows is None else starts[:max_windows]
+
+
 def pad_frames(frames_Tx: np.ndarray, length: int) -> np.ndarray:
   """The frames, then the last one repeated up to `length` frames (unchanged when already that long)."""
   frames_Tx = np.asarray(frames_Tx)

@@ -73,3 +73,10 @@ def test_pad_frames_holds_the_last_frame():
   frames = np.arange(6).reshape(3, 2)
   np.testing.assert_array_equal(geometry.pad_frames(frames, 5), [[0, 1], [2, 3], [4, 5], [4, 5], [4, 5]])
   assert geometry.pad_frames(frames, 2) is frames or np.array_equal(geometry.pad_frames(frames, 2), frames)
+
+
+def test_strided_window_starts_cut_whole_windows():
+  assert geometry.strided_window_starts(20, 4, 3, max_windows=3) == [0, 3, 6]
+  assert geometry.strided_window_starts(3, 4, 3) == [0]  # from frame 0 a short sequence is one (padded) window
+  assert geometry.strided_window_starts(8, 4, 3, first_frame=5) == []  # from a later frame only whole windows
+  assert geometry.strided_window_starts(16, 4, 4) == [0, 4, 8, 12]

@@ -36,6 +36,7 @@ from tqdm import tqdm
 from blarm_jax.data import pipeline, synthetic
 from blarm_jax.data.sequence import Sequence, load_sequence
 from blarm_jax.errors import UserError, run_cli
+from blarm_jax.geometry import pad_frames, strided_window_starts
 from blarm_jax.io import atomic, gltf, mesh
 from blarm_jax.render import camera as cam, renderer as render_mod
 
@@ -114,17 +115,15 @@ def load_item(item: Item, cfg: PrepareConfig) -> list[Sequence]:
 def window_starts(num_frames: int, cfg: PrepareConfig) -> list[int]:
   """Window starts at the stride from `cfg.first_frame`. From frame 0, a sequence shorter than a window is padded
   by holding its last frame; from a later frame, only whole windows are cut (a short sequence gives none)."""
-  if cfg.first_frame == 0 and num_frames <= cfg.num_frames:
-    return [0]
-  starts = list(range(cfg.first_frame, num_frames - cfg.num_frames + 1, cfg.stride))
-  return starts[:cfg.max_windows_per_sequence]
+  return strided_window_starts(num_frames, cfg.num_frames, cfg.stride, first_frame=cfg.first_frame,
+                               max_windows=cfg.max_windows_per_sequence)
 
 
-def _pad_frames(seq: Sequence, length: int) -> Sequence:
+def pad_window(seq: Sequence, length: int) -> Sequence:
+  """The sequence with its last frame held up to `length` frames (itself when already that long)."""
   if seq.num_frames >= length:
     return seq
-  tail = np.repeat(seq.vertices[-1:], length - seq.num_frames, axis=0)
-  return dataclasses.replace(seq, vertices=np.concatenate([seq.vertices, tail]))
+  return dataclasses.replace(seq, vertices=pad_frames(seq.vertices, length))
 
 
 def make_example(seq: Sequence, cfg: PrepareConfig, rng: np.random.Generator, renderer) -> dict[str, np.ndarray]:
@@ -159,7 +158,7 @@ def make_example(seq: Sequence, cfg: PrepareConfig, rng: np.random.Generator, re
 def examples_of_item(item: Item, cfg: PrepareConfig, item_index: int, renderer) -> Iterator[dict[str, np.ndarray]]:
   for clip_index, seq in enumerate(load_item(item, cfg)):
     for start in window_starts(seq.num_frames, cfg):
-      window = _pad_frames(seq.window(start, cfg.num_frames), cfg.num_frames)
+      window = pad_window(seq.window(start, cfg.num_frames), cfg.num_frames)
       for view in range(cfg.views_per_window):
         # The first view's stream is the one a single view has always drawn.
         rng = np.random.default_rng([cfg.seed, item_index, clip_index, start] + ([view] if view else []))

@@ -55,12 +55,12 @@ import trimesh
 
 from blarm_jax import model_io
 from blarm_jax.data import synthetic as synth
-from blarm_jax.data.prepare import PrepareConfig, discover, make_example
+from blarm_jax.data.prepare import PrepareConfig, discover, make_example, pad_window
 from blarm_jax.data.sequence import Sequence, load_sequence
 from blarm_jax.errors import UserError
 from blarm_jax.eval import fit_methods, metrics
 from blarm_jax.eval.oracle import OracleConfig, fit_oracle
-from blarm_jax.geometry import unit_box_transform
+from blarm_jax.geometry import strided_window_starts, unit_box_transform
 from blarm_jax.io import atomic, gltf
 from blarm_jax.io.video import write_mp4
 from blarm_jax.model_io import DEFAULT_VIEWS, training_views
@@ -198,11 +198,6 @@ def _uid(*parts: Any) -> str:
   return re.sub(r"[^A-Za-z0-9_.-]+", "_", ".".join(str(p) for p in parts if p is not None and p != ""))
 
 
-def _pad(seq: Sequence, length: int) -> Sequence:
-  tail = np.repeat(seq.vertices[-1:], length - seq.num_frames, axis=0)
-  return dataclasses.replace(seq, vertices=np.concatenate([seq.vertices, tail]))
-
-
 def distinct_frames(verts_TxVx3: np.ndarray) -> int:
   """How many frames differ from frame 0 (plus frame 0 itself), measured in frame 0's unit box."""
   _, scale = _unit_box(verts_TxVx3[0])
@@ -219,19 +214,17 @@ def windows_of(seq: Sequence, source: str, clip: str | None, num_frames: int, al
                max_windows: int) -> tuple[list[Window], list[dict[str, str]]]:
   """The benchmark windows of one sequence and the ones skipped (with the reason)."""
   label = source if clip is None else f"{source} [{clip}]"
-  if seq.num_frames < num_frames:
-    starts = [0]
-  elif all_windows:
-    starts = list(range(0, seq.num_frames - num_frames + 1, num_frames))[:max_windows]
-  else:
-    starts = [0]
+  # Whole windows side by side (stride = window), as a dataset is cut; not `geometry.window_starts`, whose windows
+  # share a frame so that the model's motions compose over a whole video.
+  starts = (strided_window_starts(seq.num_frames, num_frames, num_frames, max_windows=max_windows) if all_windows
+            else [0])
   base = os.path.splitext(os.path.basename(source))[0] if not source.startswith("synthetic:") else seq.name
   windows, skipped = [], []
   for start in starts:
     win = seq.window(start, num_frames)
     padded = num_frames - win.num_frames
     if padded:
-      win = _pad(win, num_frames)
+      win = pad_window(win, num_frames)
     uid = _uid(base, clip, f"{start:04d}" if all_windows else None)
     if distinct_frames(win.vertices) < 2:
       skipped.append({"input": f"{label} @ {start}", "reason": "fewer than 2 distinct frames"})
