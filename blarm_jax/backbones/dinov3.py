@@ -29,6 +29,7 @@ from flax import traverse_util
 import jax
 import jax.numpy as jnp
 import numpy as np
+from safetensors.numpy import load_file
 
 from blarm_jax.backbones.video import VideoFeatures
 from blarm_jax.errors import UserError
@@ -317,8 +318,6 @@ def _to_flax(array: np.ndarray, kind: str) -> np.ndarray:
 
 
 def _read_state_dict(folder: pathlib.Path) -> tuple[dict[str, np.ndarray], pathlib.Path]:
-  from safetensors.numpy import load_file  # pylint: disable=g-import-not-at-top
-
   single, index = folder / _WEIGHTS_NAME, folder / _WEIGHTS_INDEX_NAME
   if single.is_file():
     files = [single]

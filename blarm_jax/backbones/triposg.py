@@ -41,6 +41,7 @@ from flax import traverse_util
 import jax
 import jax.numpy as jnp
 import numpy as np
+from safetensors import safe_open
 
 from blarm_jax.backbones.sampling import farthest_point_sampling
 from blarm_jax.errors import UserError
@@ -283,8 +284,6 @@ def load_triposg_encoder(folder: str | os.PathLike, dtype: Any = jnp.float32
     UserError: a missing file, a config of another model, or a missing, unexpected or mis-shaped encoder weight
       (the message names the file and the key).
   """
-  from safetensors import safe_open  # pylint: disable=g-import-not-at-top
-
   folder = pathlib.Path(folder)
   if not folder.is_dir():
     raise UserError("not a folder", folder)

@@ -254,7 +254,7 @@ def make_dataset(
     raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the {process_count} processes")
   if not 0 <= process_index < process_count:
     raise ValueError(f"process_index {process_index} is not in [0, {process_count})")
-  import grain  # noqa: PLC0415
+  import grain  # noqa: PLC0415  (pulls in jax: see the TYPE_CHECKING import at the top)
   paths, labels_somewhere = _sources(data_dir, split)
   source = grain.sources.ArrayRecordDataSource(paths)
   stream = grain.MapDataset.source(source)
@@ -279,7 +279,7 @@ def make_iterator(data_dir, cfg: PipelineConfig, **kwargs) -> Iterator[dict[str,
 
 def load_split(data_dir: str | os.PathLike, split: str, limit: int | None = None) -> list[dict[str, np.ndarray]]:
   """All examples of a (small) split in stored order, e.g. the held-out split for periodic evaluation."""
-  import grain  # noqa: PLC0415
+  import grain  # noqa: PLC0415  (pulls in jax: see the TYPE_CHECKING import at the top)
   paths, labels_somewhere = _sources(data_dir, split)
   source = grain.sources.ArrayRecordDataSource(paths)
   n = len(source) if limit is None else min(limit, len(source))

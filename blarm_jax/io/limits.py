@@ -25,9 +25,13 @@ matters to them.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from typing import Any
+import warnings
+
+import PIL.Image
 
 from blarm_jax.errors import UserError
 
@@ -92,11 +96,6 @@ def read_json_file(path: str | os.PathLike, what: str = "JSON") -> Any:
 
 def check_image_size(data: bytes, what: str, path: str | os.PathLike | None) -> None:
   """Refuses an encoded image whose header declares more than `MAX_IMAGE_PIXELS` pixels (read without decoding)."""
-  import io
-  import warnings
-
-  import PIL.Image
-
   size = None
   try:
     with warnings.catch_warnings():

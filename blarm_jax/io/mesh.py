@@ -83,7 +83,7 @@ def _check_ply_header(path: str, size: int) -> None:
 
 
 def _load_with_trimesh(path: str) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-  import trimesh
+  import trimesh  # over a second to import; only OBJ and PLY files need it
 
   size = os.path.getsize(path)
   if size > limits.MAX_MESH_BYTES:

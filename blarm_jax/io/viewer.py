@@ -17,6 +17,7 @@ that step.
 
 from __future__ import annotations
 
+import argparse
 import base64
 import gzip
 import html
@@ -29,7 +30,7 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-from blarm_jax.errors import UserError
+from blarm_jax.errors import UserError, run_cli
 from blarm_jax.io import atomic
 
 VIEWER_NAME = "viewer.html"
@@ -218,8 +219,6 @@ def write_viewer(folder: str, frames_TxHxWx3: np.ndarray, weights_VxK: np.ndarra
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-  import argparse
-
   p = argparse.ArgumentParser(prog="python -m blarm_jax.io.viewer",
                               description="Copies three.js from its npm package into the package's assets, where "
                                           "the viewer page takes it from.")
@@ -231,6 +230,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-  from blarm_jax.errors import run_cli
-
   run_cli(main)

@@ -9,8 +9,11 @@ from __future__ import annotations
 import os
 import sys
 
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
+
+from blarm_jax.errors import UserError
+from blarm_jax.typed_config import ConfigError, from_config
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "experiment config file (experiments/configs/*.py)",
                                           lock_config=True)
@@ -22,18 +25,16 @@ _PROCESS_ID = flags.DEFINE_integer("process_id", None, "multi-host: this process
 
 def main(argv):
   del argv
-  from absl import logging
   logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
-  from blarm_jax.errors import UserError
-  from blarm_jax.train import parallel
-  from blarm_jax.typed_config import ConfigError
-
   if _CONFIG.value is None or not _WORKDIR.value:
     print("error: --config and --workdir are required", file=sys.stderr)
     sys.exit(2)
+  # JAX and the training code are imported once the command line is checked, so that a missing flag fails at
+  # once; `loop` only after the distributed runtime is up, so that nothing it imports can start a JAX backend
+  # before `jax.distributed.initialize`.
+  from blarm_jax.train import parallel
+  from blarm_jax.train.config import TrainConfig
   try:
-    from blarm_jax.train.config import TrainConfig
-    from blarm_jax.typed_config import from_config
     cfg = from_config(TrainConfig, _CONFIG.value)
   except ConfigError as e:
     print(f"error: {flags.FLAGS['config'].config_filename}: {e}", file=sys.stderr)

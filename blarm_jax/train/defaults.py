@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ml_collections
 
+from blarm_jax.model.config import ModelConfig
 from blarm_jax.system import SystemConfig
 from blarm_jax.train.config import DataConfig, LossConfig, OptimConfig, TrainConfig
 from blarm_jax.typed_config import to_dict
@@ -86,8 +87,6 @@ def paper_config(arg: str = "") -> ml_collections.ConfigDict:
   `arg`, comma-separated: "" trains on cached features (`python -m blarm_jax.features`) in data/paper_features;
   "online" runs the frozen encoders inside the step on the frames of data/paper; "quick" makes it a 20-step run.
   """
-  from blarm_jax.model.config import ModelConfig  # pylint: disable=g-import-not-at-top
-
   flags = {a.strip() for a in arg.split(",") if a.strip()}
   unknown = flags - {"online", "quick"}
   if unknown:

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from blarm_jax.data import pipeline
+from blarm_jax.eval import metrics as eval_metrics
 from blarm_jax.io import atomic
 from blarm_jax.system import build_system
 from blarm_jax.train import encoders, parallel
@@ -68,7 +69,7 @@ class MetricsWriter:
     if not self.enabled:
       return
     self.jsonl = open(os.path.join(workdir, "metrics.jsonl"), "a")
-    from tensorboardX import SummaryWriter
+    from tensorboardX import SummaryWriter  # seconds to import; only process 0 writes TensorBoard files
     self.tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
 
   def write(self, step: int, split: str, metrics: dict[str, float]) -> None:
@@ -170,15 +171,13 @@ def chamfer_scores(pred_TxNx3: np.ndarray, gt_TxNx3: np.ndarray) -> dict[str, fl
   nearest-neighbour correspondences (CD-Motion without its alignment), `cd_motion_static` the same for the first
   frame held still: the static-mesh baseline that a model must beat.
   """
-  from blarm_jax.eval import metrics
-
   pred = np.asarray(pred_TxNx3, np.float64)
   gt = np.asarray(gt_TxNx3, np.float64)
   static = np.broadcast_to(gt[:1], gt.shape)
   return {
-      "chamfer": float(np.mean([metrics.chamfer(p, g, num_queries=0) for p, g in zip(pred, gt)])),
-      "cd_motion": metrics.motion_chamfer(pred, gt),
-      "cd_motion_static": metrics.motion_chamfer(static, gt),
+      "chamfer": float(np.mean([eval_metrics.chamfer(p, g, num_queries=0) for p, g in zip(pred, gt)])),
+      "cd_motion": eval_metrics.motion_chamfer(pred, gt),
+      "cd_motion_static": eval_metrics.motion_chamfer(static, gt),
   }
 
 
