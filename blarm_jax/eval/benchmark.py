@@ -14,7 +14,9 @@ are all the same (or a file without animation) is skipped and listed. Every wind
     window's view),
   * given to the methods: `static` (the first frame repeated), `oracle` (`eval.oracle`: J rigid components and
     softmax weights fitted to the ground-truth vertices, the representation's upper bound), `model` (a model
-    bundle, default the bundled one) and `offsets` (a per-vertex-offset model, when given),
+    bundle, default the bundled one), `offsets` (a per-vertex-offset model, when given) and, with `fit`, the
+    fitting stage's methods (`eval.fit_methods`: `model+fit`, `model+fit known camera`, `static+fit`,
+    `global oracle`; their videos are rendered at `FIT_VIDEO_SIZE` with masks),
   * scored in the source's own coordinates: each prediction is mapped back from the unit box, the ground truth is
     the tracked surface (`metrics.surfaces_from_mesh`, `num_samples` points) of the window, and
     `metrics.score_sequence` gives both conventions. The mean vertex L2 error is taken in the unit box of the
@@ -24,13 +26,15 @@ The results go to `<results_dir>/<name>.json` and `<name>.md` (written whole or 
 
 The benchmark set: every animated asset of the shared glTF folder (the first 16-frame window of each clip, sampled
 at 24 fps; clips without animation or without motion in the window are skipped and listed) plus the synthetic
-test split, seeds from `SYNTHETIC_TEST_SEED` (training uses 0..3999 and 1000000..1000063). Any animated mesh saved
-as a sequence `.npz` joins it by being named in `--inputs`:
+test split, seeds from `SYNTHETIC_TEST_SEED` (disjoint from the bundled model's data: training seeds 0..11999,
+evaluation seeds 1000000..1000063). Any animated mesh saved as a sequence `.npz` joins it by being named in
+`--inputs`:
   python -m blarm_jax.eval run --inputs ../shared/data/gltf --synthetic 16 --name bench
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence as Seq  # Seq: a sequence type (`Sequence` is the data class)
 import dataclasses
 import datetime
 import functools
@@ -41,7 +45,7 @@ import platform
 import re
 import sys
 import time
-from typing import Any, Callable, Sequence as Seq
+from typing import Any, Callable
 import warnings
 import zlib
 
@@ -51,19 +55,19 @@ import trimesh
 
 from blarm_jax import model_io
 from blarm_jax.data import synthetic as synth
-from blarm_jax.data.prepare import PrepareConfig, discover, make_example
+from blarm_jax.data.prepare import PrepareConfig, discover, make_example, pad_window
 from blarm_jax.data.sequence import Sequence, load_sequence
 from blarm_jax.errors import UserError
 from blarm_jax.eval import fit_methods, metrics
 from blarm_jax.eval.oracle import OracleConfig, fit_oracle
-from blarm_jax.geometry import unit_box_transform
+from blarm_jax.geometry import strided_window_starts, unit_box_transform
 from blarm_jax.io import atomic, gltf
 from blarm_jax.io.video import write_mp4
 from blarm_jax.model_io import DEFAULT_VIEWS, training_views
 from blarm_jax.render.renderer import Renderer
 from blarm_jax.runner import Runner
 
-SYNTHETIC_TEST_SEED = 2_000_000  # training uses seeds 0..3999 and 1000000..1000063 (its eval split)
+SYNTHETIC_TEST_SEED = 2_000_000  # the bundled model's data: training seeds 0..11999, evaluation 1000000..1000063
 FIT_VIDEO_SIZE = fit_methods.VIDEO_SIZE
 GT_SEED = 0  # ground-truth surface samples (the prediction's are the protocol's seed)
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply")
@@ -194,11 +198,6 @@ def _uid(*parts: Any) -> str:
   return re.sub(r"[^A-Za-z0-9_.-]+", "_", ".".join(str(p) for p in parts if p is not None and p != ""))
 
 
-def _pad(seq: Sequence, length: int) -> Sequence:
-  tail = np.repeat(seq.vertices[-1:], length - seq.num_frames, axis=0)
-  return dataclasses.replace(seq, vertices=np.concatenate([seq.vertices, tail]))
-
-
 def distinct_frames(verts_TxVx3: np.ndarray) -> int:
   """How many frames differ from frame 0 (plus frame 0 itself), measured in frame 0's unit box."""
   _, scale = _unit_box(verts_TxVx3[0])
@@ -215,19 +214,17 @@ def windows_of(seq: Sequence, source: str, clip: str | None, num_frames: int, al
                max_windows: int) -> tuple[list[Window], list[dict[str, str]]]:
   """The benchmark windows of one sequence and the ones skipped (with the reason)."""
   label = source if clip is None else f"{source} [{clip}]"
-  if seq.num_frames < num_frames:
-    starts = [0]
-  elif all_windows:
-    starts = list(range(0, seq.num_frames - num_frames + 1, num_frames))[:max_windows]
-  else:
-    starts = [0]
+  # Whole windows side by side (stride = window), as a dataset is cut; not `geometry.window_starts`, whose windows
+  # share a frame so that the model's motions compose over a whole video.
+  starts = (strided_window_starts(seq.num_frames, num_frames, num_frames, max_windows=max_windows) if all_windows
+            else [0])
   base = os.path.splitext(os.path.basename(source))[0] if not source.startswith("synthetic:") else seq.name
   windows, skipped = [], []
   for start in starts:
     win = seq.window(start, num_frames)
     padded = num_frames - win.num_frames
     if padded:
-      win = _pad(win, num_frames)
+      win = pad_window(win, num_frames)
     uid = _uid(base, clip, f"{start:04d}" if all_windows else None)
     if distinct_frames(win.vertices) < 2:
       skipped.append({"input": f"{label} @ {start}", "reason": "fewer than 2 distinct frames"})

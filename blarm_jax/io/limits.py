@@ -31,6 +31,9 @@ import json
 import os
 import zipfile
 from typing import Any
+import warnings
+
+import PIL.Image
 
 import numpy as np
 
@@ -98,11 +101,6 @@ def read_json_file(path: str | os.PathLike, what: str = "JSON") -> Any:
 
 def check_image_size(data: bytes, what: str, path: str | os.PathLike | None) -> None:
   """Refuses an encoded image whose header declares more than `MAX_IMAGE_PIXELS` pixels (read without decoding)."""
-  import io
-  import warnings
-
-  import PIL.Image
-
   size = None
   try:
     with warnings.catch_warnings():
