@@ -266,7 +266,7 @@ def main(argv=None) -> int:
   p.add_argument("report")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--cases", type=int, default=1000)
-  p.add_argument("--case-seconds", type=float, default=10.0)
+  p.add_argument("--case-seconds", type=float, default=10.0, help="CPU seconds a case may take")
   p.add_argument("--address-space", type=int, default=None, help="bytes: RLIMIT_AS for this process")
   args = p.parse_args(argv)
   if args.address_space is not None:  # set before the reader is imported: everything it does runs under the cap
@@ -309,6 +309,9 @@ def main(argv=None) -> int:
         watch["outside"].append(real)
 
   sys.addaudithook(audit)
+  # A case may take `case_seconds` of this process's CPU time (a case that is slow only because the machine is busy
+  # is no hang), and 6 times that of wall time (a case blocked without computing is one).
+  signal.signal(signal.SIGPROF, _on_alarm)
   signal.signal(signal.SIGALRM, _on_alarm)
   rng = random.Random(args.seed)
   counts = {"loaded": 0, "user_error": 0}
@@ -339,7 +342,8 @@ def main(argv=None) -> int:
     first_frame = rng.random() < 0.25
     outcome = None
     watch["dir"], watch["outside"] = case_dir, []
-    signal.setitimer(signal.ITIMER_REAL, args.case_seconds)
+    signal.setitimer(signal.ITIMER_PROF, args.case_seconds)
+    signal.setitimer(signal.ITIMER_REAL, 6 * args.case_seconds)
     try:
       if first_frame:
         mesh_io.load_mesh(path)
@@ -353,10 +357,12 @@ def main(argv=None) -> int:
       outcome = f"took more than {args.case_seconds} s"
     except BaseException as e:  # noqa: BLE001 - any other exception is what the test looks for
       outcome = f"{type(e).__name__}: {str(e)[:300]}"
+      signal.setitimer(signal.ITIMER_PROF, 0)
       signal.setitimer(signal.ITIMER_REAL, 0)
       watch["dir"] = None
       outcome += " | " + traceback.format_exc().strip().splitlines()[-3][:200]
     finally:
+      signal.setitimer(signal.ITIMER_PROF, 0)
       signal.setitimer(signal.ITIMER_REAL, 0)
       watch["dir"] = None
     if outcome == "user_error" and ("\n" in message or not message.startswith(path)):

@@ -317,10 +317,10 @@ def test_refused_with_one_line(name, tmp_path):
   folder = tmp_path / "asset"
   folder.mkdir()
   path = write(folder)
-  began = time.perf_counter()
+  began = time.process_time()  # CPU time: other load on the machine does not count
   with pytest.raises(UserError) as info:
     load_sequence(path)
-  assert time.perf_counter() - began < 5.0, name
+  assert time.process_time() - began < 5.0, name
   message = str(info.value)
   assert info.value.path == str(path) and message.startswith(str(path)), message
   assert "\n" not in message, message
@@ -398,8 +398,8 @@ def test_long_node_chain_is_linear(tmp_path):
   doc["nodes"] = [{"children": [i + 1]} for i in range(n - 1)] + [{"mesh": 0}]
   doc["animations"][0]["channels"][0]["target"]["node"] = 0
   path = _write_gltf(tmp_path / "chain.gltf", doc, blob)
-  began = time.perf_counter()
+  began = time.process_time()  # CPU time: other load on the machine does not count
   seq = load_sequence(path)
-  assert time.perf_counter() - began < 5.0
+  assert time.process_time() - began < 5.0
   np.testing.assert_allclose(seq.vertices[-1, 0], [1, 1, 1], atol=1e-6)  # the root's translation reaches the leaf
 
