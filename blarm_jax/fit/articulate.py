@@ -26,7 +26,7 @@ import numpy as np
 import optax
 
 from blarm_jax.fit.camera import FitCamera
-from blarm_jax.fit.observe import Observations
+from blarm_jax.fit.observe import Observations, eroded
 from blarm_jax.fit.rigid import RigidTrack
 from blarm_jax.io import mesh as mesh_io
 from blarm_jax.ops import fitting
@@ -69,13 +69,9 @@ def blend(rot_TxKx3x3, trans_TxKx3, weights_VxK, verts_Vx3):
 
 
 def _outline_points(mask_HxW: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
-  m = mask_HxW
-  inner = m.copy()
-  inner[1:] &= m[:-1]
-  inner[:-1] &= m[1:]
-  inner[:, 1:] &= m[:, :-1]
-  inner[:, :-1] &= m[:, 1:]
-  rows, cols = np.nonzero(m & ~inner)
+  """Up to `limit` pixel centres of the mask's outline (mask pixels with a 4-neighbour outside), padded, and their
+  weights (1 for a point, 0 for padding)."""
+  rows, cols = np.nonzero(mask_HxW & ~eroded(mask_HxW))
   if len(rows) > limit:
     keep = np.sort(rng.choice(len(rows), limit, replace=False))
     rows, cols = rows[keep], cols[keep]

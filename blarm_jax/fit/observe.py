@@ -81,6 +81,17 @@ def background_mask(frame_HxWx3: np.ndarray, index: int, source: str | None = No
   return (mask > 0) | (flood[1:-1, 1:-1] == 1)
 
 
+def eroded(mask_HxW: np.ndarray) -> np.ndarray:
+  """The pixels of a boolean mask whose four neighbours are in it too (out-of-image neighbours count as in)."""
+  m = np.asarray(mask_HxW, bool)
+  out = m.copy()
+  out[1:] &= m[:-1]
+  out[:-1] &= m[1:]
+  out[:, 1:] &= m[:, :-1]
+  out[:, :-1] &= m[:, 1:]
+  return out
+
+
 def signed_distance(mask_HxW: np.ndarray) -> np.ndarray:
   """Distance in pixels from each pixel centre to the mask's outline: positive outside, negative inside."""
   inside = np.asarray(mask_HxW, np.uint8)

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from blarm_jax.fit.camera import FitCamera
-from blarm_jax.fit.observe import Observations
+from blarm_jax.fit.observe import Observations, eroded
 from blarm_jax.ops import fitting
 from blarm_jax.ops import projection as proj
 from blarm_jax.render.face_ids import render_face_ids
@@ -85,7 +85,7 @@ def seed_tracks(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   step = max(1, int(round(stride_px)))
   grid = np.zeros_like(mask_HxW)
   grid[step // 2::step, step // 2::step] = True
-  interior = _eroded(face >= 0) & _eroded(mask_HxW)
+  interior = eroded(face >= 0) & eroded(mask_HxW)
   rows, cols = np.nonzero(grid & interior)
   if len(rows) > limit:
     keep = np.sort(rng.choice(len(rows), limit, replace=False))
@@ -94,16 +94,6 @@ def seed_tracks(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   template = frame_HxWx3[rows, cols].astype(np.float32) / 255.0
   return Tracks(face=face[rows, cols], bary=bary[rows, cols], pixels=pixels, template=template,
                 alive=np.ones(len(rows), bool))
-
-
-def _eroded(mask_HxW: np.ndarray) -> np.ndarray:
-  m = mask_HxW
-  out = m.copy()
-  out[1:] &= m[:-1]
-  out[:-1] &= m[1:]
-  out[:, 1:] &= m[:, :-1]
-  out[:, :-1] &= m[:, 1:]
-  return out
 
 
 def advect(tracks: Tracks, flow_HxWx2: np.ndarray, valid_HxW: np.ndarray, grey_from: np.ndarray | None = None,
@@ -153,7 +143,7 @@ def visible(tracks: Tracks, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera
 def outline(face_HxW: np.ndarray, bary_HxWx3: np.ndarray, limit: int, rng: np.random.Generator):
   """(face, bary) of the rendered silhouette's outline pixels (drawn pixels with a 4-neighbour not drawn)."""
   drawn = face_HxW >= 0
-  rows, cols = np.nonzero(drawn & ~_eroded(drawn))
+  rows, cols = np.nonzero(drawn & ~eroded(drawn))
   if len(rows) > limit:
     keep = np.sort(rng.choice(len(rows), limit, replace=False))
     rows, cols = rows[keep], cols[keep]
