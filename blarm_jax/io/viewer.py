@@ -208,7 +208,7 @@ def write_viewer(folder: str, frames_TxHxWx3: np.ndarray, weights_VxK: np.ndarra
                  fit_iou_T: Sequence[float] | None = None, title: str = "") -> str:
   """Writes `folder/viewer.html` (atomically) for the results already in `folder`; returns its name.
 
-  `frames_TxHxWx3` are the input frames the model saw (frame k beside the rig's key k), `weights_VxK` the
+  `frames_TxHxWx3` are the input frames (the model's, or the fit's at its resolution: frame k beside the rig's key k), `weights_VxK` the
   skinning weights of `animated_skinned.glb`'s components in its vertex order and `palette_Kx3` their colours.
   Without `animated_skinned.glb` in `folder` the page shows the video and says what is missing.
   """
