@@ -208,8 +208,9 @@ def write_viewer(folder: str, frames_TxHxWx3: np.ndarray, weights_VxK: np.ndarra
                  fit_iou_T: Sequence[float] | None = None, title: str = "") -> str:
   """Writes `folder/viewer.html` (atomically) for the results already in `folder`; returns its name.
 
-  `frames_TxHxWx3` are the input frames (the model's, or the fit's at its resolution: frame k beside the rig's key k), `weights_VxK` the
-  skinning weights of `animated_skinned.glb`'s components in its vertex order and `palette_Kx3` their colours.
+  `frames_TxHxWx3` are the input frames (the model's, or the fit's at its resolution), frame k beside the rig's
+  key k; `weights_VxK` the skinning weights of `animated_skinned.glb`'s components in its vertex order and
+  `palette_Kx3` their colours.
   Without `animated_skinned.glb` in `folder` the page shows the video and says what is missing.
   """
   data = viewer_data(folder, frames_TxHxWx3, weights_VxK, palette_Kx3, fps=fps, fit_masks_TxHxW=fit_masks_TxHxW,
