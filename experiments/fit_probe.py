@@ -92,7 +92,6 @@ def main(argv=None):
     row["rigid_tracked"] = mean_l2(np.einsum("tij,vj->tvi", track.rotations, rest) + track.translations[:, None], gt)
     row["seconds_observe"], row["seconds_rigid"] = t1 - t0, t2 - t1
     welded = weld.weld(rest, seq.faces)
-    gt_w = welded.verts  # noqa
     gt_welded = np.stack([g[np.unique(welded.inverse, return_index=True)[1]] for g in gt])
     net_w = welded.average(anim.weights).astype(np.float32)
     num_k = net_w.shape[1]

@@ -64,6 +64,9 @@ class Articulation:
 
 
 def blend(rot_TxKx3x3, trans_TxKx3, weights_VxK, verts_Vx3):
+  """World LBS of every frame, moving the vertices by each component and then blending the positions (the
+  order the fit's figures were measured with; `ops.skinning.blend_world` blends the transforms first, which
+  differs in the last float32 bits and, through the optimization, in the third decimal of its result)."""
   moved = jnp.einsum("tkij,vj->tkvi", rot_TxKx3x3, verts_Vx3) + trans_TxKx3[:, :, None, :]
   return jnp.einsum("vk,tkvi->tvi", weights_VxK, moved)
 
@@ -190,9 +193,11 @@ def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: R
 def articulate(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, obs: Observations,
                track: RigidTrack, start_rot_TxKx3x3: np.ndarray, start_trans_TxKx3: np.ndarray,
                start_weights_VxK: np.ndarray, settings: ArticulationSettings = ArticulationSettings(),
-               seed: int = 0) -> Articulation:
-  """Fits components and weights (module docstring) from a start (world transforms per component, weights)."""
-  data, hyper = prepare(verts_Vx3, faces_Fx3, camera, obs, track, settings, seed)
+               seed: int = 0, prepared: tuple[dict, dict] | None = None) -> Articulation:
+  """Fits components and weights (module docstring) from a start (world transforms per component, weights).
+
+  `prepared`: what `prepare` returns for the same arguments, when the caller has it already."""
+  data, hyper = prepare(verts_Vx3, faces_Fx3, camera, obs, track, settings, seed) if prepared is None else prepared
   logits0 = np.log(np.clip(start_weights_VxK, 1e-4, 1.0)).astype(np.float32)
   num_t, num_k = start_rot_TxKx3x3.shape[:2]
   rot, trans, weights, verts_t, first, final, values = _optimize(

@@ -29,6 +29,7 @@ class Observations:
   """Per-frame evidence at the video's resolution (T frames of H x W)."""
 
   frames: np.ndarray  # (T, H, W, 3) uint8
+  grey: np.ndarray  # (T, H, W) uint8, what the flow and the tracks are computed on
   masks: np.ndarray  # (T, H, W) bool, the object
   signed_distance: np.ndarray  # (T, H, W) float32 pixels to the mask outline, positive outside
   flow_forward: np.ndarray  # (T-1, H, W, 2) float32, frame t -> t+1, (dx, dy) pixels
@@ -101,10 +102,14 @@ def signed_distance(mask_HxW: np.ndarray) -> np.ndarray:
   return np.where(inside > 0, 0.5 - inside_dist, outside_dist - 0.5).astype(np.float32)
 
 
-def dense_flow(frames_TxHxWx3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-  """DIS flow between consecutive frames and its forward-backward check: `((T-1,H,W,2), (T-1,H,W) bool)`."""
-  grey = [cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2GRAY) for f in frames_TxHxWx3]
-  num_t, height, width = len(grey), grey[0].shape[0], grey[0].shape[1]
+def grey_frames(frames_TxHxWx3: np.ndarray) -> np.ndarray:
+  return np.stack([cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2GRAY) for f in frames_TxHxWx3])
+
+
+def dense_flow(grey_TxHxW: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """DIS flow between consecutive grey frames and its forward-backward check: `((T-1,H,W,2), (T-1,H,W) bool)`."""
+  grey = grey_TxHxW
+  num_t, height, width = grey.shape
   dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
   forward = np.zeros((max(num_t - 1, 0), height, width, 2), np.float32)
   valid = np.zeros((max(num_t - 1, 0), height, width), bool)
@@ -135,8 +140,9 @@ def observe(frames_TxHxWx3: np.ndarray, masks_TxHxW: np.ndarray | None = None,
     if len(empty):
       raise UserError(f"frame {int(empty[0])}: the object mask is empty", source)
   sdf = np.stack([signed_distance(m) for m in masks])
-  flow, valid = dense_flow(frames)
-  return Observations(frames=frames, masks=masks, signed_distance=sdf, flow_forward=flow, flow_valid=valid)
+  grey = grey_frames(frames)
+  flow, valid = dense_flow(grey)
+  return Observations(frames=frames, grey=grey, masks=masks, signed_distance=sdf, flow_forward=flow, flow_valid=valid)
 
 
 MAX_SIDE = 512  # the fit works on frames whose longer side is at most this many pixels

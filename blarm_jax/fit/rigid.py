@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from blarm_jax.fit.camera import FitCamera
+from blarm_jax.geometry import nearest_rotation
 from blarm_jax.fit.observe import Observations, eroded
 from blarm_jax.ops import fitting
 from blarm_jax.ops import projection as proj
@@ -244,7 +245,6 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   trans = np.zeros(3) if initial is None else np.asarray(initial[1], np.float64)
   rotations, translations = [rot], [trans]
   costs, counts = [0.0], []
-  grey = [cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2GRAY) for f in obs.frames]
   tracks = seed_tracks(posed(rot, trans, verts), faces, camera, obs.frames[0], obs.masks[0],
                        settings.track_stride_px * px, settings.max_tracks, rng)
   initial_count = max(tracks.count, 1)
@@ -255,12 +255,11 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   slot = np.arange(tracks.face.shape[0])
   history = [(slot.copy(), tracks.pixels.copy())]
   for t in range(1, num_t):
-    tracks = advect(tracks, obs.flow_forward[t - 1], obs.flow_valid[t - 1], grey[t - 1], grey[t],
+    tracks = advect(tracks, obs.flow_forward[t - 1], obs.flow_valid[t - 1], obs.grey[t - 1], obs.grey[t],
                     settings.lk_tolerance_px * px)
     image = jnp.asarray(obs.frames[t], jnp.float32) / 255.0
     sdf = jnp.asarray(obs.signed_distance[t])
     cur_rot, cur_trans = rot, trans
-    best = None
     for _ in range(settings.outer_rounds):
       posed_verts = posed(cur_rot, cur_trans, verts)
       face, bary = render_face_ids(posed_verts[None], faces, camera.render_camera(), camera.width, height)
@@ -279,15 +278,12 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
               jnp.asarray(_pad(canon_contour, settings.max_contour)),
               jnp.asarray(_pad(np.ones(len(c_face)), settings.max_contour)),
               sdf, image, view, intrinsics, scales, term_weights, jnp.float32(settings.depth_weight))
-      new_rot, new_trans, cost0, cost = solve_pose(*args, iterations=settings.iterations)
-      if best is None:
-        best = float(cost0)
+      new_rot, new_trans, _, cost = solve_pose(*args, iterations=settings.iterations)
       cur_rot, cur_trans = np.asarray(new_rot, np.float64), np.asarray(new_trans, np.float64)
-      best = float(cost)
     rot, trans = cur_rot, cur_trans
     rotations.append(rot)
     translations.append(trans)
-    costs.append(best)
+    costs.append(float(cost))
     # Tracks hidden at the new pose die; new ones are seeded when too few are left.
     posed_verts = posed(rot, trans, verts)
     face, bary = render_face_ids(posed_verts[None], faces, camera.render_camera(), camera.width, height)
@@ -354,10 +350,5 @@ def refine_camera(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamer
   pose = np.eye(4)
   pose[:3, :3], pose[:3, 3] = rot, trans
   refined = camera.view_4x4 @ pose
-  refined[:3, :3] = _orthonormal(refined[:3, :3])
+  refined[:3, :3] = nearest_rotation(refined[:3, :3])
   return dataclasses.replace(camera, view_4x4=refined)
-
-
-def _orthonormal(rot_3x3: np.ndarray) -> np.ndarray:
-  u, _, vt = np.linalg.svd(rot_3x3)
-  return u @ vt

@@ -26,7 +26,8 @@ import numpy as np
 
 from blarm_jax.errors import UserError
 from blarm_jax.fit import articulate, observe, rigid, weld
-from blarm_jax.fit.camera import MIN_IOU, FitCamera, estimate_camera, resized
+from blarm_jax.fit.camera import MIN_IOU, FitCamera, estimate_camera, resized, silhouette_iou
+from blarm_jax.geometry import blend_world, unit_box_transform, unnormalize_transforms
 from blarm_jax.render.face_ids import render_face_ids
 
 CHOICES = ("static", "model", "rigid", "fitted", "fitted_from_static")
@@ -66,18 +67,9 @@ class FitResult:
 
 
 def to_unit_box(rot, trans, center_3, scale):
-  """x -> R x + t in mesh coordinates as a transform of the unit box x_n = (x - c) s: t_n = s (R c + t - c)."""
+  """x -> R x + t in mesh coordinates as a transform of the unit box x_n = (x - c) s: t_n = s (R c + t - c).
+  The inverse is `geometry.unnormalize_transforms`."""
   return rot, scale * (np.einsum("...ij,j->...i", rot, center_3) + trans - center_3)
-
-
-def from_unit_box(rot, trans, center_3, scale):
-  """The inverse of `to_unit_box`: t = t_n / s + c - R c."""
-  return rot, trans / scale + center_3 - np.einsum("...ij,j->...i", rot, center_3)
-
-
-def blend_world(rot_TxKx3x3, trans_TxKx3, weights_VxK, verts_Vx3):
-  moved = np.einsum("tkij,vj->tkvi", rot_TxKx3x3, verts_Vx3) + trans_TxKx3[:, :, None, :]
-  return np.einsum("vk,tkvi->tvi", weights_VxK, moved)
 
 
 def silhouettes(verts_TxVx3, faces_Fx3, camera: FitCamera) -> np.ndarray:
@@ -112,8 +104,9 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
     clock = now
 
   verts = np.asarray(verts_Vx3, np.float64)
-  lo, hi = verts.min(axis=0), verts.max(axis=0)
-  center, scale = (lo + hi) / 2.0, 1.0 / float(np.max(hi - lo))
+  # The box's centre in float64 (`unit_box_transform` rounds it to float32), its scale as the model's.
+  _, scale = unit_box_transform(verts)
+  center = (verts.min(axis=0) + verts.max(axis=0)) / 2.0
   welded = weld.weld((verts - center) * scale, faces_Fx3)
   rest = welded.verts.astype(np.float64)
   num_t = frames_TxHxWx3.shape[0]
@@ -124,20 +117,15 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   if camera is not None:
     cam_box = resized(camera, width, height, source).to_unit_box(center, scale)
     cam_source = "given"
-    face, _ = render_face_ids(rest[None].astype(np.float32), welded.faces, cam_box.render_camera(), width, height)
-    drawn = face[0] >= 0
-    cam_iou = float((drawn & obs.masks[0]).sum() / max((drawn | obs.masks[0]).sum(), 1))
   else:
     band = views or {}
-    cam_box, cam_iou = estimate_camera(rest, welded.faces, obs.masks[0],
+    cam_box, _ = estimate_camera(rest, welded.faces, obs.masks[0],
                                        azimuth_band=tuple(band.get("azimuth_deg", (0.0, 360.0))),
                                        elevation_band=tuple(band.get("elevation_deg", (-30.0, 60.0))))
     cam_box = rigid.refine_camera(rest, welded.faces, cam_box, obs.masks[0], obs.signed_distance[0],
                                   seed=settings.seed)
-    face, _ = render_face_ids(rest[None].astype(np.float32), welded.faces, cam_box.render_camera(), width, height)
-    drawn = face[0] >= 0
-    cam_iou = float((drawn & obs.masks[0]).sum() / max((drawn | obs.masks[0]).sum(), 1))
     cam_source = "estimated"
+  cam_iou = silhouette_iou(rest, welded.faces, cam_box, obs.masks[0])
   log(f"fit: camera {cam_source}, frame 0 silhouette IoU {cam_iou:.3f}"
       + ("" if cam_iou >= MIN_IOU else f" (below {MIN_IOU}: the camera is doubtful; --camera gives it)"))
   lap("camera")
@@ -160,11 +148,14 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   rigid_trans = np.repeat(track.translations[:, None], num_k, axis=1)
   # Two starts of the articulation: every component on the tracked pose, and no motion at all (the rigid stage can
   # take an articulated object's part motion for a global one, mostly in depth; the image terms then decide).
+  prepared = articulate.prepare(rest.astype(np.float32), welded.faces, cam_box, obs, track, settings.articulation,
+                                seed=settings.seed)
   fits = {}
   for name, (srot, strans) in (("fitted", (rigid_rot, rigid_trans)),
                                ("fitted_from_static", (identity_rot, np.zeros((num_t, num_k, 3))))):
     fits[name] = articulate.articulate(rest.astype(np.float32), welded.faces, cam_box, obs, track, srot, strans,
-                                       net_weights.astype(np.float32), settings.articulation, seed=settings.seed)
+                                       net_weights.astype(np.float32), settings.articulation, seed=settings.seed,
+                                       prepared=prepared)
     if progress is not None:
       progress("articulation", len(fits), 2)
   log(f"fit: articulated {num_k} components over {num_t} frames from two starts "
@@ -177,8 +168,7 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
       "rigid": (rigid_rot, rigid_trans, net_weights),
       **{name: (f.rotations, f.translations, f.weights.astype(np.float64)) for name, f in fits.items()},
   }
-  data, hyper = articulate.prepare(rest.astype(np.float32), welded.faces, cam_box, obs, track, settings.articulation,
-                                   seed=settings.seed)
+  data, hyper = prepared
   terms_of = jax.jit(articulate.data_terms)
   costs, welded_verts = {}, {}
   for name, (rot, trans, w) in candidates.items():
@@ -201,7 +191,7 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   rel_trans = np.einsum("tij,tkj->tki", inv_rot, trans_w - root_trans[:, None])
   all_rot = np.concatenate([root_rot[:, None], rel_rot], axis=1)
   all_trans = np.concatenate([root_trans[:, None], rel_trans], axis=1)
-  out_rot, out_trans = from_unit_box(all_rot, all_trans, center, scale)
+  out_rot, out_trans = unnormalize_transforms(all_rot, all_trans, center, scale)
   weights = welded.gather(weights_w).astype(np.float32)
   out_verts = (welded.gather(welded_verts[choice]) / scale + center).astype(np.float32)
   iou_model = ious(silhouettes(welded_verts["model"], welded.faces, cam_box), obs.masks)

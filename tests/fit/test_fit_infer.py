@@ -17,6 +17,7 @@ from blarm_jax.io import gltf, mesh as mesh_io, video as video_io
 from blarm_jax.io.export import write_morph_glb
 from blarm_jax.render import camera as cam
 from blarm_jax.render import render_sequence
+from blarm_jax.render.face_ids import render_face_ids
 
 NUM_FRAMES = 6
 SIZE = 128
@@ -28,7 +29,7 @@ def fitted(tmp_path_factory, gltf_dir):
   seq = load_sequence(gltf_dir / "Fox.glb", clip="Walk", fps=24.0).window(0, NUM_FRAMES)
   norm = seq.normalized()
   view = cam.orbit(60.0, 15.0, cam.framing_distance(norm.vertices.reshape(-1, 3), 60.0, 15.0, 40.0), fov_deg=40.0)
-  frames, _ = render_sequence(norm.vertices, norm.faces, view, width=SIZE, uv=norm.uv, texture=norm.texture)
+  frames, coverage = render_sequence(norm.vertices, norm.faces, view, width=SIZE, uv=norm.uv, texture=norm.texture)
   video = str(root / "fox.mp4")
   video_io.write_mp4(video, np.asarray(frames), 24.0)
   mesh = str(root / "fox.glb")
@@ -36,7 +37,8 @@ def fitted(tmp_path_factory, gltf_dir):
   out = str(root / "out")
   report = infer.run(mesh, video, out, checkpoint=it.make_tiny_bundle(str(root / "bundle")), fit_steps=10,
                      formats=("skinned", "morph", "frames", "npz"), log=lambda s: None)
-  return {"out": out, "report": report, "rest": seq.vertices[0].astype(np.float64)}
+  return {"out": out, "report": report, "rest": seq.vertices[0].astype(np.float64), "faces": seq.faces,
+          "truth_masks": np.asarray(coverage) > 0.5}
 
 
 def _copy_groups(rest_Vx3: np.ndarray) -> list[np.ndarray]:
@@ -78,6 +80,13 @@ def test_the_report_and_arrays_hold_the_camera_and_the_silhouettes(fitted):
   with open(os.path.join(out, "report.json")) as f:
     assert json.load(f)["fit"]["choice"] == fit["choice"]
   with np.load(os.path.join(out, "animation.npz")) as z:
-    assert z["camera_world_to_camera"].shape == (4, 4) and z["camera_size"].tolist() == [SIZE, SIZE]
-    np.testing.assert_allclose(z["fit_iou"], fit["iou_fitted"], atol=1e-4)
-    assert z["model_vertices"].shape == z["vertices"].shape
+    assert z["camera_size"].tolist() == [SIZE, SIZE] and z["model_vertices"].shape == z["vertices"].shape
+    camera = cam.Camera(z["camera_world_to_camera"].astype(np.float64), fov_deg=float(z["camera_fov_y_deg"]),
+                        near=0.1, far=1e5)  # the Fox is some hundred units across
+    # The exported vertices, drawn by the exported camera (both in the mesh's coordinates), against the render's
+    # own coverage: the IoU the fit reports (against the masks it found in the video) is what they show.
+    face, _ = render_face_ids(z["vertices"], fitted["faces"], camera, SIZE, SIZE)
+    truth = fitted["truth_masks"]
+    iou = (face >= 0) & truth
+    iou = iou.reshape(NUM_FRAMES, -1).sum(1) / ((face >= 0) | truth).reshape(NUM_FRAMES, -1).sum(1)
+    np.testing.assert_allclose(z["fit_iou"], iou, atol=0.05)

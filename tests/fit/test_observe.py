@@ -69,7 +69,7 @@ def test_flow_of_a_shifted_image_is_the_shift():
   base = cv2.GaussianBlur(base, (5, 5), 1.5)
   shifted = np.roll(base, (2, 3), axis=(0, 1))
   frames = np.stack([np.repeat(base[..., None], 3, -1), np.repeat(shifted[..., None], 3, -1)])
-  flow, valid = observe.dense_flow(frames)
+  flow, valid = observe.dense_flow(observe.grey_frames(frames))
   core = (slice(16, 80), slice(16, 80))
   assert valid[0][core].mean() > 0.9
   np.testing.assert_allclose(np.median(flow[0][core][valid[0][core]], axis=0), [3.0, 2.0], atol=0.1)
