@@ -26,7 +26,7 @@ import numpy as np
 import optax
 
 from blarm_jax.fit.camera import FitCamera
-from blarm_jax.fit.observe import Observations, eroded
+from blarm_jax.fit.observe import Observations, outline_points
 from blarm_jax.fit.rigid import RigidTrack
 from blarm_jax.io import mesh as mesh_io
 from blarm_jax.ops import fitting
@@ -71,20 +71,6 @@ def blend(rot_TxKx3x3, trans_TxKx3, weights_VxK, verts_Vx3):
   return jnp.einsum("vk,tkvi->tvi", weights_VxK, moved)
 
 
-def _outline_points(mask_HxW: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
-  """Up to `limit` pixel centres of the mask's outline (mask pixels with a 4-neighbour outside), padded, and their
-  weights (1 for a point, 0 for padding)."""
-  rows, cols = np.nonzero(mask_HxW & ~eroded(mask_HxW))
-  if len(rows) > limit:
-    keep = np.sort(rng.choice(len(rows), limit, replace=False))
-    rows, cols = rows[keep], cols[keep]
-  out = np.zeros((limit, 2), np.float32)
-  out[:len(rows)] = np.stack([cols + 0.5, rows + 0.5], axis=-1)
-  weights = np.zeros(limit, np.float32)
-  weights[:len(rows)] = 1.0
-  return out, weights
-
-
 def data_terms(verts_TxVx3, data: dict, hyper: dict) -> dict:
   """The image terms of a vertex animation (module docstring): a dict of scalars. Frame 0 counts for tracks only."""
   faces = data["faces"]
@@ -102,8 +88,7 @@ def data_terms(verts_TxVx3, data: dict, hyper: dict) -> dict:
   colour = jnp.sum(data["track_w"] * proj.geman_mcclure(r_colour, hyper["colour_scale"])) * hyper["colour_weight"]
   inside_d = jax.vmap(lambda f, p: proj.bilinear(f[..., None], p)[:, 0])(data["sdf"], samples)
   inside = jnp.sum(frame_mask[:, None] * jnp.square(jax.nn.relu(inside_d + 0.5))) * hyper["inside_weight"]
-  d2 = jnp.sum(jnp.square(data["outline"][:, :, None, :] - samples[:, None, :, :]), axis=-1)
-  nearest = jnp.sqrt(jnp.min(d2, axis=-1) + 1e-6)
+  nearest = jax.vmap(fitting.nearest_distance)(data["outline"], samples)
   coverage = jnp.sum(data["outline_w"] * frame_mask[:, None]
                      * jnp.square(jax.nn.relu(nearest - hyper["coverage_tol"]))) * hyper["coverage_weight"]
   return {"track": track, "colour": colour, "inside": inside, "coverage": coverage}
@@ -167,7 +152,7 @@ def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: R
   _, _, sample_face, sample_bary = mesh_io.sample_surface(verts_Vx3, faces_Fx3, settings.num_samples, seed=seed)
   # Tracks seeded in frame 0 are tied to the mesh exactly; later ones only as well as the rigid pose was.
   keep = np.nonzero(track.track_born == 0)[0][:settings.max_tracks]
-  outline = [_outline_points(m, settings.num_outline, rng) for m in obs.masks]
+  outline = [outline_points(m, settings.num_outline, rng) for m in obs.masks]
   faces = np.asarray(faces_Fx3, np.int64)
   edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1), axis=0)
   data = {

@@ -93,6 +93,20 @@ def eroded(mask_HxW: np.ndarray) -> np.ndarray:
   return out
 
 
+def outline_points(mask_HxW: np.ndarray, limit: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+  """Up to `limit` pixel centres of the mask's outline (mask pixels with a 4-neighbour outside), padded, and their
+  weights (1 for a point, 0 for padding)."""
+  rows, cols = np.nonzero(mask_HxW & ~eroded(mask_HxW))
+  if len(rows) > limit:
+    keep = np.sort(rng.choice(len(rows), limit, replace=False))
+    rows, cols = rows[keep], cols[keep]
+  out = np.zeros((limit, 2), np.float32)
+  out[:len(rows)] = np.stack([cols + 0.5, rows + 0.5], axis=-1)
+  weights = np.zeros(limit, np.float32)
+  weights[:len(rows)] = 1.0
+  return out, weights
+
+
 def signed_distance(mask_HxW: np.ndarray) -> np.ndarray:
   """Distance in pixels from each pixel centre to the mask's outline: positive outside, negative inside."""
   inside = np.asarray(mask_HxW, np.uint8)

@@ -27,7 +27,7 @@ import numpy as np
 
 from blarm_jax.fit.camera import FitCamera
 from blarm_jax.geometry import nearest_rotation
-from blarm_jax.fit.observe import Observations, eroded
+from blarm_jax.fit.observe import Observations, eroded, outline_points
 from blarm_jax.ops import fitting
 from blarm_jax.ops import projection as proj
 from blarm_jax.render.face_ids import render_face_ids
@@ -44,6 +44,11 @@ class RigidSettings:
   track_weight: float = 1.0
   contour_weight: float = 1.0
   colour_weight: float = 100.0  # (pixels / colour unit)^2: a colour error of 0.1 counts as 1 px
+  # Coverage: every point of the observed outline near a point of the rendered one (the other side of the
+  # silhouette chamfer: without it, nothing stops the mesh from shrinking inside the mask by moving away).
+  coverage_weight: float = 1.0
+  velocity_start: bool = True  # also start each frame from the previous frame's motion repeated
+  iou_tie: float = 0.02  # starts whose silhouette IoUs are this close are compared by the objective
   # Depth along the viewing axis is the least observed motion: a frame's move in depth costs as much as this many
   # tracks each off by the lateral pixels that the same move would make sideways.
   depth_weight: float = 0.0
@@ -51,6 +56,10 @@ class RigidSettings:
   outer_rounds: int = 3
   reseed_fraction: float = 0.5
   lk_tolerance_px: float = 0.5  # Lucas-Kanade forward-backward tolerance, per 256 px of image height
+  # Tracks are seeded only where the image has texture to follow: the smaller eigenvalue of the grey image's
+  # structure tensor (5 x 5 window, grey levels 0-255 squared) at least this. On smooth shading the flow follows
+  # the shading, which slides over a turning surface, not the surface.
+  min_texture: float = 4.0
 
 
 @dataclasses.dataclass
@@ -79,14 +88,19 @@ def _sample(image_HxWxC: np.ndarray, pixels_Nx2: np.ndarray) -> np.ndarray:
 
 
 def seed_tracks(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, frame_HxWx3: np.ndarray,
-                mask_HxW: np.ndarray, stride_px: float, limit: int, rng: np.random.Generator) -> Tracks:
-  """Tracks at the visible surface points on a pixel grid where the render and the observed mask agree."""
+                mask_HxW: np.ndarray, stride_px: float, limit: int, rng: np.random.Generator,
+                min_texture: float = 0.0) -> Tracks:
+  """Tracks at the visible surface points on a pixel grid where the render and the observed mask agree and the
+  frame has texture (`RigidSettings.min_texture`)."""
   face, bary = render_face_ids(verts_Vx3[None], faces_Fx3, camera.render_camera(), camera.width, camera.height)
   face, bary = face[0], bary[0]
   step = max(1, int(round(stride_px)))
   grid = np.zeros_like(mask_HxW)
   grid[step // 2::step, step // 2::step] = True
   interior = eroded(face >= 0) & eroded(mask_HxW)
+  if min_texture > 0:
+    grey = cv2.cvtColor(np.ascontiguousarray(frame_HxWx3), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    interior &= cv2.cornerMinEigenVal(grey, 5, ksize=3) >= min_texture
   rows, cols = np.nonzero(grid & interior)
   if len(rows) > limit:
     keep = np.sort(rng.choice(len(rows), limit, replace=False))
@@ -159,13 +173,14 @@ def _pad(array: np.ndarray, size: int) -> np.ndarray:
 
 @functools.partial(jax.jit, static_argnames=("iterations",))
 def solve_pose(rot0, trans0, center, track_points, track_targets, track_w, track_templates, contour_points,
-               contour_w, sdf, image, view, intrinsics, scales, term_weights, depth_weight, iterations: int):
+               contour_w, sdf, image, view, intrinsics, scales, term_weights, depth_weight, observed_outline,
+               observed_outline_w, iterations: int):
   """Robust Levenberg-Marquardt over a rigid update about `center`: returns (rotation, translation, cost0, cost).
 
   The pose is x -> R(w) (R0 x + t0 - c) + c + tau for canonical points x; the update (w, tau) starts at zero.
   """
   track_scale, contour_scale, colour_scale = scales[0], scales[1], scales[2]
-  w_track, w_contour, w_colour = term_weights[0], term_weights[1], term_weights[2]
+  w_track, w_contour, w_colour, w_coverage = term_weights[0], term_weights[1], term_weights[2], term_weights[3]
 
   def blocks(xi):
     rot_d, tau = proj.pose_from_vector(xi)
@@ -179,13 +194,15 @@ def solve_pose(rot0, trans0, center, track_points, track_targets, track_w, track
     r_track = fitting.track_residuals(tp, track_targets, track_w * w_track)
     r_contour = fitting.contour_residuals(cp, sdf, contour_w * w_contour)
     r_colour = fitting.colour_residuals(tp, image, track_templates, track_w * w_colour)
+    r_coverage = fitting.coverage_residuals(cp, contour_w, observed_outline, observed_outline_w * w_coverage)
     depth = -(view[:3, :3] @ center + view[:3, 3])[2]
     r_depth = jnp.sqrt(depth_weight) * intrinsics[1] / depth * (view[2, :3] @ tau)[None]
-    return r_track, r_contour, r_colour, r_depth
+    return r_track, r_contour, r_colour, r_coverage, r_depth
 
   # A term of weight 0 has residuals 0: its scale is floored so that 0 / 0 never appears.
   block_scales = tuple(jnp.maximum(s * jnp.sqrt(w), 1e-6) for s, w in (
-      (track_scale, w_track), (contour_scale, w_contour), (colour_scale, w_colour))) + (jnp.asarray(1e6),)
+      (track_scale, w_track), (contour_scale, w_contour), (colour_scale, w_colour),
+      (contour_scale, w_coverage))) + (jnp.asarray(1e6),)
 
   def cost(xi):
     return sum(jnp.sum(proj.geman_mcclure(jnp.square(r), s)) for r, s in zip(blocks(xi), block_scales))
@@ -240,13 +257,14 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   view = jnp.asarray(camera.view_4x4, jnp.float32)
   intrinsics = jnp.asarray(camera.intrinsics, jnp.float32)
   scales = jnp.asarray([settings.track_scale_px * px, settings.contour_scale_px * px, settings.colour_scale])
-  term_weights = jnp.asarray([settings.track_weight, settings.contour_weight, settings.colour_weight])
+  term_weights = jnp.asarray([settings.track_weight, settings.contour_weight, settings.colour_weight,
+                              settings.coverage_weight])
   rot = np.eye(3) if initial is None else np.asarray(initial[0], np.float64)
   trans = np.zeros(3) if initial is None else np.asarray(initial[1], np.float64)
   rotations, translations = [rot], [trans]
   costs, counts = [0.0], []
   tracks = seed_tracks(posed(rot, trans, verts), faces, camera, obs.frames[0], obs.masks[0],
-                       settings.track_stride_px * px, settings.max_tracks, rng)
+                       settings.track_stride_px * px, settings.max_tracks, rng, settings.min_texture)
   initial_count = max(tracks.count, 1)
   counts.append(tracks.count)
   # The bank: every track seeded, and per frame the positions of the live ones (`slot` maps live -> bank).
@@ -259,17 +277,24 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
                     settings.lk_tolerance_px * px)
     image = jnp.asarray(obs.frames[t], jnp.float32) / 255.0
     sdf = jnp.asarray(obs.signed_distance[t])
-    cur_rot, cur_trans = rot, trans
-    for _ in range(settings.outer_rounds):
+    observed_outline, observed_outline_w = outline_points(obs.masks[t], settings.max_contour, rng)
+    def _iou(cur_rot, cur_trans):
+      face, _ = render_face_ids(posed(cur_rot, cur_trans, verts)[None], faces, camera.render_camera(), camera.width,
+                                height)
+      drawn = face[0] >= 0
+      return np.logical_and(drawn, obs.masks[t]).sum() / max(np.logical_or(drawn, obs.masks[t]).sum(), 1)
+
+    def frame_args(cur_rot, cur_trans, all_tracks=False):
       posed_verts = posed(cur_rot, cur_trans, verts)
       face, bary = render_face_ids(posed_verts[None], faces, camera.render_camera(), camera.width, height)
-      seen = tracks.alive & visible(tracks, posed_verts, faces, camera, face[0], bary[0])
+      seen = tracks.alive if all_tracks else tracks.alive & visible(tracks, posed_verts, faces, camera, face[0],
+                                                                    bary[0])
       idx = np.nonzero(seen)[0][:settings.max_tracks]
       canon_track = surface_points(verts, faces, tracks.face[idx], tracks.bary[idx])
       c_face, c_bary = outline(face[0], bary[0], settings.max_contour, rng)
       canon_contour = surface_points(verts, faces, c_face, c_bary)
       center = posed_verts.mean(axis=0)
-      args = (jnp.asarray(cur_rot, jnp.float32), jnp.asarray(cur_trans, jnp.float32),
+      return (jnp.asarray(cur_rot, jnp.float32), jnp.asarray(cur_trans, jnp.float32),
               jnp.asarray(center, jnp.float32),
               jnp.asarray(_pad(canon_track, settings.max_tracks)),
               jnp.asarray(_pad(tracks.pixels[idx], settings.max_tracks)),
@@ -277,10 +302,31 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
               jnp.asarray(_pad(tracks.template[idx], settings.max_tracks)),
               jnp.asarray(_pad(canon_contour, settings.max_contour)),
               jnp.asarray(_pad(np.ones(len(c_face)), settings.max_contour)),
-              sdf, image, view, intrinsics, scales, term_weights, jnp.float32(settings.depth_weight))
-      new_rot, new_trans, _, cost = solve_pose(*args, iterations=settings.iterations)
-      cur_rot, cur_trans = np.asarray(new_rot, np.float64), np.asarray(new_trans, np.float64)
-    rot, trans = cur_rot, cur_trans
+              sdf, image, view, intrinsics, scales, term_weights, jnp.float32(settings.depth_weight),
+              jnp.asarray(observed_outline), jnp.asarray(observed_outline_w))
+
+    def solve_from(cur_rot, cur_trans):
+      for _ in range(settings.outer_rounds):
+        new_rot, new_trans, _, cost = solve_pose(*frame_args(cur_rot, cur_trans), iterations=settings.iterations)
+        cur_rot, cur_trans = np.asarray(new_rot, np.float64), np.asarray(new_trans, np.float64)
+      return cur_rot, cur_trans, cost
+
+    starts = [(rot, trans)]
+    if settings.velocity_start and t >= 2:
+      # The previous frame's motion once more: fast turns leave the previous pose outside the solver's basin.
+      step_rot = rot @ rotations[-2].T
+      starts.append((nearest_rotation(step_rot @ rot), step_rot @ (trans - translations[-2]) + trans))
+    solved = [solve_from(*start) for start in starts]
+    if len(solved) > 1:
+      # The silhouette's IoU decides (a robust cost saturates once a pose is far off, so it cannot tell a runaway
+      # from a near miss); within `iou_tie` of the best, the objective on the same tracks (every live one, whatever
+      # each pose hides) and each pose's own outline.
+      ious = np.array([_iou(r, tr) for r, tr, _ in solved])
+      scores = [float(solve_pose(*frame_args(r, tr, all_tracks=True), iterations=0)[2]) if iou >= ious.max()
+                - settings.iou_tie else np.inf for (r, tr, _), iou in zip(solved, ious)]
+      rot, trans, cost = solved[int(np.argmin(scores))]
+    else:
+      rot, trans, cost = solved[0]
     rotations.append(rot)
     translations.append(trans)
     costs.append(float(cost))
@@ -293,7 +339,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
       progress(t, num_t - 1)
     if tracks.count < settings.reseed_fraction * initial_count:
       fresh = seed_tracks(posed_verts, faces, camera, obs.frames[t], obs.masks[t], settings.track_stride_px * px,
-                          settings.max_tracks, rng)
+                          settings.max_tracks, rng, settings.min_texture)
       keep = np.nonzero(tracks.alive)[0]
       first = sum(b.face.shape[0] for b in bank)
       bank.append(fresh)
@@ -345,7 +391,8 @@ def refine_camera(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamer
         jnp.asarray(_pad(np.ones(len(c_face)), settings.max_contour)), jnp.asarray(sdf_HxW),
         jnp.zeros((camera.height, camera.width, 3)), view, jnp.asarray(camera.intrinsics, jnp.float32),
         jnp.asarray([settings.track_scale_px * px, settings.contour_scale_px * px, settings.colour_scale]),
-        jnp.asarray([0.0, 1.0, 0.0]), jnp.float32(0.0), iterations=iterations)
+        jnp.asarray([0.0, 1.0, 0.0, 0.0]), jnp.float32(0.0), jnp.zeros((1, 2)), jnp.zeros(1),
+        iterations=iterations)
     rot, trans = np.asarray(new_rot, np.float64), np.asarray(new_trans, np.float64)
   pose = np.eye(4)
   pose[:3, :3], pose[:3, 3] = rot, trans

@@ -49,10 +49,22 @@ def colour_residuals(pixels_Nx2: jax.Array, image_HxWxC: jax.Array, template_NxC
 def coverage_residuals(pixels_Cx2: jax.Array, weights_C: jax.Array, outline_Bx2: jax.Array,
                        outline_weights_B: jax.Array) -> jax.Array:
   """Distance from each observed outline point to the nearest weighted projected outline point."""
-  d2 = jnp.sum(jnp.square(outline_Bx2[:, None, :] - pixels_Cx2[None, :, :]), axis=-1)
-  d2 = jnp.where(weights_C[None, :] > 0, d2, 1e12)
-  nearest = jnp.min(d2, axis=1)
-  return jnp.sqrt(nearest + 1e-6) * jnp.sqrt(outline_weights_B)
+  return nearest_distance(outline_Bx2, pixels_Cx2, weights_C > 0) * jnp.sqrt(outline_weights_B)
+
+
+def nearest_distance(queries_Qx2: jax.Array, points_Px2: jax.Array, valid_P: jax.Array | None = None) -> jax.Array:
+  """Distance from each query to the nearest (valid) point, `sqrt(min_p |q - p|^2 + 1e-6)`.
+
+  The nearest point is chosen without a gradient (from `|q|^2 + |p|^2 - 2 q.p`, one matrix product) and the
+  distance to it is then computed exactly: the same value and gradient as the minimum over all pairs (away from
+  ties), without differentiating through the Q x P matrix."""
+  q = jax.lax.stop_gradient(queries_Qx2)
+  p = jax.lax.stop_gradient(points_Px2)
+  d2 = jnp.sum(q * q, axis=-1)[:, None] + jnp.sum(p * p, axis=-1)[None, :] - 2.0 * q @ p.T
+  if valid_P is not None:
+    d2 = jnp.where(valid_P[None, :], d2, jnp.inf)
+  nearest = jnp.take(points_Px2, jnp.argmin(d2, axis=1), axis=0)
+  return jnp.sqrt(jnp.sum(jnp.square(queries_Qx2 - nearest), axis=-1) + 1e-6)
 
 
 def robust_weights(residuals_x2: jax.Array, scale: float) -> jax.Array:
