@@ -117,6 +117,48 @@ def blend_world(world_rot_TxKx3x3: np.ndarray, world_trans_TxKx3: np.ndarray, we
   return out_TxVx3
 
 
+# ----------------------------------------------------------------------------------------------- surfaces
+
+
+def vertex_normal_sums(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray) -> np.ndarray:
+  """Per vertex, the sum of its faces' cross products `(..., V, 3)`, added in face order.
+
+  A cross product's length is twice its face's area, so the sum weights each face by its area. Leading axes
+  (frames) are allowed. The cross products are in the vertices' float type (float64 for integer vertices): the
+  renderer's float32 vertices give its float32 normal buffers; `vertex_normals` works in float64.
+  """
+  verts = np.asarray(verts_Vx3)
+  verts = verts if np.issubdtype(verts.dtype, np.floating) else verts.astype(np.float64)
+  faces_Fx3 = np.asarray(faces_Fx3, dtype=np.int64)
+  num_verts, num_faces = verts.shape[-2], faces_Fx3.shape[0]
+  corners = np.take(verts, faces_Fx3.reshape(-1), axis=-2).reshape(verts.shape[:-2] + faces_Fx3.shape + (3,))
+  cross = np.cross(corners[..., 1, :] - corners[..., 0, :], corners[..., 2, :] - corners[..., 0, :])
+  cross_BxFx3 = cross.reshape((int(np.prod(verts.shape[:-2])), num_faces, 3))
+  index = faces_Fx3.reshape(-1)
+  sums_BxVx3 = np.empty((cross_BxFx3.shape[0], num_verts, 3), dtype=cross.dtype)
+  for b, cross_Fx3 in enumerate(cross_BxFx3):
+    for axis in range(3):
+      sums_BxVx3[b, :, axis] = np.bincount(index, weights=np.repeat(cross_Fx3[:, axis], 3), minlength=num_verts)
+  return sums_BxVx3.reshape(verts.shape[:-2] + (num_verts, 3))
+
+
+def vertex_normals(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, *, fallback: str | None = None) -> np.ndarray:
+  """Area-weighted unit vertex normals `(..., V, 3)` float64: `vertex_normal_sums`, normalized.
+
+  A vertex on no face, or only on degenerate ones, has no normal. With `fallback=None` it gets zero (where its
+  sum is zero); with `fallback="z"` it gets +z (where its sum is shorter than 1e-20, too short to normalize
+  reliably), so that every normal is unit, as glTF's NORMAL requires.
+  """
+  sums = vertex_normal_sums(np.asarray(verts_Vx3, dtype=np.float64), faces_Fx3)
+  norm = np.linalg.norm(sums, axis=-1, keepdims=True)
+  if fallback is None:
+    return np.where(norm > 0, sums / np.where(norm > 0, norm, 1.0), 0.0)
+  if fallback == "z":
+    ok = norm > 1e-20
+    return np.where(ok, sums / np.where(ok, norm, 1.0), np.array([0.0, 0.0, 1.0]))
+  raise ValueError(f"fallback must be None or 'z', got {fallback!r}")
+
+
 # ----------------------------------------------------------------------------------------------- normalization
 
 

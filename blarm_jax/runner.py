@@ -162,7 +162,7 @@ class Runner:
     with timings("mesh_sampling"):
       points_Nx3, normals_Nx3, _, _ = mesh_io.sample_surface(verts_Vx3, faces_Fx3, self.config.num_points,
                                                              seed=SAMPLE_SEED)
-      query_normals_Vx3 = mesh_io.vertex_normals(verts_Vx3, faces_Fx3)
+      query_normals_Vx3 = geometry.vertex_normals(verts_Vx3, faces_Fx3).astype(np.float32)
     with timings("video_encoder"):
       video_tokens = jax.block_until_ready(self.video_tokens(self.params, frames[None]))
     with timings("shape_encoder"):

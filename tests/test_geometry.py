@@ -1,10 +1,12 @@
-"""Numpy geometry: rigid algebra against 4x4 homogeneous matrices, the unit box in closed form, window covers."""
+"""Numpy geometry: rigid algebra against 4x4 homogeneous matrices, the unit box in closed form, window covers,
+vertex normals against a loop over faces."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+import trimesh
 
 from blarm_jax import geometry
 
@@ -80,3 +82,52 @@ def test_strided_window_starts_cut_whole_windows():
   assert geometry.strided_window_starts(3, 4, 3) == [0]  # from frame 0 a short sequence is one (padded) window
   assert geometry.strided_window_starts(8, 4, 3, first_frame=5) == []  # from a later frame only whole windows
   assert geometry.strided_window_starts(16, 4, 4) == [0, 4, 8, 12]
+
+
+def _normals_by_a_loop(verts_Vx3, faces_Fx3, lonely):
+  """Each face's cross product (twice its area times its normal) added to its corners, then normalized."""
+  total = np.zeros((len(verts_Vx3), 3))
+  for a, b, c in faces_Fx3:
+    n = np.cross(verts_Vx3[b] - verts_Vx3[a], verts_Vx3[c] - verts_Vx3[a])
+    for k in (a, b, c):
+      total[k] += n
+  length = np.linalg.norm(total, axis=1, keepdims=True)
+  return np.where(length > 0, total / np.maximum(length, 1e-300), lonely)
+
+
+def test_vertex_normals_match_a_loop_over_faces_with_either_fallback():
+  rng = np.random.default_rng(3)
+  verts = rng.normal(size=(40, 3))
+  faces = rng.integers(0, 36, size=(60, 3))  # vertices 36..39 are on no face
+  faces[0] = (5, 5, 6)  # a repeated corner
+  verts[8] = verts[7]
+  faces[1] = (7, 8, 36)  # two coincident corners: zero area; vertex 36 is on this face only
+  frames = np.stack([verts, 2 * verts + 1, verts @ Rotation.random(random_state=rng).as_matrix().T])
+  lonely = [36, 37, 38, 39]
+  for fallback, expected_lonely in [(None, [0.0, 0.0, 0.0]), ("z", [0.0, 0.0, 1.0])]:
+    normals = geometry.vertex_normals(verts, faces, fallback=fallback)
+    np.testing.assert_allclose(normals, _normals_by_a_loop(verts, faces, expected_lonely), atol=1e-12)
+    np.testing.assert_array_equal(normals[lonely], np.tile(expected_lonely, (4, 1)))
+    # Frames as leading axes, each its own mesh.
+    np.testing.assert_allclose(geometry.vertex_normals(frames, faces, fallback=fallback),
+                               [_normals_by_a_loop(f, faces, expected_lonely) for f in frames], atol=1e-12)
+  # Normals of a sphere point outwards; a flat strip faces +z.
+  sphere = trimesh.creation.icosphere(subdivisions=3)
+  assert np.all(np.sum(geometry.vertex_normals(sphere.vertices, sphere.faces) * sphere.vertices, axis=1) > 0.9999)
+  flat_v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0], [2, 1, 0]], float)
+  flat_f = np.array([[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2]])
+  np.testing.assert_allclose(geometry.vertex_normals(flat_v, flat_f), np.tile([0, 0, 1.0], (6, 1)), atol=1e-15)
+  # A face too small to normalize reliably: normalized without a fallback, +z with one.
+  tiny_v, tiny_f = np.array([[0, 0, 0], [1e-11, 0, 0], [0, 1e-11, 0]]), np.array([[0, 1, 2]])
+  np.testing.assert_allclose(geometry.vertex_normals(tiny_v, tiny_f), np.tile([0, 0, 1.0], (3, 1)))
+  np.testing.assert_array_equal(geometry.vertex_normals(tiny_v, tiny_f, fallback="z"), np.tile([0, 0, 1.0], (3, 1)))
+  with pytest.raises(ValueError):
+    geometry.vertex_normals(verts, faces, fallback="x")
+
+
+def test_vertex_normal_sums_keep_the_vertices_float_type():
+  sphere = trimesh.creation.icosphere(subdivisions=1)
+  sums = geometry.vertex_normal_sums(sphere.vertices.astype(np.float32), sphere.faces)
+  assert sums.dtype == np.float32
+  unit = sums / np.linalg.norm(sums, axis=1, keepdims=True)
+  np.testing.assert_allclose(unit, geometry.vertex_normals(sphere.vertices, sphere.faces), atol=1e-6)

@@ -62,7 +62,7 @@ def _reference_window(model, frames_MxSxSx3, canonical_Vx3, faces_Fx3):
   xn = ((canonical_Vx3 - center) * np.float32(scale)).astype(np.float32)
   points, normals, _, _ = mesh_io.sample_surface(xn, faces_Fx3, model["cfg"].num_points, seed=SAMPLE_SEED)
   pred = model["apply"](model["params"], frames_MxSxSx3[None], points[None], normals[None], xn[None],
-                        mesh_io.vertex_normals(xn, faces_Fx3)[None])
+                        geometry.vertex_normals(xn, faces_Fx3).astype(np.float32)[None])
   verts = np.asarray(pred.vertices[0], np.float64) / scale + center
   return (verts, np.asarray(pred.rotations[0], np.float64), np.asarray(pred.translations[0], np.float64), center,
           scale, np.asarray(pred.weights[0]))

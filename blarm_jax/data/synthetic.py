@@ -34,7 +34,7 @@ import numpy as np
 
 from blarm_jax.data.sequence import Sequence
 from blarm_jax.errors import UserError
-from blarm_jax.render.renderer import vertex_normals
+from blarm_jax.geometry import vertex_normals
 
 PRIMITIVES = ("box", "capsule", "cylinder", "ellipsoid", "cone")
 ROOT, REVOLUTE, PRISMATIC = "root", "revolute", "prismatic"

@@ -28,7 +28,8 @@ import numpy as np
 import pygltflib
 
 from blarm_jax.errors import UserError
-from blarm_jax.geometry import blend_world, nearest_rotation, quaternion_to_rotation, rotation_to_quaternion
+from blarm_jax.geometry import (blend_world, nearest_rotation, quaternion_to_rotation, rotation_to_quaternion,
+                                vertex_normals)
 from blarm_jax.io import atomic
 
 _FLOAT = pygltflib.FLOAT
@@ -67,19 +68,9 @@ class ExportReport:
 # ----------------------------------------------------------------------------------------------- small math
 
 
-def vertex_normals(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray) -> np.ndarray:
-  """Area-weighted unit vertex normals; a vertex on no (non-degenerate) face gets +z so the normal stays unit."""
-  verts_Vx3 = np.asarray(verts_Vx3, dtype=np.float64)
-  tri_Fx3x3 = verts_Vx3[faces_Fx3]
-  face_n_Fx3 = np.cross(tri_Fx3x3[:, 1] - tri_Fx3x3[:, 0], tri_Fx3x3[:, 2] - tri_Fx3x3[:, 0])
-  normals_Vx3 = np.zeros_like(verts_Vx3)
-  for corner in range(3):
-    np.add.at(normals_Vx3, faces_Fx3[:, corner], face_n_Fx3)
-  length_V = np.linalg.norm(normals_Vx3, axis=-1)
-  ok_V = length_V > 1e-20
-  normals_Vx3[ok_V] /= length_V[ok_V, None]
-  normals_Vx3[~ok_V] = (0.0, 0.0, 1.0)
-  return normals_Vx3.astype(np.float32)
+def _unit_normals(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray) -> np.ndarray:
+  """glTF's NORMAL: unit float32 vertex normals, +z for a vertex on no (non-degenerate) face."""
+  return vertex_normals(verts_Vx3, faces_Fx3, fallback="z").astype(np.float32)
 
 
 def sign_continuous(quat_TxNx4: np.ndarray) -> np.ndarray:
@@ -225,7 +216,7 @@ def _add_mesh(builder: _GlbBuilder, name: str, verts_Vx3: np.ndarray, faces_Fx3:
   num_v = verts_Vx3.shape[0]
   attrs = pygltflib.Attributes()
   attrs.POSITION = builder.accessor(verts_Vx3, _FLOAT, target=_ARRAY_BUFFER, bounds=True)
-  attrs.NORMAL = builder.accessor(vertex_normals(verts_Vx3, faces_Fx3), _FLOAT, target=_ARRAY_BUFFER)
+  attrs.NORMAL = builder.accessor(_unit_normals(verts_Vx3, faces_Fx3), _FLOAT, target=_ARRAY_BUFFER)
   vertex_alpha = False
   if texture is not None:
     attrs.TEXCOORD_0 = builder.accessor(np.asarray(uv, np.float32), _FLOAT, target=_ARRAY_BUFFER)
@@ -452,13 +443,13 @@ def write_morph_glb(path: str | os.PathLike, verts_TxVx3: np.ndarray, faces_Fx3:
   mesh = _add_mesh(builder, f"{name}_mesh", verts_TxVx3[0], faces_Fx3, vertex_colors, uv, texture)
   if num_t > 1:
     prim = builder.gltf.meshes[mesh].primitives[0]
-    base_normals = vertex_normals(verts_TxVx3[0], faces_Fx3)
+    base_normals = _unit_normals(verts_TxVx3[0], faces_Fx3)
     digits = max(2, len(str(num_t - 1)))
     for t in range(1, num_t):
       target = pygltflib.Attributes()
       target.POSITION = builder.accessor(verts_TxVx3[t] - verts_TxVx3[0], _FLOAT, target=_ARRAY_BUFFER, bounds=True)
       if morph_normals:
-        target.NORMAL = builder.accessor(vertex_normals(verts_TxVx3[t], faces_Fx3) - base_normals, _FLOAT,
+        target.NORMAL = builder.accessor(_unit_normals(verts_TxVx3[t], faces_Fx3) - base_normals, _FLOAT,
                                          target=_ARRAY_BUFFER)
       prim.targets.append(target)
     builder.gltf.meshes[mesh].weights = [0.0] * (num_t - 1)

@@ -1,4 +1,4 @@
-"""Static meshes: loading, vertex normals, surface sampling.
+"""Static meshes: loading and surface sampling.
 
 `load_mesh` keeps the file's vertex order and count (nothing is merged or dropped), so per-vertex results line up
 with the input. glTF files go through our own reader (`blarm_jax.io.gltf`), whose first frame is exactly frame 0 of
@@ -20,7 +20,6 @@ import os
 from typing import Any
 
 import numpy as np
-import scipy.sparse
 
 from blarm_jax.errors import UserError
 from blarm_jax.io import limits
@@ -196,23 +195,3 @@ def interpolate_barycentric(values_VxC: np.ndarray, faces_Fx3: np.ndarray, face_
   gathered = gathered.reshape(values.shape[:-2] + corner_Nx3.shape + values.shape[-1:])
   out = np.einsum("...nkc,nk->...nc", gathered.astype(np.float64), np.asarray(barycentric_Nx3, np.float64))
   return out.astype(values.dtype if np.issubdtype(values.dtype, np.floating) else np.float32)
-
-
-def vertex_normals(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray) -> np.ndarray:
-  """Area-weighted vertex normals `(..., V, 3)`: the normalized sum of adjacent faces' cross products.
-
-  Leading axes (frames) are allowed; a vertex on no face (or only on degenerate faces) gets a zero normal.
-  """
-  verts = np.asarray(verts_Vx3, dtype=np.float64)
-  faces_Fx3 = np.asarray(faces_Fx3, dtype=np.int64)
-  corners = np.take(verts, faces_Fx3.reshape(-1), axis=-2).reshape(verts.shape[:-2] + faces_Fx3.shape + (3,))
-  # The cross product's length is twice the face area: summing it weights each face by its area.
-  cross = np.cross(corners[..., 1, :] - corners[..., 0, :], corners[..., 2, :] - corners[..., 0, :])
-  num_verts, num_faces = verts.shape[-2], faces_Fx3.shape[0]
-  incidence = scipy.sparse.csr_matrix(
-      (np.ones(3 * num_faces), (faces_Fx3.reshape(-1), np.repeat(np.arange(num_faces), 3))),
-      shape=(num_verts, num_faces))
-  cross_Fxm = np.moveaxis(cross, -2, 0).reshape(num_faces, -1)
-  summed = np.moveaxis(np.asarray(incidence @ cross_Fxm).reshape((num_verts,) + cross.shape[:-2] + (3,)), 0, -2)
-  norm = np.linalg.norm(summed, axis=-1, keepdims=True)
-  return np.where(norm > 0, summed / np.where(norm > 0, norm, 1.0), 0.0).astype(np.float32)

@@ -2,9 +2,9 @@
 
 from blarm_jax.render.camera import Camera, framing_distance, look_at, look_at_matrix, orbit
 from blarm_jax.render.renderer import (EGL_HINT, EGLUnavailableError, Renderer, default_renderer, get_context,
-                                       render, render_sequence, vertex_normals)
+                                       render, render_sequence)
 
 __all__ = [
     "Camera", "framing_distance", "look_at", "look_at_matrix", "orbit", "EGL_HINT", "EGLUnavailableError",
-    "Renderer", "default_renderer", "get_context", "render", "render_sequence", "vertex_normals",
+    "Renderer", "default_renderer", "get_context", "render", "render_sequence",
 ]

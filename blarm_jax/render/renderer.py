@@ -13,8 +13,8 @@ Image formation (camera conventions in `render/camera.py`):
   the camera's viewing axis, so `l` is the eye-space +z axis and every visible surface is lit whatever the
   viewpoint. `light_dir` instead fixes a world-space direction pointing from the surface towards the light.
 - Normals: `shading="smooth"` interpolates area-weighted vertex normals computed per frame in numpy
-  (`vertex_normals`); `shading="flat"` takes each fragment's normal from the screen-space derivatives of its
-  eye-space position, i.e. the true facet normal, with no per-frame CPU work.
+  (`geometry.vertex_normal_sums`, normalized per fragment); `shading="flat"` takes each fragment's normal from the
+  screen-space derivatives of its eye-space position, i.e. the true facet normal, with no per-frame CPU work.
 - Color comes from `texture` sampled at `uv` when both are given, else from `vertex_colors`, else from the
   uniform `color`. Colors are used as stored (no gamma conversion), so `ambient=1, diffuse=0` returns them
   exactly. `uv` follows the glTF convention (as `io/gltf.py` reads it): (0, 0) is the top-left corner of the
@@ -36,6 +36,7 @@ import threading
 import numpy as np
 
 from blarm_jax.errors import UserError
+from blarm_jax.geometry import vertex_normal_sums
 from blarm_jax.render.camera import Camera
 
 EGL_HINT = "headless EGL not available: install libegl1 libegl-mesa0 libgl1-mesa-dri"
@@ -83,33 +84,6 @@ def default_renderer() -> "Renderer":
     if _DEFAULT_RENDERER is None or _DEFAULT_RENDERER.ctx is not ctx:
       _DEFAULT_RENDERER = Renderer(ctx=ctx)
     return _DEFAULT_RENDERER
-
-
-def vertex_normals(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray) -> np.ndarray:
-  """Area-weighted unit vertex normals (the sum of the incident faces' cross products, normalized).
-
-  Vertices that touch no face of positive area get a zero normal.
-  """
-  verts_Vx3 = np.asarray(verts_Vx3, dtype=np.float64)
-  faces_Fx3 = np.asarray(faces_Fx3)
-  return _normalize_rows(_accumulate_normals(verts_Vx3, faces_Fx3))
-
-
-def _accumulate_normals(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray) -> np.ndarray:
-  """Sum over incident faces of the face cross product (twice the area times the unit normal)."""
-  v0, v1, v2 = (verts_Vx3[faces_Fx3[:, k]] for k in range(3))
-  cross_Fx3 = np.cross(v1 - v0, v2 - v0)
-  num_verts = verts_Vx3.shape[0]
-  index = faces_Fx3.reshape(-1)
-  out = np.empty((num_verts, 3), dtype=verts_Vx3.dtype)
-  for axis in range(3):
-    out[:, axis] = np.bincount(index, weights=np.repeat(cross_Fx3[:, axis], 3), minlength=num_verts)
-  return out
-
-
-def _normalize_rows(x_Nx3: np.ndarray) -> np.ndarray:
-  norm_N1 = np.linalg.norm(x_Nx3, axis=-1, keepdims=True)
-  return np.where(norm_N1 > 0, x_Nx3 / np.where(norm_N1 > 0, norm_N1, 1.0), 0.0)
 
 
 _VERTEX_SHADER = """
@@ -393,7 +367,7 @@ def _render_sequence(renderer: Renderer, verts_TxVx3, faces_Fx3, cameras, *, wid
           verts_Vx3 = verts_TxVx3[t if verts_TxVx3.shape[0] > 1 else 0]
           pos_buffer.write(np.ascontiguousarray(verts_Vx3).tobytes())
           if smooth:
-            normals_Vx3 = _accumulate_normals(verts_Vx3, faces_Fx3)
+            normals_Vx3 = vertex_normal_sums(verts_Vx3, faces_Fx3)
             normal_buffer.write(normals_Vx3.astype(np.float32, copy=False).tobytes())
         cam = cams[t if len(cams) > 1 else 0]
         # GLSL matrices are column-major: upload the transpose of the row-major numpy matrices.

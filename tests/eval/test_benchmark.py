@@ -14,7 +14,7 @@ import pytest
 from scipy.spatial import cKDTree
 import trimesh
 
-from blarm_jax import model_io
+from blarm_jax import geometry, model_io
 from blarm_jax.data.sequence import Sequence, load_sequence
 from blarm_jax.errors import run_cli
 from blarm_jax.eval import benchmark, metrics
@@ -226,7 +226,7 @@ def test_model_method_matches_the_system_applied_directly(tiny_bundles):
   points, normals, _, _ = mesh_io.sample_surface(verts[0], faces, cfg.num_points, seed=SAMPLE_SEED)
   pred = jax.jit(lambda p: build_system(cfg).apply(
       {"params": p}, frames[None], points[None], normals[None], verts[0][None],
-      mesh_io.vertex_normals(verts[0], faces)[None]))(params)
+      geometry.vertex_normals(verts[0], faces).astype(np.float32)[None]))(params)
   np.testing.assert_allclose(out.vertices, np.asarray(pred.vertices[0]), atol=1e-5)
   np.testing.assert_allclose(out.weights, np.asarray(pred.weights[0]), atol=1e-6)
   assert out.vertices.shape == (8, len(verts[0]), 3)

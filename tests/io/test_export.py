@@ -341,15 +341,6 @@ def test_vertex_colors_and_normals(skinned_files):
     np.testing.assert_allclose(normals[v], total / np.linalg.norm(total), atol=1e-6)
 
 
-def test_normals_of_a_sphere_point_outwards():
-  sphere = trimesh.creation.icosphere(subdivisions=3)
-  normals = export.vertex_normals(sphere.vertices, sphere.faces)
-  # Unit sphere: the normal is the position (up to the facets' discretization).
-  assert np.all(np.sum(normals * sphere.vertices, axis=1) > 0.9999)
-  lonely = export.vertex_normals(np.concatenate([sphere.vertices, [[5.0, 5, 5]]]), sphere.faces)
-  np.testing.assert_allclose(np.linalg.norm(lonely, axis=1), 1.0, atol=1e-6)
-
-
 def test_skinned_bad_inputs_raise_user_errors_and_keep_old_file(tmp_path):
   rng = np.random.default_rng(4)
   verts, faces = _mesh()

@@ -207,25 +207,3 @@ def test_trajectories_follow_every_frame(gltf_dir):
   out = mesh.interpolate_barycentric(colors, blob.faces, face, bary)
   np.testing.assert_allclose(out, np.einsum("nk,nkc->nc", bary, colors[blob.faces[face]]), atol=1e-3)
   assert out.dtype == np.float32 and out.shape == (10, 2)
-
-
-def test_vertex_normals():
-  rng = np.random.default_rng(5)
-  verts, faces = _random_mesh(rng, 20, 30)
-  verts = np.concatenate([verts, [[7.0, 7.0, 7.0]]])  # a vertex on no face
-  expected = np.zeros_like(verts)
-  for f in faces:  # brute force: add each face's cross product (twice its area) to its corners
-    cross = np.cross(verts[f[1]] - verts[f[0]], verts[f[2]] - verts[f[0]])
-    for i in f:
-      expected[i] += cross
-  norm = np.linalg.norm(expected, axis=1, keepdims=True)
-  expected = np.where(norm > 0, expected / np.maximum(norm, 1e-300), 0)
-  normals = mesh.vertex_normals(verts, faces)
-  np.testing.assert_allclose(normals, expected, atol=1e-5)
-  np.testing.assert_array_equal(normals[-1], [0, 0, 0])
-  # Frames as a leading axis (a scaled, shifted copy has the same normals), and a flat strip facing +z.
-  frames = np.stack([verts, 2 * verts + 1])
-  np.testing.assert_allclose(mesh.vertex_normals(frames, faces)[1], expected, atol=1e-5)
-  flat_v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0], [2, 1, 0]], float)
-  flat_f = np.array([[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2]])
-  np.testing.assert_allclose(mesh.vertex_normals(flat_v, flat_f), np.tile([0, 0, 1.0], (6, 1)), atol=1e-7)

@@ -243,19 +243,6 @@ def test_renderer_object_defaults_and_overrides():
   np.testing.assert_allclose(depth[mask == 1.0], 2.0, rtol=1e-5)
 
 
-def test_vertex_normals_match_a_loop_over_faces():
-  mesh = trimesh.creation.capsule(height=0.7, radius=0.3, count=[8, 8])
-  rng = np.random.default_rng(0)
-  verts = mesh.vertices + 0.02 * rng.normal(size=mesh.vertices.shape)
-  expected = np.zeros_like(verts)
-  for a, b, c in mesh.faces:
-    n = np.cross(verts[b] - verts[a], verts[c] - verts[a])  # |n| = twice the area: area weighting
-    for k in (a, b, c):
-      expected[k] += n
-  expected /= np.linalg.norm(expected, axis=1, keepdims=True)
-  np.testing.assert_allclose(renderer_lib.vertex_normals(verts, mesh.faces), expected, atol=1e-12)
-
-
 def test_bad_inputs_raise_user_errors():
   verts, faces = _quad((0.0, 0.0), 0.1, 0.1)
   camera = cam_lib.look_at((0.0, 0.0, 2.0))
