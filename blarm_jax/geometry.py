@@ -73,11 +73,26 @@ def rotation_to_quaternion(rot_Nx3x3: np.ndarray) -> np.ndarray:
   return q * np.where(q[..., 3:] < 0, -1.0, 1.0)
 
 
-def quaternion_to_rotation(quat_Nx4: np.ndarray) -> np.ndarray:
-  """Rotation matrices of (x, y, z, w) quaternions, normalized first."""
+def normalize_quaternions(quat_Nx4: np.ndarray) -> np.ndarray:
+  """(x, y, z, w) quaternions scaled to unit length; a (nearly) zero one becomes the identity (0, 0, 0, 1)."""
   q = np.asarray(quat_Nx4, dtype=np.float64)
-  q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-  x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+  norm = np.linalg.norm(q, axis=-1, keepdims=True)
+  identity = np.broadcast_to(np.array([0.0, 0.0, 0.0, 1.0]), q.shape)
+  return np.where(norm > 1e-12, q / np.maximum(norm, 1e-12), identity)
+
+
+def sign_continuous(quat_TxNx4: np.ndarray) -> np.ndarray:
+  """Flips quaternion signs along time so consecutive keys lie in one hemisphere (slerp takes the short way)."""
+  q = np.array(quat_TxNx4, dtype=np.float64)
+  for t in range(1, q.shape[0]):
+    flip = np.sum(q[t] * q[t - 1], axis=-1) < 0
+    q[t][flip] *= -1.0
+  return q
+
+
+def quaternion_to_rotation(quat_Nx4: np.ndarray) -> np.ndarray:
+  """Rotation matrices of (x, y, z, w) quaternions, normalized first (`normalize_quaternions`)."""
+  x, y, z, w = np.moveaxis(normalize_quaternions(quat_Nx4), -1, 0)
   return np.stack([
       np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
       np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),

@@ -131,3 +131,20 @@ def test_vertex_normal_sums_keep_the_vertices_float_type():
   assert sums.dtype == np.float32
   unit = sums / np.linalg.norm(sums, axis=1, keepdims=True)
   np.testing.assert_allclose(unit, geometry.vertex_normals(sphere.vertices, sphere.faces), atol=1e-6)
+
+
+def test_quaternions_against_scipy_with_the_identity_for_zero_and_sign_continuity():
+  rng = np.random.default_rng(7)
+  quat = rng.normal(size=(50, 4))
+  rot = geometry.quaternion_to_rotation(3.0 * quat)  # any length: normalized first
+  np.testing.assert_allclose(rot, Rotation.from_quat(quat).as_matrix(), atol=1e-12)
+  np.testing.assert_allclose(geometry.quaternion_to_rotation(geometry.rotation_to_quaternion(rot)), rot, atol=1e-12)
+  np.testing.assert_array_equal(geometry.normalize_quaternions(np.zeros((2, 4))), [[0, 0, 0, 1.0]] * 2)
+  np.testing.assert_array_equal(geometry.quaternion_to_rotation(np.zeros(4)), np.eye(3))
+  # Keys over time (T, N, 4) with random signs: flipped back to one hemisphere, each the same rotation as before.
+  rotvec_TxNx3 = np.linspace(0, 1, 20)[:, None, None] * rng.normal(size=(1, 3, 3))
+  smooth = Rotation.from_rotvec(rotvec_TxNx3.reshape(-1, 3)).as_quat().reshape(20, 3, 4)
+  signs = rng.choice([-1.0, 1.0], size=(20, 3, 1))
+  fixed = geometry.sign_continuous(smooth * signs)
+  assert np.all(np.sum(fixed[1:] * fixed[:-1], axis=-1) > 0)
+  np.testing.assert_allclose(np.abs(np.sum(fixed * smooth, axis=-1)), 1.0, atol=1e-12)

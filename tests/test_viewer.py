@@ -25,7 +25,7 @@ from blarm_jax import geometry
 from blarm_jax.io import animation, inputs
 from blarm_jax.render.preview import component_palette
 from blarm_jax.errors import UserError
-from blarm_jax.io import export, viewer
+from blarm_jax.io import viewer
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FOX = os.path.join(REPO, "blarm_jax", "assets", "examples", "Fox.glb")
@@ -65,7 +65,7 @@ def known_motion(verts_Vx3: np.ndarray) -> animation.Animation:
       rot[t, k + 1] = r
       trans[t, k + 1] = centroids_Kx3[k] - r @ centroids_Kx3[k]
   (_, _), (world_rot, world_trans) = geometry.world_from_relative(rot, trans)
-  verts = export.blend_world(world_rot, world_trans, weights, verts_Vx3.astype(np.float64)).astype(np.float32)
+  verts = geometry.blend_world(world_rot, world_trans, weights, verts_Vx3.astype(np.float64)).astype(np.float32)
   return animation.Animation(vertices=verts, rotations=rot, translations=trans, weights=weights,
                          window_starts=np.array([0]), window_weights=weights[None], fps=FPS)
 

@@ -29,7 +29,7 @@ import pygltflib
 
 from blarm_jax.errors import UserError
 from blarm_jax.geometry import (blend_world, nearest_rotation, quaternion_to_rotation, rotation_to_quaternion,
-                                vertex_normals)
+                                sign_continuous, vertex_normals)
 from blarm_jax.io import atomic
 
 _FLOAT = pygltflib.FLOAT
@@ -73,13 +73,10 @@ def _unit_normals(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray) -> np.ndarray:
   return vertex_normals(verts_Vx3, faces_Fx3, fallback="z").astype(np.float32)
 
 
-def sign_continuous(quat_TxNx4: np.ndarray) -> np.ndarray:
-  """Flips quaternion signs along time so consecutive keys lie in one hemisphere (slerp takes the short way)."""
-  q = np.array(quat_TxNx4, dtype=np.float64)
-  for t in range(1, q.shape[0]):
-    flip = np.sum(q[t] * q[t - 1], axis=-1) < 0
-    q[t][flip] *= -1.0
-  return q
+def key_quaternions(rot_TxNx3x3: np.ndarray) -> np.ndarray:
+  """glTF's rotation keys of rotations over time `(T, ..., 3, 3)`: float32 unit quaternions, sign-continuous in t."""
+  quat = rotation_to_quaternion(rot_TxNx3x3)
+  return sign_continuous(quat.reshape(quat.shape[0], -1, 4)).reshape(quat.shape).astype(np.float32)
 
 
 def top_k_weights(weights_VxK: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -345,7 +342,7 @@ def write_skinned_glb(path: str | os.PathLike, rest_verts_Vx3: np.ndarray, faces
     local_trans = np.einsum("tij,tkj->tki", inv_rot_Tx3x3, joint_world_trans_TxKx3 - root_joint_trans_Tx3[:, None])
   else:
     local_rot, local_trans = world_rot, joint_world_trans_TxKx3
-  local_quat_TxKx4 = sign_continuous(rotation_to_quaternion(local_rot)).astype(np.float32)
+  local_quat_TxKx4 = key_quaternions(local_rot)
   local_trans32 = local_trans.astype(np.float32)
 
   builder = _GlbBuilder(name)
@@ -381,7 +378,7 @@ def write_skinned_glb(path: str | os.PathLike, rest_verts_Vx3: np.ndarray, faces
   samplers, channels = [], []
   tracks = [(bone_nodes[offset + k], local_trans32[:, k], local_quat_TxKx4[:, k]) for k in range(num_k)]
   if has_root:
-    root_quat = sign_continuous(rotation_to_quaternion(root_rot)[:, None])[:, 0].astype(np.float32)
+    root_quat = key_quaternions(root_rot)
     tracks.insert(0, (bone_nodes[0], root_joint_trans_Tx3.astype(np.float32), root_quat))
   for node, trans_Tx3, quat_Tx4 in tracks:
     for target_path, values in (("translation", trans_Tx3), ("rotation", quat_Tx4)):

@@ -60,6 +60,7 @@ import numpy as np
 import scipy.sparse
 
 from blarm_jax.errors import UserError
+from blarm_jax.geometry import normalize_quaternions, quaternion_to_rotation
 from blarm_jax.io import limits
 
 DEFAULT_FPS = 24.0
@@ -583,12 +584,6 @@ def _frame_times(doc: _Document, clip: Clip | None, fps: float | None, start: fl
 # Quaternions and transforms (x, y, z, w order, as glTF stores them).
 
 
-def _normalize_quats(q_Nx4: np.ndarray) -> np.ndarray:
-  norm = np.linalg.norm(q_Nx4, axis=-1, keepdims=True)
-  identity = np.broadcast_to(np.array([0.0, 0.0, 0.0, 1.0]), q_Nx4.shape)
-  return np.where(norm > 1e-12, q_Nx4 / np.maximum(norm, 1e-12), identity)
-
-
 def _slerp(q0_Nx4: np.ndarray, q1_Nx4: np.ndarray, u_N: np.ndarray) -> np.ndarray:
   """Shortest-path spherical interpolation of unit quaternions, normalized."""
   dot = np.sum(q0_Nx4 * q1_Nx4, axis=-1)
@@ -600,20 +595,17 @@ def _slerp(q0_Nx4: np.ndarray, q1_Nx4: np.ndarray, u_N: np.ndarray) -> np.ndarra
   safe = np.where(near, 1.0, sin_theta)
   a = np.where(near, 1.0 - u_N, np.sin((1.0 - u_N) * theta) / safe)
   b = np.where(near, u_N, np.sin(u_N * theta) / safe)
-  return _normalize_quats(a[:, None] * q0_Nx4 + b[:, None] * q1_Nx4)
-
-
-def _quat_to_matrix(q_Nx4: np.ndarray) -> np.ndarray:
-  x, y, z, w = np.moveaxis(q_Nx4, -1, 0)
-  return np.stack([
-      np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-      np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-      np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-  ], -2)
+  return normalize_quaternions(a[:, None] * q0_Nx4 + b[:, None] * q1_Nx4)
 
 
 def _matrix_to_quat(r_3x3: np.ndarray) -> np.ndarray:
-  """A unit quaternion of a rotation matrix (branch on the largest diagonal term for stability)."""
+  """A unit quaternion of a node matrix's rotation part, branching as three.js's `setFromRotationMatrix` does.
+
+  Not `geometry.rotation_to_quaternion`, whose branch is the largest of the trace and the diagonal terms: where a
+  positive trace is not the largest, a rotation changes only in rounding, but a node matrix may hold a shear (its
+  columns over their scales are then not orthogonal), and there the two branches give different rotations. This
+  one is what three.js reads.
+  """
   m = r_3x3
   trace = m[0, 0] + m[1, 1] + m[2, 2]
   if trace > 0:
@@ -628,13 +620,13 @@ def _matrix_to_quat(r_3x3: np.ndarray) -> np.ndarray:
   else:
     s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
     q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
-  return _normalize_quats(np.array(q)[None])[0]
+  return normalize_quaternions(np.array(q)[None])[0]
 
 
 def _trs_matrices(t_Nx3: np.ndarray, q_Nx4: np.ndarray, s_Nx3: np.ndarray) -> np.ndarray:
   n = max(len(t_Nx3), len(q_Nx4), len(s_Nx3))
   m = np.zeros((n, 4, 4))
-  m[:, :3, :3] = _quat_to_matrix(_normalize_quats(q_Nx4)) * s_Nx3[:, None, :]
+  m[:, :3, :3] = quaternion_to_rotation(q_Nx4) * s_Nx3[:, None, :]
   m[:, :3, 3] = t_Nx3
   m[:, 3, 3] = 1.0
   return m
@@ -653,7 +645,7 @@ def _evaluate_sampler(times_K: np.ndarray, values_KxC: np.ndarray, interpolation
   else:
     val = values_KxC
   if rotation:
-    val = _normalize_quats(val)
+    val = normalize_quaternions(val)
   if k_count == 1:
     return np.repeat(val[:1], at_T.size, axis=0)
   if interpolation == "STEP":
@@ -670,7 +662,7 @@ def _evaluate_sampler(times_K: np.ndarray, values_KxC: np.ndarray, interpolation
     h01, h11 = -2 * u3 + 3 * u2, (u3 - u2) * dt
     out = (h00[:, None] * val[k] + h10[:, None] * out_tan[k] + h01[:, None] * val[k + 1]
            + h11[:, None] * in_tan[k + 1])
-    return _normalize_quats(out) if rotation else out
+    return normalize_quaternions(out) if rotation else out
   if rotation:
     return _slerp(val[k], val[k + 1], u)
   return val[k] + u[:, None] * (val[k + 1] - val[k])

@@ -22,20 +22,15 @@ import pygltflib
 
 from blarm_jax import rig as rig_lib
 from blarm_jax.errors import UserError
+from blarm_jax.geometry import blend_world, nearest_rotation, quaternion_to_rotation
 from blarm_jax.io import atomic
 from blarm_jax.io.export import (ExportReport, _ARRAY_BUFFER, _FLOAT, _UBYTE, _USHORT, _GlbBuilder, _add_mesh,
-                                 _add_skin, _check_mesh, _float32_weights, _key_times, blend_world, nearest_rotation,
-                                 quaternion_to_rotation, rotation_to_quaternion, sign_continuous, top_k_weights)
+                                 _add_skin, _check_mesh, _float32_weights, _key_times, key_quaternions, top_k_weights)
 
 
 def float32_quantizer(rot_Nx3x3: np.ndarray, trans_Nx3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   """What a glTF reader sees of TRS keys over time: sign-continuous float32 quaternions, float32 translations."""
-  quat = sign_continuous(rotation_to_quaternion(rot_Nx3x3)[:, None])[:, 0].astype(np.float32)
-  return quaternion_to_rotation(quat), np.asarray(trans_Nx3, np.float32).astype(np.float64)
-
-
-def _quat32(rot_Nx3x3: np.ndarray) -> np.ndarray:
-  return sign_continuous(rotation_to_quaternion(rot_Nx3x3)[:, None])[:, 0].astype(np.float32)
+  return quaternion_to_rotation(key_quaternions(rot_Nx3x3)), np.asarray(trans_Nx3, np.float32).astype(np.float64)
 
 
 def write_rig_glb(path: str | os.PathLike, rest_verts_Vx3: np.ndarray, faces_Fx3: np.ndarray,
@@ -95,7 +90,7 @@ def write_rig_glb(path: str | os.PathLike, rest_verts_Vx3: np.ndarray, faces_Fx3
                    texture, skin_attrs)
 
   armature = builder.node(pygltflib.Node(name=name), root=True)
-  rest_quat_Bx4 = _quat32(motion.rest_local[:, :3, :3])
+  rest_quat_Bx4 = key_quaternions(motion.rest_local[:, :3, :3])
   bone_nodes = []
   for i in range(num_b):
     node = builder.node(pygltflib.Node(
@@ -111,7 +106,7 @@ def write_rig_glb(path: str | os.PathLike, rest_verts_Vx3: np.ndarray, faces_Fx3
   time_acc = builder.accessor(times_T, _FLOAT, bounds=True)
   samplers, channels = [], []
   for i in range(num_b):
-    tracks = [("rotation", _quat32(motion.local_rot[:, i]))]
+    tracks = [("rotation", key_quaternions(motion.local_rot[:, i]))]
     if motion.slides[i]:
       tracks.insert(0, ("translation", motion.local_trans[:, i].astype(np.float32)))
     for target_path, values in tracks:
