@@ -34,7 +34,7 @@ import numpy as np
 
 from blarm_jax.data.sequence import Sequence
 from blarm_jax.errors import UserError
-from blarm_jax.geometry import vertex_normals
+from blarm_jax.geometry import blend_world, vertex_normals
 
 PRIMITIVES = ("box", "capsule", "cylinder", "ellipsoid", "cone")
 ROOT, REVOLUTE, PRISMATIC = "root", "revolute", "prismatic"
@@ -134,7 +134,8 @@ def generate_with_rig(seed: int, num_frames: int = 16, fps: float = 24.0,
   weights_VxP = _skinning_weights(rest_Vx3, part_of_vertex, parts)
   times_T = np.arange(int(num_frames), dtype=np.float64) / float(fps)
   transforms_TxPx4x4 = _animate(rng, parts, times_T, config)
-  vertices_TxVx3 = _blend(weights_VxP, transforms_TxPx4x4, rest_Vx3)
+  vertices_TxVx3 = blend_world(transforms_TxPx4x4[..., :3, :3], transforms_TxPx4x4[..., :3, 3], weights_VxP,
+                               rest_Vx3)
 
   colors_Px3 = _part_colors(rng, len(parts))
   uv_Vx2 = texture = None
@@ -416,22 +417,24 @@ def _trajectories(rng: np.random.Generator, times_T: np.ndarray, amplitudes_D: n
 
 
 def _rotations(axis_3: np.ndarray, angles_T: np.ndarray) -> np.ndarray:
-  """(T, 3, 3) rotations by `angles_T` about the unit `axis_3` (Rodrigues)."""
-  k = np.array([[0, -axis_3[2], axis_3[1]], [axis_3[2], 0, -axis_3[0]], [-axis_3[1], axis_3[0], 0]])
+  """(T, 3, 3) rotations by `angles_T` about the unit `axis_3` (T, 3) or (3,) (Rodrigues).
+
+  Not `geometry.so3_exp`: that one takes rotation vectors and rounds differently, and with this form the objects of
+  a seed (rigs included) stay bit for bit what they were.
+  """
+  axis_Tx3 = np.broadcast_to(axis_3, angles_T.shape + (3,))
+  zero = np.zeros_like(angles_T)
+  k = np.stack([np.stack([zero, -axis_Tx3[:, 2], axis_Tx3[:, 1]], -1),
+                np.stack([axis_Tx3[:, 2], zero, -axis_Tx3[:, 0]], -1),
+                np.stack([-axis_Tx3[:, 1], axis_Tx3[:, 0], zero], -1)], axis=1)
   s, c = np.sin(angles_T)[:, None, None], np.cos(angles_T)[:, None, None]
-  return np.eye(3)[None] + s * k[None] + (1 - c) * (k @ k)[None]
+  return np.eye(3)[None] + s * k + (1 - c) * (k @ k)
 
 
 def _axis_angle_rotations(rotvec_Tx3: np.ndarray) -> np.ndarray:
   angle_T = np.linalg.norm(rotvec_Tx3, axis=-1)
   safe_T = np.where(angle_T > 1e-12, angle_T, 1.0)
-  axis_Tx3 = rotvec_Tx3 / safe_T[:, None]
-  zero = np.zeros_like(angle_T)
-  k = np.stack([np.stack([zero, -axis_Tx3[:, 2], axis_Tx3[:, 1]], -1),
-                np.stack([axis_Tx3[:, 2], zero, -axis_Tx3[:, 0]], -1),
-                np.stack([-axis_Tx3[:, 1], axis_Tx3[:, 0], zero], -1)], axis=1)
-  s, c = np.sin(angle_T)[:, None, None], np.cos(angle_T)[:, None, None]
-  return np.eye(3)[None] + s * k + (1 - c) * (k @ k)
+  return _rotations(rotvec_Tx3 / safe_T[:, None], angle_T)
 
 
 def _about(pivot_3: np.ndarray, rot_Tx3x3: np.ndarray, shift_Tx3: np.ndarray | None = None) -> np.ndarray:
@@ -473,18 +476,6 @@ def _animate(rng: np.random.Generator, parts: list[_Part], times_T: np.ndarray,
       local = _about(part.pivot, rot)
     transforms[:, c] = transforms[:, part.parent] @ local
   return transforms
-
-
-def _blend(weights_VxP: np.ndarray, transforms_TxPx4x4: np.ndarray, rest_Vx3: np.ndarray) -> np.ndarray:
-  """Linear blend skinning, `sum_k w_k G_k(t) v_rest`: (T, V, 3)."""
-  out_TxVx3 = np.zeros((transforms_TxPx4x4.shape[0], rest_Vx3.shape[0], 3))
-  for k in range(weights_VxP.shape[1]):
-    # Most vertices follow one part only: transform each part's influenced vertices, not all of them.
-    idx = np.nonzero(weights_VxP[:, k])[0]
-    moved_TxNx3 = rest_Vx3[idx] @ transforms_TxPx4x4[:, k, :3, :3].transpose(0, 2, 1)
-    moved_TxNx3 += transforms_TxPx4x4[:, k, None, :3, 3]
-    out_TxVx3[:, idx] += weights_VxP[idx, k][None, :, None] * moved_TxNx3
-  return out_TxVx3
 
 
 # ----------------------------------------------------------------------------------------------------------------
