@@ -32,7 +32,6 @@ from blarm_jax.data import pipeline
 from blarm_jax.eval import oracle
 from blarm_jax.errors import run_cli
 from blarm_jax.system import build_system
-from blarm_jax.train import encoders
 from blarm_jax.train import step as train_step
 from tables import command_line, parse_runs, write_table
 
@@ -48,7 +47,7 @@ def diagnose(model_path: str, examples: list[dict[str, np.ndarray]], batch_size:
   forward = jax.jit(lambda p, b: system.apply({"params": p}, **train_step.model_inputs(b), deterministic=True))
   rows = []
   for start in range(0, len(examples), batch_size):
-    chunk = [encoders.strip_unused(e, system_cfg) for e in examples[start:start + batch_size]]
+    chunk = examples[start:start + batch_size]
     batch = {k: np.stack([e[k] for e in chunk]) for k in ("frames", "points", "normals", "trajectories")}
     pred = forward(params, batch)
     verts = np.asarray(pred.vertices, np.float64)

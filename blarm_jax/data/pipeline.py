@@ -50,6 +50,8 @@ MANIFEST = "manifest.json"
 FLOAT_KEYS = ("points", "normals", "trajectories", "part_features", "video_tokens", "shape_tokens")
 # Arrays with one row per sampled point: a subset of the points takes the same rows of each.
 PER_POINT_KEYS = ("points", "normals", "part_labels", "part_features", "face_index", "barycentric")
+# Keys of a stored example that are bookkeeping of data preparation (the features cache reads them), not inputs.
+PREPARATION_KEYS = ("face_index", "barycentric", "source_item")
 
 
 def encode_example(example: Mapping[str, np.ndarray]) -> bytes:
@@ -130,6 +132,7 @@ class PipelineConfig:
   contrast: float = 0.1  # uniform in [1-c, 1+c] about the frame mean
   num_workers: int = 0  # grain worker processes (0: in-process)
   use_cached_features: bool = False  # drop `frames` and read `video_tokens` / `shape_tokens` instead
+  use_part_features: bool = True  # False: drop `part_features` (a model that does not read them)
 
 
 def _labels_somewhere(manifest: Mapping[str, Any]) -> bool:
@@ -168,13 +171,18 @@ class _ReadExample:
     return example
 
 
-def model_inputs(example: dict[str, np.ndarray], use_cached_features: bool) -> dict[str, np.ndarray]:
-  """A copy of the example with the inputs the model does not read dropped: the frames when cached features are
-  used, the cached tokens otherwise."""
-  out = dict(example)
-  for key in (("frames",) if use_cached_features else ("video_tokens", "shape_tokens")):
-    out.pop(key, None)
-  return out
+def model_example(example: Mapping[str, np.ndarray], use_cached_features: bool,
+                  use_part_features: bool = True) -> dict[str, np.ndarray]:
+  """A copy of the example with only what training reads: the one place where an example's keys are filtered.
+
+  Dropped: the preparation bookkeeping (`PREPARATION_KEYS`); the frames when cached features are used, the cached
+  tokens otherwise; and the part features when the model does not use them (an ablation can then train on the same
+  cached dataset).
+  """
+  drop = set(PREPARATION_KEYS) | ({"frames"} if use_cached_features else {"video_tokens", "shape_tokens"})
+  if not use_part_features:
+    drop.add("part_features")
+  return {k: v for k, v in example.items() if k not in drop}
 
 
 def take_points(example: dict[str, np.ndarray], keep_N: np.ndarray) -> dict[str, np.ndarray]:
@@ -202,9 +210,10 @@ def augment(example: dict[str, np.ndarray], cfg: PipelineConfig, rng: np.random.
   """Colour jitter of the frames and a random subset of points; geometry is never changed (it is supervised).
 
   The jitter is one contrast gain about the video's mean and one brightness shift per example, so the frames of a
-  video stay consistent with each other. A point subset takes the same rows of every per-point array.
+  video stay consistent with each other. A point subset takes the same rows of every per-point array. Only the
+  keys of `model_example` are kept.
   """
-  out = model_inputs(example, cfg.use_cached_features)
+  out = model_example(example, cfg.use_cached_features, cfg.use_part_features)
   if "frames" in out and (cfg.brightness > 0 or cfg.contrast > 0):
     frames = out["frames"].astype(np.float32)
     gain = rng.uniform(1 - cfg.contrast, 1 + cfg.contrast)
@@ -217,11 +226,11 @@ def augment(example: dict[str, np.ndarray], cfg: PipelineConfig, rng: np.random.
   return _as_float32(out)
 
 
-def evaluation_view(example: dict[str, np.ndarray], num_points: int | None,
-                    use_cached_features: bool) -> dict[str, np.ndarray]:
+def evaluation_view(example: dict[str, np.ndarray], num_points: int | None, use_cached_features: bool,
+                    use_part_features: bool = True) -> dict[str, np.ndarray]:
   """What periodic evaluation feeds the model: `augment` without its randomness (no jitter, the first
   `num_points` points), so that every evaluation sees the same inputs."""
-  out = model_inputs(example, use_cached_features)
+  out = model_example(example, use_cached_features, use_part_features)
   if num_points is not None:
     _check_num_points(num_points, out)
     out = take_points(out, np.arange(num_points))

@@ -14,8 +14,6 @@ from blarm_jax.data import pipeline
 from blarm_jax.errors import UserError
 from blarm_jax.system import SystemConfig
 
-# Keys of an example that are bookkeeping of data preparation, not model inputs.
-_NOT_MODEL_INPUTS = ("face_index", "barycentric", "source_item")
 
 def check_weight_paths(system_cfg: SystemConfig, use_cached_features: bool) -> None:
   """Config-file checks of every weight path the run uses, before any data is read or weights are loaded.
@@ -38,15 +36,6 @@ def check_weight_paths(system_cfg: SystemConfig, use_cached_features: bool) -> N
       check_folder(s.triposg_path, "triposg")
     elif not use_cached_features:
       require_path("", "triposg", "shape_encoder")
-
-
-def strip_unused(example: Mapping[str, Any], system_cfg: SystemConfig) -> dict[str, Any]:
-  """The example without what the model does not read: preparation bookkeeping, and part features when the
-  model does not use them (an ablation can then train on the same cached dataset)."""
-  drop = set(_NOT_MODEL_INPUTS)
-  if not system_cfg.model.use_part_features:
-    drop.add("part_features")
-  return {k: v for k, v in example.items() if k not in drop}
 
 
 def _check_cached(system_cfg: SystemConfig, batch: Mapping[str, Any], record: Mapping[str, Any],

@@ -97,7 +97,7 @@ def pipeline_config(cfg: TrainConfig, *, shuffle: bool = True) -> pipeline.Pipel
   return pipeline.PipelineConfig(
       batch_size=d.batch_size, num_points=d.num_points, seed=cfg.seed, shuffle=shuffle,
       brightness=d.brightness, contrast=d.contrast, num_workers=d.num_workers,
-      use_cached_features=d.use_cached_features)
+      use_cached_features=d.use_cached_features, use_part_features=cfg.system.model.use_part_features)
 
 
 def _example_batch(local_batch: dict[str, np.ndarray], global_batch_size: int) -> dict[str, jax.ShapeDtypeStruct]:
@@ -192,8 +192,8 @@ def _eval_examples(cfg: TrainConfig) -> list[dict[str, np.ndarray]]:
   except Exception as e:  # a dataset without an eval split trains without periodic evaluation
     _log(f"no periodic evaluation: {e}")
     return []
-  return [encoders.strip_unused(pipeline.evaluation_view(e, cfg.data.num_points, cfg.data.use_cached_features),
-                                 cfg.system) for e in examples]
+  return [pipeline.evaluation_view(e, cfg.data.num_points, cfg.data.use_cached_features,
+                                   cfg.system.model.use_part_features) for e in examples]
 
 
 def train(cfg: TrainConfig, workdir: str, config_json: dict | None = None) -> TrainState:
@@ -212,7 +212,6 @@ def train(cfg: TrainConfig, workdir: str, config_json: dict | None = None) -> Tr
   first_state = iterator.get_state()
   first_batch = next(iterator)
   first_batch.pop("example_index")
-  first_batch = encoders.strip_unused(first_batch, cfg.system)
   # Frozen encoders are loaded only for inputs the examples do not hold cached tokens of.
   video_encoder, shape_encoder, frozen_params = encoders.for_training(cfg, first_batch)
   system = build_system(cfg.system, video_encoder=video_encoder, shape_encoder=shape_encoder)
@@ -255,7 +254,6 @@ def train(cfg: TrainConfig, workdir: str, config_json: dict | None = None) -> Tr
       while step < cfg.steps:
         local = next(iterator)
         batch_log.write(json.dumps({"step": step + 1, "examples": local.pop("example_index").tolist()}) + "\n")
-        local = encoders.strip_unused(local, cfg.system)
         batch = parallel.global_batch(local, mesh)
         data_state = iterator.get_state()
         state, metrics = step_fn(state, batch)

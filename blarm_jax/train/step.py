@@ -16,7 +16,11 @@ Batch = Mapping[str, jax.Array]
 
 
 def model_inputs(batch: Batch) -> dict[str, jax.Array]:
-  """The system's keyword inputs from a batch: the sampled points are both shape input and skinning queries."""
+  """The system's keyword inputs from a batch: the sampled points are both shape input and skinning queries.
+
+  The batch holds only what training reads (`data.pipeline.model_example` filtered its keys): frames or cached
+  video tokens, and cached shape tokens and part features where the examples have them.
+  """
   inputs = {
       "points": batch["points"],
       "normals": batch["normals"],

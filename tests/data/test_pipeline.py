@@ -176,8 +176,7 @@ def test_augmentation_keeps_geometry_and_jitters_within_bounds(data_dir, stored)
       np.testing.assert_array_equal(batch["points"][row], src["points"][rows])
       np.testing.assert_array_equal(batch["normals"][row], src["normals"][rows])
       np.testing.assert_array_equal(batch["trajectories"][row], src["trajectories"][:, rows])
-      for k in ("part_labels", "face_index", "barycentric"):
-        np.testing.assert_array_equal(batch[k][row], src[k][rows], err_msg=k)
+      np.testing.assert_array_equal(batch["part_labels"][row], src["part_labels"][rows])
       # Frames: one gain and one brightness shift per example, inside the configured bounds.
       gain, shift = _affine_fit(src["frames"], batch["frames"][row])
       assert 1 - contrast - 0.01 <= gain <= 1 + contrast + 0.01
@@ -196,8 +195,9 @@ def test_no_jitter_keeps_frames_exact(data_dir, stored):
   cfg = pipeline.PipelineConfig(batch_size=4, seed=0, brightness=0.0, contrast=0.0)
   for batch in _take(pipeline.make_iterator(data_dir, cfg), 3):
     for row, i in enumerate(_ids(batch)):
-      for k in ("frames", "points", "normals", "trajectories", "part_labels", "face_index", "barycentric"):
+      for k in ("frames", "points", "normals", "trajectories", "part_labels"):
         np.testing.assert_array_equal(batch[k][row], stored[i][k], err_msg=k)
+    assert not set(pipeline.PREPARATION_KEYS) & set(batch)  # bookkeeping of the preparation, not inputs
 
 
 def test_cached_features_replace_frames(tmp_path):
@@ -237,14 +237,26 @@ def test_evaluation_view_is_the_first_points_with_exact_frames(stored):
   view = pipeline.evaluation_view(src, 4, use_cached_features=False)
   assert "video_tokens" not in view
   np.testing.assert_array_equal(view["frames"], src["frames"])
-  for k in ("points", "normals", "part_labels", "face_index", "barycentric"):
+  for k in ("points", "normals", "part_labels"):
     np.testing.assert_array_equal(view[k], src[k][:4], err_msg=k)
+  assert not set(pipeline.PREPARATION_KEYS) & set(view)
   np.testing.assert_array_equal(view["trajectories"], src["trajectories"][:, :4])
   cached = pipeline.evaluation_view(src, None, use_cached_features=True)
   assert "frames" not in cached and cached["video_tokens"].dtype == np.float32
   assert cached["points"].shape == src["points"].shape
   with pytest.raises(ValueError, match="exceeds the 10 points"):
     pipeline.evaluation_view(src, N + 1, use_cached_features=False)
+
+
+def test_part_features_are_kept_only_for_a_model_that_reads_them(stored):
+  src = dict(stored[3], part_features=np.arange(2 * N, dtype=np.float16).reshape(N, 2), source_item=np.int64(7))
+  kept = pipeline.evaluation_view(src, 4, use_cached_features=False)
+  np.testing.assert_array_equal(kept["part_features"], src["part_features"][:4])
+  assert kept["part_features"].dtype == np.float32 and "source_item" not in kept
+  dropped = pipeline.evaluation_view(src, 4, use_cached_features=False, use_part_features=False)
+  assert set(dropped) == set(kept) - {"part_features"}
+  cfg = pipeline.PipelineConfig(num_points=4, use_part_features=False)
+  assert set(pipeline.augment(src, cfg, np.random.default_rng(0))) == set(dropped)
 
 
 def test_several_folders_read_as_one_dataset(tmp_path):
