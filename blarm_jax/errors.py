@@ -7,9 +7,10 @@ Command-line entries wrap their `main` with `run_cli`, which prints such errors 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 import os
 import sys
-from typing import Callable, Sequence
+from typing import Callable
 
 
 class UserError(Exception):

@@ -10,12 +10,12 @@ browsers or set-ups that do not open local files. It serves only that folder, on
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 import errno
 import functools
 import http.server
 import os
 import sys
-from typing import Sequence
 
 from blarm_jax.errors import UserError, run_cli
 from blarm_jax.io.viewer import VIEWER_NAME

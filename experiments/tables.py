@@ -6,10 +6,11 @@ same as a markdown table), both written atomically, and prints the table.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 import json
 import os
 import sys
-from typing import Any, Sequence
+from typing import Any
 
 from blarm_jax.errors import UserError
 from blarm_jax.io.atomic import write_text

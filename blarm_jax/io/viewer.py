@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import argparse
 import base64
+from collections.abc import Sequence
 import gzip
 import html
 import json
 import os
 import re
 import sys
-from typing import Any, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
