@@ -57,6 +57,7 @@ from blarm_jax.backbones.triposg import TripoSGShapeEncoder
 from blarm_jax.data import pipeline, prepare
 from blarm_jax.data.sequence import Sequence, load_sequence
 from blarm_jax.errors import UserError, run_cli
+from blarm_jax.geometry import pad_frames
 from blarm_jax.io import atomic, gltf
 
 TOKEN_DTYPES = ("float16", "float32")
@@ -163,8 +164,7 @@ class _Encoders:
   def run(self, fn, *arrays_BxN: np.ndarray) -> np.ndarray:
     """`fn` on a batch padded (repeating its last row) to the fixed batch size: one compilation per shape."""
     count = arrays_BxN[0].shape[0]
-    pad = self.batch_size - count
-    padded = [np.concatenate([a, np.repeat(a[-1:], pad, axis=0)]) if pad else a for a in arrays_BxN]
+    padded = [pad_frames(a, self.batch_size) for a in arrays_BxN]
     out = fn(*(jax.device_put(a, self._rows) for a in padded))
     return np.asarray(jax.device_get(out))[:count]
 

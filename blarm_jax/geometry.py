@@ -217,7 +217,10 @@ def strided_window_starts(num_frames: int, window: int, stride: int, *, first_fr
 
 
 def pad_frames(frames_Tx: np.ndarray, length: int) -> np.ndarray:
-  """The frames, then the last one repeated up to `length` frames (unchanged when already that long)."""
+  """The frames, then the last one repeated up to `length` frames (unchanged when already that long).
+
+  Any rows along the first axis: `features` pads a short batch of examples the same way.
+  """
   frames_Tx = np.asarray(frames_Tx)
   missing = length - frames_Tx.shape[0]
   if missing <= 0:
