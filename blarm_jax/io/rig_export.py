@@ -24,8 +24,9 @@ from blarm_jax import rig as rig_lib
 from blarm_jax.errors import UserError
 from blarm_jax.geometry import blend_world, nearest_rotation, quaternion_to_rotation
 from blarm_jax.io import atomic
-from blarm_jax.io.export import (ExportReport, _ARRAY_BUFFER, _FLOAT, _UBYTE, _USHORT, _GlbBuilder, _add_mesh,
-                                 _add_skin, _check_mesh, _float32_weights, _key_times, key_quaternions, top_k_weights)
+from blarm_jax.io.export import ExportReport
+from blarm_jax.io.glb import (ARRAY_BUFFER, FLOAT, UBYTE, USHORT, GlbBuilder, add_mesh, add_skin, check_mesh,
+                              float32_weights, key_quaternions, key_times, top_k_weights)
 
 
 def float32_quantizer(rot_Nx3x3: np.ndarray, trans_Nx3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -46,7 +47,7 @@ def write_rig_glb(path: str | os.PathLike, rest_verts_Vx3: np.ndarray, faces_Fx3
     `(report, rig)`: the top-k error against the exact blend of the full input weights, and the rig written.
   """
   path = os.fspath(path)
-  rest_verts_Vx3, faces_Fx3 = _check_mesh(path, rest_verts_Vx3, faces_Fx3, vertex_colors, uv, texture)
+  rest_verts_Vx3, faces_Fx3 = check_mesh(path, rest_verts_Vx3, faces_Fx3, vertex_colors, uv, texture)
   rest = rest_verts_Vx3.astype(np.float64)
   num_v = rest.shape[0]
   weights = np.asarray(weights_VxK, np.float64)
@@ -65,7 +66,7 @@ def write_rig_glb(path: str | os.PathLike, rest_verts_Vx3: np.ndarray, faces_Fx3
   if weights.min() < 0 or np.any(weights.sum(axis=1) <= 0):
     raise UserError("skinning weights must be non-negative with a positive sum per vertex", path)
   num_t = rot.shape[0]
-  times_T = _key_times(num_t, fps, path)
+  times_T = key_times(num_t, fps, path)
   weights = weights / weights.sum(axis=1, keepdims=True)
   rot = nearest_rotation(rot)
 
@@ -76,17 +77,17 @@ def write_rig_glb(path: str | os.PathLike, rest_verts_Vx3: np.ndarray, faces_Fx3
   num_b = rig.num_bones
 
   top_w_Vxk, top_idx_Vxk = top_k_weights(rig.weights, max_influences)
-  w32_Vxk = _float32_weights(top_w_Vxk)
+  w32_Vxk = float32_weights(top_w_Vxk)
   joints_Vxk = np.where(w32_Vxk > 0, top_idx_Vxk, 0)
 
-  builder = _GlbBuilder(name)
+  builder = GlbBuilder(name)
   skin_attrs = {}
   for s in range(max_influences // 4):
     sl = slice(4 * s, 4 * s + 4)
-    skin_attrs[f"JOINTS_{s}"] = builder.accessor(joints_Vxk[:, sl], _UBYTE if num_b <= 256 else _USHORT,
-                                                 target=_ARRAY_BUFFER)
-    skin_attrs[f"WEIGHTS_{s}"] = builder.accessor(w32_Vxk[:, sl], _FLOAT, target=_ARRAY_BUFFER)
-  mesh = _add_mesh(builder, f"{name}_mesh", rest_verts_Vx3.astype(np.float32), faces_Fx3, vertex_colors, uv,
+    skin_attrs[f"JOINTS_{s}"] = builder.accessor(joints_Vxk[:, sl], UBYTE if num_b <= 256 else USHORT,
+                                                 target=ARRAY_BUFFER)
+    skin_attrs[f"WEIGHTS_{s}"] = builder.accessor(w32_Vxk[:, sl], FLOAT, target=ARRAY_BUFFER)
+  mesh = add_mesh(builder, f"{name}_mesh", rest_verts_Vx3.astype(np.float32), faces_Fx3, vertex_colors, uv,
                    texture, skin_attrs)
 
   armature = builder.node(pygltflib.Node(name=name), root=True)
@@ -101,16 +102,16 @@ def write_rig_glb(path: str | os.PathLike, rest_verts_Vx3: np.ndarray, faces_Fx3
     builder.gltf.nodes[parent].children.append(node)
     bone_nodes.append(node)
   ibm_Bx4x4 = np.linalg.inv(motion.rest_world)
-  _add_skin(builder, name, mesh, armature, bone_nodes, ibm_Bx4x4)
+  add_skin(builder, name, mesh, armature, bone_nodes, ibm_Bx4x4)
 
-  time_acc = builder.accessor(times_T, _FLOAT, bounds=True)
+  time_acc = builder.accessor(times_T, FLOAT, bounds=True)
   samplers, channels = [], []
   for i in range(num_b):
     tracks = [("rotation", key_quaternions(motion.local_rot[:, i]))]
     if motion.slides[i]:
       tracks.insert(0, ("translation", motion.local_trans[:, i].astype(np.float32)))
     for target_path, values in tracks:
-      samplers.append(pygltflib.AnimationSampler(input=time_acc, output=builder.accessor(values, _FLOAT),
+      samplers.append(pygltflib.AnimationSampler(input=time_acc, output=builder.accessor(values, FLOAT),
                                                  interpolation=pygltflib.ANIM_LINEAR))
       channels.append(pygltflib.AnimationChannel(
           sampler=len(samplers) - 1, target=pygltflib.AnimationChannelTarget(node=bone_nodes[i], path=target_path)))

@@ -19,7 +19,7 @@ import trimesh
 from blarm_jax import geometry
 from blarm_jax.data.sequence import load_sequence
 from blarm_jax.errors import UserError
-from blarm_jax.io import export, gltf
+from blarm_jax.io import export, glb, gltf
 from blarm_jax.ops import skinning
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
@@ -170,12 +170,12 @@ def test_quaternion_conversion_matches_scipy_including_half_turns():
 def test_top_k_weights_brute_force():
   rng = np.random.default_rng(1)
   w = _dense_weights(rng, 20, 9)
-  vals, idx = export.top_k_weights(w, 4)
+  vals, idx = glb.top_k_weights(w, 4)
   for v in range(20):
     best = sorted(range(9), key=lambda k: -w[v, k])[:4]
     assert list(idx[v]) == best
     np.testing.assert_allclose(vals[v], w[v, best] / w[v, best].sum(), rtol=1e-12)
-  vals3, idx3 = export.top_k_weights(w[:, :3], 8)
+  vals3, idx3 = glb.top_k_weights(w[:, :3], 8)
   assert vals3.shape == (20, 8) and np.all(vals3[:, 3:] == 0)
   np.testing.assert_allclose(vals3[:, :3].sum(1), 1.0)
 
