@@ -47,6 +47,9 @@ leaves its rest value by more than `slide_tolerance * diag`); computed top-down 
 so the error of a dropped slide does not accumulate down the tree.
 
 Pure numpy (scipy's KD-tree for the distances); no file formats here (see `blarm_jax.io.rig_export`).
+
+One algorithm, above ~500 lines on purpose: the steps are small functions that only `build_rig` calls, in order,
+and this docstring (a tenth of the file) is their specification; split by step, it would be spread over modules.
 """
 
 from __future__ import annotations

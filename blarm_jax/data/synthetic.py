@@ -22,6 +22,9 @@ motion.
 
 Appearance: a random color per part (vertex colors), and for some objects a procedural texture (stripes or a
 checkerboard per part, laid out in a texture atlas; uv in the glTF convention, v down).
+
+One generator, just above ~500 lines on purpose: its meshes, weights, motions and appearance are used by nothing
+else and draw, in a fixed order, from the one random stream that defines each seed's object.
 """
 
 from __future__ import annotations

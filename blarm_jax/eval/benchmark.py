@@ -30,6 +30,9 @@ test split, seeds from `SYNTHETIC_TEST_SEED` (disjoint from the bundled model's 
 evaluation seeds 1000000..1000063). Any animated mesh saved as a sequence `.npz` joins it by being named in
 `--inputs`:
   python -m blarm_jax.eval run --inputs ../shared/data/gltf --synthetic 16 --name bench
+
+Above ~500 lines: the two entry points share the scoring and the report writers, and the rest (inputs, methods,
+the run) serves only `run_benchmark`; the reports (about 100 lines) are the one part that could stand alone.
 """
 
 from __future__ import annotations
