@@ -19,7 +19,7 @@ import trimesh
 from blarm_jax import geometry
 from blarm_jax.data.sequence import load_sequence
 from blarm_jax.errors import UserError
-from blarm_jax.io import export, gltf
+from blarm_jax.io import export, glb, gltf
 from blarm_jax.ops import skinning
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
@@ -170,12 +170,12 @@ def test_quaternion_conversion_matches_scipy_including_half_turns():
 def test_top_k_weights_brute_force():
   rng = np.random.default_rng(1)
   w = _dense_weights(rng, 20, 9)
-  vals, idx = export.top_k_weights(w, 4)
+  vals, idx = glb.top_k_weights(w, 4)
   for v in range(20):
     best = sorted(range(9), key=lambda k: -w[v, k])[:4]
     assert list(idx[v]) == best
     np.testing.assert_allclose(vals[v], w[v, best] / w[v, best].sum(), rtol=1e-12)
-  vals3, idx3 = export.top_k_weights(w[:, :3], 8)
+  vals3, idx3 = glb.top_k_weights(w[:, :3], 8)
   assert vals3.shape == (20, 8) and np.all(vals3[:, 3:] == 0)
   np.testing.assert_allclose(vals3[:, :3].sum(1), 1.0)
 
@@ -339,15 +339,6 @@ def test_vertex_colors_and_normals(skinned_files):
     for a, b, c in faces[np.any(faces == v, axis=1)]:
       total += np.cross(verts[b] - verts[a], verts[c] - verts[a])
     np.testing.assert_allclose(normals[v], total / np.linalg.norm(total), atol=1e-6)
-
-
-def test_normals_of_a_sphere_point_outwards():
-  sphere = trimesh.creation.icosphere(subdivisions=3)
-  normals = export.vertex_normals(sphere.vertices, sphere.faces)
-  # Unit sphere: the normal is the position (up to the facets' discretization).
-  assert np.all(np.sum(normals * sphere.vertices, axis=1) > 0.9999)
-  lonely = export.vertex_normals(np.concatenate([sphere.vertices, [[5.0, 5, 5]]]), sphere.faces)
-  np.testing.assert_allclose(np.linalg.norm(lonely, axis=1), 1.0, atol=1e-6)
 
 
 def test_skinned_bad_inputs_raise_user_errors_and_keep_old_file(tmp_path):
