@@ -3,19 +3,27 @@
 The input is what the skinned export receives: rest vertices `x_v` (V, 3), skinning weights `w_vk` (V, K) and
 each component's world motion `G_k(t) = (R_tk, t_tk)` (rest pose -> frame t, the root component already composed
 in), so that the animation is the blend  y_tv = sum_k w_vk G_k(t) x_v.  `build_rig` turns them into a tree of B <= K
-bones (`Rig`), in these steps (thresholds in `RigConfig`; lengths are fractions of the rest pose's bounding-box
-diagonal `diag`):
+bones (`Rig`), in the steps below (thresholds in `RigConfig`; lengths are fractions of the rest pose's bounding-box
+diagonal `diag`).
 
-1. Influences. Weights below `min_influence` are dropped and each vertex renormalized over the rest (its largest
-   weight is always kept).
-2. Negligible components. A component whose total weight is below `min_mass_fraction * V` is dropped: its weights
-   go to the kept component whose motion follows its own best on its vertices (least squares over the clip), so
-   each vertex's weights still sum to one and move it nearly as before.
+Steps 1-3 simplify the blend within one budget: together they move no vertex in any frame by more than
+`blend_tolerance * diag` (default 0.1% of the diagonal) from the input's blend, measured exactly on every vertex and
+frame (the error e_tv = rig's blend - input's blend is carried through the steps). Whatever would spend more stays:
+an influence, a component, a bone. So the export of the rig reproduces the input's blend as the flat export does, to
+within its top-k error plus this budget.
+1. Influences. A vertex drops its weights below `min_influence`, smallest first (its largest always kept), and is
+   renormalized, while a bound of the move this causes, sum_dropped w_vk |G_k x_v - y_v| / (1 - sum_dropped w_vk)
+   (max over the clip), stays within `prune_share` of the budget.
+2. Negligible components. A component whose total weight is below `min_mass_fraction * V`, lightest first, goes if
+   the blend can do without it: its weights go to the component whose motion keeps the blend closest to the
+   input's on its vertices, or, where no single one does, those vertices get new weights over the other components
+   (non-negative least squares towards the input's trajectories, rows summing to one), whichever fits the budget
+   first; otherwise it stays (it then moves something that nothing else does).
 3. Components that move together. Component b is folded into a touching component a (weights added, a's motion
-   kept) while that moves no vertex in any frame by more than `merge_tolerance * diag`; the cost of the fold is
-   exactly  max_{t,v} w_vb |G_b(t) x_v - G_a(t) x_v|,  cheapest fold first. Two components touch when one vertex
-   carries both (above `min_influence`), a face joins vertices dominated by each, or vertices dominated by each lie
-   within `touch_distance * diag` of each other (parts may be separate pieces of one mesh).
+   kept) while the blend stays within the budget; the cost of the fold is exactly the largest distance from the
+   input's blend after it,  max_{t,v} |e_tv + w_vb (G_a(t) - G_b(t)) x_v|,  cheapest fold first. Two components
+   touch when one vertex carries both (after step 1), a face joins vertices dominated by each, or vertices
+   dominated by each lie within `touch_distance * diag` of each other (parts may be separate pieces of one mesh).
 4. Joints. For a pair (a, b) the joint is the rest-pose point q that moves least between them over the clip,
       min_q  sum_t |G_a(t) q - G_b(t) q|^2,
    a linear least squares (Le and Deng 2014) solved in the directions the motion determines: the eigenvectors of
@@ -30,10 +38,13 @@ diagonal `diag`):
    pair may instead slide (a prismatic joint): when b's motion relative to a, seen at q0, is closer to a
    translation along one fixed axis (`slide_residual`) than any point is to fixed, the joint is q0 and the
    residual the sliding one.
-5. Tree. A minimum spanning tree over the touching pairs, weighted by those residuals (pairs that do not touch join
-   only where the mesh's pieces leave the touching graph disconnected). Its top, the bone named `root`, is the
-   heaviest component (most total weight: the body); it carries the whole motion, the root component's included,
-   so a rigid object gives exactly one bone.
+5. Tree. A minimum spanning tree over the touching pairs of the major components (total weight at least
+   `min_mass_fraction * V`), weighted by those residuals (pairs that do not touch join only where the mesh's pieces
+   leave the touching graph disconnected). Its top, the bone named `root`, is the heaviest component (most total
+   weight: the body); it carries the whole motion, the root component's included, so a rigid object gives exactly
+   one bone. The minor components that step 2 kept (light, but moving vertices as nothing else does) are leaves,
+   each under the major component it shares most weight with (weights on common vertices, or vertices near the
+   other's), so they do not reshape the tree of the parts.
 6. Bones. Ordered depth first from the root (a parent's index is below its children's). Bone i's head is its joint
    with its parent (the root's: the weighted centroid of its vertices); its tail is its only child's head, or else
    the head moved along the main axis (largest principal direction of its vertices) to the far end of its
@@ -42,11 +53,13 @@ diagonal `diag`):
    Names: `root` for bone 0, `bone_PP_CC` for bone CC whose parent is bone PP (two digits, more when needed).
 
 `local_motion` turns the bones' world motions into what a glTF node hierarchy animates: each bone's local transform
-relative to its parent's joint, with translation keys only where the bone truly slides (its local translation
-leaves its rest value by more than `slide_tolerance * diag`); computed top-down from the parent's motion as written,
-so the error of a dropped slide does not accumulate down the tree.
+relative to its parent's joint, with translation keys only where the bone truly slides (its local translation, i.e.
+the motion of its joint that rotation about its head does not explain, leaves its rest value by more than
+`slide_tolerance * diag`, default 0.01% of the diagonal, in some frame); computed top-down from the parent's motion
+as written, so a dropped slide moves the bone's vertices by at most that and does not accumulate down the tree.
+The hierarchy thus reproduces the bones' world motions to within `slide_tolerance` (and float32).
 
-Pure numpy (scipy's KD-tree for the distances); no file formats here (see `blarm_jax.io.rig_export`).
+Pure numpy (scipy's KD-tree for the distances, its NNLS for step 2's new weights); no file formats here (see `blarm_jax.io.rig_export`).
 """
 
 from __future__ import annotations
@@ -55,27 +68,36 @@ import dataclasses
 from typing import Callable
 
 import numpy as np
+from scipy.optimize import nnls
 from scipy.spatial import cKDTree
 
 
 @dataclasses.dataclass(frozen=True)
 class RigConfig:
-  """Thresholds of `build_rig` (see the module docstring); lengths are fractions of the bounding-box diagonal."""
+  """Thresholds of `build_rig` (see the module docstring); lengths are fractions of the bounding-box diagonal.
+
+  `blend_tolerance` is the budget of steps 1-3 (the most they may move any vertex in any frame from the input's
+  blend), `prune_share` the part of it that step 1 may spend; `slide_tolerance` is what `local_motion` may leave out
+  of a bone's translation (the exporter's default).
+  """
 
   min_influence: float = 0.01
   min_mass_fraction: float = 0.01
-  merge_tolerance: float = 2e-3
+  blend_tolerance: float = 1e-3
+  prune_share: float = 0.5
   touch_distance: float = 0.02
   joint_min_angle_deg: float = 2.0
   joint_reach: float = 0.1
   slide_tolerance: float = 1e-4
 
   def validate(self) -> RigConfig:
-    for name in ("min_influence", "min_mass_fraction", "merge_tolerance", "touch_distance", "joint_min_angle_deg",
-                 "joint_reach", "slide_tolerance"):
+    for name in ("min_influence", "min_mass_fraction", "blend_tolerance", "prune_share", "touch_distance",
+                 "joint_min_angle_deg", "joint_reach", "slide_tolerance"):
       value = getattr(self, name)
       if not (np.isfinite(value) and value >= 0):
         raise ValueError(f"RigConfig.{name}={value}: must be a finite number >= 0")
+    if self.prune_share > 1:
+      raise ValueError(f"RigConfig.prune_share={self.prune_share}: must be at most 1")
     if self.min_influence >= 0.5:
       raise ValueError(f"RigConfig.min_influence={self.min_influence}: must be below 0.5")
     return self
@@ -124,38 +146,133 @@ class Rig:
     return depth
 
 
-# ----------------------------------------------------------------------------------------------- steps 1-2
+# ----------------------------------------------------------------------------------------------- steps 1-3
 
 
-def prune_weights(weights_VxK: np.ndarray, min_influence: float) -> np.ndarray:
-  """Step 1: weights below `min_influence` set to 0 (each vertex's largest kept), rows renormalized."""
+def moved(rest_Vx3: np.ndarray, rot_Tx3x3: np.ndarray, trans_Tx3: np.ndarray) -> np.ndarray:
+  """(T, V, 3): the vertices carried by one rigid motion, G(t) x_v."""
+  return np.einsum("tij,vj->tvi", rot_Tx3x3, rest_Vx3) + np.asarray(trans_Tx3)[:, None]
+
+
+def blend(weights_VxK: np.ndarray, rest_Vx3: np.ndarray, rot_TxKx3x3: np.ndarray, trans_TxKx3: np.ndarray
+          ) -> np.ndarray:
+  """(T, V, 3): the blend sum_k w_vk G_k(t) x_v."""
+  return (np.einsum("vk,tkij,vj->tvi", weights_VxK, rot_TxKx3x3, rest_Vx3)
+          + np.einsum("vk,tki->tvi", weights_VxK, trans_TxKx3))
+
+
+def prune_weights(weights_VxK: np.ndarray, min_influence: float, cost_VxK: np.ndarray | None = None,
+                  budget: float = np.inf) -> np.ndarray:
+  """Step 1: weights below `min_influence` set to 0 (each vertex's largest kept), rows renormalized.
+
+  With `cost_VxK` (how far component k's motion takes vertex v from the vertex's blend, max over the clip), a
+  vertex drops its smallest influences, smallest first, only while the bound of the move this causes,
+  sum_{dropped} w_vk cost_vk / (1 - sum_{dropped} w_vk), stays within `budget`.
+  """
   w = np.asarray(weights_VxK, np.float64)
-  keep = w >= min_influence
-  keep[np.arange(len(w)), np.argmax(w, axis=1)] = True
-  w = np.where(keep, w, 0.0)
+  num_v, num_k = w.shape
+  order_VxK = np.argsort(w, axis=1, kind="stable")
+  rows = np.arange(num_v)[:, None]
+  w_sorted = w[rows, order_VxK]
+  cost_sorted = np.zeros_like(w) if cost_VxK is None else np.asarray(cost_VxK, np.float64)[rows, order_VxK]
+  dropped_mass = np.cumsum(w_sorted, axis=1)
+  bound = np.cumsum(w_sorted * cost_sorted, axis=1) / np.maximum(1.0 - dropped_mass, 1e-12)
+  drop_sorted = np.cumprod((w_sorted < min_influence) & (bound <= budget), axis=1).astype(bool)
+  drop_sorted[:, -1] = False  # the largest
+  drop = np.zeros_like(drop_sorted)
+  drop[rows, order_VxK] = drop_sorted
+  w = np.where(drop, 0.0, w)
   return w / w.sum(axis=1, keepdims=True)
 
 
-def drop_components(weights_VxK: np.ndarray, keep_K: np.ndarray, rest_Vx3: np.ndarray, world_rot_TxKx3x3: np.ndarray,
-                    world_trans_TxKx3: np.ndarray) -> np.ndarray:
-  """Step 2: each component of `~keep_K` hands its weights to the kept component whose motion follows its own best
-  on the vertices it weights (least squares: sum_v w_v sum_t |G_k(t) x_v - G_c(t) x_v|^2)."""
-  out = np.asarray(weights_VxK, np.float64).copy()
-  kept = np.flatnonzero(keep_K)
-  for c in np.flatnonzero(~keep_K):
-    on = np.flatnonzero(out[:, c] > 0)
-    if on.size == 0:
+def fold_cost(weights_V: np.ndarray, rest_Vx3: np.ndarray, rot_b_Tx3x3: np.ndarray, trans_b_Tx3: np.ndarray,
+              rot_a_Tx3x3: np.ndarray, trans_a_Tx3: np.ndarray, error_TxVx3: np.ndarray | None = None) -> float:
+  """The largest vertex displacement (any frame) from giving b's weights to a:  max_{t,v} w_v |G_a(t) x_v -
+  G_b(t) x_v|;  with `error_TxVx3` (how far the vertices already are from where they should be), the largest
+  distance after the move instead:  max_{t,v} |e_tv + w_v (G_a(t) - G_b(t)) x_v|  over the vertices b weights."""
+  on = np.flatnonzero(weights_V > 0)
+  if on.size == 0:
+    return 0.0
+  diff_TxOx3 = (np.einsum("tij,oj->toi", rot_a_Tx3x3 - rot_b_Tx3x3, rest_Vx3[on])
+                + (trans_a_Tx3 - trans_b_Tx3)[:, None]) * weights_V[on][None, :, None]
+  if error_TxVx3 is not None:
+    diff_TxOx3 = diff_TxOx3 + error_TxVx3[:, on]
+  return float(np.linalg.norm(diff_TxOx3, axis=-1).max())
+
+
+def fold(weights_VxK: np.ndarray, error_TxVx3: np.ndarray, rest_Vx3: np.ndarray, rot_TxKx3x3: np.ndarray,
+         trans_TxKx3: np.ndarray, b: int, a: int) -> None:
+  """Gives b's weights to a (in place), updating the blend's error e_tv."""
+  on = np.flatnonzero(weights_VxK[:, b] > 0)
+  error_TxVx3[:, on] += ((np.einsum("tij,oj->toi", rot_TxKx3x3[:, a] - rot_TxKx3x3[:, b], rest_Vx3[on])
+                          + (trans_TxKx3[:, a] - trans_TxKx3[:, b])[:, None]) * weights_VxK[on, b][None, :, None])
+  weights_VxK[:, a] += weights_VxK[:, b]
+  weights_VxK[:, b] = 0.0
+
+
+def refit_vertices(on_O: np.ndarray, candidates_OxK: np.ndarray, rest_Vx3: np.ndarray, world_rot_TxKx3x3: np.ndarray,
+                   world_trans_TxKx3: np.ndarray, target_TxVx3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """New weights (O, K) for the vertices `on_O`, over their candidate components only, whose blend follows the
+  target trajectories best (non-negative least squares over the clip, rows summing to one), and each vertex's
+  largest distance from its target over the clip (O,)."""
+  num_k = world_rot_TxKx3x3.shape[1]
+  out_OxK = np.zeros((len(on_O), num_k))
+  dist_O = np.zeros(len(on_O))
+  for i, v in enumerate(on_O):
+    cand = np.flatnonzero(candidates_OxK[i])
+    if cand.size == 0:
+      dist_O[i] = np.inf
       continue
-    x = rest_Vx3[on]
-    own_TxOx3 = np.einsum("tij,oj->toi", world_rot_TxKx3x3[:, c], x) + world_trans_TxKx3[:, c, None]
-    kept_TxKxOx3 = (np.einsum("tkij,oj->tkoi", world_rot_TxKx3x3[:, kept], x) + world_trans_TxKx3[:, kept, None])
-    cost_K = np.einsum("o,tkoi->k", out[on, c], np.square(kept_TxKxOx3 - own_TxOx3[:, None]))
-    out[on, kept[np.argmin(cost_K)]] += out[on, c]
-    out[:, c] = 0.0
-  return out
+    p_TxCx3 = (np.einsum("tcij,j->tci", world_rot_TxKx3x3[:, cand], rest_Vx3[v]) + world_trans_TxKx3[:, cand])
+    y_Tx3 = target_TxVx3[:, v]
+    scale = 1e3 * (1.0 + float(np.abs(y_Tx3).max()))  # the sum-to-one row, weighted to hold
+    lhs = np.concatenate([p_TxCx3.transpose(0, 2, 1).reshape(-1, cand.size), np.full((1, cand.size), scale)])
+    rhs = np.concatenate([y_Tx3.reshape(-1), [scale]])
+    u = nnls(lhs, rhs)[0]
+    if not u.sum() > 0:
+      dist_O[i] = np.inf
+      continue
+    u = u / u.sum()
+    out_OxK[i, cand] = u
+    dist_O[i] = float(np.linalg.norm(np.einsum("tci,c->ti", p_TxCx3, u) - y_Tx3, axis=-1).max())
+  return out_OxK, dist_O
 
 
-# ----------------------------------------------------------------------------------------------- step 3
+def drop_components(weights_VxK: np.ndarray, small_K: np.ndarray, rest_Vx3: np.ndarray,
+                    world_rot_TxKx3x3: np.ndarray, world_trans_TxKx3: np.ndarray, error_TxVx3: np.ndarray,
+                    near_VxK: np.ndarray, budget: float) -> np.ndarray:
+  """Step 2 (in place on the weights and the error): each component of `small_K`, lightest first, goes if the
+  blend can do without it within `budget`, else stays. Its weights go to the component (not small, or small and
+  kept) whose motion keeps the blend closest to the input's (the smallest `fold_cost` with the error so far); or,
+  when no single one does, the vertices it weights get new weights over the other components they carry or lie
+  near (`refit_vertices`, towards the input's blend). Returns (K,) which components are left."""
+  mass_K = weights_VxK.sum(axis=0)
+  alive_K = mass_K > 0
+  pending_K = np.asarray(small_K, bool) & alive_K
+  exact_TxVx3 = blend(weights_VxK, rest_Vx3, world_rot_TxKx3x3, world_trans_TxKx3) - error_TxVx3
+  for c in np.flatnonzero(pending_K)[np.argsort(mass_K[pending_K], kind="stable")]:
+    pending_K[c] = False
+    targets_K = alive_K & ~pending_K
+    targets_K[c] = False
+    targets = np.flatnonzero(targets_K)
+    if targets.size == 0:
+      continue
+    costs = [fold_cost(weights_VxK[:, c], rest_Vx3, world_rot_TxKx3x3[:, c], world_trans_TxKx3[:, c],
+                       world_rot_TxKx3x3[:, k], world_trans_TxKx3[:, k], error_TxVx3) for k in targets]
+    best = int(np.argmin(costs))
+    if costs[best] <= budget:
+      fold(weights_VxK, error_TxVx3, rest_Vx3, world_rot_TxKx3x3, world_trans_TxKx3, c, int(targets[best]))
+      alive_K[c] = False
+      continue
+    on_O = np.flatnonzero(weights_VxK[:, c] > 0)
+    candidates_OxK = targets_K | (pending_K & (weights_VxK[on_O] > 0))
+    new_OxK, dist_O = refit_vertices(on_O, candidates_OxK, rest_Vx3, world_rot_TxKx3x3, world_trans_TxKx3,
+                                     exact_TxVx3)
+    if dist_O.max() <= budget:
+      weights_VxK[on_O] = new_OxK
+      error_TxVx3[:, on_O] = blend(new_OxK, rest_Vx3[on_O], world_rot_TxKx3x3, world_trans_TxKx3) - exact_TxVx3[:, on_O]
+      alive_K[c] = False
+  return alive_K
 
 
 def touching(weights_VxK: np.ndarray, faces_Fx3: np.ndarray, rest_Vx3: np.ndarray, distance: float
@@ -184,17 +301,6 @@ def touching(weights_VxK: np.ndarray, faces_Fx3: np.ndarray, rest_Vx3: np.ndarra
   np.fill_diagonal(touch, False)
   return touch, near_VxK
 
-
-def fold_cost(weights_V: np.ndarray, rest_Vx3: np.ndarray, rot_b_Tx3x3: np.ndarray, trans_b_Tx3: np.ndarray,
-              rot_a_Tx3x3: np.ndarray, trans_a_Tx3: np.ndarray) -> float:
-  """The largest vertex displacement (any frame) from giving b's weights to a:
-  max_{t,v} w_v |G_b(t) x_v - G_a(t) x_v|."""
-  on = np.flatnonzero(weights_V > 0)
-  if on.size == 0:
-    return 0.0
-  diff_TxOx3 = (np.einsum("tij,oj->toi", rot_b_Tx3x3 - rot_a_Tx3x3, rest_Vx3[on])
-                + (trans_b_Tx3 - trans_a_Tx3)[:, None])
-  return float((np.linalg.norm(diff_TxOx3, axis=-1) * weights_V[on][None]).max())
 
 
 # ----------------------------------------------------------------------------------------------- step 4
@@ -360,22 +466,28 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
   diag = float(np.linalg.norm(hi - lo)) or 1.0
   faces = np.asarray(faces_Fx3, np.int64).reshape(-1, 3)
 
-  # Steps 1-2.
-  w = prune_weights(w, cfg.min_influence)
-  keep_K = w.sum(axis=0) >= cfg.min_mass_fraction * num_v
-  keep_K[np.argmax(w.sum(axis=0))] = True
-  w = prune_weights(drop_components(w, keep_K, rest, rot, trans), cfg.min_influence)
-  kept = np.flatnonzero(w.sum(axis=0) > 0)
+  # Steps 1-3 change the blend within one budget, tracked exactly: error_TxVx3 = (the rig's blend) - (the input's).
+  budget = cfg.blend_tolerance * diag
+  w = w / w.sum(axis=1, keepdims=True)
+  exact_TxVx3 = blend(w, rest, rot, trans)
+  cost_VxK = np.stack([np.linalg.norm(moved(rest, rot[:, k], trans[:, k]) - exact_TxVx3, axis=-1).max(axis=0)
+                       for k in range(num_k)], axis=1)
+  w = prune_weights(w, cfg.min_influence, cost_VxK, cfg.prune_share * budget)
+  error_TxVx3 = blend(w, rest, rot, trans) - exact_TxVx3
+  mass_K = w.sum(axis=0)
+  small_K = mass_K < cfg.min_mass_fraction * num_v
+  small_K[np.argmax(mass_K)] = False
+  near_VxK = touching(w, faces, rest, cfg.touch_distance * diag)[1]
+  kept = np.flatnonzero(drop_components(w, small_K, rest, rot, trans, error_TxVx3, near_VxK, budget))
   w, rot, trans = w[:, kept], rot[:, kept], trans[:, kept]
   groups = [[int(k)] for k in kept]
 
-  # Step 3: fold the cheapest touching pair while it stays below the tolerance.
+  # Step 3: fold the cheapest touching pair while the blend stays within the budget.
   touch, near_VxM = touching(w, faces, rest, cfg.touch_distance * diag)
-  tolerance = cfg.merge_tolerance * diag
   cost: dict[tuple[int, int], float] = {}
 
   def pair_cost(b, a):
-    return fold_cost(w[:, b], rest, rot[:, b], trans[:, b], rot[:, a], trans[:, a])
+    return fold_cost(w[:, b], rest, rot[:, b], trans[:, b], rot[:, a], trans[:, a], error_TxVx3)
 
   alive = list(range(len(groups)))
   for a in alive:
@@ -384,10 +496,10 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
         cost[(b, a)] = pair_cost(b, a)
   while cost:
     (b, a), best = min(cost.items(), key=lambda item: item[1])
-    if best > tolerance:
+    if best > budget:
       break
-    w[:, a] += w[:, b]
-    w[:, b] = 0.0
+    changed_V = w[:, b] > 0
+    fold(w, error_TxVx3, rest, rot, trans, b, a)
     groups[a] += groups[b]
     near_VxM[:, a] |= near_VxM[:, b]
     touch[a] |= touch[b]
@@ -395,11 +507,15 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
     touch[a, a] = False
     touch[b] = touch[:, b] = False
     alive.remove(b)
-    cost = {key: value for key, value in cost.items() if b not in key and a not in key}
+    # The pairs with a or b, and those whose vertices the fold moved, are costed again.
+    cost = {key: value for key, value in cost.items()
+            if b not in key and a not in key and not np.any(w[changed_V, key[0]] > 0)}
     for c in alive:
-      if touch[a, c]:
-        cost[(a, c)] = pair_cost(a, c)
-        cost[(c, a)] = pair_cost(c, a)
+      for key in ((a, c), (c, a)) if touch[a, c] else ():
+        cost[key] = pair_cost(*key)
+      for d in alive:
+        if touch[c, d] and (c, d) not in cost and np.any(w[changed_V, c] > 0):
+          cost[(c, d)] = pair_cost(c, d)
   w, rot, trans, near_VxM = w[:, alive], rot[:, alive], trans[:, alive], near_VxM[:, alive]
   touch = touch[np.ix_(alive, alive)]
   groups = [groups[a] for a in alive]
@@ -425,22 +541,34 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
       q, residual, from_motion = np.clip(prior, lo, hi), sliding, False
     return q, residual, from_motion
 
-  joints: dict[tuple[int, int], tuple[np.ndarray, float, bool]] = {}
-  edges = []
-  for a in range(num_b):
-    for b in range(a + 1, num_b):
-      if touch[a, b]:
-        joints[(a, b)] = joints[(b, a)] = joint(a, b)
-        edges.append((joints[(a, b)][1], a, b))
-  # Separate pieces that touch nothing: joined by their cheapest pairs, after every touching pair.
-  offset = 1.0 + sum(e[0] for e in edges)
-  for a in range(num_b):
-    for b in range(a + 1, num_b):
-      if not touch[a, b]:
-        edges.append((offset + float(np.sqrt(np.mean(np.sum(np.square(trans[:, a] - trans[:, b]), -1)))), a, b))
+  # The tree of the major components (total weight at least min_mass_fraction * V); the minor ones, kept only
+  # because the budget needs them, are leaves under the major component they share most weight with.
   mass_B = w.sum(axis=0)
   top = int(np.argmax(mass_B))
-  parents_in = spanning_tree(num_b, edges, top)
+  major_B = mass_B >= cfg.min_mass_fraction * num_v
+  major_B[top] = True
+  major = np.flatnonzero(major_B)
+  joints: dict[tuple[int, int], tuple[np.ndarray, float, bool]] = {}
+  edges = []
+  for i, a in enumerate(major):
+    for b in major[i + 1:]:
+      if touch[a, b]:
+        joints[(a, b)] = joints[(b, a)] = joint(a, b)
+        edges.append((joints[(a, b)][1], i, int(np.searchsorted(major, b))))
+  # Separate pieces that touch nothing: joined by their cheapest pairs, after every touching pair.
+  offset = 1.0 + sum(e[0] for e in edges)
+  for i, a in enumerate(major):
+    for j in range(i + 1, len(major)):
+      b = major[j]
+      if not touch[a, b]:
+        edges.append((offset + float(np.sqrt(np.mean(np.sum(np.square(trans[:, a] - trans[:, b]), -1)))), i, j))
+  parents_major = spanning_tree(len(major), edges, int(np.searchsorted(major, top)))
+  parents_in = np.full(num_b, -1, np.int64)
+  parents_in[major] = np.where(parents_major < 0, -1, major[np.maximum(parents_major, 0)])
+  for m in np.flatnonzero(~major_B):
+    share_B = w[:, m] @ (w + near_VxM)
+    share_B[~major_B] = -1.0
+    parents_in[m] = int(np.argmax(share_B))
 
   # Step 6: depth-first order (heavier children first), heads, tails, names.
   children: list[list[int]] = [[] for _ in range(num_b)]

@@ -9,9 +9,9 @@ from the same object, with frame 0 as the rest pose (the oracle's convention):
 - `truth`: from the generator's own weights and part motions (what the builder does given perfect components).
 
 Against the generator's `parents` and `pivots` (pivots moved to frame 0 by their parent's motion):
-- The distinguishable tree: a true joint whose child moves with its parent within the builder's merge tolerance
-  (folding the child's weights into the parent moves no vertex by more than `merge_tolerance` of the diagonal in
-  any frame) cannot be told from the video and is contracted; its parts form one group.
+- The distinguishable tree: a true joint whose child moves with its parent within the builder's budget (folding
+  the child's weights into the parent moves no vertex by more than `blend_tolerance` of the diagonal in any frame)
+  cannot be told from the video and is contracted; its parts form one group.
 - Each bone is labelled with the group whose true weights it overlaps most. The built tree, bones of one label
   contracted, is `recovered` when every group has exactly one connected set of bones and every group's parent is
   the true one; `edges` is the fraction of non-root groups whose parent is right; `exact` counts objects with one
@@ -21,8 +21,9 @@ Against the generator's `parents` and `pivots` (pivots moved to frame 0 by their
 - Export: the top-4 error of the tree GLB (`io.rig_export`) and of the flat GLB (`io.export.write_skinned_glb`)
   against the exact blend of the fitted components, as a fraction of the diagonal; and checks that every bone
   weights some vertex and every head lies in the mesh's bounding box.
-The oracle's rigs are also built with other `min_mass_fraction` values (`--mass-fractions`): pruning fewer small
-components keeps the export closer to the blend and recovers fewer trees.
+The oracle's rigs are also built with other `min_mass_fraction` values (`--mass-fractions`: fewer components are
+candidates for dropping) and other `blend_tolerance` values (`--tolerances`: the budget of what building the rig may
+change in the blend; a larger one merges more and moves the export further from the blend).
 """
 
 from __future__ import annotations
@@ -92,7 +93,7 @@ def run_object(seed: int, args, configs: dict[str, rig_lib.RigConfig], tmp: str)
   frame0_TxPx4x4 = truth.transforms[0][parent_of_P]
   pivots0_Px3 = np.einsum("pij,pj->pi", frame0_TxPx4x4[:, :3, :3], truth.pivots) + frame0_TxPx4x4[:, :3, 3]
   cfg = configs["default"]
-  group_P = true_groups(truth, rest_Vx3, world_TxPx4x4, cfg.merge_tolerance * diag)
+  group_P = true_groups(truth, rest_Vx3, world_TxPx4x4, cfg.blend_tolerance * diag)
 
   start = time.perf_counter()
   fit = oracle.fit_oracle(seq.vertices, oracle.OracleConfig(num_components=args.components, num_iters=args.iters))
@@ -160,6 +161,8 @@ def main(argv=None) -> int:
   parser.add_argument("--iters", type=int, default=100, help="the oracle's Adam steps")
   parser.add_argument("--mass-fractions", default="0.001", help="other values of RigConfig.min_mass_fraction to "
                       "build the oracle's rigs with (comma-separated), beside the default")
+  parser.add_argument("--tolerances", default="0.002", help="other values of RigConfig.blend_tolerance to build the "
+                      "oracle's rigs with (comma-separated), beside the default")
   parser.add_argument("--name", default="rig_recovery")
   parser.add_argument("--results-dir", default=os.path.join(os.path.dirname(__file__), "results"))
   args = parser.parse_args(argv)
@@ -167,6 +170,8 @@ def main(argv=None) -> int:
   configs = {"default": cfg}
   for value in filter(None, args.mass_fractions.split(",")):
     configs[f"mass_{value}"] = dataclasses.replace(cfg, min_mass_fraction=float(value))
+  for value in filter(None, args.tolerances.split(",")):
+    configs[f"tolerance_{value}"] = dataclasses.replace(cfg, blend_tolerance=float(value))
   rows = []
   with tempfile.TemporaryDirectory() as tmp:
     for seed in range(args.objects):

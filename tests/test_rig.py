@@ -167,28 +167,63 @@ def test_local_motion_composes_back_to_the_world_motion():
 # ----------------------------------------------------------------------------------------------- pruning, names
 
 
+def _blend_error(rig: rig_lib.Rig, rest, weights, world) -> float:
+  """The largest distance (any frame) between the rig's blend and the input's, as a fraction of the diagonal."""
+  exact = rig_lib.blend(weights / weights.sum(1, keepdims=True), rest, world[..., :3, :3], world[..., :3, 3])
+  built = rig_lib.blend(rig.weights, rest, rig.world_rot, rig.world_trans)
+  return float(np.linalg.norm(built - exact, axis=-1).max() / np.linalg.norm(rest.max(0) - rest.min(0)))
+
+
 def test_negligible_components_and_influences_are_pruned():
   seq, truth = synthetic.generate_with_rig(3, num_frames=12, config=MOVING)
   world, _ = _frame0_relative(truth)
   rest = seq.vertices[0].astype(np.float64)
   num_p = len(truth.parents)
   rng = np.random.default_rng(8)
-  # Two extra components: one with no weight, one with only tiny influences; and tiny noise everywhere.
+  # Two extra components: one with no weight, one with only tiny influences that moves nearly as the root part
+  # (a turn of half a degree about the object's centre); and tiny noise on every part.
   weights = np.concatenate([truth.weights, np.zeros((len(rest), 1)), rng.uniform(0, 0.004, (len(rest), 1))], 1)
-  weights[:, :num_p] += rng.uniform(0, 0.002, (len(rest), num_p))
+  weights[:, :num_p] += rng.uniform(0, 0.0002, (len(rest), num_p))
   weights /= weights.sum(1, keepdims=True)
-  extra = np.concatenate([world, world[:, :2] @ _about(np.zeros(3), Rotation.random(
-      2 * len(world), random_state=9).as_matrix()).reshape(len(world), 2, 4, 4)], axis=1)
+  nudge = _about(rest.mean(0), Rotation.from_rotvec(rng.normal(size=(len(world), 3)) * np.deg2rad(0.5) / np.sqrt(3)
+                                                    ).as_matrix())
+  extra = np.concatenate([world, world[:, :1], world[:, :1] @ nudge[:, None]], axis=1)
   rig = rig_lib.build_rig(rest, seq.faces, weights, extra[..., :3, :3], extra[..., :3, 3])
   used = {c for group in rig.components for c in group}
   assert num_p not in used and num_p + 1 not in used
   assert rig.num_bones == num_p
   assert np.all(rig.weights.max(axis=0) > 0)  # every bone weights some vertex
-  nonzero = rig.weights[rig.weights > 0]
-  assert nonzero.min() >= rig_lib.RigConfig().min_influence
+  # Influences below min_influence go wherever that keeps the blend within budget: nearly all of them here.
+  small = (rig.weights > 0) & (rig.weights < rig_lib.RigConfig().min_influence)
+  assert small.sum() < 0.02 * (weights < rig_lib.RigConfig().min_influence).sum()
   np.testing.assert_allclose(rig.weights.sum(1), 1.0)
+  assert _blend_error(rig, rest, weights, extra) <= rig_lib.RigConfig().blend_tolerance + 1e-9
   lo, hi = rest.min(0), rest.max(0)
   assert np.all((rig.heads >= lo) & (rig.heads <= hi))
+
+
+def test_a_light_component_that_moves_its_vertices_alone_is_kept():
+  rng = np.random.default_rng(10)
+  num_t = 8
+  hinge = _about(np.array([1, 0.1, 0.1]), Rotation.from_rotvec(np.linspace(0, 0.6, num_t)[:, None] * [0, 0, 1]
+                                                               ).as_matrix())
+  rest, weights, world = _two_parts(rng, hinge)
+  # A third component owns three vertices at the far end of bar B (0.75% of the vertices, below
+  # min_mass_fraction) and moves them out of the bar: no other component, nor any blend of them, follows it.
+  tip = np.argsort(rest[:, 0])[-3:]
+  weights = np.concatenate([weights, np.zeros((len(rest), 1))], axis=1)
+  weights[tip] = [0.0, 0.4, 0.6]
+  lift = hinge.copy()
+  lift[:, 1, 3] += np.linspace(0, 0.3, num_t)
+  world = np.concatenate([world, lift[:, None]], axis=1)
+  rig = rig_lib.build_rig(rest, np.zeros((0, 3), int), weights, world[..., :3, :3], world[..., :3, 3])
+  assert rig.num_bones == 3 and sorted(c for group in rig.components for c in group) == [0, 1, 2]
+  assert _blend_error(rig, rest, weights, world) <= rig_lib.RigConfig().blend_tolerance
+  # With a budget of 15% of the diagonal it is folded away, moving the tip by about 0.6 * 0.3 (9% of the diagonal);
+  # the hinge stays (folding bar B moves its end by about 0.6, 30%).
+  loose = rig_lib.build_rig(rest, np.zeros((0, 3), int), weights, world[..., :3, :3], world[..., :3, 3],
+                            rig_lib.RigConfig(blend_tolerance=0.15))
+  assert loose.num_bones == 2 and _blend_error(loose, rest, weights, world) > 0.05
 
 
 def test_names_follow_the_tree():

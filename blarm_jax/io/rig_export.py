@@ -10,7 +10,9 @@ per frame at t / fps. The mesh node sits at the scene root with no transform (gl
 
 `write_rig_glb` reports, as `io.export.write_skinned_glb` does, the largest vertex distance between what a glTF
 client computes from the file (float32 TRS, top-k weights) and the exact blend of the input's full weights and
-component motions: here that includes what building the rig changed (pruned influences, merged components).
+component motions: here that includes what building the rig changed (pruned influences, dropped and merged
+components: at most `RigConfig.blend_tolerance` of the diagonal, 0.1% by default) and the translations left out of
+bones that do not slide (at most `RigConfig.slide_tolerance`, 0.01%).
 """
 
 from __future__ import annotations
