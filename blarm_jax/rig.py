@@ -22,7 +22,7 @@ within its top-k error plus this budget.
 3. Components that move together. Component b is folded into a touching component a (weights added, a's motion
    kept) while the blend stays within the budget; the cost of the fold is exactly the largest distance from the
    input's blend after it,  max_{t,v} |e_tv + w_vb (G_a(t) - G_b(t)) x_v|,  cheapest fold first. Two components
-   touch when one vertex carries both (after step 1), a face joins vertices dominated by each, or vertices
+   touch when one vertex carries both (each by at least `min_influence`), a face joins vertices dominated by each, or vertices
    dominated by each lie within `touch_distance * diag` of each other (parts may be separate pieces of one mesh).
 4. Joints. For a pair (a, b) the joint is the rest-pose point q that moves least between them over the clip,
       min_q  sum_t |G_a(t) q - G_b(t) q|^2,
@@ -121,6 +121,8 @@ class Rig:
     joint_residual: (B,) RMS motion of each joint between the bone and its parent over the clip (0 for the root).
     joint_from_motion: (B,) whether the joint is the least-moving point (True) or the boundary fallback (False);
       False for the root.
+    minor: (B,) whether the bone is a minor component's leaf (light, kept for the blend's sake; module docstring,
+      step 5).
   """
 
   names: tuple[str, ...]
@@ -134,6 +136,7 @@ class Rig:
   world_trans: np.ndarray
   joint_residual: np.ndarray
   joint_from_motion: np.ndarray
+  minor: np.ndarray
 
   @property
   def num_bones(self) -> int:
@@ -477,13 +480,18 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
   mass_K = w.sum(axis=0)
   small_K = mass_K < cfg.min_mass_fraction * num_v
   small_K[np.argmax(mass_K)] = False
-  near_VxK = touching(w, faces, rest, cfg.touch_distance * diag)[1]
+  # Where the parts meet is read from the influences of at least min_influence (those step 1 kept below it for
+  # the blend's sake are not contacts).
+  def contacts(w):
+    return np.where(w >= cfg.min_influence, w, 0.0)
+
+  near_VxK = touching(contacts(w), faces, rest, cfg.touch_distance * diag)[1]
   kept = np.flatnonzero(drop_components(w, small_K, rest, rot, trans, error_TxVx3, near_VxK, budget))
   w, rot, trans = w[:, kept], rot[:, kept], trans[:, kept]
   groups = [[int(k)] for k in kept]
 
   # Step 3: fold the cheapest touching pair while the blend stays within the budget.
-  touch, near_VxM = touching(w, faces, rest, cfg.touch_distance * diag)
+  touch, near_VxM = touching(contacts(w), faces, rest, cfg.touch_distance * diag)
   cost: dict[tuple[int, int], float] = {}
 
   def pair_cost(b, a):
@@ -526,16 +534,17 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
   labels_V = np.argmax(w, axis=1)
 
   def joint(a, b):
-    prior = boundary_point(rest, w, near_VxM, a, b)
+    prior = boundary_point(rest, contacts(w), near_VxM, a, b)
     q, _, from_motion = fit_joint(rot[:, a], trans[:, a], rot[:, b], trans[:, b], prior, min_angle)
-    pair = rest[(w[:, a] > 0) | (w[:, b] > 0)]
+    pair = rest[(w[:, a] >= cfg.min_influence) | (w[:, b] >= cfg.min_influence)]
     margin = cfg.touch_distance * diag
     inside = np.all(q >= pair.min(axis=0) - margin) and np.all(q <= pair.max(axis=0) + margin)
     if not inside or np.linalg.norm(q - prior) > cfg.joint_reach * diag:
       q, from_motion = prior, False
     q = np.clip(q, lo, hi)
     residual = joint_residual(rot[:, a] - rot[:, b], trans[:, a] - trans[:, b], q)
-    radius = min(float(np.sqrt(np.mean(np.sum(np.square(rest[w[:, c] > 0] - prior), -1)))) for c in (a, b))
+    radius = min(float(np.sqrt(np.mean(np.sum(np.square(rest[w[:, c] >= cfg.min_influence] - prior), -1))))
+                 for c in (a, b))
     sliding = slide_residual(rot[:, a], trans[:, a], rot[:, b], trans[:, b], prior, radius)
     if sliding < residual:
       q, residual, from_motion = np.clip(prior, lo, hi), sliding, False
@@ -566,7 +575,7 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
   parents_in = np.full(num_b, -1, np.int64)
   parents_in[major] = np.where(parents_major < 0, -1, major[np.maximum(parents_major, 0)])
   for m in np.flatnonzero(~major_B):
-    share_B = w[:, m] @ (w + near_VxM)
+    share_B = contacts(w)[:, m] @ (contacts(w) + near_VxM)
     share_B[~major_B] = -1.0
     parents_in[m] = int(np.argmax(share_B))
 
@@ -606,7 +615,7 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
   return Rig(names=bone_names(parents), parents=parents, components=tuple(tuple(groups[n]) for n in order),
              heads=heads, tails=tails, rest_world=rest_frames(heads, tails), weights=w[:, order_arr],
              world_rot=rot[:, order_arr], world_trans=trans[:, order_arr], joint_residual=residuals,
-             joint_from_motion=from_motion)
+             joint_from_motion=from_motion, minor=~major_B[order_arr])
 
 
 # ----------------------------------------------------------------------------------------------- local motion

@@ -15,7 +15,8 @@ Against the generator's `parents` and `pivots` (pivots moved to frame 0 by their
 - Each bone is labelled with the group whose true weights it overlaps most. The built tree, bones of one label
   contracted, is `recovered` when every group has exactly one connected set of bones and every group's parent is
   the true one; `edges` is the fraction of non-root groups whose parent is right; `exact` counts objects with one
-  bone per group.
+  bone per group. `skeleton_*`: the same with the minor bones (`Rig.minor`: light components' leaves, kept only
+  because the blend needs them) labelled as their parent, i.e. the skeleton of the major bones.
 - Joint error: for every non-root group whose parent is right, the distance of its top bone's head from the true
   pivot, as a fraction of the bounding-box diagonal of frame 0.
 - Export: the top-4 error of the tree GLB (`io.rig_export`) and of the flat GLB (`io.export.write_skinned_glb`)
@@ -64,24 +65,30 @@ def score(rig: rig_lib.Rig, truth: synthetic.SyntheticRig, group_P: np.ndarray, 
   true_parent = {int(g): (-1 if truth.parents[g] < 0 else int(group_P[truth.parents[g]])) for g in groups}
   group_w_VxG = np.stack([truth.weights[:, group_P == g].sum(axis=1) for g in groups], axis=1)
   label_B = groups[np.argmax(rig.weights.T @ group_w_VxG, axis=1)]
-  found_parent, joint_err, joint_type = {}, [], []
-  for g in groups:
-    bones = np.flatnonzero(label_B == g)
-    tops = [b for b in bones if rig.parents[b] < 0 or label_B[rig.parents[b]] != g]
-    if len(tops) != 1:
-      continue
-    top = tops[0]
-    found_parent[int(g)] = -1 if rig.parents[top] < 0 else int(label_B[rig.parents[top]])
-    if g != groups[0] and found_parent[int(g)] == true_parent[int(g)]:
-      joint_err.append(float(np.linalg.norm(rig.heads[top] - pivots0_Px3[g]) / diag))
-      joint_type.append(truth.joint_types[g])
-  non_root = [int(g) for g in groups if true_parent[int(g)] >= 0]
-  correct = sum(found_parent.get(g, -2) == true_parent[g] for g in non_root)
-  return dict(parts=len(truth.parents), groups=len(groups), bones=rig.num_bones,
-              recovered=bool(len(found_parent) == len(groups) and all(found_parent[g] == true_parent[g]
-                                                                      for g in true_parent)),
-              exact=bool(rig.num_bones == len(groups)), edges_correct=int(correct), edges=len(non_root),
-              joint_errors=joint_err, joint_types=joint_type)
+  out = dict(parts=len(truth.parents), groups=len(groups), bones=rig.num_bones, minor_bones=int(rig.minor.sum()))
+  # Strict: every bone labelled by its weights. Skeleton: the minor leaves take their parent's label (they carry
+  # what the blend needs beside the parts, not parts).
+  skeleton_B = np.where(rig.minor, label_B[np.maximum(rig.parents, 0)], label_B)
+  for key, labels in (("", label_B), ("skeleton_", skeleton_B)):
+    found_parent, joint_err, joint_type = {}, [], []
+    for g in groups:
+      bones = np.flatnonzero(labels == g)
+      tops = [b for b in bones if rig.parents[b] < 0 or labels[rig.parents[b]] != g]
+      if len(tops) != 1:
+        continue
+      top = tops[0]
+      found_parent[int(g)] = -1 if rig.parents[top] < 0 else int(labels[rig.parents[top]])
+      if g != groups[0] and found_parent[int(g)] == true_parent[int(g)]:
+        joint_err.append(float(np.linalg.norm(rig.heads[top] - pivots0_Px3[g]) / diag))
+        joint_type.append(truth.joint_types[g])
+    non_root = [int(g) for g in groups if true_parent[int(g)] >= 0]
+    correct = sum(found_parent.get(g, -2) == true_parent[g] for g in non_root)
+    out.update({f"{key}recovered": bool(len(found_parent) == len(groups)
+                                        and all(found_parent[g] == true_parent[g] for g in true_parent)),
+                f"{key}edges_correct": int(correct), f"{key}joint_errors": joint_err, f"{key}joint_types": joint_type})
+  out.update(exact=bool(rig.num_bones == len(groups)), skeleton_exact=bool(int((~rig.minor).sum()) == len(groups)),
+             edges=len(non_root))
+  return out
 
 
 def run_object(seed: int, args, configs: dict[str, rig_lib.RigConfig], tmp: str) -> dict:
@@ -127,26 +134,32 @@ def run_object(seed: int, args, configs: dict[str, rig_lib.RigConfig], tmp: str)
 
 def summarize(rows: list[dict], key: str) -> dict:
   s = [r[key] for r in rows]
-  errors = np.concatenate([r["joint_errors"] for r in s]) if any(r["joint_errors"] for r in s) else np.zeros(0)
-  types = sum((r["joint_types"] for r in s), [])
-  summary = dict(
-      objects=len(s), recovered=int(sum(r["recovered"] for r in s)), exact=int(sum(r["exact"] for r in s)),
-      edge_accuracy=float(sum(r["edges_correct"] for r in s) / max(1, sum(r["edges"] for r in s))),
-      joints=len(errors), mean_parts=float(np.mean([r["parts"] for r in s])),
-      mean_groups=float(np.mean([r["groups"] for r in s])), mean_bones=float(np.mean([r["bones"] for r in s])))
-  for name, sel in (("all", np.ones(len(errors), bool)), ("revolute", np.array([t == "revolute" for t in types])),
-                    ("prismatic", np.array([t == "prismatic" for t in types]))):
-    e = errors[sel] if len(errors) else errors
-    summary[f"joint_error_{name}"] = dict(
-        count=int(len(e)), median=float(np.median(e)) if len(e) else None,
-        p90=float(np.percentile(e, 90)) if len(e) else None,
-        within_5pct=float(np.mean(e <= 0.05)) if len(e) else None,
-        within_10pct=float(np.mean(e <= 0.10)) if len(e) else None)
+  summary = dict(objects=len(s), mean_parts=float(np.mean([r["parts"] for r in s])),
+                 mean_groups=float(np.mean([r["groups"] for r in s])), mean_bones=float(np.mean([r["bones"] for r in s])),
+                 mean_minor_bones=float(np.mean([r["minor_bones"] for r in s])))
+  for prefix in ("", "skeleton_"):
+    errors = np.concatenate([r[f"{prefix}joint_errors"] for r in s]) if any(r[f"{prefix}joint_errors"] for r in s) \
+        else np.zeros(0)
+    types = sum((r[f"{prefix}joint_types"] for r in s), [])
+    summary.update({f"{prefix}recovered": int(sum(r[f"{prefix}recovered"] for r in s)),
+                    f"{prefix}exact": int(sum(r[f"{prefix}exact"] for r in s)),
+                    f"{prefix}edge_accuracy": float(sum(r[f"{prefix}edges_correct"] for r in s)
+                                                    / max(1, sum(r["edges"] for r in s))),
+                    f"{prefix}joints": len(errors)})
+    for name, sel in (("all", np.ones(len(errors), bool)), ("revolute", np.array([t == "revolute" for t in types])),
+                      ("prismatic", np.array([t == "prismatic" for t in types]))):
+      e = errors[sel] if len(errors) else errors
+      summary[f"{prefix}joint_error_{name}"] = dict(
+          count=int(len(e)), median=float(np.median(e)) if len(e) else None,
+          p90=float(np.percentile(e, 90)) if len(e) else None,
+          within_5pct=float(np.mean(e <= 0.05)) if len(e) else None,
+          within_10pct=float(np.mean(e <= 0.10)) if len(e) else None)
   if key.startswith("oracle"):
     tree = np.array([r["tree_topk_error"] for r in s])
     flat = np.array([r["flat_topk_error"] for r in s])
     summary.update(tree_topk_error_median=float(np.median(tree)), tree_topk_error_max=float(tree.max()),
                    flat_topk_error_median=float(np.median(flat)), flat_topk_error_max=float(flat.max()),
+                   tree_minus_flat_max=float((tree - flat).max()),
                    mean_flat_bones=float(np.mean([r["flat_bones"] for r in s])),
                    unweighted_bones=int(sum(r["unweighted_bones"] for r in s)),
                    heads_outside_box=int(sum(r["heads_outside_box"] for r in s)))
@@ -187,29 +200,36 @@ def main(argv=None) -> int:
   lines = [f"# Rig recovery on {args.objects} procedural objects", "", f"`{results['command']}`", "",
            f"Oracle: {args.components} components, {args.iters} Adam steps; {args.frames} frames; "
            f"rig thresholds {results['rig_config']}.", "",
-           "| components from | tree recovered | one bone per group | parent right | joints within 5% / 10% of the "
-           "diagonal | median joint error | p90 | mean parts / groups / bones |",
+           "Strict: every bone labelled by the group its weights overlap most. Skeleton: the minor bones (leaves kept "
+           "only for the blend, `Rig.minor`) take their parent's label.", "",
+           "| components from | tree recovered (strict / skeleton) | one bone per group (strict / skeleton) | parent "
+           "right (strict / skeleton) | skeleton joints within 5% / 10% of the diagonal | median joint error | p90 | "
+           "mean parts / groups / bones (minor) |",
            "|---|---|---|---|---|---|---|---|"]
   for key in keys:
     s = results[key]
-    j = s["joint_error_all"]
-    lines.append(f"| {key} | {s['recovered']}/{s['objects']} | {s['exact']}/{s['objects']} | "
-                 f"{100 * s['edge_accuracy']:.1f}% | {100 * (j['within_5pct'] or 0):.0f}% / "
-                 f"{100 * (j['within_10pct'] or 0):.0f}% ({j['count']} joints) | "
+    j = s["skeleton_joint_error_all"]
+    lines.append(f"| {key} | {s['recovered']}/{s['objects']} / {s['skeleton_recovered']}/{s['objects']} | "
+                 f"{s['exact']}/{s['objects']} / {s['skeleton_exact']}/{s['objects']} | "
+                 f"{100 * s['edge_accuracy']:.1f}% / {100 * s['skeleton_edge_accuracy']:.1f}% | "
+                 f"{100 * (j['within_5pct'] or 0):.0f}% / {100 * (j['within_10pct'] or 0):.0f}% ({j['count']} joints) | "
                  f"{100 * (j['median'] or 0):.2f}% | {100 * (j['p90'] or 0):.2f}% | "
-                 f"{s['mean_parts']:.1f} / {s['mean_groups']:.1f} / {s['mean_bones']:.1f} |")
-  lines += ["", "| joint type (oracle) | joints | median error | p90 | within 5% |", "|---|---|---|---|---|"]
+                 f"{s['mean_parts']:.1f} / {s['mean_groups']:.1f} / {s['mean_bones']:.1f} "
+                 f"({s['mean_minor_bones']:.1f}) |")
+  lines += ["", "| joint type (oracle, skeleton) | joints | median error | p90 | within 5% |", "|---|---|---|---|---|"]
   for name in ("revolute", "prismatic"):
-    j = results["oracle"][f"joint_error_{name}"]
+    j = results["oracle"][f"skeleton_joint_error_{name}"]
     if j["count"]:
       lines.append(f"| {name} | {j['count']} | {100 * j['median']:.2f}% | {100 * j['p90']:.2f}% | "
                    f"{100 * j['within_5pct']:.0f}% |")
-  lines += ["", "| components from | tree export error median / max | flat export error median / max | bones tree / flat |"
-            " bones without weights | heads outside the box |", "|---|---|---|---|---|---|"]
+  lines += ["", "| components from | tree export error median / max | flat export error median / max | largest tree - "
+            "flat (one object) | bones tree / flat | bones without weights | heads outside the box |",
+            "|---|---|---|---|---|---|---|"]
   for key in keys[:-1]:
     o = results[key]
     lines.append(f"| {key} | {100 * o['tree_topk_error_median']:.3f}% / {100 * o['tree_topk_error_max']:.3f}% | "
                  f"{100 * o['flat_topk_error_median']:.3f}% / {100 * o['flat_topk_error_max']:.3f}% | "
+                 f"{100 * o['tree_minus_flat_max']:+.3f}% | "
                  f"{o['mean_bones']:.1f} / {o['mean_flat_bones']:.1f} | {o['unweighted_bones']} | "
                  f"{o['heads_outside_box']} |")
   o = results["oracle"]
