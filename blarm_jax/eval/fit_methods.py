@@ -19,6 +19,7 @@ import zlib
 import numpy as np
 
 from blarm_jax.data.prepare import PrepareConfig
+from blarm_jax.eval.oracle import kmeans
 from blarm_jax.geometry import rigid_fit
 from blarm_jax.fit.camera import FitCamera
 from blarm_jax.fit.stage import FitSettings, fit_animation
@@ -45,14 +46,7 @@ def kmeans_weights(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, num_parts: int,
   """One-hot (softened) weights of k-means parts of the welded vertex positions: `(V, num_parts)`."""
   welded = weld(verts_Vx3, faces_Fx3)
   points = welded.verts.astype(np.float64)
-  rng = np.random.default_rng(seed)
-  k = min(num_parts, len(points))
-  centres = points[rng.choice(len(points), k, replace=False)]
-  for _ in range(iters):
-    labels = np.argmin(((points[:, None] - centres[None]) ** 2).sum(-1), axis=1)
-    for j in range(k):
-      if np.any(labels == j):
-        centres[j] = points[labels == j].mean(axis=0)
+  labels = kmeans(points, min(num_parts, len(points)), iters, np.random.default_rng(seed))
   weights = np.full((len(points), num_parts), 1e-3)
   weights[np.arange(len(points)), labels] = 1.0
   weights /= weights.sum(axis=1, keepdims=True)

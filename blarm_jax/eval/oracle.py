@@ -132,7 +132,7 @@ def affine_motion_fit(weights_NxK: np.ndarray, source_Nx3: np.ndarray,
   return np.moveaxis((design_NxK4 @ coef_K4x3T).reshape(n, frames, 3), 1, 0)
 
 
-def _kmeans(features_VxD: np.ndarray, k: int, iters: int, rng: np.random.Generator) -> np.ndarray:
+def kmeans(features_VxD: np.ndarray, k: int, iters: int, rng: np.random.Generator) -> np.ndarray:
   """k-means++ seeding and Lloyd iterations: labels (V,)."""
   num_v = len(features_VxD)
   centers = [features_VxD[rng.integers(num_v)]]
@@ -192,7 +192,7 @@ def cluster_trajectories(traj_TxVx3: np.ndarray, num_clusters: int, *, seed: int
   if k == num_v:
     return np.arange(num_v)
   rng = np.random.default_rng(seed)
-  labels_V = _kmeans(traj_TxVx3.transpose(1, 0, 2).reshape(num_v, num_t * 3), k, kmeans_iters, rng)
+  labels_V = kmeans(traj_TxVx3.transpose(1, 0, 2).reshape(num_v, num_t * 3), k, kmeans_iters, rng)
   rest_Vx3 = traj_TxVx3[0]
   for _ in range(rigid_iters):
     residual_VxK = _rigid_residuals(rest_Vx3, traj_TxVx3, *_cluster_motions(rest_Vx3, traj_TxVx3, labels_V, k))
