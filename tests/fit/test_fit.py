@@ -52,6 +52,22 @@ def test_a_turning_rigid_object_is_tracked_within_two_degrees(turning):
   assert np.linalg.norm(moved - truth, axis=-1).mean() < 0.01
 
 
+def test_an_untextured_object_turning_fast_is_tracked_by_its_silhouette():
+  """Grey, smooth-shaded (as the benchmark renders): the flow follows the shading, which slides over the turning
+  surface; tracks seeded on it drift (7 degrees after 6 frames here), the silhouette does not."""
+  seq = synthetic.generate(2000007, num_frames=2).normalized()
+  rest = seq.vertices[0].astype(np.float64)
+  axis = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
+  rots = Rotation.from_rotvec(np.radians(5.0) * np.arange(7)[:, None] * axis).as_matrix()
+  view = cam.orbit(25.0, 15.0, 2.4, fov_deg=FOV)
+  frames, coverage = render_sequence(np.einsum("tij,vj->tvi", rots, rest).astype(np.float32), seq.faces, view,
+                                     width=TRACK_SIZE)
+  camera = fit_camera.FitCamera(view.view_4x4, FOV, TRACK_SIZE, TRACK_SIZE)
+  track = rigid.track_rigid(rest, seq.faces, camera, observe.observe(np.asarray(frames), np.asarray(coverage) > 0.5))
+  errors = [_angle_deg(track.rotations[t], rots[t]) for t in range(len(rots))]
+  assert max(errors) < 2.5, errors
+
+
 def test_the_objective_prefers_the_truth(turning):
   """From the exact pose, a static clip's next frame stays within 0.5 degrees and 0.5% of the box."""
   seq, rest, rots, _, camera, frames, masks = turning

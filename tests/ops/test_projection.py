@@ -83,3 +83,27 @@ def test_robust_weights_are_the_irls_weights_of_geman_mcclure():
   drho = jax.vmap(jax.grad(lambda x: proj.geman_mcclure(x * x, s)))(r)
   np.testing.assert_allclose(np.asarray(fitting.robust_weights(r, s)) * 2 * np.asarray(r), np.asarray(drho),
                              rtol=1e-5)
+
+
+def test_nearest_distance_is_the_minimum_over_all_pairs_with_its_gradient():
+  rng = np.random.default_rng(3)
+  queries = jnp.asarray(rng.uniform(0, 50, (40, 2)), jnp.float32)
+  points = jnp.asarray(rng.uniform(0, 50, (70, 2)), jnp.float32)
+  valid = jnp.asarray(rng.uniform(size=70) > 0.3)
+
+  def brute(q, p):  # every pair, invalid points pushed far away
+    d2 = np.sum((np.asarray(q, np.float64)[:, None] - np.asarray(p, np.float64)[None]) ** 2, axis=-1)
+    return np.sqrt(np.where(np.asarray(valid)[None], d2, np.inf).min(axis=1) + 1e-6)
+
+  np.testing.assert_allclose(np.asarray(fitting.nearest_distance(queries, points, valid)), brute(queries, points),
+                             rtol=1e-5)
+  # The gradient of the summed distances by central differences of the brute-force minimum.
+  grad = np.asarray(jax.grad(lambda p: jnp.sum(fitting.nearest_distance(queries, p, valid)))(points))
+  eps = 1e-3
+  p64 = np.asarray(points, np.float64)
+  for i, j in [(int(np.argmax(np.asarray(valid))), 0), (int(np.argmax(np.asarray(valid))), 1), (5, 1), (40, 0)]:
+    hi, lo = p64.copy(), p64.copy()
+    hi[i, j] += eps
+    lo[i, j] -= eps
+    want = (brute(queries, hi).sum() - brute(queries, lo).sum()) / (2 * eps)
+    np.testing.assert_allclose(grad[i, j], want, atol=1e-3)
