@@ -34,6 +34,11 @@ DEFAULT_FOV_DEG = 40.0
 MIN_IOU = 0.6
 
 
+def focal_px(height: int, fov_y_deg: float) -> float:
+  """The focal length in pixels of a pinhole camera `height` pixels tall with that vertical field of view."""
+  return height / (2.0 * math.tan(math.radians(fov_y_deg) / 2.0))
+
+
 @dataclasses.dataclass(frozen=True)
 class FitCamera:
   """A pinhole camera over a `width` x `height` image, in the coordinates the fit works in."""
@@ -46,7 +51,7 @@ class FitCamera:
   @property
   def intrinsics(self) -> np.ndarray:
     """(fx, fy, cx, cy) in pixels (see `ops.projection`)."""
-    f = self.height / (2.0 * math.tan(math.radians(self.fov_y_deg) / 2.0))
+    f = focal_px(self.height, self.fov_y_deg)
     return np.array([f, f, self.width / 2.0, self.height / 2.0])
 
   def render_camera(self, near: float = 0.01, far: float = 100.0) -> cam.Camera:
@@ -150,7 +155,7 @@ def _placed(rot: np.ndarray, verts_Vx3: np.ndarray, mask_HxW: np.ndarray, fov_y_
   """A view with rotation `rot` (3x3) whose projection of the mesh matches the mask's box: its size sets the
   depth and its centre the offset, refined a few times under perspective."""
   height, width = mask_HxW.shape
-  f = height / (2.0 * math.tan(math.radians(fov_y_deg) / 2.0))
+  f = focal_px(height, fov_y_deg)
   rows, cols = np.nonzero(mask_HxW)
   box_size = math.sqrt((rows.max() - rows.min() + 1) * (cols.max() - cols.min() + 1))
   box_centre = np.array([0.5 * (cols.min() + cols.max() + 1), 0.5 * (rows.min() + rows.max() + 1)])
