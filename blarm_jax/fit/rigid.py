@@ -49,6 +49,10 @@ class RigidSettings:
   coverage_weight: float = 1.0
   velocity_start: bool = True  # also start each frame from the previous frame's motion repeated
   iou_tie: float = 0.02  # starts whose silhouette IoUs are this close are compared by the objective
+  # Where the best start's silhouette IoU falls below this fraction of the previous frame's, also start from the
+  # pose turned by `rescue_deg` about each of the camera's axes.
+  rescue_ratio: float = 0.95
+  rescue_deg: float = 15.0
   # Depth along the viewing axis is the least observed motion: a frame's move in depth costs as much as this many
   # tracks each off by the lateral pixels that the same move would make sideways.
   depth_weight: float = 0.0
@@ -77,6 +81,10 @@ class Tracks:
 
 def surface_points(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, face_N: np.ndarray, bary_Nx3: np.ndarray):
   return np.einsum("nk,nkd->nd", bary_Nx3, verts_Vx3[faces_Fx3[face_N]])
+
+
+def _axis_angle(axis_3: np.ndarray, angle: float) -> np.ndarray:
+  return cv2.Rodrigues(np.asarray(axis_3, np.float64) * angle)[0]
 
 
 def posed(rot_3x3: np.ndarray, trans_3: np.ndarray, verts_Vx3: np.ndarray) -> np.ndarray:
@@ -144,8 +152,12 @@ def visible(tracks: Tracks, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera
   """Whether each track's surface point is what the render sees at its projection (depth within tolerance)."""
   points = surface_points(verts_Vx3, faces_Fx3, tracks.face, tracks.bary)
   eye = points @ camera.view_4x4[:3, :3].T + camera.view_4x4[:3, 3]
-  pix, depth = proj.project(jnp.asarray(eye), jnp.asarray(camera.intrinsics, jnp.float32))
-  pix, depth = np.asarray(pix), np.asarray(depth)
+  # `ops.projection.project` in numpy: the number of tracks changes from call to call, and each new shape would
+  # cost jax a dispatch of its own.
+  fx, fy, cx, cy = camera.intrinsics
+  depth = -eye[:, 2]
+  safe = np.maximum(depth, proj.MIN_DEPTH)
+  pix = np.stack([cx + fx * eye[:, 0] / safe, cy - fy * eye[:, 1] / safe], axis=-1)
   height, width = face_HxW.shape
   rows = np.clip(np.floor(pix[:, 1]).astype(int), 0, height - 1)
   cols = np.clip(np.floor(pix[:, 0]).astype(int), 0, width - 1)
@@ -272,6 +284,9 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   born = [np.zeros(tracks.face.shape[0], int)]
   slot = np.arange(tracks.face.shape[0])
   history = [(slot.copy(), tracks.pixels.copy())]
+  face0, _ = render_face_ids(posed(rot, trans, verts)[None], faces, camera.render_camera(), camera.width, height)
+  prev_iou = (np.logical_and(face0[0] >= 0, obs.masks[0]).sum()
+              / max(np.logical_or(face0[0] >= 0, obs.masks[0]).sum(), 1))
   for t in range(1, num_t):
     tracks = advect(tracks, obs.flow_forward[t - 1], obs.flow_valid[t - 1], obs.grey[t - 1], obs.grey[t],
                     settings.lk_tolerance_px * px)
@@ -317,6 +332,15 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
       step_rot = rot @ rotations[-2].T
       starts.append((nearest_rotation(step_rot @ rot), step_rot @ (trans - translations[-2]) + trans))
     solved = [solve_from(*start) for start in starts]
+    if settings.rescue_ratio > 0 and max(_iou(r, tr) for r, tr, _ in solved) < settings.rescue_ratio * prev_iou:
+      # Lost (the silhouette's IoU fell): starts turned by `rescue_deg` about each of the camera's axes, around the
+      # object's centre.
+      best_rot, best_trans, _ = solved[0]
+      centre = posed(best_rot, best_trans, verts).mean(axis=0)
+      cam_rot = camera.view_4x4[:3, :3]
+      for axis in np.concatenate([np.eye(3), -np.eye(3)]):
+        turn = cam_rot.T @ _axis_angle(axis, np.radians(settings.rescue_deg)) @ cam_rot
+        solved.append(solve_from(turn @ best_rot, turn @ (best_trans - centre) + centre))
     if len(solved) > 1:
       # The silhouette's IoU decides (a robust cost saturates once a pose is far off, so it cannot tell a runaway
       # from a near miss); within `iou_tie` of the best, the objective on the same tracks (every live one, whatever
@@ -324,9 +348,12 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
       ious = np.array([_iou(r, tr) for r, tr, _ in solved])
       scores = [float(solve_pose(*frame_args(r, tr, all_tracks=True), iterations=0)[2]) if iou >= ious.max()
                 - settings.iou_tie else np.inf for (r, tr, _), iou in zip(solved, ious)]
-      rot, trans, cost = solved[int(np.argmin(scores))]
+      best = int(np.argmin(scores))
+      rot, trans, cost = solved[best]
+      prev_iou = ious[best]
     else:
       rot, trans, cost = solved[0]
+      prev_iou = _iou(rot, trans)
     rotations.append(rot)
     translations.append(trans)
     costs.append(float(cost))
