@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from blarm_jax.fit.camera import FitCamera
+from blarm_jax.fit.camera import FitCamera, silhouette_iou
 from blarm_jax.geometry import nearest_rotation
 from blarm_jax.fit.observe import Observations, eroded, outline_points
 from blarm_jax.ops import fitting
@@ -284,9 +284,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   born = [np.zeros(tracks.face.shape[0], int)]
   slot = np.arange(tracks.face.shape[0])
   history = [(slot.copy(), tracks.pixels.copy())]
-  face0, _ = render_face_ids(posed(rot, trans, verts)[None], faces, camera.render_camera(), camera.width, height)
-  prev_iou = (np.logical_and(face0[0] >= 0, obs.masks[0]).sum()
-              / max(np.logical_or(face0[0] >= 0, obs.masks[0]).sum(), 1))
+  prev_iou = silhouette_iou(posed(rot, trans, verts), faces, camera, obs.masks[0])
   for t in range(1, num_t):
     tracks = advect(tracks, obs.flow_forward[t - 1], obs.flow_valid[t - 1], obs.grey[t - 1], obs.grey[t],
                     settings.lk_tolerance_px * px)
@@ -294,10 +292,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
     sdf = jnp.asarray(obs.signed_distance[t])
     observed_outline, observed_outline_w = outline_points(obs.masks[t], settings.max_contour, rng)
     def _iou(cur_rot, cur_trans):
-      face, _ = render_face_ids(posed(cur_rot, cur_trans, verts)[None], faces, camera.render_camera(), camera.width,
-                                height)
-      drawn = face[0] >= 0
-      return np.logical_and(drawn, obs.masks[t]).sum() / max(np.logical_or(drawn, obs.masks[t]).sum(), 1)
+      return silhouette_iou(posed(cur_rot, cur_trans, verts), faces, camera, obs.masks[t])
 
     def frame_args(cur_rot, cur_trans, all_tracks=False):
       posed_verts = posed(cur_rot, cur_trans, verts)
