@@ -49,10 +49,6 @@ class RigidSettings:
   coverage_weight: float = 1.0
   velocity_start: bool = True  # also start each frame from the previous frame's motion repeated
   iou_tie: float = 0.02  # starts whose silhouette IoUs are this close are compared by the objective
-  # Where the best start's silhouette IoU falls below this fraction of the previous frame's, also start from the
-  # pose turned by `rescue_deg` about each of the camera's axes.
-  rescue_ratio: float = 0.95
-  rescue_deg: float = 15.0
   # Depth along the viewing axis is the least observed motion: a frame's move in depth costs as much as this many
   # tracks each off by the lateral pixels that the same move would make sideways.
   depth_weight: float = 0.0
@@ -81,10 +77,6 @@ class Tracks:
 
 def surface_points(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, face_N: np.ndarray, bary_Nx3: np.ndarray):
   return np.einsum("nk,nkd->nd", bary_Nx3, verts_Vx3[faces_Fx3[face_N]])
-
-
-def _axis_angle(axis_3: np.ndarray, angle: float) -> np.ndarray:
-  return cv2.Rodrigues(np.asarray(axis_3, np.float64) * angle)[0]
 
 
 def posed(rot_3x3: np.ndarray, trans_3: np.ndarray, verts_Vx3: np.ndarray) -> np.ndarray:
@@ -284,7 +276,6 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   born = [np.zeros(tracks.face.shape[0], int)]
   slot = np.arange(tracks.face.shape[0])
   history = [(slot.copy(), tracks.pixels.copy())]
-  prev_iou = silhouette_iou(posed(rot, trans, verts), faces, camera, obs.masks[0])
   for t in range(1, num_t):
     tracks = advect(tracks, obs.flow_forward[t - 1], obs.flow_valid[t - 1], obs.grey[t - 1], obs.grey[t],
                     settings.lk_tolerance_px * px)
@@ -327,15 +318,6 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
       step_rot = rot @ rotations[-2].T
       starts.append((nearest_rotation(step_rot @ rot), step_rot @ (trans - translations[-2]) + trans))
     solved = [solve_from(*start) for start in starts]
-    if settings.rescue_ratio > 0 and max(_iou(r, tr) for r, tr, _ in solved) < settings.rescue_ratio * prev_iou:
-      # Lost (the silhouette's IoU fell): starts turned by `rescue_deg` about each of the camera's axes, around the
-      # object's centre.
-      best_rot, best_trans, _ = solved[0]
-      centre = posed(best_rot, best_trans, verts).mean(axis=0)
-      cam_rot = camera.view_4x4[:3, :3]
-      for axis in np.concatenate([np.eye(3), -np.eye(3)]):
-        turn = cam_rot.T @ _axis_angle(axis, np.radians(settings.rescue_deg)) @ cam_rot
-        solved.append(solve_from(turn @ best_rot, turn @ (best_trans - centre) + centre))
     if len(solved) > 1:
       # The silhouette's IoU decides (a robust cost saturates once a pose is far off, so it cannot tell a runaway
       # from a near miss); within `iou_tie` of the best, the objective on the same tracks (every live one, whatever
@@ -343,12 +325,9 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
       ious = np.array([_iou(r, tr) for r, tr, _ in solved])
       scores = [float(solve_pose(*frame_args(r, tr, all_tracks=True), iterations=0)[2]) if iou >= ious.max()
                 - settings.iou_tie else np.inf for (r, tr, _), iou in zip(solved, ious)]
-      best = int(np.argmin(scores))
-      rot, trans, cost = solved[best]
-      prev_iou = ious[best]
+      rot, trans, cost = solved[int(np.argmin(scores))]
     else:
       rot, trans, cost = solved[0]
-      prev_iou = _iou(rot, trans)
     rotations.append(rot)
     translations.append(trans)
     costs.append(float(cost))
