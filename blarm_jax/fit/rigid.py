@@ -89,9 +89,9 @@ def _sample(image_HxWxC: np.ndarray, pixels_Nx2: np.ndarray) -> np.ndarray:
 
 def seed_tracks(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, frame_HxWx3: np.ndarray,
                 mask_HxW: np.ndarray, stride_px: float, limit: int, rng: np.random.Generator,
-                min_texture: float = 0.0) -> Tracks:
+                grey_HxW: np.ndarray | None = None, min_texture: float = 0.0) -> Tracks:
   """Tracks at the visible surface points on a pixel grid where the render and the observed mask agree and the
-  frame has texture (`RigidSettings.min_texture`)."""
+  frame (its grey image, `Observations.grey`) has texture (`RigidSettings.min_texture`)."""
   face, bary = render_face_ids(verts_Vx3[None], faces_Fx3, camera.render_camera(), camera.width, camera.height)
   face, bary = face[0], bary[0]
   step = max(1, int(round(stride_px)))
@@ -99,8 +99,7 @@ def seed_tracks(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   grid[step // 2::step, step // 2::step] = True
   interior = eroded(face >= 0) & eroded(mask_HxW)
   if min_texture > 0:
-    grey = cv2.cvtColor(np.ascontiguousarray(frame_HxWx3), cv2.COLOR_RGB2GRAY).astype(np.float32)
-    interior &= cv2.cornerMinEigenVal(grey, 5, ksize=3) >= min_texture
+    interior &= cv2.cornerMinEigenVal(grey_HxW.astype(np.float32), 5, ksize=3) >= min_texture
   rows, cols = np.nonzero(grid & interior)
   if len(rows) > limit:
     keep = np.sort(rng.choice(len(rows), limit, replace=False))
@@ -268,7 +267,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   rotations, translations = [rot], [trans]
   costs, counts = [0.0], []
   tracks = seed_tracks(posed(rot, trans, verts), faces, camera, obs.frames[0], obs.masks[0],
-                       settings.track_stride_px * px, settings.max_tracks, rng, settings.min_texture)
+                       settings.track_stride_px * px, settings.max_tracks, rng, obs.grey[0], settings.min_texture)
   initial_count = max(tracks.count, 1)
   counts.append(tracks.count)
   # The bank: every track seeded, and per frame the positions of the live ones (`slot` maps live -> bank).
@@ -340,7 +339,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
       progress(t, num_t - 1)
     if tracks.count < settings.reseed_fraction * initial_count:
       fresh = seed_tracks(posed_verts, faces, camera, obs.frames[t], obs.masks[t], settings.track_stride_px * px,
-                          settings.max_tracks, rng, settings.min_texture)
+                          settings.max_tracks, rng, obs.grey[t], settings.min_texture)
       keep = np.nonzero(tracks.alive)[0]
       first = sum(b.face.shape[0] for b in bank)
       bank.append(fresh)

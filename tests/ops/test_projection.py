@@ -101,7 +101,10 @@ def test_nearest_distance_is_the_minimum_over_all_pairs_with_its_gradient():
   grad = np.asarray(jax.grad(lambda p: jnp.sum(fitting.nearest_distance(queries, p, valid)))(points))
   eps = 1e-3
   p64 = np.asarray(points, np.float64)
-  for i, j in [(int(np.argmax(np.asarray(valid))), 0), (int(np.argmax(np.asarray(valid))), 1), (5, 1), (40, 0)]:
+  d2 = np.sum((np.asarray(queries, np.float64)[:, None] - p64[None]) ** 2, axis=-1)
+  nearest = np.unique(np.argmin(np.where(np.asarray(valid)[None], d2, np.inf), axis=1))
+  assert len(nearest) >= 3  # points that are some query's nearest: their gradient is not zero
+  for i, j in [(nearest[0], 0), (nearest[1], 1), (nearest[2], 0), (int(np.argmin(np.asarray(valid))), 1)]:
     hi, lo = p64.copy(), p64.copy()
     hi[i, j] += eps
     lo[i, j] -= eps
