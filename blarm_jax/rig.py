@@ -19,11 +19,17 @@ within its top-k error plus this budget.
    input's on its vertices, or, where no single one does, those vertices get new weights over the other components
    (non-negative least squares towards the input's trajectories, rows summing to one), whichever fits the budget
    first; otherwise it stays (it then moves something that nothing else does).
-3. Components that move together. Component b is folded into a touching component a (weights added, a's motion
-   kept) while the blend stays within the budget; the cost of the fold is exactly the largest distance from the
-   input's blend after it,  max_{t,v} |e_tv + w_vb (G_a(t) - G_b(t)) x_v|,  cheapest fold first. Two components
-   touch when one vertex carries both (each by at least `min_influence`), a face joins vertices dominated by each, or vertices
-   dominated by each lie within `touch_distance * diag` of each other (parts may be separate pieces of one mesh).
+3. Components that move together. Two touching components a and b (a the heavier) become one, a, that carries
+   both weights (s_v = w_va + w_vb) and moves by one motion G, while the blend stays within the budget; the cost of
+   the merge is exactly the largest distance from the input's blend after it,
+      max_{t,v} |e_tv + s_v G(t) x_v - w_va G_a(t) x_v - w_vb G_b(t) x_v|,
+   with G the cheapest of G_a, G_b and the weighted least-squares rigid motion (Kabsch, weights s_v^2) that takes
+   each x_v to where the pair's share of the blend should put it; cheapest merge first. (Keeping one of the two
+   motions is not enough: where a fit split one rigid part into components whose motions differ away from their
+   own vertices, each reproduces the part only where it dominates, and the part's own motion is their fit.) Two
+   components touch when one vertex carries both (each by at least `min_influence`), a face joins vertices
+   dominated by each, or vertices dominated by each lie within `touch_distance * diag` of each other (parts may be
+   separate pieces of one mesh).
 4. Joints. For a pair (a, b) the joint is the rest-pose point q that moves least between them over the clip,
       min_q  sum_t |G_a(t) q - G_b(t) q|^2,
    a linear least squares (Le and Deng 2014) solved in the directions the motion determines: the eigenvectors of
@@ -38,13 +44,20 @@ within its top-k error plus this budget.
    pair may instead slide (a prismatic joint): when b's motion relative to a, seen at q0, is closer to a
    translation along one fixed axis (`slide_residual`) than any point is to fixed, the joint is q0 and the
    residual the sliding one.
-5. Tree. A minimum spanning tree over the touching pairs of the major components (total weight at least
-   `min_mass_fraction * V`), weighted by those residuals (pairs that do not touch join only where the mesh's pieces
-   leave the touching graph disconnected). Its top, the bone named `root`, is the heaviest component (most total
-   weight: the body); it carries the whole motion, the root component's included, so a rigid object gives exactly
-   one bone. The minor components that step 2 kept (light, but moving vertices as nothing else does) are leaves,
-   each under the major component it shares most weight with (weights on common vertices, or vertices near the
-   other's), so they do not reshape the tree of the parts.
+5. Tree. First the parts: the components left move the blend's vertices as no other does by more than the budget,
+   but a fit may still split one part of the object into several of them (they differ where the part bends into
+   its neighbours, by less than the part moves against them). Touching components are grouped, cheapest first,
+   while one motion (`merge` with no error so far) keeps every vertex of the group within `part_tolerance * diag`
+   (default 1% of the diagonal) of the blend: a joint that moves no vertex by more than that over the clip is not
+   one of the skeleton's. The heaviest component of a part is its bone, the part's others are leaves under it
+   (their motions are kept: the blend is not changed here). Then a minimum spanning tree over the touching pairs
+   of the parts' bones of at least `min_mass_fraction * V` total weight (the major ones), weighted by those
+   residuals (pairs that do not touch join only where the mesh's pieces leave the touching graph disconnected).
+   Its top, the bone named `root`, is the heaviest component (most total weight: the body); it carries the whole
+   motion, the root component's included, so a rigid object gives exactly one bone. The other minor components
+   (light, kept by step 2 because they move vertices as nothing else does, and not in a major one's part) are
+   leaves, each under the major component it shares most weight with (weights on common vertices, or vertices
+   near the other's), so they do not reshape the tree of the parts.
 6. Bones. Ordered depth first from the root (a parent's index is below its children's). Bone i's head is its joint
    with its parent (the root's: the weighted centroid of its vertices); its tail is its only child's head, or else
    the head moved along the main axis (largest principal direction of its vertices) to the far end of its
@@ -74,13 +87,17 @@ import numpy as np
 from scipy.optimize import nnls
 from scipy.spatial import cKDTree
 
+from blarm_jax import geometry
+
 
 @dataclasses.dataclass(frozen=True)
 class RigConfig:
   """Thresholds of `build_rig` (see the module docstring); lengths are fractions of the bounding-box diagonal.
 
   `blend_tolerance` is the budget of steps 1-3 (the most they may move any vertex in any frame from the input's
-  blend), `prune_share` the part of it that step 1 may spend; `slide_tolerance` is what `local_motion` may leave out
+  blend), `prune_share` the part of it that step 1 may spend; `part_tolerance` how far one motion may leave a
+  part's vertices from the blend for its components to be one part of the skeleton (step 5: it changes the tree,
+  not the blend); `slide_tolerance` is what `local_motion` may leave out
   of a bone's translation (the exporter's default).
   """
 
@@ -88,14 +105,15 @@ class RigConfig:
   min_mass_fraction: float = 0.01
   blend_tolerance: float = 1e-3
   prune_share: float = 0.5
+  part_tolerance: float = 1e-2
   touch_distance: float = 0.02
   joint_min_angle_deg: float = 2.0
   joint_reach: float = 0.1
   slide_tolerance: float = 1e-4
 
   def validate(self) -> RigConfig:
-    for name in ("min_influence", "min_mass_fraction", "blend_tolerance", "prune_share", "touch_distance",
-                 "joint_min_angle_deg", "joint_reach", "slide_tolerance"):
+    for name in ("min_influence", "min_mass_fraction", "blend_tolerance", "prune_share", "part_tolerance",
+                 "touch_distance", "joint_min_angle_deg", "joint_reach", "slide_tolerance"):
       value = getattr(self, name)
       if not (np.isfinite(value) and value >= 0):
         raise ValueError(f"RigConfig.{name}={value}: must be a finite number >= 0")
@@ -114,7 +132,8 @@ class Rig:
     names: (B,) bone names, `root` first (module docstring, step 6).
     parents: (B,) int64, -1 for the root; `parents[i] < i`.
     components: (B,) for each bone, the indices (0-based columns of the input's K weights; the flat rig's
-      `component_NN` is column NN - 1) merged into it, the component whose motion it carries first.
+      `component_NN` is column NN - 1) merged into it, the one the others were merged into first (the bone moves
+      by that component's motion, or by a motion fitted to the merged components' blend: step 3).
     heads: (B, 3) rest-pose joint positions.
     tails: (B, 3) rest-pose bone ends (head -> tail is the bone's +Y).
     rest_world: (B, 4, 4) each bone's rest frame (rotation taking +Y along the bone, translation its head).
@@ -124,8 +143,8 @@ class Rig:
     joint_residual: (B,) RMS motion of each joint between the bone and its parent over the clip (0 for the root).
     joint_from_motion: (B,) whether the joint is the least-moving point (True) or the boundary fallback (False);
       False for the root.
-    minor: (B,) whether the bone is a minor component's leaf (light, kept for the blend's sake; module docstring,
-      step 5).
+    minor: (B,) whether the bone is a leaf kept for the blend's sake, not a part of the skeleton: a light
+      component's, or one of a part's other components (module docstring, step 5).
   """
 
   names: tuple[str, ...]
@@ -207,13 +226,42 @@ def fold_cost(weights_V: np.ndarray, rest_Vx3: np.ndarray, rot_b_Tx3x3: np.ndarr
 
 
 def fold(weights_VxK: np.ndarray, error_TxVx3: np.ndarray, rest_Vx3: np.ndarray, rot_TxKx3x3: np.ndarray,
-         trans_TxKx3: np.ndarray, b: int, a: int) -> None:
-  """Gives b's weights to a (in place), updating the blend's error e_tv."""
-  on = np.flatnonzero(weights_VxK[:, b] > 0)
-  error_TxVx3[:, on] += ((np.einsum("tij,oj->toi", rot_TxKx3x3[:, a] - rot_TxKx3x3[:, b], rest_Vx3[on])
-                          + (trans_TxKx3[:, a] - trans_TxKx3[:, b])[:, None]) * weights_VxK[on, b][None, :, None])
+         trans_TxKx3: np.ndarray, b: int, a: int, motion: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+  """Gives b's weights to a (in place), updating the blend's error e_tv; with `motion` (rotations (T, 3, 3),
+  translations (T, 3)), a then moves by it (its columns of `rot_TxKx3x3`, `trans_TxKx3` replaced)."""
+  if motion is None:
+    motion = rot_TxKx3x3[:, a], trans_TxKx3[:, a]
+  rot_Tx3x3, trans_Tx3 = np.array(motion[0]), np.array(motion[1])
+  on = np.flatnonzero((weights_VxK[:, b] > 0) | (weights_VxK[:, a] > 0))
+  for k in (a, b):
+    error_TxVx3[:, on] += ((np.einsum("tij,oj->toi", rot_Tx3x3 - rot_TxKx3x3[:, k], rest_Vx3[on])
+                            + (trans_Tx3 - trans_TxKx3[:, k])[:, None]) * weights_VxK[on, k][None, :, None])
   weights_VxK[:, a] += weights_VxK[:, b]
   weights_VxK[:, b] = 0.0
+  rot_TxKx3x3[:, a], trans_TxKx3[:, a] = rot_Tx3x3, trans_Tx3
+
+
+def merge(weights_VxK: np.ndarray, error_TxVx3: np.ndarray, rest_Vx3: np.ndarray, rot_TxKx3x3: np.ndarray,
+          trans_TxKx3: np.ndarray, members: list[int] | tuple[int, ...]) -> tuple[float, tuple[np.ndarray, np.ndarray]]:
+  """The cost of moving components `members` by one motion (step 3's merge, step 5's parts): the cheapest of the
+  members' own motions and the least-squares rigid motion of their vertices' blend (the weighted Kabsch fit of
+  where the members' share of the blend should take each vertex, the error so far removed). Returns the cost,
+  max_{t,v} |e_tv + s_v G(t) x_v - sum_k w_vk G_k(t) x_v|  (s_v = sum_k w_vk over the members), and that motion."""
+  members = list(members)
+  w_VxM = weights_VxK[:, members]
+  on = np.flatnonzero((w_VxM > 0).any(axis=1))
+  w_OxM = w_VxM[on]
+  s_O = w_OxM.sum(axis=1)
+  share_TxOx3 = sum(moved(rest_Vx3[on], rot_TxKx3x3[:, k], trans_TxKx3[:, k]) * w_OxM[None, :, i, None]
+                    for i, k in enumerate(members))
+  residual_TxOx3 = error_TxVx3[:, on] - share_TxOx3
+  candidates = [(rot_TxKx3x3[:, k], trans_TxKx3[:, k]) for k in members]
+  if len(on) >= 3:
+    candidates.append(geometry.rigid_fit(rest_Vx3[on], -residual_TxOx3 / s_O[None, :, None], s_O ** 2))
+  costs = [float(np.linalg.norm(residual_TxOx3 + s_O[None, :, None] * moved(rest_Vx3[on], *m), axis=-1).max())
+           if len(on) else 0.0 for m in candidates]
+  best = int(np.argmin(costs))
+  return costs[best], candidates[best]
 
 
 def refit_vertices(on_O: np.ndarray, candidates_OxK: np.ndarray, rest_Vx3: np.ndarray, world_rot_TxKx3x3: np.ndarray,
@@ -376,6 +424,38 @@ def boundary_point(rest_Vx3: np.ndarray, weights_VxK: np.ndarray, near_VxK: np.n
 # ----------------------------------------------------------------------------------------------- step 5
 
 
+def parts(weights_VxB: np.ndarray, rest_Vx3: np.ndarray, rot_TxBx3x3: np.ndarray, trans_TxBx3: np.ndarray,
+          touch_BxB: np.ndarray, tolerance: float) -> np.ndarray:
+  """Step 5's parts: (B,) for each bone the heaviest bone of its part. Touching parts join, cheapest first, while
+  one motion moves the union's vertices to within `tolerance` of their blend (`merge` with no error so far)."""
+  num_b = weights_VxB.shape[1]
+  still_TxVx3 = np.zeros((rot_TxBx3x3.shape[0], len(rest_Vx3), 3))
+  groups = {b: [b] for b in range(num_b)}
+  touch = np.array(touch_BxB, bool)
+
+  def cost(a, b):
+    return merge(weights_VxB, still_TxVx3, rest_Vx3, rot_TxBx3x3, trans_TxBx3, groups[a] + groups[b])[0]
+
+  costs = {(a, b): cost(a, b) for a in range(num_b) for b in range(a + 1, num_b) if touch[a, b]}
+  while costs:
+    (a, b), best = min(costs.items(), key=lambda item: item[1])
+    if best > tolerance:
+      break
+    groups[a] += groups.pop(b)
+    touch[a] |= touch[b]
+    touch[:, a] |= touch[:, b]
+    touch[a, a] = False
+    costs = {key: value for key, value in costs.items() if a not in key and b not in key}
+    for c in groups:
+      if c != a and touch[a, c]:
+        costs[(min(a, c), max(a, c))] = cost(min(a, c), max(a, c))
+  mass_B = weights_VxB.sum(axis=0)
+  out = np.empty(num_b, np.int64)
+  for members in groups.values():
+    out[members] = max(members, key=lambda k: (mass_B[k], -k))
+  return out
+
+
 def spanning_tree(num_nodes: int, edges: list[tuple[float, int, int]], root: int) -> np.ndarray:
   """Kruskal's minimum spanning tree over `(cost, a, b)` edges, as parents (-1 at `root`); a forest is an error."""
   group = list(range(num_nodes))
@@ -461,8 +541,8 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
   """The rig of a blend of rigid components (module docstring, steps 1-6)."""
   cfg = config.validate()
   rest = np.asarray(rest_Vx3, np.float64)
-  rot = np.asarray(world_rot_TxKx3x3, np.float64)
-  trans = np.asarray(world_trans_TxKx3, np.float64)
+  rot = np.array(world_rot_TxKx3x3, np.float64)  # copies: step 3 gives merged components new motions
+  trans = np.array(world_trans_TxKx3, np.float64)
   w = np.asarray(weights_VxK, np.float64)
   num_v, num_k = w.shape
   if rest.shape != (num_v, 3) or rot.ndim != 4 or rot.shape[1:] != (num_k, 3, 3) or trans.shape != rot.shape[:3]:
@@ -493,24 +573,27 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
   w, rot, trans = w[:, kept], rot[:, kept], trans[:, kept]
   groups = [[int(k)] for k in kept]
 
-  # Step 3: fold the cheapest touching pair while the blend stays within the budget.
+  # Step 3: merge the cheapest touching pair while the blend stays within the budget (the heavier survives).
   touch, near_VxM = touching(contacts(w), faces, rest, cfg.touch_distance * diag)
-  cost: dict[tuple[int, int], float] = {}
+  cost: dict[tuple[int, int], tuple[float, tuple[np.ndarray, np.ndarray]]] = {}
 
-  def pair_cost(b, a):
-    return fold_cost(w[:, b], rest, rot[:, b], trans[:, b], rot[:, a], trans[:, a], error_TxVx3)
+  def pair_cost(a, b):
+    return merge(w, error_TxVx3, rest, rot, trans, (a, b))
+
+  def key_of(c, d):
+    return (c, d) if (w[:, c].sum(), -c) >= (w[:, d].sum(), -d) else (d, c)
 
   alive = list(range(len(groups)))
-  for a in alive:
-    for b in alive:
-      if touch[a, b]:
-        cost[(b, a)] = pair_cost(b, a)
+  for i, c in enumerate(alive):
+    for d in alive[i + 1:]:
+      if touch[c, d]:
+        cost[key_of(c, d)] = pair_cost(*key_of(c, d))
   while cost:
-    (b, a), best = min(cost.items(), key=lambda item: item[1])
+    (a, b), (best, motion) = min(cost.items(), key=lambda item: item[1][0])
     if best > budget:
       break
-    changed_V = w[:, b] > 0
-    fold(w, error_TxVx3, rest, rot, trans, b, a)
+    changed_V = (w[:, b] > 0) | (w[:, a] > 0)
+    fold(w, error_TxVx3, rest, rot, trans, b, a, motion)
     groups[a] += groups[b]
     near_VxM[:, a] |= near_VxM[:, b]
     touch[a] |= touch[b]
@@ -518,15 +601,14 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
     touch[a, a] = False
     touch[b] = touch[:, b] = False
     alive.remove(b)
-    # The pairs with a or b, and those whose vertices the fold moved, are costed again.
-    cost = {key: value for key, value in cost.items()
-            if b not in key and a not in key and not np.any(w[changed_V, key[0]] > 0)}
-    for c in alive:
-      for key in ((a, c), (c, a)) if touch[a, c] else ():
-        cost[key] = pair_cost(*key)
-      for d in alive:
-        if touch[c, d] and (c, d) not in cost and np.any(w[changed_V, c] > 0):
-          cost[(c, d)] = pair_cost(c, d)
+    # The pairs with a or b, and those whose vertices the merge moved, are costed again (the heavier first).
+    stale = [key for key in cost if a in key or b in key or np.any(w[changed_V][:, list(key)] > 0)]
+    for key in stale:
+      del cost[key]
+    for i, c in enumerate(alive):
+      for d in alive[i + 1:]:
+        if touch[c, d] and key_of(c, d) not in cost:
+          cost[key_of(c, d)] = pair_cost(*key_of(c, d))
   w, rot, trans, near_VxM = w[:, alive], rot[:, alive], trans[:, alive], near_VxM[:, alive]
   touch = touch[np.ix_(alive, alive)]
   groups = [groups[a] for a in alive]
@@ -557,7 +639,8 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
   # because the budget needs them, are leaves under the major component they share most weight with.
   mass_B = w.sum(axis=0)
   top = int(np.argmax(mass_B))
-  major_B = mass_B >= cfg.min_mass_fraction * num_v
+  part_B = parts(w, rest, rot, trans, touch, cfg.part_tolerance * diag)
+  major_B = (part_B == np.arange(num_b)) & (mass_B >= cfg.min_mass_fraction * num_v)
   major_B[top] = True
   major = np.flatnonzero(major_B)
   joints: dict[tuple[int, int], tuple[np.ndarray, float, bool]] = {}
@@ -578,6 +661,9 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
   parents_in = np.full(num_b, -1, np.int64)
   parents_in[major] = np.where(parents_major < 0, -1, major[np.maximum(parents_major, 0)])
   for m in np.flatnonzero(~major_B):
+    if major_B[part_B[m]]:
+      parents_in[m] = part_B[m]
+      continue
     share_B = contacts(w)[:, m] @ (contacts(w) + near_VxM)
     share_B[~major_B] = -1.0
     parents_in[m] = int(np.argmax(share_B))

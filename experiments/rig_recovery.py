@@ -9,14 +9,17 @@ from the same object, with frame 0 as the rest pose (the oracle's convention):
 - `truth`: from the generator's own weights and part motions (what the builder does given perfect components).
 
 Against the generator's `parents` and `pivots` (pivots moved to frame 0 by their parent's motion):
-- The distinguishable tree: a true joint whose child moves with its parent within the builder's budget (folding
-  the child's weights into the parent moves no vertex by more than `blend_tolerance` of the diagonal in any frame)
-  cannot be told from the video and is contracted; its parts form one group.
+- The distinguishable tree: a true joint whose child moves with its parent within the builder's part tolerance
+  (one motion for the two, the cheapest of theirs and their fit, `rig.merge`, keeps their vertices within
+  `part_tolerance` of the diagonal in every frame: the builder's step 5 would not make it a joint either) is
+  contracted; its parts form one group. The same with `blend_tolerance` (the finer tree: joints that move the
+  vertices by more than the blend's budget) is scored beside it (`fine_*`).
 - Each bone is labelled with the group whose true weights it overlaps most. The built tree, bones of one label
   contracted, is `recovered` when every group has exactly one connected set of bones and every group's parent is
   the true one; `edges` is the fraction of non-root groups whose parent is right; `exact` counts objects with one
-  bone per group. `skeleton_*`: the same with the minor bones (`Rig.minor`: light components' leaves, kept only
-  because the blend needs them) labelled as their parent, i.e. the skeleton of the major bones.
+  bone per group. `skeleton_*`: the same with the minor bones (`Rig.minor`: leaves kept only because the blend
+  needs them, light components or a part's other components) labelled as their parent, i.e. the skeleton of the
+  major bones.
 - Joint error: for every non-root group whose parent is right, the distance of its top bone's head from the true
   pivot, as a fraction of the bounding-box diagonal of frame 0.
 - Export: the top-4 error of the tree GLB (`io.rig_export`) and of the flat GLB (`io.export.write_skinned_glb`)
@@ -24,7 +27,8 @@ Against the generator's `parents` and `pivots` (pivots moved to frame 0 by their
   weights some vertex and every head lies in the mesh's bounding box.
 The oracle's rigs are also built with other `min_mass_fraction` values (`--mass-fractions`: fewer components are
 candidates for dropping) and other `blend_tolerance` values (`--tolerances`: the budget of what building the rig may
-change in the blend; a larger one merges more and moves the export further from the blend).
+change in the blend; a larger one merges more and moves the export further from the blend) and other
+`part_tolerance` values (`--part-tolerances`: each scored against the tree distinguishable at its own tolerance).
 """
 
 from __future__ import annotations
@@ -48,12 +52,15 @@ from tables import command_line, write_table
 
 def true_groups(truth: synthetic.SyntheticRig, rest_Vx3: np.ndarray, world_TxPx4x4: np.ndarray,
                 tolerance: float) -> np.ndarray:
-  """(P,) the group (its topmost part) of each part after contracting the joints that do not move."""
+  """(P,) the group (its topmost part) of each part after contracting the joints that do not move: a child whose
+  merge with its parent (`rig.merge`: one motion for both, the cheapest of the two and their fit) moves no vertex
+  by more than `tolerance` in any frame."""
   group = np.arange(len(truth.parents))
+  rot, trans = world_TxPx4x4[..., :3, :3], world_TxPx4x4[..., :3, 3]
+  still = np.zeros((len(world_TxPx4x4), len(rest_Vx3), 3))
   for c in range(1, len(truth.parents)):  # parents come before children
     p = truth.parents[c]
-    cost = rig_lib.fold_cost(truth.weights[:, c], rest_Vx3, world_TxPx4x4[:, c, :3, :3], world_TxPx4x4[:, c, :3, 3],
-                             world_TxPx4x4[:, p, :3, :3], world_TxPx4x4[:, p, :3, 3])
+    cost, _ = rig_lib.merge(truth.weights, still, rest_Vx3, rot, trans, (p, c))
     if cost <= tolerance:
       group[c] = group[p]
   return group
@@ -100,7 +107,15 @@ def run_object(seed: int, args, configs: dict[str, rig_lib.RigConfig], tmp: str)
   frame0_TxPx4x4 = truth.transforms[0][parent_of_P]
   pivots0_Px3 = np.einsum("pij,pj->pi", frame0_TxPx4x4[:, :3, :3], truth.pivots) + frame0_TxPx4x4[:, :3, 3]
   cfg = configs["default"]
-  group_P = true_groups(truth, rest_Vx3, world_TxPx4x4, cfg.blend_tolerance * diag)
+  groups_at = {}
+
+  def groups_of(config):  # the tree a rig of this config should find, and the finer one of the blend's budget
+    for tol in (config.part_tolerance, config.blend_tolerance):
+      if tol not in groups_at:
+        groups_at[tol] = true_groups(truth, rest_Vx3, world_TxPx4x4, tol * diag)
+    return groups_at[config.part_tolerance], groups_at[config.blend_tolerance]
+
+  group_P, fine_P = groups_of(cfg)
 
   start = time.perf_counter()
   fit = oracle.fit_oracle(seq.vertices, oracle.OracleConfig(num_components=args.components, num_iters=args.iters))
@@ -119,7 +134,11 @@ def run_object(seed: int, args, configs: dict[str, rig_lib.RigConfig], tmp: str)
     report, rig = rig_export.write_rig_glb(os.path.join(tmp, "tree.glb"), rest_Vx3, seq.faces, fit.weights,
                                            world_rot, world_trans, seq.fps, config=config)
     name = "oracle" if key == "default" else f"oracle_{key}"
-    out[name] = score(rig, truth, group_P, pivots0_Px3, diag)
+    own_P, fine_P = groups_of(config)
+    out[name] = score(rig, truth, own_P, pivots0_Px3, diag)
+    fine = score(rig, truth, fine_P, pivots0_Px3, diag)
+    out[name].update(fine_groups=fine["groups"], fine_recovered=fine["recovered"],
+                     fine_skeleton_recovered=fine["skeleton_recovered"])
     out[name].update(tree_topk_error=report.relative_error, flat_topk_error=flat.relative_error,
                      flat_bones=flat.num_bones, unweighted_bones=int(np.sum(rig.weights.max(axis=0) <= 0)),
                      heads_outside_box=int(np.sum(np.any((rig.heads < lo - 1e-9) | (rig.heads > hi + 1e-9), -1))),
@@ -129,6 +148,9 @@ def run_object(seed: int, args, configs: dict[str, rig_lib.RigConfig], tmp: str)
   truth_rig = rig_lib.build_rig(rest_Vx3, seq.faces, truth.weights, world_TxPx4x4[..., :3, :3],
                                 world_TxPx4x4[..., :3, 3], cfg)
   out["truth"] = score(truth_rig, truth, group_P, pivots0_Px3, diag)
+  fine = score(truth_rig, truth, fine_P, pivots0_Px3, diag)
+  out["truth"].update(fine_groups=fine["groups"], fine_recovered=fine["recovered"],
+                      fine_skeleton_recovered=fine["skeleton_recovered"])
   return out
 
 
@@ -136,7 +158,10 @@ def summarize(rows: list[dict], key: str) -> dict:
   s = [r[key] for r in rows]
   summary = dict(objects=len(s), mean_parts=float(np.mean([r["parts"] for r in s])),
                  mean_groups=float(np.mean([r["groups"] for r in s])), mean_bones=float(np.mean([r["bones"] for r in s])),
-                 mean_minor_bones=float(np.mean([r["minor_bones"] for r in s])))
+                 mean_minor_bones=float(np.mean([r["minor_bones"] for r in s])),
+                 mean_fine_groups=float(np.mean([r["fine_groups"] for r in s])),
+                 fine_recovered=int(sum(r["fine_recovered"] for r in s)),
+                 fine_skeleton_recovered=int(sum(r["fine_skeleton_recovered"] for r in s)))
   for prefix in ("", "skeleton_"):
     errors = np.concatenate([r[f"{prefix}joint_errors"] for r in s]) if any(r[f"{prefix}joint_errors"] for r in s) \
         else np.zeros(0)
@@ -176,6 +201,8 @@ def main(argv=None) -> int:
                       "build the oracle's rigs with (comma-separated), beside the default")
   parser.add_argument("--tolerances", default="0.002", help="other values of RigConfig.blend_tolerance to build the "
                       "oracle's rigs with (comma-separated), beside the default")
+  parser.add_argument("--part-tolerances", default="0,0.02", help="other values of RigConfig.part_tolerance to "
+                      "build the oracle's rigs with (comma-separated), beside the default")
   parser.add_argument("--name", default="rig_recovery")
   parser.add_argument("--results-dir", default=os.path.join(os.path.dirname(__file__), "results"))
   args = parser.parse_args(argv)
@@ -185,6 +212,8 @@ def main(argv=None) -> int:
     configs[f"mass_{value}"] = dataclasses.replace(cfg, min_mass_fraction=float(value))
   for value in filter(None, args.tolerances.split(",")):
     configs[f"tolerance_{value}"] = dataclasses.replace(cfg, blend_tolerance=float(value))
+  for value in filter(None, args.part_tolerances.split(",")):
+    configs[f"part_{value}"] = dataclasses.replace(cfg, part_tolerance=float(value))
   rows = []
   with tempfile.TemporaryDirectory() as tmp:
     for seed in range(args.objects):
@@ -200,12 +229,15 @@ def main(argv=None) -> int:
   lines = [f"# Rig recovery on {args.objects} procedural objects", "", f"`{results['command']}`", "",
            f"Oracle: {args.components} components, {args.iters} Adam steps; {args.frames} frames; "
            f"rig thresholds {results['rig_config']}.", "",
-           "Strict: every bone labelled by the group its weights overlap most. Skeleton: the minor bones (leaves kept "
-           "only for the blend, `Rig.minor`) take their parent's label.", "",
+           "The true tree: the generator's parts, a joint contracted where one motion for child and parent keeps "
+           "their vertices within the rig's `part_tolerance` of the diagonal (the builder's definition of a part; "
+           "`groups`); the finer tree of the blend's budget (`blend_tolerance`, 0.1%) beside it. Strict: every bone "
+           "labelled by the group its weights overlap most. Skeleton: the minor bones (leaves kept only for the "
+           "blend, `Rig.minor`) take their parent's label.", "",
            "| components from | tree recovered (strict / skeleton) | one bone per group (strict / skeleton) | parent "
            "right (strict / skeleton) | skeleton joints within 5% / 10% of the diagonal | median joint error | p90 | "
-           "mean parts / groups / bones (minor) |",
-           "|---|---|---|---|---|---|---|---|"]
+           "mean parts / groups / bones (minor) | the finer tree recovered (strict / skeleton; mean groups) |",
+           "|---|---|---|---|---|---|---|---|---|"]
   for key in keys:
     s = results[key]
     j = s["skeleton_joint_error_all"]
@@ -215,7 +247,8 @@ def main(argv=None) -> int:
                  f"{100 * (j['within_5pct'] or 0):.0f}% / {100 * (j['within_10pct'] or 0):.0f}% ({j['count']} joints) | "
                  f"{100 * (j['median'] or 0):.2f}% | {100 * (j['p90'] or 0):.2f}% | "
                  f"{s['mean_parts']:.1f} / {s['mean_groups']:.1f} / {s['mean_bones']:.1f} "
-                 f"({s['mean_minor_bones']:.1f}) |")
+                 f"({s['mean_minor_bones']:.1f}) | {s['fine_recovered']}/{s['objects']} / "
+                 f"{s['fine_skeleton_recovered']}/{s['objects']}; {s['mean_fine_groups']:.1f} |")
   lines += ["", "| joint type (oracle, skeleton) | joints | median error | p90 | within 5% |", "|---|---|---|---|---|"]
   for name in ("revolute", "prismatic"):
     j = results["oracle"][f"skeleton_joint_error_{name}"]

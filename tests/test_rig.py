@@ -56,7 +56,10 @@ def test_true_components_give_the_true_tree_and_joints_near_the_true_pivots(seed
   seq, truth = synthetic.generate_with_rig(seed, num_frames=24, config=MOVING)
   world, pivots0 = _frame0_relative(truth)
   rest = seq.vertices[0].astype(np.float64)
-  rig = rig_lib.build_rig(rest, seq.faces, truth.weights, world[..., :3, :3], world[..., :3, 3])
+  # Every moving part its own part of the skeleton (by default a joint that moves no vertex by 1% of the diagonal
+  # is not one; test_a_part_split_into_two_components_is_one_bone_with_a_leaf).
+  rig = rig_lib.build_rig(rest, seq.faces, truth.weights, world[..., :3, :3], world[..., :3, 3],
+                          rig_lib.RigConfig(part_tolerance=0.0))
   part_B = _bone_parts(rig, truth.weights)
   # One bone per part, and each bone's parent is its part's true parent.
   assert sorted(part_B) == list(range(len(truth.parents)))
@@ -94,6 +97,60 @@ def test_a_rigid_object_gives_one_bone_whatever_its_components():
   assert sorted(rig.components[0]) == list(range(7))
   np.testing.assert_allclose(rig.world_rot[:, 0], rot, atol=1e-12)
   assert np.all(rig.heads >= rest.min(0)) and np.all(rig.heads <= rest.max(0))
+
+
+def _rod(start, end, n):
+  return start + np.linspace(0.0, 1.0, n)[:, None] * (np.asarray(end, float) - start)
+
+
+def test_components_that_split_a_rigid_part_merge_into_its_motion():
+  # Two rods meeting at the origin, each weighted to its own component, moved by one rigid motion G; but each
+  # component's motion is G after a turn about its own rod, which leaves its rod where G puts it and moves the other
+  # rod. Keeping either motion moves the other rod by up to 0.3 * |rod|; the part's own motion, fitted to the blend,
+  # moves nothing.
+  num_t, n = 8, 50
+  rest = np.concatenate([_rod(np.zeros(3), [1.0, 0, 0], n), _rod(np.zeros(3), [0, 1.0, 0], n)])
+  weights = np.repeat(np.eye(2), n, axis=0)
+  rng = np.random.default_rng(4)
+  g_rot = Rotation.from_rotvec(rng.normal(size=(num_t, 3)) * 0.4).as_matrix()
+  g_trans = rng.normal(size=(num_t, 3)) * 0.2
+  turns = [Rotation.from_rotvec(np.outer(np.full(num_t, 0.3), axis)).as_matrix() for axis in np.eye(3)[:2]]
+  rot = np.stack([g_rot @ turn for turn in turns], axis=1)
+  trans = np.repeat(g_trans[:, None], 2, axis=1)  # the turns' axes pass through the origin
+  still = np.zeros((num_t, len(rest), 3))
+  cost, (m_rot, m_trans) = rig_lib.merge(weights, still, rest, rot, trans, (0, 1))
+  assert cost < 1e-9
+  np.testing.assert_allclose(m_rot, g_rot, atol=1e-9)
+  np.testing.assert_allclose(m_trans, g_trans, atol=1e-9)
+  kept_a = np.linalg.norm(rig_lib.moved(rest[n:], rot[:, 0], trans[:, 0]) - rig_lib.moved(rest[n:], g_rot, g_trans),
+                          axis=-1).max()
+  assert kept_a > 0.25
+  rig = rig_lib.build_rig(rest, np.zeros((0, 3), int), weights, rot, trans)
+  assert rig.num_bones == 1
+  np.testing.assert_allclose(rig.world_rot[:, 0], g_rot, atol=1e-9)
+
+
+def test_a_part_split_into_two_components_is_one_bone_with_a_leaf():
+  # A bar moved rigidly, its two halves by components whose motions differ by a turn of up to 1 degree about the
+  # middle: one motion for both leaves the blend by more than its budget (0.1% of the diagonal), less than a
+  # part's tolerance (1%).
+  rng = np.random.default_rng(5)
+  angle = np.deg2rad(1.0) * np.sin(np.linspace(0.0, 3.0, 12))
+  turn = _about(np.array([1.0, 0.1, 0.1]), Rotation.from_rotvec(angle[:, None] * [0.0, 0.0, 1.0]).as_matrix())
+  rest, weights, world = _two_parts(rng, turn)
+  lift = _about(np.zeros(3), Rotation.from_rotvec(rng.normal(size=(12, 3)) * 0.3).as_matrix())
+  world = lift[:, None] @ world
+  diag = np.linalg.norm(rest.max(0) - rest.min(0))
+  far = np.linalg.norm(rig_lib.moved(rest, world[:, 0, :3, :3], world[:, 0, :3, 3])
+                       - rig_lib.moved(rest, world[:, 1, :3, :3], world[:, 1, :3, 3]), axis=-1).max() / diag
+  assert 0.002 < far < 0.01
+  rig = rig_lib.build_rig(rest, np.zeros((0, 3), int), weights, world[..., :3, :3], world[..., :3, 3])
+  assert rig.parents.tolist() == [-1, 0] and rig.minor.tolist() == [False, True]
+  exact = rig_lib.blend(weights, rest, world[..., :3, :3], world[..., :3, 3])
+  assert np.abs(rig_lib.blend(rig.weights, rest, rig.world_rot, rig.world_trans) - exact).max() <= 1e-3 * diag
+  every_part = rig_lib.build_rig(rest, np.zeros((0, 3), int), weights, world[..., :3, :3], world[..., :3, 3],
+                                 rig_lib.RigConfig(part_tolerance=0.0))
+  assert every_part.parents.tolist() == [-1, 0] and every_part.minor.tolist() == [False, False]
 
 
 # ----------------------------------------------------------------------------------------------- joints
