@@ -7,7 +7,14 @@ All frames are optimized together with Adam, the objective the sum of:
 - tracks: surface points followed by optical flow must project onto their tracks (robust);
 - inside: every surface sample (visible or not) must project inside the observed mask (a hinge on the mask's
   signed distance): the silhouette is the projection of the whole object, so this needs no visibility;
-- coverage: every point of the observed outline must have a projected surface sample within a pixel;
+- coverage: every point of the observed outline must lie within a pixel of the mesh's projected outline. That
+  outline is made of the mesh's occluding contour edges (an edge between a face turned towards the camera and one
+  turned away, or a border edge); the distance is to the nearest projected contour segment, exact to the pixel,
+  so the true pose pays nothing but the half pixel between an outline pixel's centre and the outline (distances
+  to surface samples pay the gaps between samples: with 1024 of them, the true pose paid most of the objective).
+  The candidate edges of each frame are the contour edges of the current animation and those near it (both
+  faces within `contour_band` of edge-on), up to `num_contour`, chosen again every `contour_every` steps; which
+  of them are contours is decided again at every step;
 - colour: tracked points keep the colour they had where they were seeded;
 - in vertex space: closeness to the starting animation and temporal smoothness (second differences), and the
   logits' closeness to the network's. Regularizing vertices, not parameters: two components (or root and
@@ -38,7 +45,10 @@ class ArticulationSettings:
   steps: int = 150
   learning_rate: float = 0.01
   logit_learning_rate: float = 0.05
-  num_samples: int = 1024  # surface samples of the inside and coverage terms
+  num_samples: int = 1024  # surface samples of the inside term
+  num_contour: int = 512  # candidate contour edges per frame of the coverage term
+  contour_every: int = 50  # steps between choices of the candidates
+  contour_band: float = 0.5  # |cos| of the angle between a face's normal and its line of sight
   num_outline: int = 256  # observed outline points per frame of the coverage term
   track_scale_px: float = 2.0  # per 256 px of image height
   track_weight: float = 1.0
@@ -88,14 +98,90 @@ def data_terms(verts_TxVx3, data: dict, hyper: dict) -> dict:
   colour = jnp.sum(data["track_w"] * proj.geman_mcclure(r_colour, hyper["colour_scale"])) * hyper["colour_weight"]
   inside_d = jax.vmap(lambda f, p: proj.bilinear(f[..., None], p)[:, 0])(data["sdf"], samples)
   inside = jnp.sum(frame_mask[:, None] * jnp.square(jax.nn.relu(inside_d + 0.5))) * hyper["inside_weight"]
-  nearest = jax.vmap(fitting.nearest_distance)(data["outline"], samples)
+  nearest = contour_distance(verts_TxVx3, data)
   coverage = jnp.sum(data["outline_w"] * frame_mask[:, None]
                      * jnp.square(jax.nn.relu(nearest - hyper["coverage_tol"]))) * hyper["coverage_weight"]
   return {"track": track, "colour": colour, "inside": inside, "coverage": coverage}
 
 
+def facing(verts_TxVx3, faces_Fx3, eye_3):
+  """(T, F): the cosine between each face's normal and the line of sight from the eye to its centroid."""
+  corners = verts_TxVx3[:, faces_Fx3]
+  normal = jnp.cross(corners[:, :, 1] - corners[:, :, 0], corners[:, :, 2] - corners[:, :, 0])
+  sight = corners.mean(axis=2) - eye_3[None, None, :]
+  return jnp.sum(normal * sight, axis=-1) / jnp.maximum(
+      jnp.linalg.norm(normal, axis=-1) * jnp.linalg.norm(sight, axis=-1), 1e-12)
+
+
+def contour_distance(verts_TxVx3, data):
+  """(T, B): from each observed outline point to the nearest projected contour edge among the frame's candidates
+  (module docstring, coverage); which candidates are contours is read off the current vertices, without gradient."""
+  cos_TxF = jax.lax.stop_gradient(facing(verts_TxVx3, data["faces"], data["eye"]))
+  cand_TxP = data["contour_edges"]
+  faces_TxPx2 = data["edge_faces"][cand_TxP]
+  cos_TxPx2 = jnp.take_along_axis(cos_TxF[:, None, :], jnp.maximum(faces_TxPx2, 0).reshape(len(cand_TxP), 1, -1),
+                                  axis=2).reshape(faces_TxPx2.shape)
+  border = faces_TxPx2[..., 1] < 0
+  contour = data["contour_valid"] & (border | (cos_TxPx2[..., 0] * cos_TxPx2[..., 1] <= 0))
+  ends_TxPx2 = data["edges"][cand_TxP]
+  pix = jax.vmap(lambda p: fitting.pixels_of(data["view"], data["intrinsics"], p))
+  start = pix(jnp.take_along_axis(verts_TxVx3, ends_TxPx2[..., 0:1], axis=1))
+  end = pix(jnp.take_along_axis(verts_TxVx3, ends_TxPx2[..., 1:2], axis=1))
+  return jax.vmap(fitting.nearest_segment_distance)(data["outline"], start, end, contour)
+
+
+def edge_faces(faces_Fx3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """The mesh's edges (E, 2), sorted, and the two faces on each (E, 2): -1 for the second of a border edge (an
+  edge on more than two faces keeps the first two)."""
+  faces = np.asarray(faces_Fx3, np.int64)
+  pairs = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+  owner = np.tile(np.arange(len(faces)), 3)
+  edges, inverse = np.unique(pairs, axis=0, return_inverse=True)
+  inverse = inverse.reshape(-1)
+  order = np.argsort(inverse, kind="stable")
+  first = np.searchsorted(inverse[order], np.arange(len(edges)))
+  count = np.bincount(inverse, minlength=len(edges))
+  out = np.full((len(edges), 2), -1, np.int64)
+  out[:, 0] = owner[order[first]]
+  two = count >= 2
+  out[two, 1] = owner[order[first[two] + 1]]
+  return edges, out
+
+
+def with_contours(data: dict, verts_TxVx3: np.ndarray, settings: ArticulationSettings) -> dict:
+  """`data` with the coverage term's candidate edges for an animation near `verts` (module docstring): per frame
+  its contour edges, then the edges whose faces are nearest edge-on (within `contour_band`), up to `num_contour`."""
+  cos_TxF = np.asarray(facing(jnp.asarray(verts_TxVx3, jnp.float32), data["faces"], data["eye"]))
+  ef = np.asarray(data["edge_faces"])
+  border = ef[:, 1] < 0
+  cos_TxEx2 = cos_TxF[:, np.maximum(ef, 0)]
+  contour = border[None] | (cos_TxEx2[..., 0] * cos_TxEx2[..., 1] <= 0)
+  score = np.where(contour, -1.0, np.abs(cos_TxEx2).min(axis=-1))
+  limit = settings.num_contour
+  order = np.argsort(score, axis=1, kind="stable")[:, :limit]
+  valid = np.take_along_axis(score, order, axis=1) <= settings.contour_band
+  if order.shape[1] < limit:  # fewer edges than candidates: padded, invalid
+    pad = limit - order.shape[1]
+    order = np.pad(order, ((0, 0), (0, pad)))
+    valid = np.pad(valid, ((0, 0), (0, pad)))
+  return {**data, "contour_edges": jnp.asarray(order, jnp.int32), "contour_valid": jnp.asarray(valid)}
+
+
+def _optimizer(hyper) -> optax.GradientTransformation:
+  return optax.multi_transform({"xi": optax.adam(hyper["lr"]), "logits": optax.adam(hyper["logit_lr"])},
+                               {"xi": "xi", "logits": "logits"})
+
+
+@jax.jit
+def _init(params, hyper):
+  return _optimizer(hyper).init(params)
+
+
 @functools.partial(jax.jit, static_argnames=("steps",))
-def _optimize(xi0_TxKx6, logits0_VxK, start_rot, start_trans, verts, data, hyper, steps: int):
+def _optimize(params, state, logits0_VxK, start_rot, start_trans, verts, data, hyper, steps: int):
+  """`steps` Adam steps from `params` (xi: (T, K, 6) motion from the start, logits: (V, K)) and the optimizer's
+  state; returns the new params and state, the motion, weights and vertices, the terms before and after, and the
+  objective at every step."""
   start_verts = blend(start_rot, start_trans, jax.nn.softmax(logits0_VxK, axis=-1), verts)
   num_t = start_rot.shape[0]
   frame_mask = (jnp.arange(num_t) > 0).astype(jnp.float32)  # frame 0 is fixed
@@ -125,10 +211,7 @@ def _optimize(xi0_TxKx6, logits0_VxK, start_rot, start_trans, verts, data, hyper
     terms = loss_terms(params)
     return sum(terms.values()), terms
 
-  optimizer = optax.multi_transform({"xi": optax.adam(hyper["lr"]), "logits": optax.adam(hyper["logit_lr"])},
-                                    {"xi": "xi", "logits": "logits"})
-  params = {"xi": xi0_TxKx6, "logits": logits0_VxK}
-  state = optimizer.init(params)
+  optimizer = _optimizer(hyper)
 
   def step(carry, _):
     params, state = carry
@@ -137,11 +220,11 @@ def _optimize(xi0_TxKx6, logits0_VxK, start_rot, start_trans, verts, data, hyper
     return (optax.apply_updates(params, updates), state), value
 
   _, first_terms = total(params)
-  (params, _), values = jax.lax.scan(step, (params, state), None, length=steps)
+  (params, state), values = jax.lax.scan(step, (params, state), None, length=steps)
   _, final_terms = total(params)
   rot, trans = transforms(params["xi"])
   weights = jax.nn.softmax(params["logits"], axis=-1)
-  return rot, trans, weights, blend(rot, trans, weights, verts), first_terms, final_terms, values
+  return params, state, rot, trans, weights, blend(rot, trans, weights, verts), first_terms, final_terms, values
 
 
 def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: RigidTrack,
@@ -153,9 +236,11 @@ def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: R
   # Tracks seeded in frame 0 are tied to the mesh exactly; later ones only as well as the rigid pose was.
   keep = np.nonzero(track.track_born == 0)[0][:settings.max_tracks]
   outline = [outline_points(m, settings.num_outline, rng) for m in obs.masks]
-  faces = np.asarray(faces_Fx3, np.int64)
-  edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1), axis=0)
+  edges, faces_of_edge = edge_faces(faces_Fx3)
+  view = np.asarray(camera.view_4x4, np.float64)
+  eye = -view[:3, :3].T @ view[:3, 3]
   data = {
+      "edge_faces": jnp.asarray(faces_of_edge, jnp.int32), "eye": jnp.asarray(eye, jnp.float32),
       "faces": jnp.asarray(faces_Fx3, jnp.int32), "edges": jnp.asarray(edges, jnp.int32), "sample_face": jnp.asarray(sample_face, jnp.int32),
       "sample_bary": jnp.asarray(sample_bary), "track_face": jnp.asarray(track.tracks.face[keep], jnp.int32),
       "track_bary": jnp.asarray(track.tracks.bary[keep], jnp.float32),
@@ -185,10 +270,22 @@ def articulate(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, 
   data, hyper = prepare(verts_Vx3, faces_Fx3, camera, obs, track, settings, seed) if prepared is None else prepared
   logits0 = np.log(np.clip(start_weights_VxK, 1e-4, 1.0)).astype(np.float32)
   num_t, num_k = start_rot_TxKx3x3.shape[:2]
-  rot, trans, weights, verts_t, first, final, values = _optimize(
-      jnp.zeros((num_t, num_k, 6), jnp.float32), jnp.asarray(logits0), jnp.asarray(start_rot_TxKx3x3, jnp.float32),
-      jnp.asarray(start_trans_TxKx3, jnp.float32), jnp.asarray(verts_Vx3, jnp.float32), data, hyper,
-      steps=settings.steps)
+  start_verts = (np.einsum("tkij,vj->tkvi", start_rot_TxKx3x3, verts_Vx3)
+                 + np.asarray(start_trans_TxKx3)[:, :, None]).transpose(0, 2, 1, 3)
+  verts_now = np.einsum("vk,tvki->tvi", start_weights_VxK, start_verts)
+  args = (jnp.asarray(logits0), jnp.asarray(start_rot_TxKx3x3, jnp.float32),
+          jnp.asarray(start_trans_TxKx3, jnp.float32), jnp.asarray(verts_Vx3, jnp.float32))
+  params = {"xi": jnp.zeros((num_t, num_k, 6), jnp.float32), "logits": jnp.asarray(logits0)}
+  state = _init(params, hyper)
+  # The coverage term's candidate edges are chosen again from the current animation every `contour_every` steps.
+  rounds = max(1, -(-settings.steps // max(1, settings.contour_every)))
+  first = None
+  for r in range(rounds):
+    steps = settings.steps // rounds + (1 if r < settings.steps % rounds else 0)
+    params, state, rot, trans, weights, verts_t, start_terms, final, values = _optimize(
+        params, state, *args, with_contours(data, verts_now, settings), hyper, steps=steps)
+    first = start_terms if first is None else first
+    verts_now = np.asarray(verts_t)
   losses = {"start": {k: float(v) for k, v in first.items()}, "final": {k: float(v) for k, v in final.items()}}
   return Articulation(rotations=np.asarray(rot, np.float64), translations=np.asarray(trans, np.float64),
                       weights=np.asarray(weights), vertices=np.asarray(verts_t), losses=losses)

@@ -12,6 +12,8 @@ residual vector, so that Gauss-Newton (rigid stage) and gradient descent (articu
   it was first seen (direct alignment to the template frame).
 - `coverage_residuals`: for points of the observed outline, the distance (pixels) to the nearest projected
   outline point of the mesh (the other side of the silhouette chamfer).
+- `nearest_segment_distance`: the same to the nearest of a set of projected segments (the articulation's
+  coverage: the mesh's occluding contour edges, whose projections make the outline of its silhouette).
 """
 
 from __future__ import annotations
@@ -65,6 +67,35 @@ def nearest_distance(queries_Qx2: jax.Array, points_Px2: jax.Array, valid_P: jax
     d2 = jnp.where(valid_P[None, :], d2, jnp.inf)
   nearest = jnp.take(points_Px2, jnp.argmin(d2, axis=1), axis=0)
   return jnp.sqrt(jnp.sum(jnp.square(queries_Qx2 - nearest), axis=-1) + 1e-6)
+
+
+def nearest_segment_distance(queries_Qx2: jax.Array, start_Px2: jax.Array, end_Px2: jax.Array,
+                             valid_P: jax.Array) -> jax.Array:
+  """Distance from each query to the nearest valid segment [start_p, end_p], `sqrt(d^2 + 1e-6)`.
+
+  As `nearest_distance`: the nearest segment is chosen without a gradient (all Q x P point-segment distances),
+  then the distance to its closest point is computed exactly (gradient to the query and both ends). With no valid
+  segment the distance is 0."""
+  origin = jax.lax.stop_gradient(jnp.mean(queries_Qx2, axis=0))  # small coordinates for the products below
+  q, a, b = (jax.lax.stop_gradient(x) - origin[None, :] for x in (queries_Qx2, start_Px2, end_Px2))
+  # Every pair from two matrix products: with d = b - a and s = (q - a).d, the closest point is a + u d,
+  # u = clip(s / |d|^2, 0, 1), at squared distance |q - a|^2 - 2 u s + u^2 |d|^2.
+  d = b - a
+  dd_P = jnp.maximum(jnp.sum(d * d, axis=-1), 1e-12)
+  s_QxP = q @ d.T - jnp.sum(a * d, axis=-1)[None, :]
+  qa2_QxP = jnp.sum(q * q, axis=-1)[:, None] + jnp.sum(a * a, axis=-1)[None, :] - 2.0 * q @ a.T
+  u_QxP = jnp.clip(s_QxP / dd_P[None, :], 0.0, 1.0)
+  d2 = qa2_QxP - u_QxP * (2.0 * s_QxP - u_QxP * dd_P[None, :])
+  d2 = jnp.where(valid_P[None, :], d2, jnp.inf)
+  index = jnp.argmin(d2, axis=1)
+
+  def closest(q_x2, a_x2, b_x2):
+    ab = b_x2 - a_x2
+    u = jnp.clip(jnp.sum((q_x2 - a_x2) * ab, axis=-1) / jnp.maximum(jnp.sum(ab * ab, axis=-1), 1e-12), 0.0, 1.0)
+    return q_x2 - (a_x2 + u[..., None] * ab)
+
+  offset = closest(queries_Qx2, jnp.take(start_Px2, index, axis=0), jnp.take(end_Px2, index, axis=0))
+  return jnp.where(jnp.any(valid_P), jnp.sqrt(jnp.sum(jnp.square(offset), axis=-1) + 1e-6), 0.0)
 
 
 def robust_weights(residuals_x2: jax.Array, scale: float) -> jax.Array:

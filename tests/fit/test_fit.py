@@ -119,10 +119,16 @@ def test_the_articulation_terms_prefer_the_true_motion():
   data, hyper = articulate.prepare(welded.verts, welded.faces, camera, obs, track, articulate.ArticulationSettings())
   terms = jax.jit(articulate.data_terms)
 
+  def of(verts):
+    with_contours = articulate.with_contours(data, verts, articulate.ArticulationSettings())
+    return {k: float(v) for k, v in terms(jnp.asarray(verts, jnp.float32), with_contours, hyper).items()}
+
   def total(verts):
-    return float(sum(terms(jnp.asarray(verts, jnp.float32), data, hyper).values()))
+    return sum(of(verts).values())
   rng = np.random.default_rng(0)
   static = np.broadcast_to(truth[:1], truth.shape)
   perturbed = truth + rng.normal(0.0, 0.01, truth.shape) * (np.arange(len(truth)) > 0)[:, None, None]
   assert total(truth) < 0.5 * total(static)
   assert total(truth) < total(perturbed)
+  # The true silhouette covers the observed outline: its coverage term is almost nothing.
+  assert of(truth)["coverage"] < 0.04 * total(truth)

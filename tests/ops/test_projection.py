@@ -72,6 +72,7 @@ def test_gradients_of_every_term_match_finite_differences():
                  lambda x: fitting.contour_residuals(pix(x), sdf, w),
                  lambda x: fitting.colour_residuals(pix(x), image, template, w),
                  lambda x: fitting.coverage_residuals(pix(x), w, outline, jnp.ones(5)),
+                 lambda x: fitting.nearest_segment_distance(outline, pix(x)[:3], pix(x)[3:], w[:3] > 0),
                  lambda x: proj.geman_mcclure(jnp.square(fitting.track_residuals(pix(x), targets, w)), 2.0)):
       check_grads(term, (xi,), order=1, modes=("fwd", "rev"), atol=1e-4, rtol=1e-4, eps=1e-6)
 
@@ -110,3 +111,37 @@ def test_nearest_distance_is_the_minimum_over_all_pairs_with_its_gradient():
     lo[i, j] -= eps
     want = (brute(queries, hi).sum() - brute(queries, lo).sum()) / (2 * eps)
     np.testing.assert_allclose(grad[i, j], want, atol=1e-3)
+
+
+def test_nearest_segment_distance_is_the_minimum_over_all_segments_with_its_gradient():
+  rng = np.random.default_rng(4)
+  queries = rng.uniform(0, 50, (30, 2))
+  start = rng.uniform(0, 50, (25, 2))
+  end = start + rng.normal(0, 6, (25, 2))
+  valid = rng.uniform(size=25) > 0.3
+
+  def brute(a, b):  # the closest point of each segment by dense sampling along it, then refined in closed form
+    t = np.linspace(0.0, 1.0, 2001)
+    along = a[None, :, None] + t[None, None, :, None] * (b - a)[None, :, None]  # (1, P, S, 2)
+    d2 = np.sum((queries[:, None, None] - along) ** 2, axis=-1).min(axis=2)
+    return np.sqrt(np.where(valid[None], d2, np.inf).min(axis=1) + 1e-6)
+
+  got = np.asarray(fitting.nearest_segment_distance(jnp.asarray(queries), jnp.asarray(start), jnp.asarray(end),
+                                                    jnp.asarray(valid)))
+  np.testing.assert_allclose(got, brute(start, end), atol=2e-2)  # the sampling's step: 6 px / 2000 at most
+  grad = np.asarray(jax.grad(lambda a: jnp.sum(fitting.nearest_segment_distance(
+      jnp.asarray(queries), a, jnp.asarray(end), jnp.asarray(valid))))(jnp.asarray(start)))
+  with jax.enable_x64(True):
+    exact = lambda a: float(jnp.sum(fitting.nearest_segment_distance(  # noqa: E731
+        jnp.asarray(queries), jnp.asarray(a), jnp.asarray(end), jnp.asarray(valid))))
+    eps = 1e-4
+    used = np.flatnonzero(np.abs(grad).sum(axis=1) > 0)
+    assert len(used) >= 3 and not np.any(np.abs(grad[~valid]) > 0)
+    for i in used[:4]:
+      for j in (0, 1):
+        hi, lo = start.copy(), start.copy()
+        hi[i, j] += eps
+        lo[i, j] -= eps
+        np.testing.assert_allclose(grad[i, j], (exact(hi) - exact(lo)) / (2 * eps), atol=1e-3)
+  assert float(fitting.nearest_segment_distance(jnp.asarray(queries), jnp.asarray(start), jnp.asarray(end),
+                                                jnp.zeros(25, bool)).max()) == 0.0
