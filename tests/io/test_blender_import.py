@@ -7,6 +7,7 @@ from __future__ import annotations
 import importlib.util
 import pathlib
 import shutil
+import subprocess
 
 import numpy as np
 import pytest
@@ -14,7 +15,20 @@ import pytest
 from blarm_jax.data import synthetic
 from blarm_jax.io import rig_export
 
-pytestmark = pytest.mark.skipif(shutil.which("blender") is None, reason="blender is not on PATH")
+
+
+def _blender_has_numpy() -> bool:
+  """Blender's glTF importer needs NumPy in Blender's Python (bundled with blender.org's builds; a distribution's
+  Blender on the system Python has it only with the system's NumPy package)."""
+  done = subprocess.run(["blender", "--factory-startup", "-b", "--python-expr",
+                         "import sys, numpy; sys.stdout.write('numpy ok\\n')"], capture_output=True, text=True,
+                        timeout=120)
+  return "numpy ok" in done.stdout
+
+
+pytestmark = [pytest.mark.skipif(shutil.which("blender") is None, reason="blender is not on PATH"),
+              pytest.mark.skipif(shutil.which("blender") is not None and not _blender_has_numpy(),
+                                 reason="Blender's Python has no NumPy, which its glTF importer needs")]
 
 MOVING = synthetic.SyntheticConfig(static_joint_prob=0.0, root_static_prob=0.0, static_sequence_prob=0.0)
 SCRIPT = pathlib.Path(__file__).resolve().parents[2] / "experiments" / "blender_outliner.py"
