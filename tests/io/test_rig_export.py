@@ -8,6 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from blarm_jax import infer
+from blarm_jax import rig as rig_lib
 from blarm_jax.data import synthetic
 from blarm_jax.io import rig_export
 from test_export import _spec_skinning, _three_vertices, _validate
@@ -33,8 +34,11 @@ def _object(seed: int):
 def written(tmp_path_factory):
   seq, truth, world = _object(2)  # revolute and prismatic joints, depth 4
   path = tmp_path_factory.mktemp("rig") / "tree.glb"
+  # Every moving part its own bone (some of this object's joints move less than the default part tolerance, 1% of
+  # the diagonal, and would be leaves of a neighbouring part: tests/test_rig.py tests that grouping).
   report, rig = rig_export.write_rig_glb(path, seq.vertices[0], seq.faces, truth.weights, world[..., :3, :3],
-                                         world[..., :3, 3], FPS, vertex_colors=seq.vertex_colors)
+                                         world[..., :3, 3], FPS, vertex_colors=seq.vertex_colors,
+                                         config=rig_lib.RigConfig(part_tolerance=0.0))
   exact = _reference_blend(world[..., :3, :3], world[..., :3, 3], truth.weights, seq.vertices[0])
   return dict(path=path, report=report, rig=rig, seq=seq, truth=truth, exact=exact)
 
