@@ -35,6 +35,7 @@ import optax
 from blarm_jax.fit.camera import FitCamera
 from blarm_jax.fit.observe import Observations, outline_points
 from blarm_jax.fit.rigid import RigidTrack
+from blarm_jax.geometry import blend_world
 from blarm_jax.io import mesh as mesh_io
 from blarm_jax.ops import fitting
 from blarm_jax.ops import projection as proj
@@ -113,6 +114,12 @@ def facing(verts_TxVx3, faces_Fx3, eye_3):
       jnp.linalg.norm(normal, axis=-1) * jnp.linalg.norm(sight, axis=-1), 1e-12)
 
 
+def is_contour(cos_x2, border):
+  """Whether an edge is an occluding contour: a border edge, or its two faces' `facing` cosines of opposite signs
+  (numpy or jnp arrays, (..., 2) and (...))."""
+  return border | (cos_x2[..., 0] * cos_x2[..., 1] <= 0)
+
+
 def contour_distance(verts_TxVx3, data):
   """(T, B): from each observed outline point to the nearest projected contour edge among the frame's candidates
   (module docstring, coverage); which candidates are contours is read off the current vertices, without gradient."""
@@ -121,8 +128,7 @@ def contour_distance(verts_TxVx3, data):
   faces_TxPx2 = data["edge_faces"][cand_TxP]
   cos_TxPx2 = jnp.take_along_axis(cos_TxF[:, None, :], jnp.maximum(faces_TxPx2, 0).reshape(len(cand_TxP), 1, -1),
                                   axis=2).reshape(faces_TxPx2.shape)
-  border = faces_TxPx2[..., 1] < 0
-  contour = data["contour_valid"] & (border | (cos_TxPx2[..., 0] * cos_TxPx2[..., 1] <= 0))
+  contour = data["contour_valid"] & is_contour(cos_TxPx2, faces_TxPx2[..., 1] < 0)
   ends_TxPx2 = data["edges"][cand_TxP]
   pix = jax.vmap(lambda p: fitting.pixels_of(data["view"], data["intrinsics"], p))
   start = pix(jnp.take_along_axis(verts_TxVx3, ends_TxPx2[..., 0:1], axis=1))
@@ -153,9 +159,8 @@ def with_contours(data: dict, verts_TxVx3: np.ndarray, settings: ArticulationSet
   its contour edges, then the edges whose faces are nearest edge-on (within `contour_band`), up to `num_contour`."""
   cos_TxF = np.asarray(facing(jnp.asarray(verts_TxVx3, jnp.float32), data["faces"], data["eye"]))
   ef = np.asarray(data["edge_faces"])
-  border = ef[:, 1] < 0
   cos_TxEx2 = cos_TxF[:, np.maximum(ef, 0)]
-  contour = border[None] | (cos_TxEx2[..., 0] * cos_TxEx2[..., 1] <= 0)
+  contour = is_contour(cos_TxEx2, (ef[:, 1] < 0)[None])
   score = np.where(contour, -1.0, np.abs(cos_TxEx2).min(axis=-1))
   limit = settings.num_contour
   order = np.argsort(score, axis=1, kind="stable")[:, :limit]
@@ -270,9 +275,7 @@ def articulate(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, 
   data, hyper = prepare(verts_Vx3, faces_Fx3, camera, obs, track, settings, seed) if prepared is None else prepared
   logits0 = np.log(np.clip(start_weights_VxK, 1e-4, 1.0)).astype(np.float32)
   num_t, num_k = start_rot_TxKx3x3.shape[:2]
-  start_verts = (np.einsum("tkij,vj->tkvi", start_rot_TxKx3x3, verts_Vx3)
-                 + np.asarray(start_trans_TxKx3)[:, :, None]).transpose(0, 2, 1, 3)
-  verts_now = np.einsum("vk,tvki->tvi", start_weights_VxK, start_verts)
+  verts_now = blend_world(start_rot_TxKx3x3, start_trans_TxKx3, start_weights_VxK, verts_Vx3)
   args = (jnp.asarray(logits0), jnp.asarray(start_rot_TxKx3x3, jnp.float32),
           jnp.asarray(start_trans_TxKx3, jnp.float32), jnp.asarray(verts_Vx3, jnp.float32))
   params = {"xi": jnp.zeros((num_t, num_k, 6), jnp.float32), "logits": jnp.asarray(logits0)}
