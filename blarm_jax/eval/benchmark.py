@@ -16,7 +16,7 @@ are all the same (or a file without animation) is skipped and listed. Every wind
     softmax weights fitted to the ground-truth vertices, the representation's upper bound), `model` (a model
     bundle, default the bundled one), `offsets` (a per-vertex-offset model, when given) and, with `fit`, the
     fitting stage's methods (`eval.fit_methods`: `model+fit`, `model+fit known camera`, `static+fit`,
-    `global oracle`; their videos are rendered at `FIT_VIDEO_SIZE` with masks),
+    `global oracle`, `articulation oracle`; their videos are rendered at `FIT_VIDEO_SIZE` with masks),
   * scored in the source's own coordinates: each prediction is mapped back from the unit box, the ground truth is
     the tracked surface (`metrics.surfaces_from_mesh`, `num_samples` points) of the window, and
     `metrics.score_sequence` gives both conventions. The mean vertex L2 error is taken in the unit box of the
@@ -614,7 +614,8 @@ def markdown_report(results: dict[str, Any]) -> str:
                 f"{info['image_size']} px, step {info['step']})" for name, info in s["models"].items())
       + ("; `model+fit` = the model's prediction fitted to the window's video (256 px, the render's masks, camera "
          "estimated from the video), `model+fit known camera` = the same with the true camera, `static+fit` = the "
-         "fit from no motion with k-means parts as weights, `global oracle` = the L2-optimal rigid motion per frame "
+         "fit from no motion with k-means parts as weights, `global oracle` = the L2-optimal rigid motion per frame, "
+         "`articulation oracle` = the network's weights with each component's motion fitted to the ground truth "
          "(see `blarm_jax.eval.fit_methods`)" if any(m in results["methods"] for m in fit_methods.METHODS) else "")
       + ".", "",
       f"## Mean over {len(results['inputs'])} inputs", "",

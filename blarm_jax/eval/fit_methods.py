@@ -6,7 +6,10 @@
 - `static+fit`: the same stages from no motion, with skinning weights that are not the network's (k-means parts
   of the mesh's vertex positions, as many as the model's components): what the network adds to the fit;
 - `global oracle`: the L2-optimal rigid motion of the whole object per frame, fitted to the ground truth: the
-  bound of the fit's global stage.
+  bound of the fit's global stage;
+- `articulation oracle`: the network's skinning weights (shared by copies of a vertex, as the fit takes them)
+  with every component's rigid motion per frame fitted to the ground truth by least squares
+  (`geometry.refit_bone_transforms`): the bound of the articulation with the network's weights kept.
 The video is the model's (same camera, drawn as `benchmark.render_window` draws it) rendered at `VIDEO_SIZE`
 pixels, and the fit is given the render's object masks.
 """
@@ -20,14 +23,14 @@ import numpy as np
 
 from blarm_jax.data.prepare import PrepareConfig
 from blarm_jax.eval.oracle import kmeans
-from blarm_jax.geometry import rigid_fit
+from blarm_jax.geometry import blend_world, refit_bone_transforms, rigid_fit
 from blarm_jax.fit.camera import FitCamera
 from blarm_jax.fit.stage import FitSettings, fit_animation
 from blarm_jax.fit.weld import weld
 from blarm_jax.render import camera as cam
 
 VIDEO_SIZE = 256
-METHODS = ("model+fit", "model+fit known camera", "static+fit", "global oracle")
+METHODS = ("model+fit", "model+fit known camera", "static+fit", "global oracle", "articulation oracle")
 
 
 def window_camera(uid: str, verts_TxVx3: np.ndarray, view_seed: int, views: dict) -> cam.Camera:
@@ -80,4 +83,21 @@ def run(uid: str, norm_TxVx3: np.ndarray, faces_Fx3: np.ndarray, model_pred, num
   t0 = time.perf_counter()
   rot, trans = rigid_fit(rest, norm_TxVx3)
   out["global oracle"] = (np.einsum("tij,vj->tvi", rot, rest) + trans[:, None], None, time.perf_counter() - t0)
+  t0 = time.perf_counter()
+  out["articulation oracle"] = (*articulation_oracle(norm_TxVx3, faces_Fx3, model_pred.weights),
+                                time.perf_counter() - t0)
   return out
+
+
+def articulation_oracle(verts_TxVx3: np.ndarray, faces_Fx3: np.ndarray,
+                        weights_VxK: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """The `articulation oracle` (module docstring): the vertices (T, V, 3) and the weights (V, K) it blends with.
+
+  The weights are averaged over the copies of each position (as the fit takes them), the ground truth too, so
+  copies stay together; each component's rigid motion per frame is then the least-squares fit to it."""
+  welded = weld(verts_TxVx3[0], faces_Fx3)
+  weights = welded.average(np.asarray(weights_VxK, np.float64))
+  weights /= weights.sum(axis=1, keepdims=True)
+  truth = np.stack([welded.average(np.asarray(frame, np.float64)) for frame in verts_TxVx3])
+  rot, trans = refit_bone_transforms(welded.verts, weights, truth)
+  return welded.gather(blend_world(rot, trans, weights, welded.verts)), welded.gather(weights)

@@ -141,3 +141,27 @@ def test_config_is_checked():
     oracle.OracleConfig(num_components=1).validate()
   with pytest.raises(ValueError, match="init"):
     oracle.OracleConfig(init="nearest").validate()
+
+
+def test_articulation_oracle_is_exact_on_its_own_blend_and_the_global_fit_with_one_component():
+  from scipy.spatial.transform import Rotation
+  from blarm_jax.eval.fit_methods import articulation_oracle
+  rng = np.random.default_rng(3)
+  points = rng.normal(size=(40, 3))
+  # Every position twice (a seam), the copies with different weights: the oracle takes their average.
+  verts = np.concatenate([points, points])
+  faces = np.stack([np.arange(38), np.arange(1, 39), np.arange(2, 40)], axis=1)
+  faces = np.concatenate([faces, faces + 40])
+  raw = rng.dirichlet(np.ones(3), size=80)
+  shared = (raw[:40] + raw[40:]) / 2
+  rots = Rotation.from_rotvec(rng.normal(0.0, 0.4, (5, 3, 3)).reshape(-1, 3)).as_matrix().reshape(5, 3, 3, 3)
+  trans = rng.normal(0.0, 0.2, (5, 3, 3))
+  rots[0], trans[0] = np.eye(3), 0.0
+  truth = np.einsum("vk,tkvi->tvi", shared, np.einsum("tkij,vj->tkvi", rots, points) + trans[:, :, None])
+  out, weights = articulation_oracle(np.concatenate([truth, truth], axis=1), faces, raw)
+  np.testing.assert_allclose(weights, np.concatenate([shared, shared]), atol=1e-12)
+  np.testing.assert_allclose(out, np.concatenate([truth, truth], axis=1), atol=2e-5)  # float32 rest
+  # One component: the best rigid motion of the whole object per frame.
+  out, _ = articulation_oracle(np.concatenate([truth, truth], axis=1), faces, np.ones((80, 1)))
+  rot, tr = geometry.rigid_fit(points, truth)
+  np.testing.assert_allclose(out[:, :40], np.einsum("tij,vj->tvi", rot, points) + tr[:, None], atol=2e-5)
