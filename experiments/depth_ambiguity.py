@@ -9,7 +9,9 @@ leg swinging towards the camera swings away from it). The fit's image terms (`fi
 inside, coverage, colour) are printed for the truth, the mirrored truth, the tracked rigid pose and the static
 mesh, beside their mean vertex error (% of the bounding-box diagonal, as the demo reports). Where the mirrored
 truth costs what the truth costs, no fit made of these terms can tell them apart, and the error of the mirrored
-truth is what that choice can cost.
+truth is what that choice can cost. Also printed: the mean absolute difference (RGB, 0-255) between each one's
+render under the video's own lights and the frames, inside the union of the two silhouettes: what a
+render-and-compare term with the light known would see (the truth's is 0 by construction).
 
 Windows: the demo's Fox "Walk" (its textured render, its camera) and synthetic test objects (`fit_probe.py`'s).
 """
@@ -80,10 +82,16 @@ def main(argv=None):
     for label, verts in candidates.items():
       terms = terms_of(jnp.asarray(verts, jnp.float32), articulate.with_contours(data, verts, settings), hyper)
       terms = {k: round(float(v), 1) for k, v in terms.items()}
+      drawn, coverage = renderer.render_sequence(welded.gather(np.asarray(verts, np.float32)), seq.faces,
+                                                 camera.render_camera(), width=args.size,
+                                                 vertex_colors=seq.vertex_colors, uv=seq.uv, texture=seq.texture)
+      union = (np.asarray(coverage) > 0.5) | masks
+      shading = np.abs(np.asarray(drawn, np.float32) - frames.astype(np.float32)).mean(axis=-1)[union].mean()
       row[label] = {"error_percent": round(100.0 * float(np.linalg.norm(verts - truth, axis=-1).mean()) / diagonal, 3),
-                    "image_terms": round(sum(terms.values()), 1), "terms": terms}
+                    "image_terms": round(sum(terms.values()), 1), "terms": terms, "render_difference": round(float(shading), 3)}
     rows.append(row)
-    print(name + ": " + "; ".join(f"{k} {v['error_percent']:.2f}% at image terms {v['image_terms']:.0f}"
+    print(name + ": " + "; ".join(f"{k} {v['error_percent']:.2f}% at image terms {v['image_terms']:.0f}, render "
+                                  f"difference {v['render_difference']:.2f}"
                                   for k, v in row.items() if k != "window"), flush=True)
   os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
   with open(args.out + ".json", "w") as f:
