@@ -149,7 +149,6 @@ def test_articulation_oracle_is_exact_on_its_own_blend_and_the_global_fit_with_o
   rng = np.random.default_rng(3)
   points = rng.normal(size=(40, 3))
   # Every position twice (a seam), the copies with different weights: the oracle takes their average.
-  verts = np.concatenate([points, points])
   faces = np.stack([np.arange(38), np.arange(1, 39), np.arange(2, 40)], axis=1)
   faces = np.concatenate([faces, faces + 40])
   raw = rng.dirichlet(np.ones(3), size=80)
@@ -160,7 +159,7 @@ def test_articulation_oracle_is_exact_on_its_own_blend_and_the_global_fit_with_o
   truth = np.einsum("vk,tkvi->tvi", shared, np.einsum("tkij,vj->tkvi", rots, points) + trans[:, :, None])
   out, weights = articulation_oracle(np.concatenate([truth, truth], axis=1), faces, raw)
   np.testing.assert_allclose(weights, np.concatenate([shared, shared]), atol=1e-12)
-  np.testing.assert_allclose(out, np.concatenate([truth, truth], axis=1), atol=2e-5)  # float32 rest
+  np.testing.assert_allclose(out, np.concatenate([truth, truth], axis=1), atol=2e-5)  # recovered to 4e-6 here
   # One component: the best rigid motion of the whole object per frame.
   out, _ = articulation_oracle(np.concatenate([truth, truth], axis=1), faces, np.ones((80, 1)))
   rot, tr = geometry.rigid_fit(points, truth)
