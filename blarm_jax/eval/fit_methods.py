@@ -9,7 +9,11 @@
   bound of the fit's global stage;
 - `articulation oracle`: the network's skinning weights (shared by copies of a vertex, as the fit takes them)
   with every component's rigid motion per frame fitted to the ground truth by least squares
-  (`geometry.refit_bone_transforms`): the bound of the articulation with the network's weights kept.
+  (`geometry.refit_bone_transforms`): the bound of the articulation with the network's weights kept;
+- `truth`: the window's own vertices, scored as a prediction: what the protocol gives an exact answer (its floor;
+  not zero, since the prediction's and the ground truth's surface points are sampled apart and the ICP has few
+  points and iterations at the CPU sizes; it can even exceed the static mesh's, where the frame-0 ICP settles on
+  a mirrored pose of a near-symmetric object).
 The video is the model's (same camera, drawn as `benchmark.render_window` draws it) rendered at `VIDEO_SIZE`
 pixels, and the fit is given the render's object masks.
 """
@@ -30,7 +34,7 @@ from blarm_jax.fit.weld import weld
 from blarm_jax.render import camera as cam
 
 VIDEO_SIZE = 256
-METHODS = ("model+fit", "model+fit known camera", "static+fit", "global oracle", "articulation oracle")
+METHODS = ("model+fit", "model+fit known camera", "static+fit", "global oracle", "articulation oracle", "truth")
 
 
 def window_camera(uid: str, verts_TxVx3: np.ndarray, view_seed: int, views: dict) -> cam.Camera:
@@ -86,6 +90,7 @@ def run(uid: str, norm_TxVx3: np.ndarray, faces_Fx3: np.ndarray, model_pred, num
   t0 = time.perf_counter()
   out["articulation oracle"] = (*articulation_oracle(norm_TxVx3, faces_Fx3, model_pred.weights),
                                 time.perf_counter() - t0)
+  out["truth"] = (np.asarray(norm_TxVx3), None, 0.0)
   return out
 
 

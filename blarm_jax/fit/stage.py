@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from blarm_jax.errors import UserError
-from blarm_jax.fit import articulate, observe, rigid, weld
+from blarm_jax.fit import articulate, observe, pose_search, rigid, weld
 from blarm_jax.fit.camera import MIN_IOU, FitCamera, estimate_camera, resized, silhouette_iou
 from blarm_jax.geometry import blend_world, unit_box_transform, unnormalize_transforms
 from blarm_jax.render.face_ids import render_face_ids
@@ -37,6 +37,7 @@ CHOICES = ("static", "model", "rigid", "fitted", "fitted_from_static")
 class FitSettings:
   rigid: rigid.RigidSettings = rigid.RigidSettings()
   articulation: articulate.ArticulationSettings = articulate.ArticulationSettings()
+  search: pose_search.SearchSettings | None = pose_search.SearchSettings()  # None: no turns in the first start
   seed: int = 0
 
 
@@ -146,8 +147,14 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   identity_rot = np.broadcast_to(np.eye(3), (num_t, num_k, 3, 3)).copy()
   rigid_rot = np.repeat(track.rotations[:, None], num_k, axis=1)
   rigid_trans = np.repeat(track.translations[:, None], num_k, axis=1)
-  # Two starts of the articulation: every component on the tracked pose, and no motion at all (the rigid stage can
-  # take an articulated object's part motion for a global one, mostly in depth; the image terms then decide).
+  # Two starts of the articulation: every component on the tracked pose, turned about its joint where the
+  # silhouette gains (`pose_search`), and no motion at all (the rigid stage can take an articulated object's part
+  # motion for a global one, mostly in depth; the image terms then decide).
+  if settings.search is not None:
+    rigid_rot, rigid_trans, _ = pose_search.search_turns(rest, welded.faces, net_weights, cam_box, obs.masks,
+                                                         track.rotations, track.translations, settings.search,
+                                                         seed=settings.seed)
+    lap("search")
   prepared = articulate.prepare(rest.astype(np.float32), welded.faces, cam_box, obs, track, settings.articulation,
                                 seed=settings.seed)
   fits = {}
@@ -165,7 +172,8 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   candidates = {
       "static": (identity_rot, np.zeros((num_t, num_k, 3)), net_weights),
       "model": (model_world_rot, model_world_trans, net_weights),
-      "rigid": (rigid_rot, rigid_trans, net_weights),
+      "rigid": (np.repeat(track.rotations[:, None], num_k, axis=1), np.repeat(track.translations[:, None], num_k, axis=1),
+                net_weights),
       **{name: (f.rotations, f.translations, f.weights.astype(np.float64)) for name, f in fits.items()},
   }
   data, hyper = prepared

@@ -1,0 +1,246 @@
+"""A start for the articulation: each component turned about its joint, frame by frame, where the silhouette gains.
+
+Gradient descent from the tracked pose leaves a limb that swings far (an arm raised by 40 degrees) where the
+nearest silhouette edge holds it: the coverage term pulls the body's side out into the arm's gap instead, and
+the blend stretches a web between them. This search takes discrete steps instead. The components form a tree
+(`joint_tree`, from the rest pose and the weights alone), and a component's turn about its joint carries its
+subtree with it (`forward`), so a thigh takes its shin along. In each frame, starting from the previous frame's
+turns, every component in turn tries rotations about the camera's three axes by a few angles (`angles_deg`,
+then the same scaled by each of `scales`) and keeps the one whose silhouette overlaps the mask best, if it gains
+more than `margin` of IoU plus `turn_cost` per radian of turn away from the previous frame: where the silhouette
+does not tell, the previous frame's pose stays, so a still object stays still. The silhouette is drawn by
+splatting surface samples into a grid of `grid_div`-pixel cells (a cell is drawn where a sample lands, the
+mask's where any of its pixels is), both grown by one cell; it is the projection of the whole surface, so no
+visibility is needed. It all runs in one jitted scan over the frames, whose shapes depend only on the number of
+components and the frame size, so it compiles once for every mesh.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from blarm_jax.fit.camera import FitCamera
+from blarm_jax.io import mesh as mesh_io
+from blarm_jax.ops.rotations import axis_angle_to_matrix
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchSettings:
+  num_samples: int = 6000
+  angles_deg: tuple[float, ...] = (10.0, 20.0, 35.0, 50.0)
+  scales: tuple[float, ...] = (1.0, 0.5, 0.25)  # the angles' multipliers, one sweep over the components each
+  margin: float = 0.002  # IoU a turn must gain to be taken
+  turn_cost: float = 0.03  # IoU per radian of a component's turn from the previous frame
+  min_mass: float = 0.0  # components dominating no more than this fraction of the vertices are not turned
+  grid_div: int = 2  # the grid's cells are this many pixels wide
+
+
+@dataclasses.dataclass(frozen=True)
+class JointTree:
+  parents: np.ndarray  # (K,) int, -1 at the root
+  order: tuple[int, ...]  # parents before children
+  pivots: np.ndarray  # (K, 3) each component's joint with its parent (rest pose)
+  movable: np.ndarray | None  # (M,) the components the search turns, in `order`
+
+
+def joint_tree(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarray, min_mass: float = 0.0
+               ) -> JointTree:
+  """The components' tree (module docstring) from the rest pose and the weights alone.
+
+  Each vertex belongs to its heaviest component; two components touch where a mesh edge joins their vertices,
+  the more such edges the stronger. The root dominates the most vertices; breadth first from it, a component
+  hangs on the first-reached component it touches, strongest first, its joint the mean midpoint of the edges
+  between the two. Components that touch none (separate pieces, or no vertex of their own) hang on the root,
+  about their own centre; those dominating fewer than `min_mass` of the vertices (or none) are not turned."""
+  rest = np.asarray(rest_Vx3, np.float64)
+  faces = np.asarray(faces_Fx3)
+  labels = np.argmax(np.asarray(weights_VxK), axis=1)
+  num_v, num_k = np.asarray(weights_VxK).shape
+  counts = np.bincount(labels, minlength=num_k)
+  edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+  la, lb = labels[edges[:, 0]], labels[edges[:, 1]]
+  cut = la != lb
+  strength = np.zeros((num_k, num_k))
+  np.add.at(strength, (la[cut], lb[cut]), 1.0)
+  strength += strength.T
+  mids = (rest[edges[cut, 0]] + rest[edges[cut, 1]]) / 2.0
+  root = int(np.argmax(counts))
+  parents = np.full(num_k, -2, np.int64)
+  parents[root] = -1
+  order, frontier = [root], [root]
+  while frontier:
+    reached = []
+    for p in frontier:
+      for c in np.argsort(-strength[p], kind="stable"):
+        if strength[p, c] > 0 and parents[c] == -2:
+          parents[c] = p
+          reached.append(int(c))
+    order += reached
+    frontier = reached
+  centre = rest.mean(axis=0)
+  pivots = np.zeros((num_k, 3))
+  for k in range(num_k):
+    own = rest[labels == k]
+    if parents[k] == -2:
+      parents[k] = root
+      order.append(k)
+      pivots[k] = own.mean(axis=0) if len(own) else centre
+    elif parents[k] >= 0:
+      between = ((la[cut] == k) & (lb[cut] == parents[k])) | ((lb[cut] == k) & (la[cut] == parents[k]))
+      pivots[k] = mids[between].mean(axis=0)
+    else:
+      pivots[k] = own.mean(axis=0)
+  movable = np.array([k for k in order if parents[k] >= 0 and counts[k] > max(0.0, min_mass * num_v)], np.int32)
+  return JointTree(parents=parents, order=tuple(order), pivots=pivots, movable=movable)
+
+
+def forward(local_Kx3x3: jax.Array, tree: JointTree) -> tuple[jax.Array, jax.Array]:
+  """Rest-pose transforms (K, 3, 3), (K, 3) of local turns about the joints, each composed with its parent's.
+
+  The tree's arrays may be traced: one compilation serves every tree with K components."""
+  local = jnp.asarray(local_Kx3x3)
+  pivots = jnp.asarray(tree.pivots, local.dtype)
+  parents = jnp.asarray(tree.parents, jnp.int32)
+  order = jnp.asarray(tree.order, jnp.int32)
+
+  def body(i, carry):
+    rot, trans = carry
+    k = order[i]
+    p = parents[k]
+    turn = local[k]
+    shift = pivots[k] - turn @ pivots[k]
+    up_rot = jnp.where(p < 0, jnp.eye(3, dtype=local.dtype), rot[jnp.maximum(p, 0)])
+    up_trans = jnp.where(p < 0, jnp.zeros(3, local.dtype), trans[jnp.maximum(p, 0)])
+    return rot.at[k].set(up_rot @ turn), trans.at[k].set(up_rot @ shift + up_trans)
+
+  zeros = (jnp.zeros_like(local), jnp.zeros(local.shape[:1] + (3,), local.dtype))
+  return jax.lax.fori_loop(0, local.shape[0], body, zeros)
+
+
+def _grown(grid_HxW: jax.Array) -> jax.Array:
+  return jax.lax.reduce_window(grid_HxW, 0.0, jax.lax.max, (3, 3), (1, 1), "SAME")
+
+
+def search_turns(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarray, camera: FitCamera,
+                 masks_TxHxW: np.ndarray, track_rot_Tx3x3: np.ndarray, track_trans_Tx3: np.ndarray,
+                 settings: SearchSettings = SearchSettings(), seed: int = 0
+                 ) -> tuple[np.ndarray, np.ndarray, JointTree]:
+  """World transforms (T, K, 3, 3), (T, K, 3) of every component (module docstring), and the tree."""
+  rest = np.asarray(rest_Vx3, np.float64)
+  weights = np.asarray(weights_VxK, np.float64)
+  tree = joint_tree(rest, faces_Fx3, weights, settings.min_mass)
+  num_t, height, width = masks_TxHxW.shape
+  num_k = weights.shape[1]
+  _, _, face_n, bary_nx3 = mesh_io.sample_surface(rest, faces_Fx3, settings.num_samples, seed=seed)
+  samples = np.einsum("nj,njc->nc", bary_nx3, rest[faces_Fx3[face_n]])
+  sample_w = np.einsum("nj,njk->nk", bary_nx3, weights[faces_Fx3[face_n]])
+  div = settings.grid_div
+  gh, gw = -(-height // div), -(-width // div)
+  cells = np.zeros((num_t, gh * div, gw * div), np.float32)
+  cells[:, :height, :width] = masks_TxHxW
+  # A cell is the mask's where any of its pixels is, as it is the drawing's where any sample lands.
+  grids = cells.reshape(num_t, gh, div, gw, div).max(axis=(2, 4)).astype(np.float32)
+  rot_t, trans_t = _search(jnp.asarray(samples, jnp.float32), jnp.asarray(sample_w, jnp.float32),
+                           jnp.asarray(camera.view_4x4, jnp.float32), jnp.asarray(camera.intrinsics, jnp.float32),
+                           jnp.asarray(grids), jnp.asarray(track_rot_Tx3x3, jnp.float32),
+                           jnp.asarray(track_trans_Tx3, jnp.float32), tree, settings, num_k)
+  rot_t, trans_t = np.asarray(rot_t, np.float64), np.asarray(trans_t, np.float64)
+  world_rot = np.einsum("tij,tkjl->tkil", np.asarray(track_rot_Tx3x3, np.float64), rot_t)
+  world_trans = (np.einsum("tij,tkj->tki", np.asarray(track_rot_Tx3x3, np.float64), trans_t)
+                 + np.asarray(track_trans_Tx3, np.float64)[:, None])
+  return world_rot, world_trans, tree
+
+
+def _search(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, tree: JointTree,
+            settings: SearchSettings, num_k: int):
+  # Every component is visited in every sweep (in the tree's order, so a parent before its children); the ones
+  # the search does not turn are skipped.
+  turned = np.isin(np.asarray(tree.order), tree.movable)
+  schedule_k = np.tile(np.asarray(tree.order, np.int32), len(settings.scales))
+  schedule_on = np.tile(turned, len(settings.scales))
+  schedule_s = np.repeat(np.asarray(settings.scales, np.float32), num_k)
+  fn = _COMPILED.get(settings)
+  if fn is None:
+    fn = _COMPILED[settings] = jax.jit(_make_search(settings))
+  arrays = (jnp.asarray(tree.parents, jnp.int32), jnp.asarray(tree.order, jnp.int32),
+            jnp.asarray(tree.pivots, jnp.float32), jnp.asarray(schedule_k), jnp.asarray(schedule_on),
+            jnp.asarray(schedule_s))
+  return fn(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, *arrays)
+
+
+_COMPILED: dict = {}
+
+
+def _make_search(settings: SearchSettings):
+  angles = np.deg2rad(np.asarray(settings.angles_deg, np.float32))
+  signed = np.concatenate([angles, -angles])  # (2A,)
+  div = settings.grid_div
+
+  def run(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, parents, order, pivots, schedule_k,
+          schedule_on, schedule_s):
+    tree = JointTree(parents=parents, order=order, pivots=pivots, movable=None)
+    gh, gw = grids.shape[1:]
+
+    def fk(local):
+      return forward(local, tree)
+
+    def iou(local, g_rot, g_trans, grid):
+      rot, trans = fk(local)
+      # Blend the transforms per sample (a matrix product), then move the sample.
+      mats = jnp.concatenate([rot.reshape(-1, 9), trans], axis=1)  # (K, 12)
+      blended = sample_w @ mats
+      moved = jnp.einsum("nij,nj->ni", blended[:, :9].reshape(-1, 3, 3), samples) + blended[:, 9:]
+      world = moved @ g_rot.T + g_trans[None]
+      eye = world @ view[:3, :3].T + view[:3, 3][None]
+      depth = jnp.maximum(-eye[:, 2], 1e-4)
+      px = intrinsics[2] + intrinsics[0] * eye[:, 0] / depth
+      py = intrinsics[3] - intrinsics[1] * eye[:, 1] / depth
+      ix = jnp.clip(jnp.floor(px / div), -1, gw).astype(jnp.int32)
+      iy = jnp.clip(jnp.floor(py / div), -1, gh).astype(jnp.int32)
+      inside = (ix >= 0) & (ix < gw) & (iy >= 0) & (iy < gh)
+      occ = jnp.zeros((gh + 2, gw + 2), jnp.float32).at[iy + 1, ix + 1].max(1.0)[1:-1, 1:-1]
+      outside = jnp.sum(~inside)  # samples off the grid count as drawn outside the mask
+      occ = _grown(occ)
+      inter = jnp.sum(occ * grid)
+      return inter / (jnp.sum(jnp.maximum(occ, grid)) + outside)
+
+    scores = jax.vmap(iou, in_axes=(0, None, None, None))
+    grids = jax.vmap(_grown)(grids)
+
+    def frame(carry, inputs):
+      prev = carry
+      g_rot, g_trans, grid = inputs
+
+      def turn_one(i, local):
+        k, scale = schedule_k[i], schedule_s[i]
+        rot, _ = fk(local)
+        to_local = (g_rot @ rot[jnp.maximum(parents[k], 0)]).T
+        axes = (to_local @ view[:3, :3].T).T  # the camera's axes in the parent's frame, (3, 3) rows
+        rotvecs = (axes[:, None, :] * (signed * scale)[None, :, None]).reshape(-1, 3)
+        turns = axis_angle_to_matrix(rotvecs) @ local[k]  # (C-1, 3, 3)
+        cands = jnp.concatenate([local[k][None], turns])
+        locals_c = jnp.broadcast_to(local, (cands.shape[0],) + local.shape).at[:, k].set(cands)
+        gain = scores(locals_c, g_rot, g_trans, grid)
+        cos = (jnp.einsum("cij,ij->c", cands, prev[k]) - 1.0) / 2.0
+        turn = jnp.arccos(jnp.clip(cos, -1.0, 1.0))
+        objective = gain - settings.turn_cost * turn - settings.margin * (jnp.arange(cands.shape[0]) > 0)
+        return locals_c[jnp.argmax(objective)]
+
+      def step(i, local):
+        return jax.lax.cond(schedule_on[i], turn_one, lambda _, x: x, i, local)
+
+      local = jax.lax.fori_loop(0, len(schedule_k), step, prev)
+      rot, trans = fk(local)
+      return local, (rot, trans)
+
+    eye3 = jnp.broadcast_to(jnp.eye(3, dtype=jnp.float32), (len(parents), 3, 3))
+    _, (rot, trans) = jax.lax.scan(frame, eye3, (track_rot[1:], track_trans[1:], grids[1:]))
+    rest_rot, rest_trans = fk(eye3)
+    return (jnp.concatenate([rest_rot[None], rot]), jnp.concatenate([rest_trans[None], trans]))
+
+  return run
+

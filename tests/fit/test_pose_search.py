@@ -1,0 +1,87 @@
+"""The articulation's first start: turns of the components about their joints, found from the silhouettes."""
+
+from __future__ import annotations
+
+import numpy as np
+import jax.numpy as jnp
+from scipy.spatial.transform import Rotation
+
+from blarm_jax.fit import camera as fit_camera, pose_search, stage
+
+SIZE = 128
+
+
+def _strip(num_x: int = 40, num_y: int = 4):
+  """A flat strip along x (z = 0) in three parts by x: [-2, -1) part 0, [-1, 1) part 1, [1, 2] part 2. No vertex
+  lies on a boundary, so every edge between two parts straddles x = -1 or x = 1."""
+  xs = -1.95 + 0.1 * np.arange(num_x)
+  ys = np.linspace(-0.3, 0.3, num_y)
+  verts = np.array([[x, y, 0.0] for x in xs for y in ys])
+  index = np.arange(num_x * num_y).reshape(num_x, num_y)
+  faces = []
+  for i in range(num_x - 1):
+    for j in range(num_y - 1):
+      a, b, c, d = index[i, j], index[i + 1, j], index[i + 1, j + 1], index[i, j + 1]
+      faces += [(a, b, c), (a, c, d)]
+  labels = np.digitize(verts[:, 0], [-1.0, 1.0])
+  weights = np.eye(3)[labels]
+  return verts, np.array(faces, np.int64), weights
+
+
+def test_the_joint_tree_of_three_parts():
+  verts, faces, weights = _strip()
+  tree = pose_search.joint_tree(verts, faces, weights)
+  # The middle part dominates the most vertices: the root; the two ends hang on it at their boundaries.
+  assert tree.parents.tolist() == [1, -1, 1]
+  assert tree.order[0] == 1 and sorted(tree.order) == [0, 1, 2]
+  np.testing.assert_allclose(tree.pivots[0], [-1.0, 0.0, 0.0], atol=1e-12)
+  np.testing.assert_allclose(tree.pivots[2], [1.0, 0.0, 0.0], atol=1e-12)
+  assert tree.movable.tolist() == [0, 2]
+
+
+def test_forward_kinematics_carries_the_subtree():
+  pivots = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.5, 0.0]])
+  tree = pose_search.JointTree(parents=np.array([-1, 0, 1]), order=(0, 1, 2), pivots=pivots,
+                               movable=np.array([1, 2], np.int32))
+  turn_1 = Rotation.from_rotvec([0.0, 0.0, 0.7]).as_matrix()
+  turn_2 = Rotation.from_rotvec([0.3, -0.2, 0.1]).as_matrix()
+  local = np.stack([np.eye(3), turn_1, turn_2])
+  rot, trans = (np.asarray(a, np.float64) for a in pose_search.forward(jnp.asarray(local), tree))
+
+  def about(turn, pivot):
+    return lambda x: turn @ (x - pivot) + pivot
+  move_1 = about(turn_1, pivots[1])
+  x = np.array([2.7, -0.4, 0.3])
+  # Part 2 turns about its own joint, then goes where part 1's turn takes it.
+  np.testing.assert_allclose(rot[2] @ x + trans[2], move_1(about(turn_2, pivots[2])(x)), atol=1e-6)
+  np.testing.assert_allclose(rot[1] @ x + trans[1], move_1(x), atol=1e-6)
+  np.testing.assert_allclose(rot[0], np.eye(3), atol=1e-7)
+  # A joint stays where its parent takes it.
+  np.testing.assert_allclose(rot[2] @ pivots[2] + trans[2], move_1(pivots[2]), atol=1e-6)
+
+
+def test_the_search_finds_a_limb_turned_in_the_image():
+  """Part 2 of the strip turns about its joint by 20 then 40 degrees in the image plane; the masks are drawn by the
+  face-id renderer, not by the search's own splatting."""
+  verts, faces, weights = _strip()
+  view = np.eye(4)
+  view[2, 3] = -6.0
+  camera = fit_camera.FitCamera(view, 40.0, SIZE, SIZE)
+  angles = np.radians([0.0, 20.0, 40.0])
+  posed = []
+  for angle in angles:
+    turn = Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
+    moved = verts.copy()
+    on_2 = weights[:, 2] > 0.5
+    moved[on_2] = (verts[on_2] - [1.0, 0.0, 0.0]) @ turn.T + [1.0, 0.0, 0.0]
+    posed.append(moved)
+  masks = stage.silhouettes(np.stack(posed), faces, camera)
+  still_rot = np.broadcast_to(np.eye(3), (3, 3, 3)).copy()
+  rot, trans, tree = pose_search.search_turns(verts, faces, weights, camera, masks, still_rot, np.zeros((3, 3)))
+  for t, angle in enumerate(angles):
+    found = Rotation.from_matrix(rot[t, 2]).as_rotvec()
+    assert abs(np.degrees(found[2] - angle)) < 4.0, (t, np.degrees(found))
+    # The other end and the root do not move where the silhouette does not ask them to.
+    assert Rotation.from_matrix(rot[t, 0]).magnitude() < 1e-6 and Rotation.from_matrix(rot[t, 1]).magnitude() < 1e-6
+    # Part 2's joint stays on the root's end.
+    np.testing.assert_allclose(rot[t, 2] @ tree.pivots[2] + trans[t, 2], tree.pivots[2], atol=1e-5)
