@@ -7,7 +7,8 @@ skinning weights in the mesh's coordinates). In the mesh's unit box, on the weld
 2. the camera: given (`--camera`), or estimated from frame 0's silhouette (`fit.camera`), its IoU reported;
 3. global tracking: the whole object's rigid pose per frame, frame by frame from frame 0 (`fit.rigid`);
 4. articulation: every component and the skinning weights (from the network's) refined against the video, all
-   frames at once (`fit.articulate`), from two starts: all components on the tracked pose, and no motion;
+   frames at once (`fit.articulate`), from two starts: all components on the tracked pose, each turned about its
+   joint where the silhouette gains (`fit.pose_search`), and no motion;
 5. the choice: among no motion, the model alone, the tracked rigid motion and the two articulated fits, the one
    whose image terms (tracks, silhouette, colour) are lowest; the video is the only evidence used.
 The result is one weight set for the whole video, shared by copies of a vertex, and root-relative transforms
@@ -150,15 +151,16 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   # Two starts of the articulation: every component on the tracked pose, turned about its joint where the
   # silhouette gains (`pose_search`), and no motion at all (the rigid stage can take an articulated object's part
   # motion for a global one, mostly in depth; the image terms then decide).
+  turned_rot, turned_trans = rigid_rot, rigid_trans
   if settings.search is not None:
-    rigid_rot, rigid_trans, _ = pose_search.search_turns(rest, welded.faces, net_weights, cam_box, obs.masks,
-                                                         track.rotations, track.translations, settings.search,
-                                                         seed=settings.seed)
+    turned_rot, turned_trans, _ = pose_search.search_turns(rest, welded.faces, net_weights, cam_box, obs.masks,
+                                                           track.rotations, track.translations, settings.search,
+                                                           seed=settings.seed)
     lap("search")
   prepared = articulate.prepare(rest.astype(np.float32), welded.faces, cam_box, obs, track, settings.articulation,
                                 seed=settings.seed)
   fits = {}
-  for name, (srot, strans) in (("fitted", (rigid_rot, rigid_trans)),
+  for name, (srot, strans) in (("fitted", (turned_rot, turned_trans)),
                                ("fitted_from_static", (identity_rot, np.zeros((num_t, num_k, 3))))):
     fits[name] = articulate.articulate(rest.astype(np.float32), welded.faces, cam_box, obs, track, srot, strans,
                                        net_weights.astype(np.float32), settings.articulation, seed=settings.seed,
@@ -172,8 +174,7 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   candidates = {
       "static": (identity_rot, np.zeros((num_t, num_k, 3)), net_weights),
       "model": (model_world_rot, model_world_trans, net_weights),
-      "rigid": (np.repeat(track.rotations[:, None], num_k, axis=1), np.repeat(track.translations[:, None], num_k, axis=1),
-                net_weights),
+      "rigid": (rigid_rot, rigid_trans, net_weights),
       **{name: (f.rotations, f.translations, f.weights.astype(np.float64)) for name, f in fits.items()},
   }
   data, hyper = prepared
