@@ -16,7 +16,7 @@ are all the same (or a file without animation) is skipped and listed. Every wind
     softmax weights fitted to the ground-truth vertices, the representation's upper bound), `model` (a model
     bundle, default the bundled one), `offsets` (a per-vertex-offset model, when given) and, with `fit`, the
     fitting stage's methods (`eval.fit_methods`: `model+fit`, `model+fit known camera`, `static+fit`,
-    `global oracle`, `articulation oracle`; their videos are rendered at `FIT_VIDEO_SIZE` with masks),
+    `global oracle`, `articulation oracle`, `truth`; their videos are rendered at `FIT_VIDEO_SIZE` with masks),
   * scored in the source's own coordinates: each prediction is mapped back from the unit box, the ground truth is
     the tracked surface (`metrics.surfaces_from_mesh`, `num_samples` points) of the window, and
     `metrics.score_sequence` gives both conventions. The mean vertex L2 error is taken in the unit box of the
