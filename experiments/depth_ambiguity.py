@@ -31,6 +31,7 @@ from blarm_jax import demo
 from blarm_jax.data import synthetic
 from blarm_jax.data.sequence import load_sequence
 from blarm_jax.fit import articulate, observe, rigid, weld
+from blarm_jax.io import atomic
 from blarm_jax.render.renderer import Renderer
 from blarm_jax.runner import Runner
 
@@ -88,15 +89,15 @@ def main(argv=None):
       union = (np.asarray(coverage) > 0.5) | masks
       shading = np.abs(np.asarray(drawn, np.float32) - frames.astype(np.float32)).mean(axis=-1)[union].mean()
       row[label] = {"error_percent": round(100.0 * float(np.linalg.norm(verts - truth, axis=-1).mean()) / diagonal, 3),
-                    "image_terms": round(sum(terms.values()), 1), "terms": terms, "render_difference": round(float(shading), 3)}
+                    "image_terms": round(sum(terms.values()), 1), "terms": terms,
+                    "render_difference": round(float(shading), 3)}
     rows.append(row)
     print(name + ": " + "; ".join(f"{k} {v['error_percent']:.2f}% at image terms {v['image_terms']:.0f}, render "
                                   f"difference {v['render_difference']:.2f}"
                                   for k, v in row.items() if k != "window"), flush=True)
   os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-  with open(args.out + ".json", "w") as f:
-    json.dump({"command": "python " + " ".join([os.path.relpath(__file__)] + (argv or sys.argv[1:])), "rows": rows},
-              f, indent=1)
+  atomic.write_text(args.out + ".json", json.dumps(
+      {"command": "python " + " ".join([os.path.relpath(__file__)] + (argv or sys.argv[1:])), "rows": rows}, indent=1))
 
 
 if __name__ == "__main__":

@@ -89,8 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--elevation", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
                  help="band of camera elevations in degrees (default: the model's training band)")
   r.add_argument("--fit", action="store_true", help="also the fitting methods: model+fit (estimated camera), "
-                 "model+fit known camera, static+fit, global oracle, articulation oracle (videos at 256 px with "
-                 "masks)")
+                 "model+fit known camera, static+fit, global oracle, articulation oracle, truth (videos at 256 px "
+                 "with masks)")
   r.add_argument("--name", default="benchmark", help="results file name (without extension)")
   r.add_argument("--results-dir", default=os.path.join("experiments", "results"))
   r.add_argument("--export", default=None, metavar="DIR", help="also write gt/, inputs/ (mesh + video) and one "

@@ -615,8 +615,9 @@ def markdown_report(results: dict[str, Any]) -> str:
       + ("; `model+fit` = the model's prediction fitted to the window's video (256 px, the render's masks, camera "
          "estimated from the video), `model+fit known camera` = the same with the true camera, `static+fit` = the "
          "fit from no motion with k-means parts as weights, `global oracle` = the L2-optimal rigid motion per frame, "
-         "`articulation oracle` = the network's weights with each component's motion fitted to the ground truth "
-         "(see `blarm_jax.eval.fit_methods`)" if any(m in results["methods"] for m in fit_methods.METHODS) else "")
+         "`articulation oracle` = the network's weights with each component's motion fitted to the ground truth, "
+         "`truth` = the window's own vertices (the protocol's floor) (see `blarm_jax.eval.fit_methods`)"
+         if any(m in results["methods"] for m in fit_methods.METHODS) else "")
       + ".", "",
       f"## Mean over {len(results['inputs'])} inputs", "",
   ]

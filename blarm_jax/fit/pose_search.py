@@ -18,6 +18,7 @@ components and the frame size, so it compiles once for every mesh.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -44,7 +45,7 @@ class JointTree:
   parents: np.ndarray  # (K,) int, -1 at the root
   order: tuple[int, ...]  # parents before children
   pivots: np.ndarray  # (K, 3) each component's joint with its parent (rest pose)
-  movable: np.ndarray | None  # (M,) the components the search turns, in `order`
+  movable: np.ndarray  # (M,) the components the search turns, in `order`
 
 
 def joint_tree(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarray, min_mass: float = 0.0
@@ -98,14 +99,14 @@ def joint_tree(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndar
   return JointTree(parents=parents, order=tuple(order), pivots=pivots, movable=movable)
 
 
-def forward(local_Kx3x3: jax.Array, tree: JointTree) -> tuple[jax.Array, jax.Array]:
-  """Rest-pose transforms (K, 3, 3), (K, 3) of local turns about the joints, each composed with its parent's.
-
-  The tree's arrays may be traced: one compilation serves every tree with K components."""
+def forward(local_Kx3x3: jax.Array, parents_K, order_K, pivots_Kx3) -> tuple[jax.Array, jax.Array]:
+  """Rest-pose transforms (K, 3, 3), (K, 3) of local turns about the joints, each composed with its parent's
+  (a `JointTree`'s parents, order and pivots; they may be traced: one compilation serves every tree with K
+  components)."""
   local = jnp.asarray(local_Kx3x3)
-  pivots = jnp.asarray(tree.pivots, local.dtype)
-  parents = jnp.asarray(tree.parents, jnp.int32)
-  order = jnp.asarray(tree.order, jnp.int32)
+  pivots = jnp.asarray(pivots_Kx3, local.dtype)
+  parents = jnp.asarray(parents_K, jnp.int32)
+  order = jnp.asarray(order_K, jnp.int32)
 
   def body(i, carry):
     rot, trans = carry
@@ -134,7 +135,6 @@ def search_turns(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.nd
   weights = np.asarray(weights_VxK, np.float64)
   tree = joint_tree(rest, faces_Fx3, weights, settings.min_mass)
   num_t, height, width = masks_TxHxW.shape
-  num_k = weights.shape[1]
   _, _, face_n, bary_nx3 = mesh_io.sample_surface(rest, faces_Fx3, settings.num_samples, seed=seed)
   samples = np.einsum("nj,njc->nc", bary_nx3, rest[faces_Fx3[face_n]])
   sample_w = np.einsum("nj,njk->nk", bary_nx3, weights[faces_Fx3[face_n]])
@@ -147,7 +147,7 @@ def search_turns(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.nd
   rot_t, trans_t = _search(jnp.asarray(samples, jnp.float32), jnp.asarray(sample_w, jnp.float32),
                            jnp.asarray(camera.view_4x4, jnp.float32), jnp.asarray(camera.intrinsics, jnp.float32),
                            jnp.asarray(grids), jnp.asarray(track_rot_Tx3x3, jnp.float32),
-                           jnp.asarray(track_trans_Tx3, jnp.float32), tree, settings, num_k)
+                           jnp.asarray(track_trans_Tx3, jnp.float32), tree, settings)
   rot_t, trans_t = np.asarray(rot_t, np.float64), np.asarray(trans_t, np.float64)
   world_rot = np.einsum("tij,tkjl->tkil", np.asarray(track_rot_Tx3x3, np.float64), rot_t)
   world_trans = (np.einsum("tij,tkj->tki", np.asarray(track_rot_Tx3x3, np.float64), trans_t)
@@ -156,37 +156,31 @@ def search_turns(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.nd
 
 
 def _search(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, tree: JointTree,
-            settings: SearchSettings, num_k: int):
+            settings: SearchSettings):
   # Every component is visited in every sweep (in the tree's order, so a parent before its children); the ones
   # the search does not turn are skipped.
   turned = np.isin(np.asarray(tree.order), tree.movable)
   schedule_k = np.tile(np.asarray(tree.order, np.int32), len(settings.scales))
   schedule_on = np.tile(turned, len(settings.scales))
-  schedule_s = np.repeat(np.asarray(settings.scales, np.float32), num_k)
-  fn = _COMPILED.get(settings)
-  if fn is None:
-    fn = _COMPILED[settings] = jax.jit(_make_search(settings))
+  schedule_s = np.repeat(np.asarray(settings.scales, np.float32), len(tree.order))
   arrays = (jnp.asarray(tree.parents, jnp.int32), jnp.asarray(tree.order, jnp.int32),
             jnp.asarray(tree.pivots, jnp.float32), jnp.asarray(schedule_k), jnp.asarray(schedule_on),
             jnp.asarray(schedule_s))
-  return fn(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, *arrays)
+  return _compiled(settings)(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, *arrays)
 
 
-_COMPILED: dict = {}
-
-
-def _make_search(settings: SearchSettings):
+@functools.cache
+def _compiled(settings: SearchSettings):
   angles = np.deg2rad(np.asarray(settings.angles_deg, np.float32))
   signed = np.concatenate([angles, -angles])  # (2A,)
   div = settings.grid_div
 
   def run(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, parents, order, pivots, schedule_k,
           schedule_on, schedule_s):
-    tree = JointTree(parents=parents, order=order, pivots=pivots, movable=None)
     gh, gw = grids.shape[1:]
 
     def fk(local):
-      return forward(local, tree)
+      return forward(local, parents, order, pivots)
 
     def iou(local, g_rot, g_trans, grid):
       rot, trans = fk(local)
@@ -242,5 +236,5 @@ def _make_search(settings: SearchSettings):
     rest_rot, rest_trans = fk(eye3)
     return (jnp.concatenate([rest_rot[None], rot]), jnp.concatenate([rest_trans[None], trans]))
 
-  return run
+  return jax.jit(run)
 

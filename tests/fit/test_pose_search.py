@@ -46,7 +46,8 @@ def test_forward_kinematics_carries_the_subtree():
   turn_1 = Rotation.from_rotvec([0.0, 0.0, 0.7]).as_matrix()
   turn_2 = Rotation.from_rotvec([0.3, -0.2, 0.1]).as_matrix()
   local = np.stack([np.eye(3), turn_1, turn_2])
-  rot, trans = (np.asarray(a, np.float64) for a in pose_search.forward(jnp.asarray(local), tree))
+  rot, trans = pose_search.forward(jnp.asarray(local), tree.parents, tree.order, tree.pivots)
+  rot, trans = np.asarray(rot, np.float64), np.asarray(trans, np.float64)
 
   def about(turn, pivot):
     return lambda x: turn @ (x - pivot) + pivot
