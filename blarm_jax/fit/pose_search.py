@@ -26,6 +26,7 @@ import numpy as np
 
 from blarm_jax.fit.camera import FitCamera
 from blarm_jax.io import mesh as mesh_io
+from blarm_jax.ops import projection as proj
 from blarm_jax.ops.rotations import axis_angle_to_matrix
 
 
@@ -99,6 +100,18 @@ def joint_tree(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndar
   return JointTree(parents=parents, order=tuple(order), pivots=pivots, movable=movable)
 
 
+def subtrees(parents_K: np.ndarray) -> np.ndarray:
+  """(K, K) bool: [k, j] where j is k or hangs below it."""
+  num_k = len(parents_K)
+  below = np.eye(num_k, dtype=bool)
+  for j in range(num_k):
+    p = parents_K[j]
+    while p >= 0:
+      below[p, j] = True
+      p = parents_K[p]
+  return below
+
+
 def forward(local_Kx3x3: jax.Array, parents_K, order_K, pivots_Kx3) -> tuple[jax.Array, jax.Array]:
   """Rest-pose transforms (K, 3, 3), (K, 3) of local turns about the joints, each composed with its parent's
   (a `JointTree`'s parents, order and pivots; they may be traced: one compilation serves every tree with K
@@ -122,8 +135,12 @@ def forward(local_Kx3x3: jax.Array, parents_K, order_K, pivots_Kx3) -> tuple[jax
   return jax.lax.fori_loop(0, local.shape[0], body, zeros)
 
 
-def _grown(grid_HxW: jax.Array) -> jax.Array:
-  return jax.lax.reduce_window(grid_HxW, 0.0, jax.lax.max, (3, 3), (1, 1), "SAME")
+def _grown(grid_xHxW: jax.Array) -> jax.Array:
+  """Each cell the maximum over its 3 x 3 neighbourhood (outside the grid: 0), over the last two axes. As shifted
+  maxima, which XLA's CPU backend runs several times faster than the equivalent `reduce_window`."""
+  pad = jnp.pad(grid_xHxW, [(0, 0)] * (grid_xHxW.ndim - 2) + [(1, 1), (1, 1)])
+  rows = jnp.maximum(jnp.maximum(pad[..., :-2], pad[..., 1:-1]), pad[..., 2:])
+  return jnp.maximum(jnp.maximum(rows[..., :-2, :], rows[..., 1:-1, :]), rows[..., 2:, :])
 
 
 def search_turns(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarray, camera: FitCamera,
@@ -164,8 +181,8 @@ def _search(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, 
   schedule_on = np.tile(turned, len(settings.scales))
   schedule_s = np.repeat(np.asarray(settings.scales, np.float32), len(tree.order))
   arrays = (jnp.asarray(tree.parents, jnp.int32), jnp.asarray(tree.order, jnp.int32),
-            jnp.asarray(tree.pivots, jnp.float32), jnp.asarray(schedule_k), jnp.asarray(schedule_on),
-            jnp.asarray(schedule_s))
+            jnp.asarray(tree.pivots, jnp.float32), jnp.asarray(subtrees(tree.parents), jnp.float32),
+            jnp.asarray(schedule_k), jnp.asarray(schedule_on), jnp.asarray(schedule_s))
   return _compiled(settings)(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, *arrays)
 
 
@@ -175,35 +192,32 @@ def _compiled(settings: SearchSettings):
   signed = np.concatenate([angles, -angles])  # (2A,)
   div = settings.grid_div
 
-  def run(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, parents, order, pivots, schedule_k,
-          schedule_on, schedule_s):
+  def run(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, parents, order, pivots, subtree,
+          schedule_k, schedule_on, schedule_s):
     gh, gw = grids.shape[1:]
 
     def fk(local):
       return forward(local, parents, order, pivots)
 
-    def iou(local, g_rot, g_trans, grid):
-      rot, trans = fk(local)
-      # Blend the transforms per sample (a matrix product), then move the sample.
-      mats = jnp.concatenate([rot.reshape(-1, 9), trans], axis=1)  # (K, 12)
-      blended = sample_w @ mats
-      moved = jnp.einsum("nij,nj->ni", blended[:, :9].reshape(-1, 3, 3), samples) + blended[:, 9:]
-      world = moved @ g_rot.T + g_trans[None]
-      eye = world @ view[:3, :3].T + view[:3, 3][None]
+    def iou(points, g_rot, g_trans, grid):
+      # The tracked pose and the camera as one transform, unrolled (`proj.apply_rigid`).
+      to_eye = view[:3, :3] @ g_rot
+      eye = proj.apply_rigid(to_eye, view[:3, :3] @ g_trans + view[:3, 3], points, unrolled=True)
       depth = jnp.maximum(-eye[:, 2], 1e-4)
       px = intrinsics[2] + intrinsics[0] * eye[:, 0] / depth
       py = intrinsics[3] - intrinsics[1] * eye[:, 1] / depth
       ix = jnp.clip(jnp.floor(px / div), -1, gw).astype(jnp.int32)
       iy = jnp.clip(jnp.floor(py / div), -1, gh).astype(jnp.int32)
       inside = (ix >= 0) & (ix < gw) & (iy >= 0) & (iy < gh)
-      occ = jnp.zeros((gh + 2, gw + 2), jnp.float32).at[iy + 1, ix + 1].max(1.0)[1:-1, 1:-1]
+      cells = (iy + 1) * (gw + 2) + ix + 1
+      occ = jnp.zeros((gh + 2) * (gw + 2), jnp.float32).at[cells].set(1.0).reshape(gh + 2, gw + 2)[1:-1, 1:-1]
       outside = jnp.sum(~inside)  # samples off the grid count as drawn outside the mask
       occ = _grown(occ)
       inter = jnp.sum(occ * grid)
       return inter / (jnp.sum(jnp.maximum(occ, grid)) + outside)
 
     scores = jax.vmap(iou, in_axes=(0, None, None, None))
-    grids = jax.vmap(_grown)(grids)
+    grids = _grown(grids)
 
     def frame(carry, inputs):
       prev = carry
@@ -211,18 +225,29 @@ def _compiled(settings: SearchSettings):
 
       def turn_one(i, local):
         k, scale = schedule_k[i], schedule_s[i]
-        rot, _ = fk(local)
-        to_local = (g_rot @ rot[jnp.maximum(parents[k], 0)]).T
-        axes = (to_local @ view[:3, :3].T).T  # the camera's axes in the parent's frame, (3, 3) rows
+        rot, trans = fk(local)
+        rot_p, trans_p = rot[jnp.maximum(parents[k], 0)], trans[jnp.maximum(parents[k], 0)]
+        axes = ((g_rot @ rot_p).T @ view[:3, :3].T).T  # the camera's axes in the parent's frame, (3, 3) rows
         rotvecs = (axes[:, None, :] * (signed * scale)[None, :, None]).reshape(-1, 3)
-        turns = axis_angle_to_matrix(rotvecs) @ local[k]  # (C-1, 3, 3)
-        cands = jnp.concatenate([local[k][None], turns])
-        locals_c = jnp.broadcast_to(local, (cands.shape[0],) + local.shape).at[:, k].set(cands)
-        gain = scores(locals_c, g_rot, g_trans, grid)
+        turns = axis_angle_to_matrix(rotvecs)  # (C-1, 3, 3) in the parent's frame
+        cands = jnp.concatenate([local[k][None], turns @ local[k]])
+        # A turn moves the subtree's transforms by y -> A (y - q) + q (A = rot_p turn rot_p^T, q the joint), so a
+        # sample blended from them moves to p + (A - I)(p_sub - m q): p its position, p_sub and m the part of its
+        # blend and of its weight on the subtree. Two blends per step instead of one per candidate.
+        mats = jnp.concatenate([rot.reshape(-1, 9), trans], axis=1)  # (K, 12)
+        sub_w = sample_w * subtree[k][None]
+        blended = jnp.stack([sample_w, sub_w]) @ mats  # (2, N, 12)
+        moved = jnp.sum(blended[..., :9].reshape(2, -1, 3, 3) * samples[None, :, None, :], axis=-1) + blended[..., 9:]
+        joint = rot_p @ pivots[k] + trans_p
+        about = moved[1] - jnp.sum(sub_w, axis=1)[:, None] * joint[None]
+        delta = jnp.einsum("ij,cjk,lk->cil", rot_p, turns, rot_p) - jnp.eye(3, dtype=rot.dtype)[None]
+        points = moved[0][None] + jnp.concatenate(
+            [jnp.zeros((1,) + about.shape, about.dtype), proj.apply_rigid(delta, jnp.zeros(delta.shape[:1] + (3,)), about, unrolled=True)])
+        gain = scores(points, g_rot, g_trans, grid)
         cos = (jnp.einsum("cij,ij->c", cands, prev[k]) - 1.0) / 2.0
         turn = jnp.arccos(jnp.clip(cos, -1.0, 1.0))
         objective = gain - settings.turn_cost * turn - settings.margin * (jnp.arange(cands.shape[0]) > 0)
-        return locals_c[jnp.argmax(objective)]
+        return local.at[k].set(cands[jnp.argmax(objective)])
 
       def step(i, local):
         return jax.lax.cond(schedule_on[i], turn_one, lambda _, x: x, i, local)

@@ -54,6 +54,21 @@ def coverage_residuals(pixels_Cx2: jax.Array, weights_C: jax.Array, outline_Bx2:
   return nearest_distance(outline_Bx2, pixels_Cx2, weights_C > 0) * jnp.sqrt(outline_weights_B)
 
 
+def first_argmin(values_xN: jax.Array, group: int = 8) -> jax.Array:
+  """`jnp.argmin` over the last axis (the first index of the minimum, ties included), in two levels: the minimum of
+  each group of `group` values (a plain reduction, vectorized), the first group holding the least, and the first
+  index of it within that group. XLA's CPU backend runs an argmin (a reduction over value-index pairs) several
+  times slower than a plain minimum, so this takes a fraction of the time on the all-pairs matrices below."""
+  *lead, n = values_xN.shape
+  pad = -n % group
+  if pad:
+    values_xN = jnp.concatenate([values_xN, jnp.full((*lead, pad), jnp.inf, values_xN.dtype)], axis=-1)
+  grouped = values_xN.reshape(*lead, -1, group)
+  best_group = jnp.argmin(jnp.min(grouped, axis=-1), axis=-1)
+  within = jnp.take_along_axis(grouped, best_group[..., None, None], axis=-2)[..., 0, :]
+  return best_group * group + jnp.argmin(within, axis=-1)
+
+
 def nearest_distance(queries_Qx2: jax.Array, points_Px2: jax.Array, valid_P: jax.Array | None = None) -> jax.Array:
   """Distance from each query to the nearest (valid) point, `sqrt(min_p |q - p|^2 + 1e-6)`.
 
@@ -65,7 +80,7 @@ def nearest_distance(queries_Qx2: jax.Array, points_Px2: jax.Array, valid_P: jax
   d2 = jnp.sum(q * q, axis=-1)[:, None] + jnp.sum(p * p, axis=-1)[None, :] - 2.0 * q @ p.T
   if valid_P is not None:
     d2 = jnp.where(valid_P[None, :], d2, jnp.inf)
-  nearest = jnp.take(points_Px2, jnp.argmin(d2, axis=1), axis=0)
+  nearest = jnp.take(points_Px2, first_argmin(d2), axis=0)
   return jnp.sqrt(jnp.sum(jnp.square(queries_Qx2 - nearest), axis=-1) + 1e-6)
 
 
@@ -87,7 +102,7 @@ def nearest_segment_distance(queries_Qx2: jax.Array, start_Px2: jax.Array, end_P
   u_QxP = jnp.clip(s_QxP / dd_P[None, :], 0.0, 1.0)
   d2 = qa2_QxP - u_QxP * (2.0 * s_QxP - u_QxP * dd_P[None, :])
   d2 = jnp.where(valid_P[None, :], d2, jnp.inf)
-  index = jnp.argmin(d2, axis=1)
+  index = first_argmin(d2)
 
   def closest(q_x2, a_x2, b_x2):
     ab = b_x2 - a_x2

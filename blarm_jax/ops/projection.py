@@ -27,8 +27,21 @@ def pose_from_vector(xi_x6: jax.Array) -> tuple[jax.Array, jax.Array]:
   return axis_angle_to_matrix(xi_x6[..., :3]), xi_x6[..., 3:]
 
 
-def apply_rigid(rot_x3x3: jax.Array, trans_x3: jax.Array, points_xNx3: jax.Array) -> jax.Array:
-  """`R p + t` for points ...xNx3 under transforms ...x3x3, ...x3."""
+def apply_rigid(rot_x3x3: jax.Array, trans_x3: jax.Array, points_xNx3: jax.Array, unrolled: bool = False
+                ) -> jax.Array:
+  """`R p + t` for points ...xNx3 under transforms ...x3x3, ...x3.
+
+  `unrolled`: as products and a sum over the 3 coordinates instead of a matrix product. XLA's CPU backend runs a
+  dot with an inner size of 3 several times slower than the fused elementwise form, in value and forward mode
+  (the rigid solver's Jacobians, the pose search); under reverse-mode gradients the matrix product is faster."""
+  if unrolled:
+    rot = jnp.asarray(rot_x3x3)[..., None, :, :]
+    points = jnp.asarray(points_xNx3)[..., :, None, :]
+    trans = jnp.asarray(trans_x3)[..., None, :]
+    rank = max(rot.ndim, points.ndim)
+    rot, points = (x.reshape((1,) * (rank - x.ndim) + x.shape) for x in (rot, points))
+    moved = jnp.sum(rot * points, axis=-1)
+    return moved + trans.reshape((1,) * (moved.ndim - trans.ndim) + trans.shape)
   return jnp.einsum("...ij,...nj->...ni", rot_x3x3, points_xNx3, precision=_PRECISION) + trans_x3[..., None, :]
 
 

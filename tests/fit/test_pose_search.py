@@ -61,6 +61,18 @@ def test_forward_kinematics_carries_the_subtree():
   np.testing.assert_allclose(rot[2] @ pivots[2] + trans[2], move_1(pivots[2]), atol=1e-6)
 
 
+def test_subtrees_and_the_grown_grid():
+  # A tree 0 <- 1 <- 2, 0 <- 3: part 1's subtree holds 2, the root's everything, a leaf only itself.
+  below = pose_search.subtrees(np.array([-1, 0, 1, 0]))
+  assert below.tolist() == [[True, True, True, True], [False, True, True, False], [False, False, True, False],
+                            [False, False, False, True]]
+  # Growing by one cell is the maximum over each 3 x 3 neighbourhood, the outside counting as empty.
+  grid = (np.random.default_rng(0).uniform(size=(2, 9, 7)) > 0.8).astype(np.float32)
+  padded = np.pad(grid, ((0, 0), (1, 1), (1, 1)))
+  brute = np.max([padded[:, i:i + 9, j:j + 7] for i in range(3) for j in range(3)], axis=0)
+  np.testing.assert_array_equal(np.asarray(pose_search._grown(jnp.asarray(grid))), brute)
+
+
 def test_the_search_finds_a_limb_turned_in_the_image():
   """Part 2 of the strip turns about its joint by 20 then 40 degrees in the image plane; the masks are drawn by the
   face-id renderer, not by the search's own splatting."""

@@ -6,6 +6,7 @@ import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.spatial.transform import Rotation
 from jax.test_util import check_grads
 
 from blarm_jax.ops import fitting
@@ -84,6 +85,22 @@ def test_robust_weights_are_the_irls_weights_of_geman_mcclure():
   drho = jax.vmap(jax.grad(lambda x: proj.geman_mcclure(x * x, s)))(r)
   np.testing.assert_allclose(np.asarray(fitting.robust_weights(r, s)) * 2 * np.asarray(r), np.asarray(drho),
                              rtol=1e-5)
+
+
+def test_first_argmin_and_unrolled_rigid_transforms_match_numpy():
+  rng = np.random.default_rng(5)
+  values = rng.integers(0, 6, (3, 4, 37)).astype(np.float32)  # many ties; 37 is not a multiple of the group
+  values[0, 0] = np.inf
+  values[1, 2, 5:] = np.inf
+  for group in (1, 4, 8, 64):
+    np.testing.assert_array_equal(np.asarray(fitting.first_argmin(jnp.asarray(values), group)),
+                                  np.argmin(values, axis=-1))
+  rot = Rotation.random(2, random_state=1).as_matrix()
+  trans, points = rng.normal(size=(2, 3)), rng.normal(size=(2, 5, 3))
+  expected = np.einsum("bij,bnj->bni", rot, points) + trans[:, None]
+  args = [jnp.asarray(x, jnp.float32) for x in (rot, trans, points)]
+  for unrolled in (False, True):
+    np.testing.assert_allclose(np.asarray(proj.apply_rigid(*args, unrolled=unrolled)), expected, atol=1e-5)
 
 
 def test_nearest_distance_is_the_minimum_over_all_pairs_with_its_gradient():
