@@ -237,12 +237,13 @@ def _compiled(settings: SearchSettings):
         mats = jnp.concatenate([rot.reshape(-1, 9), trans], axis=1)  # (K, 12)
         sub_w = sample_w * subtree[k][None]
         blended = jnp.stack([sample_w, sub_w]) @ mats  # (2, N, 12)
-        moved = jnp.sum(blended[..., :9].reshape(2, -1, 3, 3) * samples[None, :, None, :], axis=-1) + blended[..., 9:]
+        per_sample = blended[..., :9].reshape(2, -1, 3, 3)
+        moved = jnp.sum(per_sample * samples[None, :, None, :], axis=-1) + blended[..., 9:]
         joint = rot_p @ pivots[k] + trans_p
         about = moved[1] - jnp.sum(sub_w, axis=1)[:, None] * joint[None]
         delta = jnp.einsum("ij,cjk,lk->cil", rot_p, turns, rot_p) - jnp.eye(3, dtype=rot.dtype)[None]
-        points = moved[0][None] + jnp.concatenate(
-            [jnp.zeros((1,) + about.shape, about.dtype), proj.apply_rigid(delta, jnp.zeros(delta.shape[:1] + (3,)), about, unrolled=True)])
+        shifts = proj.apply_rigid(delta, jnp.zeros(delta.shape[:1] + (3,)), about, unrolled=True)  # (C-1, N, 3)
+        points = moved[0][None] + jnp.concatenate([jnp.zeros((1,) + about.shape, about.dtype), shifts])
         gain = scores(points, g_rot, g_trans, grid)
         cos = (jnp.einsum("cij,ij->c", cands, prev[k]) - 1.0) / 2.0
         turn = jnp.arccos(jnp.clip(cos, -1.0, 1.0))

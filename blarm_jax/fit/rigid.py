@@ -190,13 +190,10 @@ def solve_pose(rot0, trans0, center, track_points, track_targets, track_w, track
     rot = rot_d @ rot0
     trans = rot_d @ (trans0 - center) + center + tau
 
-    # The pose and the camera as one transform, unrolled (`proj.apply_rigid`: faster in forward mode).
-    to_eye_rot, to_eye_trans = view[:3, :3] @ rot, view[:3, :3] @ trans + view[:3, 3]
-
-    def pixels(points):
-      return proj.project(proj.apply_rigid(to_eye_rot, to_eye_trans, points, unrolled=True), intrinsics)[0]
-    tp = pixels(track_points)
-    cp = pixels(contour_points)
+    def pose(points):
+      return proj.apply_rigid(rot, trans, points)
+    tp = fitting.pixels_of(view, intrinsics, pose(track_points))
+    cp = fitting.pixels_of(view, intrinsics, pose(contour_points))
     r_track = fitting.track_residuals(tp, track_targets, track_w * w_track)
     r_contour = fitting.contour_residuals(cp, sdf, contour_w * w_contour)
     r_colour = fitting.colour_residuals(tp, image, track_templates, track_w * w_colour)
@@ -215,7 +212,8 @@ def solve_pose(rot0, trans0, center, track_points, track_targets, track_w, track
 
   def step(_, carry):
     xi, lam, current = carry
-    jacs, rs = jax.jacfwd(lambda x: (lambda r: (r, r))(blocks(x)), has_aux=True)(xi)
+    rs = blocks(xi)
+    jacs = jax.jacfwd(blocks)(xi)
     hess = jnp.zeros((6, 6))
     grad = jnp.zeros(6)
     for r, jac, s in zip(rs, jacs, block_scales):

@@ -32,8 +32,9 @@ def apply_rigid(rot_x3x3: jax.Array, trans_x3: jax.Array, points_xNx3: jax.Array
   """`R p + t` for points ...xNx3 under transforms ...x3x3, ...x3.
 
   `unrolled`: as products and a sum over the 3 coordinates instead of a matrix product. XLA's CPU backend runs a
-  dot with an inner size of 3 several times slower than the fused elementwise form, in value and forward mode
-  (the rigid solver's Jacobians, the pose search); under reverse-mode gradients the matrix product is faster."""
+  dot with an inner size of 3 several times slower than the fused elementwise form in value and forward mode (the
+  pose search uses it); under reverse-mode gradients the matrix product is faster. The two differ in the last
+  float32 bits."""
   if unrolled:
     rot = jnp.asarray(rot_x3x3)[..., None, :, :]
     points = jnp.asarray(points_xNx3)[..., :, None, :]
