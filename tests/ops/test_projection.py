@@ -101,6 +101,10 @@ def test_first_argmin_and_unrolled_rigid_transforms_match_numpy():
   args = [jnp.asarray(x, jnp.float32) for x in (rot, trans, points)]
   for unrolled in (False, True):
     np.testing.assert_allclose(np.asarray(proj.apply_rigid(*args, unrolled=unrolled)), expected, atol=1e-5)
+    # Transforms batched over points shared by all of them (the pose search's candidates).
+    shared = np.einsum("bij,nj->bni", rot, points[0]) + trans[:, None]
+    np.testing.assert_allclose(np.asarray(proj.apply_rigid(args[0], args[1], args[2][0], unrolled=unrolled)),
+                               shared, atol=1e-5)
 
 
 def test_nearest_distance_is_the_minimum_over_all_pairs_with_its_gradient():
