@@ -10,7 +10,8 @@ IRLS weights) over 6 numbers, the sum of:
 - silhouette: points of the rendered outline at the current pose must lie on the observed mask's outline
   (its signed distance, sampled at sub-pixel positions).
 - colour: each tracked point's colour in this frame must match its colour where it was first seen.
-Contours and visibility depend on the pose: they are recomputed from a face-id render `outer_rounds` times.
+Contours and visibility depend on the pose: they are recomputed from a face-id render `outer_rounds` times, the
+first rounds with wider robust scales (`scale_schedule`: graduated robustness, a wider basin for fast turns).
 An update is kept only where it lowers the objective against staying put (the previous pose).
 """
 
@@ -49,11 +50,18 @@ class RigidSettings:
   coverage_weight: float = 1.0
   velocity_start: bool = True  # also start each frame from the previous frame's motion repeated
   iou_tie: float = 0.02  # starts whose silhouette IoUs are this close are compared by the objective
+  # The second start is solved only where the first one's silhouette IoU is below this fraction of the previous
+  # frame's (None: always).
+  velocity_gate: float | None = 0.99
   # Depth along the viewing axis is the least observed motion: a frame's move in depth costs as much as this many
   # tracks each off by the lateral pixels that the same move would make sideways.
   depth_weight: float = 0.0
   iterations: int = 10
   outer_rounds: int = 3
+  # Graduated robustness: round r of a frame's solve uses the robust scales times `scale_schedule[r]` (rounds past
+  # its end: 1). A wider basin first: on a fast turn the previous pose's outline lies pixels from the frame's, out
+  # where the Geman-McClure weights have already fallen off.
+  scale_schedule: tuple = (4.0, 2.0, 1.0)
   reseed_fraction: float = 0.5
   lk_tolerance_px: float = 0.5  # Lucas-Kanade forward-backward tolerance, per 256 px of image height
   # Tracks are seeded only where the image has texture to follow: the smaller eigenvalue of the grey image's
@@ -190,10 +198,13 @@ def solve_pose(rot0, trans0, center, track_points, track_targets, track_w, track
     rot = rot_d @ rot0
     trans = rot_d @ (trans0 - center) + center + tau
 
-    def pose(points):
-      return proj.apply_rigid(rot, trans, points)
-    tp = fitting.pixels_of(view, intrinsics, pose(track_points))
-    cp = fitting.pixels_of(view, intrinsics, pose(contour_points))
+    # The pose and the camera as one transform, unrolled (`proj.apply_rigid`: faster in forward mode).
+    to_eye_rot, to_eye_trans = view[:3, :3] @ rot, view[:3, :3] @ trans + view[:3, 3]
+
+    def pixels(points):
+      return proj.project(proj.apply_rigid(to_eye_rot, to_eye_trans, points, unrolled=True), intrinsics)[0]
+    tp = pixels(track_points)
+    cp = pixels(contour_points)
     r_track = fitting.track_residuals(tp, track_targets, track_w * w_track)
     r_contour = fitting.contour_residuals(cp, sdf, contour_w * w_contour)
     r_colour = fitting.colour_residuals(tp, image, track_templates, track_w * w_colour)
@@ -212,8 +223,7 @@ def solve_pose(rot0, trans0, center, track_points, track_targets, track_w, track
 
   def step(_, carry):
     xi, lam, current = carry
-    rs = blocks(xi)
-    jacs = jax.jacfwd(blocks)(xi)
+    jacs, rs = jax.jacfwd(lambda x: (lambda r: (r, r))(blocks(x)), has_aux=True)(xi)
     hess = jnp.zeros((6, 6))
     grad = jnp.zeros(6)
     for r, jac, s in zip(rs, jacs, block_scales):
@@ -275,6 +285,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   born = [np.zeros(tracks.face.shape[0], int)]
   slot = np.arange(tracks.face.shape[0])
   history = [(slot.copy(), tracks.pixels.copy())]
+  prev_iou = 1.0
   for t in range(1, num_t):
     tracks = advect(tracks, obs.flow_forward[t - 1], obs.flow_valid[t - 1], obs.grey[t - 1], obs.grey[t],
                     settings.lk_tolerance_px * px)
@@ -284,7 +295,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
     def _iou(cur_rot, cur_trans):
       return silhouette_iou(posed(cur_rot, cur_trans, verts), faces, camera, obs.masks[t])
 
-    def frame_args(cur_rot, cur_trans, all_tracks=False):
+    def frame_args(cur_rot, cur_trans, all_tracks=False, factor=1.0):
       posed_verts = posed(cur_rot, cur_trans, verts)
       face, bary = render_face_ids(posed_verts[None], faces, camera.render_camera(), camera.width, height)
       seen = tracks.alive if all_tracks else tracks.alive & visible(tracks, posed_verts, faces, camera, face[0],
@@ -302,12 +313,15 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
               jnp.asarray(_pad(tracks.template[idx], settings.max_tracks)),
               jnp.asarray(_pad(canon_contour, settings.max_contour)),
               jnp.asarray(_pad(np.ones(len(c_face)), settings.max_contour)),
-              sdf, image, view, intrinsics, scales, term_weights, jnp.float32(settings.depth_weight),
+              sdf, image, view, intrinsics, scales if factor == 1.0 else scales * factor, term_weights,
+              jnp.float32(settings.depth_weight),
               jnp.asarray(observed_outline), jnp.asarray(observed_outline_w))
 
     def solve_from(cur_rot, cur_trans):
-      for _ in range(settings.outer_rounds):
-        new_rot, new_trans, _, cost = solve_pose(*frame_args(cur_rot, cur_trans), iterations=settings.iterations)
+      for r in range(settings.outer_rounds):
+        factor = settings.scale_schedule[r] if r < len(settings.scale_schedule) else 1.0
+        new_rot, new_trans, _, cost = solve_pose(*frame_args(cur_rot, cur_trans, factor=factor),
+                                                 iterations=settings.iterations)
         cur_rot, cur_trans = np.asarray(new_rot, np.float64), np.asarray(new_trans, np.float64)
       return cur_rot, cur_trans, cost
 
@@ -316,17 +330,23 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
       # The previous frame's motion once more: fast turns leave the previous pose outside the solver's basin.
       step_rot = rot @ rotations[-2].T
       starts.append((nearest_rotation(step_rot @ rot), step_rot @ (trans - translations[-2]) + trans))
-    solved = [solve_from(*start) for start in starts]
+    solved = [solve_from(*starts[0])]
+    ious = [_iou(*solved[0][:2])] if len(starts) > 1 or settings.velocity_gate is not None else [np.nan]
+    if len(starts) > 1 and (settings.velocity_gate is None or ious[0] < settings.velocity_gate * prev_iou):
+      solved.append(solve_from(*starts[1]))
+      ious.append(_iou(*solved[1][:2]))
+    ious = np.array(ious)
     if len(solved) > 1:
       # The silhouette's IoU decides (a robust cost saturates once a pose is far off, so it cannot tell a runaway
       # from a near miss); within `iou_tie` of the best, the objective on the same tracks (every live one, whatever
       # each pose hides) and each pose's own outline.
-      ious = np.array([_iou(r, tr) for r, tr, _ in solved])
       scores = [float(solve_pose(*frame_args(r, tr, all_tracks=True), iterations=0)[2]) if iou >= ious.max()
                 - settings.iou_tie else np.inf for (r, tr, _), iou in zip(solved, ious)]
-      rot, trans, cost = solved[int(np.argmin(scores))]
+      pick = int(np.argmin(scores))
     else:
-      rot, trans, cost = solved[0]
+      pick = 0
+    rot, trans, cost = solved[pick]
+    prev_iou = ious[pick]
     rotations.append(rot)
     translations.append(trans)
     costs.append(float(cost))
