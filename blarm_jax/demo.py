@@ -130,8 +130,8 @@ def run_demo(out_dir: str = os.path.join("out", "demo"), *, checkpoint: str | No
       f"model alone {summary['model_error_percent']:.2f}%, "
       + (f"fitted {summary['fitted_error_percent']:.2f}%, " if fit else "")
       + f"static mesh {summary['static_error_percent']:.2f}%")
-  log(f"skinned export: top-{skinned['max_influences']} error {summary['skinned_topk_error_percent']:.3g}% "
-      f"(max, vs exact blending of its bones); bound vs the predicted vertices "
+  log(f"skinned export: top-{skinned['max_influences']} error {summary['skinned_topk_error_percent']:.3g}% of the "
+      f"example's frame-0 diagonal (max, vs exact blending of its bones); bound vs the predicted vertices "
       f"{summary['skinned_max_error_bound_percent']:.3g}%")
   log(f"done in {summary['seconds']:.1f} s")
   return summary

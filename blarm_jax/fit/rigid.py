@@ -57,11 +57,11 @@ class RigidSettings:
   # tracks each off by the lateral pixels that the same move would make sideways.
   depth_weight: float = 0.0
   iterations: int = 10
-  outer_rounds: int = 3
+  outer_rounds: int = 2
   # Graduated robustness: round r of a frame's solve uses the robust scales times `scale_schedule[r]` (rounds past
   # its end: 1). A wider basin first: on a fast turn the previous pose's outline lies pixels from the frame's, out
   # where the Geman-McClure weights have already fallen off.
-  scale_schedule: tuple = (2.0, 1.0, 1.0)
+  scale_schedule: tuple = (2.0, 1.0)
   reseed_fraction: float = 0.5
   lk_tolerance_px: float = 0.5  # Lucas-Kanade forward-backward tolerance, per 256 px of image height
   # Tracks are seeded only where the image has texture to follow: the smaller eigenvalue of the grey image's

@@ -156,7 +156,7 @@ def export_all(folder: str, anim: Animation, mesh: MeshInput, formats: Sequence[
         "max_error_bound": report.topk_max_error + refit, "bbox_diagonal": diagonal}
     log(f"animated_skinned.glb: {report.num_bones} bones, {report.max_influences} influences per vertex; "
         f"max vertex error of the top-{report.max_influences} rig vs exact blending {report.topk_max_error:.3g} "
-        f"({100 * report.relative_error:.3g}% of the bounding-box diagonal)")
+        f"({100 * report.relative_error:.3g}% of the diagonal of the animation's bounding box over all frames)")
     if len(anim.window_starts) > 1:
       log(f"animated_skinned.glb: one weight set for {len(anim.window_starts)} windows; max distance of the "
           f"rig's exact blend from the predicted vertices {refit:.3g} ({100 * refit / max(diagonal, 1e-30):.3g}%)")
