@@ -54,7 +54,9 @@ def test_a_turning_rigid_object_is_tracked_within_two_degrees(turning):
 
 def test_an_untextured_object_turning_fast_is_tracked_by_its_silhouette():
   """Grey, smooth-shaded (as the benchmark renders): the flow follows the shading, which slides over the turning
-  surface; tracks seeded on it drift (7 degrees after 6 frames here), the silhouette does not."""
+  surface; tracks seeded on it drift (7 degrees after 6 frames here), the silhouette does not. The tracker's wider
+  first round (`RigidSettings.scale_schedule`) costs precision here: 2.4 degrees at most, against 1.3 with three
+  rounds of the plain scales (docs/FITTING.md)."""
   seq = synthetic.generate(2000007, num_frames=2).normalized()
   rest = seq.vertices[0].astype(np.float64)
   axis = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
@@ -65,7 +67,7 @@ def test_an_untextured_object_turning_fast_is_tracked_by_its_silhouette():
   camera = fit_camera.FitCamera(view.view_4x4, FOV, TRACK_SIZE, TRACK_SIZE)
   track = rigid.track_rigid(rest, seq.faces, camera, observe.observe(np.asarray(frames), np.asarray(coverage) > 0.5))
   errors = [_angle_deg(track.rotations[t], rots[t]) for t in range(len(rots))]
-  assert max(errors) < 2.5, errors
+  assert max(errors) < 3.0, errors
 
 
 def test_the_objective_prefers_the_truth(turning):
