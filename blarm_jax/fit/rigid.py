@@ -313,8 +313,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
               jnp.asarray(_pad(tracks.template[idx], settings.max_tracks)),
               jnp.asarray(_pad(canon_contour, settings.max_contour)),
               jnp.asarray(_pad(np.ones(len(c_face)), settings.max_contour)),
-              sdf, image, view, intrinsics, scales if factor == 1.0 else scales * factor, term_weights,
-              jnp.float32(settings.depth_weight),
+              sdf, image, view, intrinsics, scales * factor, term_weights, jnp.float32(settings.depth_weight),
               jnp.asarray(observed_outline), jnp.asarray(observed_outline_w))
 
     def solve_from(cur_rot, cur_trans):
@@ -331,7 +330,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
       step_rot = rot @ rotations[-2].T
       starts.append((nearest_rotation(step_rot @ rot), step_rot @ (trans - translations[-2]) + trans))
     solved = [solve_from(*starts[0])]
-    ious = [_iou(*solved[0][:2])] if len(starts) > 1 or settings.velocity_gate is not None else [np.nan]
+    ious = [_iou(*solved[0][:2])]
     if len(starts) > 1 and (settings.velocity_gate is None or ious[0] < settings.velocity_gate * prev_iou):
       solved.append(solve_from(*starts[1]))
       ious.append(_iou(*solved[1][:2]))

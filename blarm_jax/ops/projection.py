@@ -33,8 +33,8 @@ def apply_rigid(rot_x3x3: jax.Array, trans_x3: jax.Array, points_xNx3: jax.Array
 
   `unrolled`: as products and a sum over the 3 coordinates instead of a matrix product. XLA's CPU backend runs a
   dot with an inner size of 3 several times slower than the fused elementwise form in value and forward mode (the
-  pose search uses it); under reverse-mode gradients the matrix product is faster. The two differ in the last
-  float32 bits."""
+  rigid solver's Jacobians and the pose search use it); under reverse-mode gradients the matrix product is faster.
+  The two differ in the last float32 bits."""
   if unrolled:
     rot = jnp.asarray(rot_x3x3)[..., None, :, :]
     points = jnp.asarray(points_xNx3)[..., :, None, :]
