@@ -13,12 +13,16 @@ IRLS weights) over 6 numbers, the sum of:
 Contours and visibility depend on the pose: they are recomputed from a face-id render `outer_rounds` times, the
 first rounds with wider robust scales (`scale_schedule`: graduated robustness, a wider basin for fast turns).
 An update is kept only where it lowers the objective against staying put (the previous pose).
+Each frame is solved from the previous pose; where its silhouette IoU falls, also from the previous motion
+repeated; where both fall far, also from the better of them placed by the mask's area and centroid and turned
+while its IoU gains (`placed`, `turned`). The IoU picks among them, the objective among near ties.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Callable
 
 import cv2
@@ -53,6 +57,12 @@ class RigidSettings:
   # The second start is solved only where the first one's silhouette IoU is below this fraction of the previous
   # frame's (None: always).
   velocity_gate: float | None = 0.99
+  # A third start where the better of the two solves' IoUs is below this fraction of the previous frame's (None:
+  # never): that pose moved in depth and sideways until its silhouette's area and centroid are the mask's, then
+  # turned about the camera's axes by `placed_turns_deg` (degrees, coarse to fine) while its IoU gains. A fast turn
+  # can leave both starts outside the solver's basin, and the solve then runs away along the line of sight.
+  placed_gate: float | None = 0.9
+  placed_turns_deg: tuple = (8.0, 4.0, 2.0)
   # Depth along the viewing axis is the least observed motion: a frame's move in depth costs as much as this many
   # tracks each off by the lateral pixels that the same move would make sideways.
   depth_weight: float = 0.0
@@ -334,6 +344,13 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
     if len(starts) > 1 and (settings.velocity_gate is None or ious[0] < settings.velocity_gate * prev_iou):
       solved.append(solve_from(*starts[1]))
       ious.append(_iou(*solved[1][:2]))
+    if settings.placed_gate is not None and max(ious) < settings.placed_gate * prev_iou:
+      best = int(np.argmax(ious))
+      start = placed(solved[best][0], solved[best][1], verts, faces, camera, obs.masks[t])
+      if settings.placed_turns_deg:
+        start = turned(*start, verts, faces, camera, obs.masks[t], settings.placed_turns_deg)
+      solved.append(solve_from(*start))
+      ious.append(_iou(*solved[-1][:2]))
     ious = np.array(ious)
     if len(solved) > 1:
       # The silhouette's IoU decides (a robust cost saturates once a pose is far off, so it cannot tell a runaway
@@ -384,6 +401,61 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   return RigidTrack(rotations=np.stack(rotations), translations=np.stack(translations), costs=np.asarray(costs),
                     track_counts=np.asarray(counts), tracks=everything, track_pixels=pixels_TxNx2,
                     track_alive=alive_TxN, track_born=np.concatenate(born))
+
+
+def placed(rot_3x3: np.ndarray, trans_3: np.ndarray, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray,
+           camera: FitCamera, mask_HxW: np.ndarray, rounds: int = 3) -> tuple[np.ndarray, np.ndarray]:
+  """The pose `(rot, trans)` moved (not turned) until its silhouette has the mask's area and centroid: in depth
+  by the square root of the area ratio, then sideways by the centroid's offset at the new depth."""
+  rows, cols = np.nonzero(mask_HxW)
+  if rows.size == 0:
+    return rot_3x3, trans_3
+  target = np.array([cols.mean(), rows.mean()]) + 0.5
+  view_rot, view_trans = camera.view_4x4[:3, :3], camera.view_4x4[:3, 3]
+  f = float(camera.intrinsics[1])
+  trans = np.array(trans_3, np.float64)
+  for _ in range(rounds):
+    posed_verts = posed(rot_3x3, trans, verts_Vx3)
+    face, _ = render_face_ids(posed_verts[None], faces_Fx3, camera.render_camera(), camera.width, camera.height)
+    d_rows, d_cols = np.nonzero(face[0] >= 0)
+    if d_rows.size == 0:
+      break
+    centre = np.array([d_cols.mean(), d_rows.mean()]) + 0.5
+    eye = posed_verts.mean(axis=0) @ view_rot.T + view_trans
+    depth = max(-eye[2], 1e-6)
+    new_depth = depth * math.sqrt(d_rows.size / rows.size)
+    offset = target - centre
+    new_eye = np.array([eye[0] * new_depth / depth + offset[0] * new_depth / f,
+                        eye[1] * new_depth / depth - offset[1] * new_depth / f, -new_depth])
+    trans = trans + view_rot.T @ (new_eye - eye)
+  return rot_3x3, trans
+
+
+def turned(rot_3x3: np.ndarray, trans_3: np.ndarray, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray,
+           camera: FitCamera, mask_HxW: np.ndarray, steps_deg) -> tuple[np.ndarray, np.ndarray]:
+  """Hill-climbing on the silhouette's IoU: the pose turned about its centre by each step (degrees, in order)
+  about each of the camera's axes, either way, while a turn gains; then placed again (`placed`)."""
+  view_rot = camera.view_4x4[:3, :3]
+  best = (np.asarray(rot_3x3, np.float64), np.asarray(trans_3, np.float64))
+  best_iou = silhouette_iou(posed(*best, verts_Vx3), faces_Fx3, camera, mask_HxW)
+  for step in steps_deg:
+    improved = True
+    while improved:
+      improved = False
+      centre = posed(*best, verts_Vx3).mean(axis=0)
+      for axis in range(3):
+        for sign in (-1.0, 1.0):
+          rotvec = np.zeros(3)
+          rotvec[axis] = sign * math.radians(step)
+          turn = view_rot.T @ cv2.Rodrigues(rotvec)[0] @ view_rot
+          cand = (nearest_rotation(turn @ best[0]), turn @ (best[1] - centre) + centre)
+          iou = silhouette_iou(posed(*cand, verts_Vx3), faces_Fx3, camera, mask_HxW)
+          if iou > best_iou + 1e-4:
+            best, best_iou, improved = cand, iou, True
+            break
+        if improved:
+          break
+  return placed(*best, verts_Vx3, faces_Fx3, camera, mask_HxW)
 
 
 def refine_camera(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, mask_HxW: np.ndarray,

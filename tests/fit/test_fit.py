@@ -81,6 +81,25 @@ def test_the_objective_prefers_the_truth(turning):
   assert np.linalg.norm(track.translations[1] - initial[1]) < 0.005
 
 
+def test_a_pose_lost_in_depth_is_placed_and_turned_back(turning):
+  """The tracker's third start (`rigid.placed`, `rigid.turned`): from frame 3's pose moved away along the line of
+  sight by 0.3 of the box, 0.05 sideways, and turned by 6 degrees about the camera's vertical axis, the silhouette's
+  area and centroid bring the position back and the IoU's hill-climbing the rotation."""
+  seq, rest, rots, shifts, camera, _, masks = turning
+  view_rot = camera.view_4x4[:3, :3]
+  off = view_rot.T @ np.array([0.05, 0.0, -0.3])
+  centre = rest.mean(axis=0) @ rots[3].T + shifts[3]
+  turn = view_rot.T @ Rotation.from_rotvec([0.0, np.radians(6.0), 0.0]).as_matrix() @ view_rot
+  rot, trans = rigid.placed(rots[3], shifts[3] + off, rest, seq.faces, camera, masks[3])
+  assert np.linalg.norm(trans - shifts[3]) < 0.01, trans - shifts[3]
+  start = rigid.placed(turn @ rots[3], turn @ (shifts[3] + off - centre) + centre, rest, seq.faces, camera,
+                       masks[3])
+  rot, trans = rigid.turned(*start, rest, seq.faces, camera, masks[3], (4.0, 2.0, 1.0))
+  assert _angle_deg(start[0], rots[3]) > 5.0
+  assert _angle_deg(rot, rots[3]) < 2.0
+  assert np.linalg.norm(trans - shifts[3]) < 0.02, trans - shifts[3]
+
+
 def test_the_camera_search_recovers_a_rendered_camera(turning):
   seq, rest, _, _, camera, _, masks = turning
   sdf = observe.signed_distance(masks[0])
