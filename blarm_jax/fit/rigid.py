@@ -14,8 +14,9 @@ Contours and visibility depend on the pose: they are recomputed from a face-id r
 first rounds with wider robust scales (`scale_schedule`: graduated robustness, a wider basin for fast turns).
 An update is kept only where it lowers the objective against staying put (the previous pose).
 Each frame is solved from the previous pose; where its silhouette IoU falls, also from the previous motion
-repeated; where both fall far, also from the better of them placed by the mask's area and centroid and turned
-while its IoU gains (`placed`, `turned`). The IoU picks among them, the objective among near ties.
+repeated (and optionally, where both fall far, from the better of them placed by the mask's area and centroid
+and turned while its IoU gains: `placed_gate`, `placed`, `turned`). The IoU picks among them, the objective
+among near ties.
 """
 
 from __future__ import annotations
@@ -60,8 +61,9 @@ class RigidSettings:
   # A third start where the better of the two solves' IoUs is below this fraction of the previous frame's (None:
   # never): that pose moved in depth and sideways until its silhouette's area and centroid are the mask's, then
   # turned about the camera's axes by `placed_turns_deg` (degrees, coarse to fine) while its IoU gains. A fast turn
-  # can leave both starts outside the solver's basin, and the solve then runs away along the line of sight.
-  placed_gate: float | None = 0.9
+  # can leave both starts outside the solver's basin, and the solve then runs away along the line of sight. Off:
+  # at 0.9 it steadied the tracking alone but the benchmark got worse where it fired (docs/FITTING.md).
+  placed_gate: float | None = None
   placed_turns_deg: tuple = (8.0, 4.0, 2.0)
   # Depth along the viewing axis is the least observed motion: a frame's move in depth costs as much as this many
   # tracks each off by the lateral pixels that the same move would make sideways.
