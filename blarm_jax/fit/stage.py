@@ -59,6 +59,14 @@ class FitResult:
   costs: dict  # image terms of every candidate
   losses: dict  # the articulation's terms at its start and end
   seconds: dict
+  # With `keep_candidates`: every candidate of the choice (`CHOICES`), (T, W, 3) on the welded mesh in its unit
+  # box, and the map of such an array to the input's vertices in mesh coordinates (`candidate_vertices`).
+  candidates: dict = dataclasses.field(default_factory=dict, repr=False)
+  to_mesh: Callable[[np.ndarray], np.ndarray] | None = dataclasses.field(default=None, repr=False)
+
+  def candidate_vertices(self, name: str) -> np.ndarray:
+    """(T, V, 3) the candidate `name`'s vertices for every input vertex, in mesh coordinates."""
+    return self.to_mesh(self.candidates[name])
 
   def report(self) -> dict:
     return {"choice": self.choice, "camera": self.camera.to_json(), "camera_source": self.camera_source,
@@ -91,8 +99,11 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                   model_weights: np.ndarray, *, camera: FitCamera | None = None, views: dict | None = None,
                   settings: FitSettings = FitSettings(), source: str | None = None,
                   log: Callable[[str], None] | None = None,
-                  progress: Callable[[str, int, int], None] | None = None) -> FitResult:
+                  progress: Callable[[str, int, int], None] | None = None,
+                  keep_candidates: bool = False) -> FitResult:
   """The fitted animation (module docstring). Transforms in and out are root-relative, in mesh coordinates.
+
+  `keep_candidates`: the result also holds every candidate of the choice (`FitResult.candidates`).
 
   `progress(stage, done, total)` is called as the tracking goes through the frames and after each articulation."""
   log = log or (lambda _: None)
@@ -203,7 +214,9 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   all_trans = np.concatenate([root_trans[:, None], rel_trans], axis=1)
   out_rot, out_trans = unnormalize_transforms(all_rot, all_trans, center, scale)
   weights = welded.gather(weights_w).astype(np.float32)
-  out_verts = (welded.gather(welded_verts[choice]) / scale + center).astype(np.float32)
+  def to_mesh(welded_TxWx3):
+    return (welded.gather(welded_TxWx3) / scale + center).astype(np.float32)
+  out_verts = to_mesh(welded_verts[choice])
   iou_model = ious(silhouettes(welded_verts["model"], welded.faces, cam_box), obs.masks)
   drawn = silhouettes(welded_verts[choice], welded.faces, cam_box)
   iou_fitted = ious(drawn, obs.masks)
@@ -215,4 +228,4 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                    iou_model=iou_model, iou_fitted=iou_fitted, silhouettes=drawn, masks=obs.masks, choice=choice,
                    costs=costs,
                    losses={name: f.losses for name, f in fits.items()},
-                   seconds=seconds)
+                   seconds=seconds, candidates=welded_verts if keep_candidates else {}, to_mesh=to_mesh)

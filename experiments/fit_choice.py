@@ -1,0 +1,94 @@
+"""What the stage's choice costs: every candidate's error beside the one the image terms keep, per window.
+
+  python experiments/fit_choice.py [--synthetic 12] [--out experiments/results/fit_choice]
+
+The windows, videos, model predictions and cameras are the benchmark's (`python -m blarm_jax.eval run --fit` on
+the four real assets and 12 synthetic test objects: the first window of each clip, 16 frames, the model's video
+at its size, the fit's at 256 px with the render's masks). For each window and each camera (the true one, and
+estimated from the video, as `model+fit` and `model+fit known camera` run), the fit keeps every candidate of its
+choice (`fit.stage.CHOICES`: no motion, the model alone, the tracked rigid motion, the articulation from the turns
+and from no motion); printed and saved: each one's mean vertex L2 in the unit box of frame 0 (the benchmark's
+`Vtx L2 box`), its image terms (what the choice minimizes), the one kept and the one nearest the truth. The means
+over windows: the choice, each candidate always, and the best candidate per window (a choice that knew the
+truth: the bound of any choice among these candidates).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from blarm_jax.eval import benchmark, fit_methods
+from blarm_jax.fit import stage
+from blarm_jax.fit.camera import FitCamera
+from blarm_jax.io import atomic
+from blarm_jax.render.renderer import Renderer
+
+ASSETS = ("Fox.glb", "CesiumMan.glb", "RiggedFigure.glb", "greenman.glb")
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser()
+  p.add_argument("--gltf-dir", default="../shared/data/gltf")
+  p.add_argument("--synthetic", type=int, default=12)
+  p.add_argument("--out", default="experiments/results/fit_choice")
+  args = p.parse_args(argv)
+  settings = benchmark.RunSettings(inputs=tuple(f"{args.gltf_dir}/{name}" for name in ASSETS),
+                                   synthetic=args.synthetic, fit=True)
+  model = benchmark._load_methods(settings, [])["model"]
+  views = benchmark._model_views(settings, model)
+  windows, _ = benchmark.collect_windows(settings.inputs, settings.synthetic, settings.synthetic_seed,
+                                         num_frames=settings.num_frames, fps=settings.fps,
+                                         all_windows=settings.all_windows, max_windows=settings.max_windows)
+  small = Renderer(model.config.image_size, model.config.image_size)
+  large = Renderer(fit_methods.VIDEO_SIZE, fit_methods.VIDEO_SIZE)
+  rows: dict[str, dict] = {}
+  for win in windows:
+    seq = win.sequence
+    center, scale = benchmark._unit_box(seq.vertices[0])
+    norm = ((seq.vertices.astype(np.float64) - center) * scale).astype(np.float32)
+    model.predict(benchmark.render_window(win, model.config.image_size, settings.view_seed, small, views),
+                  norm[0], seq.faces)
+    pred = model.last_prediction
+    view = fit_methods.window_camera(win.uid, norm, settings.view_seed, views)
+    frames, coverage = large.render_sequence(norm, seq.faces, view, width=fit_methods.VIDEO_SIZE,
+                                             height=fit_methods.VIDEO_SIZE)
+    known = FitCamera(view.view_4x4, view.fov_deg, fit_methods.VIDEO_SIZE, fit_methods.VIDEO_SIZE)
+    rows[win.uid] = {}
+    for label, camera in (("known camera", known), ("estimated camera", None)):
+      fitted = stage.fit_animation(norm[0], seq.faces, np.asarray(frames), np.asarray(coverage) > 0.5,
+                                   pred.rotations, pred.translations, pred.weights, camera=camera, views=views,
+                                   keep_candidates=True)
+      l2 = {name: float(np.linalg.norm(fitted.candidate_vertices(name) - norm, axis=-1).mean())
+            for name in stage.CHOICES}
+      cost = {name: fitted.costs[name]["total"] for name in stage.CHOICES}
+      rows[win.uid][label] = {"vertex_l2": l2, "image_terms": cost, "choice": fitted.choice,
+                              "nearest": min(l2, key=l2.get)}
+      print(f"{win.uid} ({label}): kept {fitted.choice} {l2[fitted.choice]:.4f}, nearest "
+            f"{rows[win.uid][label]['nearest']} {min(l2.values()):.4f}; "
+            + " ".join(f"{name} {value:.4f}" for name, value in l2.items()), flush=True)
+  summary = {}
+  for label in ("known camera", "estimated camera"):
+    for group, keep in (("synthetic", lambda uid: uid.startswith("synthetic")),
+                        ("real", lambda uid: not uid.startswith("synthetic"))):
+      picked = [r[label] for uid, r in rows.items() if keep(uid)]
+      if not picked:
+        continue
+      summary[f"{label}, {group}"] = {
+          "chosen": float(np.mean([r["vertex_l2"][r["choice"]] for r in picked])),
+          "nearest": float(np.mean([min(r["vertex_l2"].values()) for r in picked])),
+          **{f"always {name}": float(np.mean([r["vertex_l2"][name] for r in picked])) for name in stage.CHOICES},
+          "chose the nearest": int(sum(r["choice"] == r["nearest"] for r in picked)), "windows": len(picked)}
+      print(f"{label}, {group}: " + ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}"
+                                             for k, v in summary[f"{label}, {group}"].items()))
+  atomic.write_text(args.out + ".json", json.dumps(
+      {"command": "python experiments/fit_choice.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+       "windows": rows, "summary": summary}, indent=1))
+  return 0
+
+
+if __name__ == "__main__":
+  raise SystemExit(main())
