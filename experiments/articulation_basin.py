@@ -1,0 +1,125 @@
+"""Is the articulation held back by its objective or by its starts? The articulation started at the bound.
+
+  python experiments/articulation_basin.py [--synthetic 12] [--out experiments/results/articulation_basin]
+      [--only UID,UID] [--set smooth_weight=0 ...]   (`--set`: an `ArticulationSettings` field, for every start)
+
+Windows, videos and cameras are the benchmark's (`python -m blarm_jax.eval run --fit`: the four real assets and
+the synthetic test objects, the first window of each clip, the fit's video at 256 px with the render's masks),
+with the true camera. On the welded mesh in its unit box, with the network's weights: the global tracking
+(`fit.rigid`), then the articulation (`fit.articulate`, default settings) from three starts: the articulation
+oracle (each component's rigid motion per frame fitted to the true vertices by least squares: the bound of the
+articulation with the network's weights), the turns about the joints (`fit.pose_search`, the stage's first start)
+and every component on the tracked pose. Printed and saved per window and start: the mean vertex L2 in the unit
+box before and after, and the objective's terms after: the image terms (what the stage's choice reads) and the
+whole objective but its closeness to the start (which each start measures from itself). An articulation that
+stays near the oracle from the oracle, at a lower objective than it reaches from its own starts, has the right
+minimum and the wrong starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+
+import numpy as np
+
+from blarm_jax.eval import benchmark, fit_methods
+from blarm_jax.fit import articulate, observe, pose_search, rigid, weld
+from blarm_jax.fit.camera import FitCamera
+from blarm_jax.geometry import blend_world, refit_bone_transforms
+from blarm_jax.io import atomic
+from blarm_jax.render.renderer import Renderer
+
+ASSETS = ("Fox.glb", "CesiumMan.glb", "RiggedFigure.glb", "greenman.glb")
+IMAGE_TERMS = ("track", "colour", "inside", "coverage")
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser()
+  p.add_argument("--gltf-dir", default="../shared/data/gltf")
+  p.add_argument("--synthetic", type=int, default=12)
+  p.add_argument("--out", default="experiments/results/articulation_basin")
+  p.add_argument("--only", default=None, help="comma-separated window uids")
+  p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+  args = p.parse_args(argv)
+  art_settings = dataclasses.replace(articulate.ArticulationSettings(),
+                                     **{k: float(v) for k, v in (item.split("=", 1) for item in args.set)})
+  settings = benchmark.RunSettings(inputs=tuple(f"{args.gltf_dir}/{name}" for name in ASSETS),
+                                   synthetic=args.synthetic, fit=True)
+  model = benchmark._load_methods(settings, [])["model"]
+  views = benchmark._model_views(settings, model)
+  windows, _ = benchmark.collect_windows(settings.inputs, settings.synthetic, settings.synthetic_seed,
+                                         num_frames=settings.num_frames, fps=settings.fps,
+                                         all_windows=settings.all_windows, max_windows=settings.max_windows)
+  small = Renderer(model.config.image_size, model.config.image_size)
+  large = Renderer(fit_methods.VIDEO_SIZE, fit_methods.VIDEO_SIZE)
+  rows: dict[str, dict] = {}
+  for win in windows:
+    if args.only and win.uid not in args.only.split(","):
+      continue
+    seq = win.sequence
+    center, scale = benchmark._unit_box(seq.vertices[0])
+    norm = ((seq.vertices.astype(np.float64) - center) * scale).astype(np.float32)
+    model.predict(benchmark.render_window(win, model.config.image_size, settings.view_seed, small, views),
+                  norm[0], seq.faces)
+    view = fit_methods.window_camera(win.uid, norm, settings.view_seed, views)
+    frames, coverage = large.render_sequence(norm, seq.faces, view, width=fit_methods.VIDEO_SIZE,
+                                             height=fit_methods.VIDEO_SIZE)
+    camera = FitCamera(view.view_4x4, view.fov_deg, fit_methods.VIDEO_SIZE, fit_methods.VIDEO_SIZE)
+    welded = weld.weld(norm[0].astype(np.float64), seq.faces)
+    rest = welded.verts.astype(np.float64)
+    truth = np.stack([welded.average(frame.astype(np.float64)) for frame in norm])
+    weights = welded.average(np.asarray(model.last_prediction.weights, np.float64))
+    weights /= weights.sum(axis=1, keepdims=True)
+    obs = observe.observe(np.asarray(frames), np.asarray(coverage) > 0.5)
+    track = rigid.track_rigid(rest, welded.faces, camera, obs)
+    num_k = weights.shape[1]
+    rigid_rot = np.repeat(track.rotations[:, None], num_k, axis=1)
+    rigid_trans = np.repeat(track.translations[:, None], num_k, axis=1)
+    turned_rot, turned_trans, _ = pose_search.search_turns(rest, welded.faces, weights, camera, obs.masks,
+                                                           track.rotations, track.translations,
+                                                           pose_search.SearchSettings())
+    oracle_rot, oracle_trans = refit_bone_transforms(rest, weights, truth)
+    prepared = articulate.prepare(rest.astype(np.float32), welded.faces, camera, obs, track, art_settings)
+
+    def l2(verts_TxVx3):
+      return float(np.linalg.norm(np.asarray(verts_TxVx3, np.float64) - truth, axis=-1).mean())
+    row = {}
+    for name, (srot, strans) in (("from the oracle", (oracle_rot, oracle_trans)),
+                                 ("from the turns", (turned_rot, turned_trans)),
+                                 ("from the tracked pose", (rigid_rot, rigid_trans))):
+      fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, srot, strans,
+                                  weights.astype(np.float32), art_settings, prepared=prepared)
+      final = fit.losses["final"]
+      row[name] = {"start_l2": l2(blend_world(srot, strans, weights, rest)), "final_l2": l2(fit.vertices),
+                   "image_terms": float(sum(final[k] for k in IMAGE_TERMS)),
+                   "objective": float(sum(final.values())),
+                   "objective_but_prior": float(sum(v for k, v in final.items() if k != "prior")), "terms": final}
+    rows[win.uid] = row
+    print(f"{win.uid}: " + "; ".join(
+        f"{name} {r['start_l2']:.4f} -> {r['final_l2']:.4f} (image {r['image_terms']:.0f}, "
+        f"all but the prior {r['objective_but_prior']:.0f})"
+        for name, r in row.items()), flush=True)
+  summary = {}
+  for group, keep in (("synthetic", lambda uid: uid.startswith("synthetic")),
+                      ("real", lambda uid: not uid.startswith("synthetic"))):
+    picked = [r for uid, r in rows.items() if keep(uid)]
+    if not picked:
+      continue
+    summary[group] = {name: {"start_l2": float(np.mean([r[name]["start_l2"] for r in picked])),
+                             "final_l2": float(np.mean([r[name]["final_l2"] for r in picked]))} for name in picked[0]}
+    for key in ("image_terms", "objective_but_prior"):
+      summary[group][f"lowest {key} from the oracle"] = int(sum(
+          r["from the oracle"][key] < min(r["from the turns"][key], r["from the tracked pose"][key]) for r in picked))
+    summary[group]["windows"] = len(picked)
+    print(f"{group}: " + json.dumps(summary[group]))
+  atomic.write_text(args.out + ".json", json.dumps(
+      {"command": "python experiments/articulation_basin.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+       "windows": rows, "summary": summary}, indent=1))
+  return 0
+
+
+if __name__ == "__main__":
+  raise SystemExit(main())
