@@ -63,6 +63,12 @@ class ArticulationSettings:
   logit_weight: float = 0.1
   edge_weight: float = 1e5  # per unit-box unit^2 of edge length change, per edge and frame
   max_tracks: int = 2048
+  # The weights of `scheduled_terms` in each round of `contour_every` steps are their settings times this (rounds
+  # past its end: the last factor; empty: 1). Strong first, to reach the basin without overfitting, then weaker:
+  # started at the truth, the full smoothness and edge terms pull a fast object or a skinned character away from
+  # it (docs/FITTING.md).
+  regularizer_schedule: tuple = (1.0, 0.3, 0.1)
+  scheduled_terms: tuple = ("smooth_weight", "edge_weight")
 
 
 @dataclasses.dataclass
@@ -285,8 +291,12 @@ def articulate(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, 
   first = None
   for r in range(rounds):
     steps = settings.steps // rounds + (1 if r < settings.steps % rounds else 0)
+    round_hyper = hyper
+    if settings.regularizer_schedule:
+      factor = settings.regularizer_schedule[min(r, len(settings.regularizer_schedule) - 1)]
+      round_hyper = {**hyper, **{k: hyper[k] * factor for k in settings.scheduled_terms}}
     params, state, rot, trans, weights, verts_t, start_terms, final, values = _optimize(
-        params, state, *args, with_contours(data, verts_now, settings), hyper, steps=steps)
+        params, state, *args, with_contours(data, verts_now, settings), round_hyper, steps=steps)
     first = start_terms if first is None else first
     verts_now = np.asarray(verts_t)
   losses = {"start": {k: float(v) for k, v in first.items()}, "final": {k: float(v) for k, v in final.items()}}
