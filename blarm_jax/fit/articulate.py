@@ -64,10 +64,10 @@ class ArticulationSettings:
   edge_weight: float = 1e5  # per unit-box unit^2 of edge length change, per edge and frame
   max_tracks: int = 2048
   # The weights of `scheduled_terms` in each round of `contour_every` steps are their settings times this (rounds
-  # past its end: the last factor; empty: 1). Strong first, to reach the basin without overfitting, then weaker:
-  # started at the truth, the full smoothness and edge terms pull a fast object or a skinned character away from
-  # it (docs/FITTING.md).
-  regularizer_schedule: tuple = (1.0, 0.3, 0.1)
+  # past its end: the last factor; empty: 1): strong first, then weaker (started at the truth, the full smoothness
+  # and edge terms pull a fast object or a skinned character away from it). Off: (1, 0.3, 0.1) moved the
+  # benchmark both ways and failed the 5% rule on two more windows (docs/FITTING.md).
+  regularizer_schedule: tuple = ()
   scheduled_terms: tuple = ("smooth_weight", "edge_weight")
 
 
