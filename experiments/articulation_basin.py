@@ -21,18 +21,18 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 
 import numpy as np
 
-from blarm_jax.eval import benchmark, fit_methods
 from blarm_jax.fit import articulate, observe, pose_search, rigid, weld
-from blarm_jax.fit.camera import FitCamera
 from blarm_jax.geometry import blend_world, refit_bone_transforms
 from blarm_jax.io import atomic
-from blarm_jax.render.renderer import Renderer
 
-ASSETS = ("Fox.glb", "CesiumMan.glb", "RiggedFigure.glb", "greenman.glb")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from fit_windows import fit_windows  # noqa: E402  (the benchmark's windows)
+
 IMAGE_TERMS = ("track", "colour", "inside", "coverage")
 
 
@@ -46,34 +46,15 @@ def main(argv=None) -> int:
   args = p.parse_args(argv)
   art_settings = dataclasses.replace(articulate.ArticulationSettings(),
                                      **{k: float(v) for k, v in (item.split("=", 1) for item in args.set)})
-  settings = benchmark.RunSettings(inputs=tuple(f"{args.gltf_dir}/{name}" for name in ASSETS),
-                                   synthetic=args.synthetic, fit=True)
-  model = benchmark._load_methods(settings, [])["model"]
-  views = benchmark._model_views(settings, model)
-  windows, _ = benchmark.collect_windows(settings.inputs, settings.synthetic, settings.synthetic_seed,
-                                         num_frames=settings.num_frames, fps=settings.fps,
-                                         all_windows=settings.all_windows, max_windows=settings.max_windows)
-  small = Renderer(model.config.image_size, model.config.image_size)
-  large = Renderer(fit_methods.VIDEO_SIZE, fit_methods.VIDEO_SIZE)
   rows: dict[str, dict] = {}
-  for win in windows:
-    if args.only and win.uid not in args.only.split(","):
-      continue
-    seq = win.sequence
-    center, scale = benchmark._unit_box(seq.vertices[0])
-    norm = ((seq.vertices.astype(np.float64) - center) * scale).astype(np.float32)
-    model.predict(benchmark.render_window(win, model.config.image_size, settings.view_seed, small, views),
-                  norm[0], seq.faces)
-    view = fit_methods.window_camera(win.uid, norm, settings.view_seed, views)
-    frames, coverage = large.render_sequence(norm, seq.faces, view, width=fit_methods.VIDEO_SIZE,
-                                             height=fit_methods.VIDEO_SIZE)
-    camera = FitCamera(view.view_4x4, view.fov_deg, fit_methods.VIDEO_SIZE, fit_methods.VIDEO_SIZE)
-    welded = weld.weld(norm[0].astype(np.float64), seq.faces)
+  for win in fit_windows(args.gltf_dir, args.synthetic, args.only):
+    norm, camera = win.norm, win.camera
+    welded = weld.weld(norm[0].astype(np.float64), win.faces)
     rest = welded.verts.astype(np.float64)
     truth = np.stack([welded.average(frame.astype(np.float64)) for frame in norm])
-    weights = welded.average(np.asarray(model.last_prediction.weights, np.float64))
+    weights = welded.average(np.asarray(win.prediction.weights, np.float64))
     weights /= weights.sum(axis=1, keepdims=True)
-    obs = observe.observe(np.asarray(frames), np.asarray(coverage) > 0.5)
+    obs = observe.observe(win.frames, win.masks)
     track = rigid.track_rigid(rest, welded.faces, camera, obs)
     num_k = weights.shape[1]
     rigid_rot = np.repeat(track.rotations[:, None], num_k, axis=1)

@@ -17,17 +17,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 import numpy as np
 
-from blarm_jax.eval import benchmark, fit_methods
 from blarm_jax.fit import stage
-from blarm_jax.fit.camera import FitCamera
 from blarm_jax.io import atomic
-from blarm_jax.render.renderer import Renderer
 
-ASSETS = ("Fox.glb", "CesiumMan.glb", "RiggedFigure.glb", "greenman.glb")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from fit_windows import fit_windows  # noqa: E402  (the benchmark's windows)
 
 
 def main(argv=None) -> int:
@@ -35,34 +34,17 @@ def main(argv=None) -> int:
   p.add_argument("--gltf-dir", default="../shared/data/gltf")
   p.add_argument("--synthetic", type=int, default=12)
   p.add_argument("--out", default="experiments/results/fit_choice")
+  p.add_argument("--only", default=None, help="comma-separated window uids")
   args = p.parse_args(argv)
-  settings = benchmark.RunSettings(inputs=tuple(f"{args.gltf_dir}/{name}" for name in ASSETS),
-                                   synthetic=args.synthetic, fit=True)
-  model = benchmark._load_methods(settings, [])["model"]
-  views = benchmark._model_views(settings, model)
-  windows, _ = benchmark.collect_windows(settings.inputs, settings.synthetic, settings.synthetic_seed,
-                                         num_frames=settings.num_frames, fps=settings.fps,
-                                         all_windows=settings.all_windows, max_windows=settings.max_windows)
-  small = Renderer(model.config.image_size, model.config.image_size)
-  large = Renderer(fit_methods.VIDEO_SIZE, fit_methods.VIDEO_SIZE)
   rows: dict[str, dict] = {}
-  for win in windows:
-    seq = win.sequence
-    center, scale = benchmark._unit_box(seq.vertices[0])
-    norm = ((seq.vertices.astype(np.float64) - center) * scale).astype(np.float32)
-    model.predict(benchmark.render_window(win, model.config.image_size, settings.view_seed, small, views),
-                  norm[0], seq.faces)
-    pred = model.last_prediction
-    view = fit_methods.window_camera(win.uid, norm, settings.view_seed, views)
-    frames, coverage = large.render_sequence(norm, seq.faces, view, width=fit_methods.VIDEO_SIZE,
-                                             height=fit_methods.VIDEO_SIZE)
-    known = FitCamera(view.view_4x4, view.fov_deg, fit_methods.VIDEO_SIZE, fit_methods.VIDEO_SIZE)
+  for win in fit_windows(args.gltf_dir, args.synthetic, args.only):
     rows[win.uid] = {}
-    for label, camera in (("known camera", known), ("estimated camera", None)):
-      fitted = stage.fit_animation(norm[0], seq.faces, np.asarray(frames), np.asarray(coverage) > 0.5,
-                                   pred.rotations, pred.translations, pred.weights, camera=camera, views=views,
+    for label, camera in (("known camera", win.camera), ("estimated camera", None)):
+      pred = win.prediction
+      fitted = stage.fit_animation(win.norm[0], win.faces, win.frames, win.masks, pred.rotations,
+                                   pred.translations, pred.weights, camera=camera, views=win.views,
                                    keep_candidates=True)
-      l2 = {name: float(np.linalg.norm(fitted.candidate_vertices(name) - norm, axis=-1).mean())
+      l2 = {name: float(np.linalg.norm(fitted.candidate_vertices(name) - win.norm, axis=-1).mean())
             for name in stage.CHOICES}
       cost = {name: fitted.costs[name]["total"] for name in stage.CHOICES}
       rows[win.uid][label] = {"vertex_l2": l2, "image_terms": cost, "choice": fitted.choice,
