@@ -1,7 +1,7 @@
 """Is the articulation held back by its objective or by its starts? The articulation started at the bound.
 
   python experiments/articulation_basin.py [--synthetic 12] [--out experiments/results/articulation_basin]
-      [--only UID,UID] [--set smooth_weight=0 ...]   (`--set`: an `ArticulationSettings` field, for every start)
+      [--only UID,UID] [--set smooth_weight=0 ...]   (`--set`: a number field of `ArticulationSettings`, for every start)
 
 Windows, videos and cameras are the benchmark's (`python -m blarm_jax.eval run --fit`: the four real assets and
 the synthetic test objects, the first window of each clip, the fit's video at 256 px with the render's masks),
@@ -44,8 +44,10 @@ def main(argv=None) -> int:
   p.add_argument("--only", default=None, help="comma-separated window uids")
   p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
   args = p.parse_args(argv)
-  art_settings = dataclasses.replace(articulate.ArticulationSettings(),
-                                     **{k: float(v) for k, v in (item.split("=", 1) for item in args.set)})
+  defaults = articulate.ArticulationSettings()
+  # Each value read as its field's type (int steps, float weights).
+  art_settings = dataclasses.replace(defaults, **{k: type(getattr(defaults, k))(v) for k, v in
+                                                  (item.split("=", 1) for item in args.set)})
   rows: dict[str, dict] = {}
   for win in fit_windows(args.gltf_dir, args.synthetic, args.only):
     norm, camera = win.norm, win.camera

@@ -90,7 +90,7 @@ def test_a_pose_lost_in_depth_is_placed_and_turned_back(turning):
   off = view_rot.T @ np.array([0.05, 0.0, -0.3])
   centre = rest.mean(axis=0) @ rots[3].T + shifts[3]
   turn = view_rot.T @ Rotation.from_rotvec([0.0, np.radians(6.0), 0.0]).as_matrix() @ view_rot
-  rot, trans = rigid.placed(rots[3], shifts[3] + off, rest, seq.faces, camera, masks[3])
+  _, trans = rigid.placed(rots[3], shifts[3] + off, rest, seq.faces, camera, masks[3])
   assert np.linalg.norm(trans - shifts[3]) < 0.01, trans - shifts[3]
   start = rigid.placed(turn @ rots[3], turn @ (shifts[3] + off - centre) + centre, rest, seq.faces, camera,
                        masks[3])
