@@ -1,7 +1,9 @@
 """Is the articulation held back by its objective or by its starts? The articulation started at the bound.
 
   python experiments/articulation_basin.py [--synthetic 12] [--out experiments/results/articulation_basin]
-      [--only UID,UID] [--set smooth_weight=0 ...]   (`--set`: a number field of `ArticulationSettings`, for every start)
+      [--only UID,UID] [--set smooth_weight=0 ...] [--search-set scales=1,0.5 ...] [--starts NAME,NAME]
+  (`--set`: a field of `ArticulationSettings`, for every start; `--search-set`: one of `pose_search.SearchSettings`,
+  a tuple as comma-separated numbers; `--starts`: some of the starts below, by name)
 
 Windows, videos and cameras are the benchmark's (`python -m blarm_jax.eval run --fit`: the four real assets and
 the synthetic test objects, the first window of each clip, the fit's video at 256 px with the render's masks),
@@ -9,7 +11,7 @@ with the true camera. On the welded mesh in its unit box, with the network's wei
 (`fit.rigid`), then the articulation (`fit.articulate`, default settings) from three starts: the articulation
 oracle (each component's rigid motion per frame fitted to the true vertices by least squares: the bound of the
 articulation with the network's weights), the turns about the joints (`fit.pose_search`, the stage's first start)
-and every component on the tracked pose. Printed and saved per window and start: the mean vertex L2 in the unit
+every component on the tracked pose, and the network's own root-relative components on the tracked pose. Printed and saved per window and start: the mean vertex L2 in the unit
 box before and after, and the objective's terms after: the image terms (what the stage's choice reads) and the
 whole objective but its closeness to the start (which each start measures from itself). An articulation that
 stays near the oracle from the oracle, at a lower objective than it reaches from its own starts, has the right
@@ -43,11 +45,11 @@ def main(argv=None) -> int:
   p.add_argument("--out", default="experiments/results/articulation_basin")
   p.add_argument("--only", default=None, help="comma-separated window uids")
   p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+  p.add_argument("--search-set", action="append", default=[], metavar="FIELD=VALUE")
+  p.add_argument("--starts", default=None, help="comma-separated start names (default: all)")
   args = p.parse_args(argv)
-  defaults = articulate.ArticulationSettings()
-  # Each value read as its field's type (int steps, float weights).
-  art_settings = dataclasses.replace(defaults, **{k: type(getattr(defaults, k))(v) for k, v in
-                                                  (item.split("=", 1) for item in args.set)})
+  art_settings = _replaced(articulate.ArticulationSettings(), args.set)
+  search_settings = _replaced(pose_search.SearchSettings(), args.search_set)
   rows: dict[str, dict] = {}
   for win in fit_windows(args.gltf_dir, args.synthetic, args.only):
     norm, camera = win.norm, win.camera
@@ -63,8 +65,13 @@ def main(argv=None) -> int:
     rigid_trans = np.repeat(track.translations[:, None], num_k, axis=1)
     turned_rot, turned_trans, _ = pose_search.search_turns(rest, welded.faces, weights, camera, obs.masks,
                                                            track.rotations, track.translations,
-                                                           pose_search.SearchSettings())
+                                                           search_settings, tracks=track)
     oracle_rot, oracle_trans = refit_bone_transforms(rest, weights, truth)
+    # The network's components (root-relative, component 0 its root) carried by the tracked pose instead.
+    rel_rot = np.asarray(win.prediction.rotations, np.float64)[:, 1:]
+    rel_trans = np.asarray(win.prediction.translations, np.float64)[:, 1:]
+    model_rot = np.einsum("tij,tkjl->tkil", track.rotations, rel_rot)
+    model_trans = np.einsum("tij,tkj->tki", track.rotations, rel_trans) + track.translations[:, None]
     prepared = articulate.prepare(rest.astype(np.float32), welded.faces, camera, obs, track, art_settings)
 
     def l2(verts_TxVx3):
@@ -72,7 +79,10 @@ def main(argv=None) -> int:
     row = {}
     for name, (srot, strans) in (("from the oracle", (oracle_rot, oracle_trans)),
                                  ("from the turns", (turned_rot, turned_trans)),
-                                 ("from the tracked pose", (rigid_rot, rigid_trans))):
+                                 ("from the tracked pose", (rigid_rot, rigid_trans)),
+                                 ("from the model on the track", (model_rot, model_trans))):
+      if args.starts and name not in args.starts.split(","):
+        continue
       fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, srot, strans,
                                   weights.astype(np.float32), art_settings, prepared=prepared)
       final = fit.losses["final"]
@@ -94,14 +104,24 @@ def main(argv=None) -> int:
     summary[group] = {name: {"start_l2": float(np.mean([r[name]["start_l2"] for r in picked])),
                              "final_l2": float(np.mean([r[name]["final_l2"] for r in picked]))} for name in picked[0]}
     for key in ("image_terms", "objective_but_prior"):
-      summary[group][f"lowest {key} from the oracle"] = int(sum(
-          r["from the oracle"][key] < min(r["from the turns"][key], r["from the tracked pose"][key]) for r in picked))
+      if "from the oracle" in picked[0]:
+        summary[group][f"lowest {key} from the oracle"] = int(sum(
+            r["from the oracle"][key] < min(v[key] for n, v in r.items() if n != "from the oracle") for r in picked))
     summary[group]["windows"] = len(picked)
     print(f"{group}: " + json.dumps(summary[group]))
   atomic.write_text(args.out + ".json", json.dumps(
       {"command": "python experiments/articulation_basin.py " + " ".join(argv if argv is not None else sys.argv[1:]),
        "windows": rows, "summary": summary}, indent=1))
   return 0
+
+
+def _replaced(defaults, items):
+  """`defaults` with FIELD=VALUE items, each value read as its field's type (an int stays an int; a tuple from
+  comma-separated numbers)."""
+  def value(field, text):
+    kind = type(getattr(defaults, field))
+    return tuple(float(x) for x in text.split(",")) if kind is tuple else kind(text)
+  return dataclasses.replace(defaults, **{k: value(k, v) for k, v in (item.split("=", 1) for item in items)})
 
 
 if __name__ == "__main__":

@@ -60,6 +60,9 @@ class ArticulationSettings:
   colour_scale: float = 0.1
   prior_weight: float = 1e3  # per unit-box unit^2 of vertex displacement from the start, per vertex and frame
   smooth_weight: float = 1e4
+  # "vertices": second differences of the blended vertices; "screw": of each component's motion, measured on its
+  # vertices (`ops.fitting.constant_velocity_cost`: zero for a steady turn, whose vertices accelerate).
+  smoothness: str = "vertices"
   logit_weight: float = 0.1
   edge_weight: float = 1e5  # per unit-box unit^2 of edge length change, per edge and frame
   max_tracks: int = 2048
@@ -188,8 +191,9 @@ def _init(params, hyper):
   return _optimizer(hyper).init(params)
 
 
-@functools.partial(jax.jit, static_argnames=("steps",))
-def _optimize(params, state, logits0_VxK, start_rot, start_trans, verts, data, hyper, steps: int):
+@functools.partial(jax.jit, static_argnames=("steps", "smoothness"))
+def _optimize(params, state, logits0_VxK, start_rot, start_trans, verts, data, hyper, steps: int,
+              smoothness: str = "vertices"):
   """`steps` Adam steps from `params` (xi: (T, K, 6) motion from the start, logits: (V, K)) and the optimizer's
   state; returns the new params and state, the motion, weights and vertices, the terms before and after, and the
   objective at every step."""
@@ -206,11 +210,15 @@ def _optimize(params, state, logits0_VxK, start_rot, start_trans, verts, data, h
 
   def loss_terms(params):
     rot, trans = transforms(params["xi"])
-    verts_t = blend(rot, trans, jax.nn.softmax(params["logits"], axis=-1), verts)
+    weights = jax.nn.softmax(params["logits"], axis=-1)
+    verts_t = blend(rot, trans, weights, verts)
     terms = data_terms(verts_t, data, hyper)
-    accel = verts_t[2:] - 2.0 * verts_t[1:-1] + verts_t[:-2]
     terms["prior"] = hyper["prior_weight"] * jnp.sum(jnp.square(verts_t - start_verts))
-    terms["smooth"] = hyper["smooth_weight"] * jnp.sum(jnp.square(accel))
+    if smoothness == "screw":
+      smooth = fitting.constant_velocity_cost(rot, trans, fitting.second_moments(weights, verts))
+    else:
+      smooth = jnp.sum(jnp.square(verts_t[2:] - 2.0 * verts_t[1:-1] + verts_t[:-2]))
+    terms["smooth"] = hyper["smooth_weight"] * smooth
     edges = data["edges"]
     lengths = jnp.linalg.norm(verts_t[:, edges[:, 0]] - verts_t[:, edges[:, 1]], axis=-1)
     rest_lengths = jnp.linalg.norm(verts[edges[:, 0]] - verts[edges[:, 1]], axis=-1)
@@ -296,7 +304,8 @@ def articulate(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, 
       factor = settings.regularizer_schedule[min(r, len(settings.regularizer_schedule) - 1)]
       round_hyper = {**hyper, **{k: hyper[k] * factor for k in settings.scheduled_terms}}
     params, state, rot, trans, weights, verts_t, start_terms, final, values = _optimize(
-        params, state, *args, with_contours(data, verts_now, settings), round_hyper, steps=steps)
+        params, state, *args, with_contours(data, verts_now, settings), round_hyper, steps=steps,
+        smoothness=settings.smoothness)
     first = start_terms if first is None else first
     verts_now = np.asarray(verts_t)
   losses = {"start": {k: float(v) for k, v in first.items()}, "final": {k: float(v) for k, v in final.items()}}

@@ -39,6 +39,11 @@ class SearchSettings:
   turn_cost: float = 0.03  # IoU per radian of a component's turn from the previous frame
   min_mass: float = 0.0  # components dominating no more than this fraction of the vertices are not turned
   grid_div: int = 2  # the grid's cells are this many pixels wide
+  # IoU per unit of the tracks' mean Geman-McClure cost (each track's in [0, 1): r^2 / (r^2 + s^2), s this many
+  # pixels per 256 of image height) charged to a candidate: 0, the silhouette alone decides.
+  track_weight: float = 0.5
+  track_scale_px: float = 2.0
+  max_tracks: int = 2048  # tracks seeded in frame 0 the score reads (padded to this, so one compilation serves all)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,9 +150,12 @@ def _grown(grid_xHxW: jax.Array) -> jax.Array:
 
 def search_turns(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarray, camera: FitCamera,
                  masks_TxHxW: np.ndarray, track_rot_Tx3x3: np.ndarray, track_trans_Tx3: np.ndarray,
-                 settings: SearchSettings = SearchSettings(), seed: int = 0
+                 settings: SearchSettings = SearchSettings(), seed: int = 0, tracks=None
                  ) -> tuple[np.ndarray, np.ndarray, JointTree]:
-  """World transforms (T, K, 3, 3), (T, K, 3) of every component (module docstring), and the tree."""
+  """World transforms (T, K, 3, 3), (T, K, 3) of every component (module docstring), and the tree.
+
+  `tracks`: the global tracking's `rigid.RigidTrack`, whose tracks seeded in frame 0 then also score each
+  candidate (`SearchSettings.track_weight`)."""
   rest = np.asarray(rest_Vx3, np.float64)
   weights = np.asarray(weights_VxK, np.float64)
   tree = joint_tree(rest, faces_Fx3, weights, settings.min_mass)
@@ -161,10 +169,26 @@ def search_turns(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.nd
   cells[:, :height, :width] = masks_TxHxW
   # A cell is the mask's where any of its pixels is, as it is the drawing's where any sample lands.
   grids = cells.reshape(num_t, gh, div, gw, div).max(axis=(2, 4)).astype(np.float32)
-  rot_t, trans_t = _search(jnp.asarray(samples, jnp.float32), jnp.asarray(sample_w, jnp.float32),
+  # The tracks seeded in frame 0 (surface points followed by the flow), padded to `max_tracks` dead ones.
+  limit = settings.max_tracks if settings.track_weight > 0 and tracks is not None else 1
+  track_pts, track_w = np.zeros((limit, 3)), np.zeros((limit, weights.shape[1]))
+  track_px, track_alive = np.zeros((num_t, limit, 2), np.float32), np.zeros((num_t, limit), np.float32)
+  if settings.track_weight > 0 and tracks is not None:
+    keep = np.nonzero(tracks.track_born == 0)[0][:limit]
+    tri = np.asarray(faces_Fx3)[tracks.tracks.face[keep]]
+    bary = np.asarray(tracks.tracks.bary[keep], np.float64)
+    n = len(keep)
+    track_pts[:n] = np.einsum("nj,njc->nc", bary, rest[tri])
+    track_w[:n] = np.einsum("nj,njk->nk", bary, weights[tri])
+    track_px[:, :n] = tracks.track_pixels[:, keep]
+    track_alive[:, :n] = tracks.track_alive[:, keep]
+  scale_px = settings.track_scale_px * height / 256.0
+  rot_t, trans_t = _search(jnp.asarray(np.concatenate([samples, track_pts]), jnp.float32),
+                           jnp.asarray(np.concatenate([sample_w, track_w]), jnp.float32),
                            jnp.asarray(camera.view_4x4, jnp.float32), jnp.asarray(camera.intrinsics, jnp.float32),
                            jnp.asarray(grids), jnp.asarray(track_rot_Tx3x3, jnp.float32),
-                           jnp.asarray(track_trans_Tx3, jnp.float32), tree, settings)
+                           jnp.asarray(track_trans_Tx3, jnp.float32), jnp.asarray(track_px),
+                           jnp.asarray(track_alive), jnp.float32(scale_px), tree, settings)
   rot_t, trans_t = np.asarray(rot_t, np.float64), np.asarray(trans_t, np.float64)
   world_rot = np.einsum("tij,tkjl->tkil", np.asarray(track_rot_Tx3x3, np.float64), rot_t)
   world_trans = (np.einsum("tij,tkj->tki", np.asarray(track_rot_Tx3x3, np.float64), trans_t)
@@ -172,8 +196,8 @@ def search_turns(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.nd
   return world_rot, world_trans, tree
 
 
-def _search(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, tree: JointTree,
-            settings: SearchSettings):
+def _search(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, track_px, track_alive, scale_px,
+            tree: JointTree, settings: SearchSettings):
   # Every component is visited in every sweep (in the tree's order, so a parent before its children); the ones
   # the search does not turn are skipped.
   turned = np.isin(np.asarray(tree.order), tree.movable)
@@ -183,7 +207,8 @@ def _search(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, 
   arrays = (jnp.asarray(tree.parents, jnp.int32), jnp.asarray(tree.order, jnp.int32),
             jnp.asarray(tree.pivots, jnp.float32), jnp.asarray(subtrees(tree.parents), jnp.float32),
             jnp.asarray(schedule_k), jnp.asarray(schedule_on), jnp.asarray(schedule_s))
-  return _compiled(settings)(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, *arrays)
+  return _compiled(settings)(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, track_px,
+                             track_alive, scale_px, *arrays)
 
 
 @functools.cache
@@ -192,20 +217,24 @@ def _compiled(settings: SearchSettings):
   signed = np.concatenate([angles, -angles])  # (2A,)
   div = settings.grid_div
 
-  def run(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, parents, order, pivots, subtree,
-          schedule_k, schedule_on, schedule_s):
+  def run(points_in, points_w, view, intrinsics, grids, track_rot, track_trans, track_px, track_alive, scale_px,
+          parents, order, pivots, subtree, schedule_k, schedule_on, schedule_s):
     gh, gw = grids.shape[1:]
+    num_s = points_in.shape[0] - track_px.shape[1]  # the surface samples, then the tracks
 
     def fk(local):
       return forward(local, parents, order, pivots)
 
-    def iou(points, g_rot, g_trans, grid):
+    def score(points, g_rot, g_trans, grid, px_track, alive):
       # The tracked pose and the camera as one transform, unrolled (`proj.apply_rigid`).
       to_eye = view[:3, :3] @ g_rot
       eye = proj.apply_rigid(to_eye, view[:3, :3] @ g_trans + view[:3, 3], points, unrolled=True)
       depth = jnp.maximum(-eye[:, 2], 1e-4)
-      px = intrinsics[2] + intrinsics[0] * eye[:, 0] / depth
-      py = intrinsics[3] - intrinsics[1] * eye[:, 1] / depth
+      px_all = intrinsics[2] + intrinsics[0] * eye[:, 0] / depth
+      py_all = intrinsics[3] - intrinsics[1] * eye[:, 1] / depth
+      r_sq = jnp.square(px_all[num_s:] - px_track[:, 0]) + jnp.square(py_all[num_s:] - px_track[:, 1])
+      track_cost = jnp.sum(alive * r_sq / (r_sq + scale_px * scale_px)) / jnp.maximum(jnp.sum(alive), 1.0)
+      px, py = px_all[:num_s], py_all[:num_s]
       ix = jnp.clip(jnp.floor(px / div), -1, gw).astype(jnp.int32)
       iy = jnp.clip(jnp.floor(py / div), -1, gh).astype(jnp.int32)
       inside = (ix >= 0) & (ix < gw) & (iy >= 0) & (iy < gh)
@@ -214,14 +243,14 @@ def _compiled(settings: SearchSettings):
       outside = jnp.sum(~inside)  # samples off the grid count as drawn outside the mask
       occ = _grown(occ)
       inter = jnp.sum(occ * grid)
-      return inter / (jnp.sum(jnp.maximum(occ, grid)) + outside)
+      return inter / (jnp.sum(jnp.maximum(occ, grid)) + outside) - settings.track_weight * track_cost
 
-    scores = jax.vmap(iou, in_axes=(0, None, None, None))
+    scores = jax.vmap(score, in_axes=(0, None, None, None, None, None))
     grids = _grown(grids)
 
     def frame(carry, inputs):
       prev = carry
-      g_rot, g_trans, grid = inputs
+      g_rot, g_trans, grid, px_track, alive = inputs
 
       def turn_one(i, local):
         k, scale = schedule_k[i], schedule_s[i]
@@ -235,16 +264,16 @@ def _compiled(settings: SearchSettings):
         # sample blended from them moves to p + (A - I)(p_sub - m q): p its position, p_sub and m the part of its
         # blend and of its weight on the subtree. Two blends per step instead of one per candidate.
         mats = jnp.concatenate([rot.reshape(-1, 9), trans], axis=1)  # (K, 12)
-        sub_w = sample_w * subtree[k][None]
-        blended = jnp.stack([sample_w, sub_w]) @ mats  # (2, N, 12)
+        sub_w = points_w * subtree[k][None]
+        blended = jnp.stack([points_w, sub_w]) @ mats  # (2, N, 12)
         per_sample = blended[..., :9].reshape(2, -1, 3, 3)
-        moved = jnp.sum(per_sample * samples[None, :, None, :], axis=-1) + blended[..., 9:]
+        moved = jnp.sum(per_sample * points_in[None, :, None, :], axis=-1) + blended[..., 9:]
         joint = rot_p @ pivots[k] + trans_p
         about = moved[1] - jnp.sum(sub_w, axis=1)[:, None] * joint[None]
         delta = jnp.einsum("ij,cjk,lk->cil", rot_p, turns, rot_p) - jnp.eye(3, dtype=rot.dtype)[None]
         shifts = proj.apply_rigid(delta, jnp.zeros(delta.shape[:1] + (3,)), about, unrolled=True)  # (C-1, N, 3)
         points = moved[0][None] + jnp.concatenate([jnp.zeros((1,) + about.shape, about.dtype), shifts])
-        gain = scores(points, g_rot, g_trans, grid)
+        gain = scores(points, g_rot, g_trans, grid, px_track, alive)
         cos = (jnp.einsum("cij,ij->c", cands, prev[k]) - 1.0) / 2.0
         turn = jnp.arccos(jnp.clip(cos, -1.0, 1.0))
         objective = gain - settings.turn_cost * turn - settings.margin * (jnp.arange(cands.shape[0]) > 0)
@@ -258,7 +287,8 @@ def _compiled(settings: SearchSettings):
       return local, (rot, trans)
 
     eye3 = jnp.broadcast_to(jnp.eye(3, dtype=jnp.float32), (len(parents), 3, 3))
-    _, (rot, trans) = jax.lax.scan(frame, eye3, (track_rot[1:], track_trans[1:], grids[1:]))
+    _, (rot, trans) = jax.lax.scan(frame, eye3, (track_rot[1:], track_trans[1:], grids[1:], track_px[1:],
+                                                 track_alive[1:]))
     rest_rot, rest_trans = fk(eye3)
     return (jnp.concatenate([rest_rot[None], rot]), jnp.concatenate([rest_trans[None], trans]))
 

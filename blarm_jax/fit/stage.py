@@ -166,7 +166,7 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   if settings.search is not None:
     turned_rot, turned_trans, _ = pose_search.search_turns(rest, welded.faces, net_weights, cam_box, obs.masks,
                                                            track.rotations, track.translations, settings.search,
-                                                           seed=settings.seed)
+                                                           seed=settings.seed, tracks=track)
     lap("search")
   prepared = articulate.prepare(rest.astype(np.float32), welded.faces, cam_box, obs, track, settings.articulation,
                                 seed=settings.seed)

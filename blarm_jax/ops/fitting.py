@@ -14,6 +14,8 @@ residual vector, so that Gauss-Newton (rigid stage) and gradient descent (articu
   outline point of the mesh (the other side of the silhouette chamfer).
 - `nearest_segment_distance`: the same to the nearest of a set of projected segments (the articulation's
   coverage: the mesh's occluding contour edges, whose projections make the outline of its silhouette).
+- `constant_velocity_cost`: how far each component's motion departs from a constant screw motion, measured on the
+  vertices it moves (the articulation's temporal smoothness).
 """
 
 from __future__ import annotations
@@ -117,3 +119,26 @@ def robust_weights(residuals_x2: jax.Array, scale: float) -> jax.Array:
   """IRLS weights of the Geman-McClure penalty for residual pairs/scalars: `(s^2 / (r^2 + s^2))^2`."""
   sq = jnp.square(residuals_x2)
   return jnp.square(scale * scale / (sq + scale * scale))
+
+
+def second_moments(weights_VxK: jax.Array, verts_Vx3: jax.Array) -> jax.Array:
+  """(K, 4, 4): sum over vertices of w_vk [x_v; 1][x_v; 1]^T, so that sum_v w_vk |A x_v + a|^2 = tr(M S_k M^T)
+  for M = [A | a]."""
+  homo = jnp.concatenate([verts_Vx3, jnp.ones_like(verts_Vx3[:, :1])], axis=1)
+  return jnp.einsum("vk,vi,vj->kij", weights_VxK, homo, homo)
+
+
+def constant_velocity_cost(rot_TxKx3x3: jax.Array, trans_TxKx3: jax.Array, moments_Kx4x4: jax.Array) -> jax.Array:
+  """sum over t, k, v of w_vk |G_{t+1,k} x_v - P_{t+1,k} x_v|^2, where P_{t+1} = G_t G_{t-1}^-1 G_t continues the
+  motion from t-1 to t for one more frame (`moments`: `second_moments` of the weights and rest vertices).
+
+  Zero for every motion of constant velocity (a rigid object turning steadily about a fixed axis, a screw), where
+  the vertices' second differences are not (each vertex accelerates towards the axis); for small motions it is
+  the weighted sum of each component's own second differences of its vertices."""
+  r0, r1, r2 = rot_TxKx3x3[:-2], rot_TxKx3x3[1:-1], rot_TxKx3x3[2:]
+  t0, t1, t2 = trans_TxKx3[:-2], trans_TxKx3[1:-1], trans_TxKx3[2:]
+  step = r1 @ jnp.swapaxes(r0, -1, -2)  # G_t G_{t-1}^-1 = (step, t1 - step t0)
+  pred_rot = step @ r1
+  pred_trans = jnp.einsum("tkij,tkj->tki", step, t1 - t0) + t1
+  residual = jnp.concatenate([r2 - pred_rot, (t2 - pred_trans)[..., None]], axis=-1)  # (T-2, K, 3, 4)
+  return jnp.einsum("tkij,kjl,tkil->", residual, moments_Kx4x4, residual)

@@ -166,3 +166,45 @@ def test_nearest_segment_distance_is_the_minimum_over_all_segments_with_its_grad
         np.testing.assert_allclose(grad[i, j], (exact(hi) - exact(lo)) / (2 * eps), atol=1e-3)
   assert float(fitting.nearest_segment_distance(jnp.asarray(queries), jnp.asarray(start), jnp.asarray(end),
                                                 jnp.zeros(25, bool)).max()) == 0.0
+
+
+def test_constant_velocity_cost_is_zero_for_a_screw_and_matches_the_vertex_sum():
+  with jax.enable_x64(True):
+    rng = np.random.default_rng(5)
+    verts = rng.uniform(-0.5, 0.5, (40, 3))
+    weights = rng.dirichlet(np.ones(3), 40)
+    moments = fitting.second_moments(jnp.asarray(weights), jnp.asarray(verts))
+    # A steady screw per component (its own axis, 20 degrees and a shift a frame) after its own start G_0.
+    axes = Rotation.random(3, random_state=1).as_rotvec()
+    screw = [(Rotation.from_rotvec(np.deg2rad(20.0) * a / np.linalg.norm(a)).as_matrix(), rng.normal(0, 0.1, 3))
+             for a in axes]
+    start = [(Rotation.random(random_state=k + 2).as_matrix(), rng.normal(0, 0.2, 3)) for k in range(3)]
+    rot, trans = np.zeros((6, 3, 3, 3)), np.zeros((6, 3, 3))
+    for k, ((sr, st), (r0, t0)) in enumerate(zip(screw, start)):
+      r, t = r0, t0
+      for f in range(6):
+        rot[f, k], trans[f, k] = r, t
+        r, t = sr @ r, sr @ t + st
+    assert float(fitting.constant_velocity_cost(jnp.asarray(rot), jnp.asarray(trans), moments)) < 1e-20
+    # The vertices of a steady turn accelerate (towards the axis): the vertex-space smoothness is not zero.
+    moved = np.einsum("tkij,vj->tkvi", rot, verts) + trans[:, :, None]
+    assert np.abs(moved[2:] - 2 * moved[1:-1] + moved[:-2]).max() > 0.01
+    # Any motion: the sum over vertices, each moved by G_{t+1} and by G_t G_{t-1}^-1 G_t as 4 x 4 matrices.
+    rot = Rotation.random(6 * 3, random_state=3).as_matrix().reshape(6, 3, 3, 3)
+    trans = rng.normal(0, 0.3, (6, 3, 3))
+    mats = np.tile(np.eye(4), (6, 3, 1, 1))
+    mats[..., :3, :3], mats[..., :3, 3] = rot, trans
+    homo = np.concatenate([verts, np.ones((40, 1))], axis=1)
+    expected = 0.0
+    for f in range(1, 5):
+      for k in range(3):
+        predicted = mats[f, k] @ np.linalg.inv(mats[f - 1, k]) @ mats[f, k]
+        expected += np.sum(weights[:, k] * np.sum(np.square((homo @ (mats[f + 1, k] - predicted).T)[:, :3]), 1))
+    got = float(fitting.constant_velocity_cost(jnp.asarray(rot), jnp.asarray(trans), moments))
+    np.testing.assert_allclose(got, expected, rtol=1e-10)
+
+    def cost(xi):
+      r, t = proj.pose_from_vector(xi.reshape(6, 3, 6))
+      return fitting.constant_velocity_cost(r, t, moments)
+    check_grads(cost, (jnp.asarray(rng.normal(0, 0.3, 6 * 3 * 6)),), order=1, modes=("fwd", "rev"), atol=1e-5,
+                rtol=1e-5, eps=1e-6)
