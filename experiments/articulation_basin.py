@@ -10,12 +10,13 @@ the synthetic test objects, the first window of each clip, the fit's video at 25
 with the true camera. On the welded mesh in its unit box, with the network's weights: the global tracking
 (`fit.rigid`), then the articulation (`fit.articulate`, default settings) from three starts: the articulation
 oracle (each component's rigid motion per frame fitted to the true vertices by least squares: the bound of the
-articulation with the network's weights), the turns about the joints (`fit.pose_search`, the stage's first start)
-every component on the tracked pose, and the network's own root-relative components on the tracked pose. Printed and saved per window and start: the mean vertex L2 in the unit
-box before and after, and the objective's terms after: the image terms (what the stage's choice reads) and the
-whole objective but its closeness to the start (which each start measures from itself). An articulation that
-stays near the oracle from the oracle, at a lower objective than it reaches from its own starts, has the right
-minimum and the wrong starts.
+articulation with the network's weights), the turns about the joints (`fit.pose_search`, the stage's first start),
+and every component on the tracked pose (and, with `--starts`, the network's own root-relative components on the
+tracked pose). Printed and saved per window and start: the mean vertex L2 in the unit box before and after, the
+image terms at the start, and the objective's terms after: the image terms (what the stage's choice reads) and the
+whole objective but its closeness to the start (which each start measures from itself). An articulation that stays
+near the oracle from the oracle, at a lower objective than it reaches from its own starts, has the right minimum
+and the wrong starts.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shlex
 import sys
 
 import numpy as np
@@ -46,7 +48,9 @@ def main(argv=None) -> int:
   p.add_argument("--only", default=None, help="comma-separated window uids")
   p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--search-set", action="append", default=[], metavar="FIELD=VALUE")
-  p.add_argument("--starts", default=None, help="comma-separated start names (default: all)")
+  p.add_argument("--starts", default="from the oracle,from the turns,from the tracked pose",
+                 help="comma-separated start names (the network's components on the tracked pose: "
+                      "'from the model on the track')")
   args = p.parse_args(argv)
   art_settings = _replaced(articulate.ArticulationSettings(), args.set)
   search_settings = _replaced(pose_search.SearchSettings(), args.search_set)
@@ -81,12 +85,13 @@ def main(argv=None) -> int:
                                  ("from the turns", (turned_rot, turned_trans)),
                                  ("from the tracked pose", (rigid_rot, rigid_trans)),
                                  ("from the model on the track", (model_rot, model_trans))):
-      if args.starts and name not in args.starts.split(","):
+      if name not in args.starts.split(","):
         continue
       fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, srot, strans,
                                   weights.astype(np.float32), art_settings, prepared=prepared)
       final = fit.losses["final"]
       row[name] = {"start_l2": l2(blend_world(srot, strans, weights, rest)), "final_l2": l2(fit.vertices),
+                   "start_image_terms": float(sum(fit.losses["start"][k] for k in IMAGE_TERMS)),
                    "image_terms": float(sum(final[k] for k in IMAGE_TERMS)),
                    "objective": float(sum(final.values())),
                    "objective_but_prior": float(sum(v for k, v in final.items() if k != "prior")), "terms": final}
@@ -110,7 +115,8 @@ def main(argv=None) -> int:
     summary[group]["windows"] = len(picked)
     print(f"{group}: " + json.dumps(summary[group]))
   atomic.write_text(args.out + ".json", json.dumps(
-      {"command": "python experiments/articulation_basin.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+      {"command": shlex.join(["python", "experiments/articulation_basin.py",
+                                    *(argv if argv is not None else sys.argv[1:])]),
        "windows": rows, "summary": summary}, indent=1))
   return 0
 

@@ -65,6 +65,9 @@ class ArticulationSettings:
   smoothness: str = "vertices"
   logit_weight: float = 0.1
   edge_weight: float = 1e5  # per unit-box unit^2 of edge length change, per edge and frame
+  # A change of an edge's length up to this fraction of its rest length is free (a skinned character's own blend
+  # stretches its edges near the joints: the Fox's walk by up to 18% on a tenth of them); 0: every change pays.
+  edge_tolerance: float = 0.0
   max_tracks: int = 2048
   # The weights of `scheduled_terms` in each round of `contour_every` steps are their settings times this (rounds
   # past its end: the last factor; empty: 1): strong first, then weaker (started at the truth, the full smoothness
@@ -191,9 +194,9 @@ def _init(params, hyper):
   return _optimizer(hyper).init(params)
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "smoothness"))
+@functools.partial(jax.jit, static_argnames=("steps", "smoothness", "edge_tolerance"))
 def _optimize(params, state, logits0_VxK, start_rot, start_trans, verts, data, hyper, steps: int,
-              smoothness: str = "vertices"):
+              smoothness: str = "vertices", edge_tolerance: float = 0.0):
   """`steps` Adam steps from `params` (xi: (T, K, 6) motion from the start, logits: (V, K)) and the optimizer's
   state; returns the new params and state, the motion, weights and vertices, the terms before and after, and the
   objective at every step."""
@@ -213,16 +216,15 @@ def _optimize(params, state, logits0_VxK, start_rot, start_trans, verts, data, h
     weights = jax.nn.softmax(params["logits"], axis=-1)
     verts_t = blend(rot, trans, weights, verts)
     terms = data_terms(verts_t, data, hyper)
+    # (In this order: the order of the traced operations moves the result in its last bits.)
+    accel = verts_t[2:] - 2.0 * verts_t[1:-1] + verts_t[:-2]
     terms["prior"] = hyper["prior_weight"] * jnp.sum(jnp.square(verts_t - start_verts))
     if smoothness == "screw":
       smooth = fitting.constant_velocity_cost(rot, trans, fitting.second_moments(weights, verts))
     else:
-      smooth = jnp.sum(jnp.square(verts_t[2:] - 2.0 * verts_t[1:-1] + verts_t[:-2]))
+      smooth = jnp.sum(jnp.square(accel))
     terms["smooth"] = hyper["smooth_weight"] * smooth
-    edges = data["edges"]
-    lengths = jnp.linalg.norm(verts_t[:, edges[:, 0]] - verts_t[:, edges[:, 1]], axis=-1)
-    rest_lengths = jnp.linalg.norm(verts[edges[:, 0]] - verts[edges[:, 1]], axis=-1)
-    terms["edge"] = hyper["edge_weight"] * jnp.sum(jnp.square(lengths - rest_lengths[None]))
+    terms["edge"] = hyper["edge_weight"] * fitting.edge_length_cost(verts_t, verts, data["edges"], edge_tolerance)
     terms["logit"] = hyper["logit_weight"] * jnp.sum(jnp.square(params["logits"] - logits0_VxK))
     return terms
 
@@ -305,7 +307,7 @@ def articulate(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, 
       round_hyper = {**hyper, **{k: hyper[k] * factor for k in settings.scheduled_terms}}
     params, state, rot, trans, weights, verts_t, start_terms, final, values = _optimize(
         params, state, *args, with_contours(data, verts_now, settings), round_hyper, steps=steps,
-        smoothness=settings.smoothness)
+        smoothness=settings.smoothness, edge_tolerance=float(settings.edge_tolerance))
     first = start_terms if first is None else first
     verts_now = np.asarray(verts_t)
   losses = {"start": {k: float(v) for k, v in first.items()}, "final": {k: float(v) for k, v in final.items()}}

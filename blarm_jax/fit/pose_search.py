@@ -11,7 +11,9 @@ more than `margin` of IoU plus `turn_cost` per radian of turn away from the prev
 does not tell, the previous frame's pose stays, so a still object stays still. The silhouette is drawn by
 splatting surface samples into a grid of `grid_div`-pixel cells (a cell is drawn where a sample lands, the
 mask's where any of its pixels is), both grown by one cell; it is the projection of the whole surface, so no
-visibility is needed. It all runs in one jitted scan over the frames, whose shapes depend only on the number of
+visibility is needed. With `track_weight` (off: it moved the articulation both ways, docs/FITTING.md), each
+candidate also pays for the global tracking's frame-0 tracks that its blend puts far from where the flow followed
+them. It all runs in one jitted scan over the frames, whose shapes depend only on the number of
 components and the frame size, so it compiles once for every mesh.
 """
 
@@ -41,7 +43,7 @@ class SearchSettings:
   grid_div: int = 2  # the grid's cells are this many pixels wide
   # IoU per unit of the tracks' mean Geman-McClure cost (each track's in [0, 1): r^2 / (r^2 + s^2), s this many
   # pixels per 256 of image height) charged to a candidate: 0, the silhouette alone decides.
-  track_weight: float = 0.5
+  track_weight: float = 0.0
   track_scale_px: float = 2.0
   max_tracks: int = 2048  # tracks seeded in frame 0 the score reads (padded to this, so one compilation serves all)
 

@@ -14,6 +14,8 @@ residual vector, so that Gauss-Newton (rigid stage) and gradient descent (articu
   outline point of the mesh (the other side of the silhouette chamfer).
 - `nearest_segment_distance`: the same to the nearest of a set of projected segments (the articulation's
   coverage: the mesh's occluding contour edges, whose projections make the outline of its silhouette).
+- `edge_length_cost`: how far the mesh's edges change length from the rest pose (the articulation's guard
+  against webs and tears), with a tolerance.
 - `constant_velocity_cost`: how far each component's motion departs from a constant screw motion, measured on the
   vertices it moves (the articulation's temporal smoothness).
 """
@@ -142,3 +144,16 @@ def constant_velocity_cost(rot_TxKx3x3: jax.Array, trans_TxKx3: jax.Array, momen
   pred_trans = jnp.einsum("tkij,tkj->tki", step, t1 - t0) + t1
   residual = jnp.concatenate([r2 - pred_rot, (t2 - pred_trans)[..., None]], axis=-1)  # (T-2, K, 3, 4)
   return jnp.einsum("tkij,kjl,tkil->", residual, moments_Kx4x4, residual)
+
+
+def edge_length_cost(verts_TxVx3: jax.Array, rest_Vx3: jax.Array, edges_Ex2: jax.Array,
+                     tolerance: float = 0.0) -> jax.Array:
+  """sum over frames and edges of the squared change of each edge's length from its rest length, less `tolerance`
+  (a Python number) times the rest length: a change within it is free; with `tolerance` 0, the plain squared
+  change."""
+  lengths = jnp.linalg.norm(verts_TxVx3[:, edges_Ex2[:, 0]] - verts_TxVx3[:, edges_Ex2[:, 1]], axis=-1)
+  rest_lengths = jnp.linalg.norm(rest_Vx3[edges_Ex2[:, 0]] - rest_Vx3[edges_Ex2[:, 1]], axis=-1)
+  change = lengths - rest_lengths[None]
+  if tolerance:
+    change = jax.nn.relu(jnp.abs(change) - tolerance * rest_lengths[None])
+  return jnp.sum(jnp.square(change))

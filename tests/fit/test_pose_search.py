@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import jax.numpy as jnp
 from scipy.spatial.transform import Rotation
 
 from blarm_jax.fit import camera as fit_camera, pose_search, stage
+from blarm_jax.ops import projection as proj
 
 SIZE = 128
 
@@ -98,3 +101,36 @@ def test_the_search_finds_a_limb_turned_in_the_image():
     assert Rotation.from_matrix(rot[t, 0]).magnitude() < 1e-6 and Rotation.from_matrix(rot[t, 1]).magnitude() < 1e-6
     # Part 2's joint stays on the root's end.
     np.testing.assert_allclose(rot[t, 2] @ tree.pivots[2] + trans[t, 2], tree.pivots[2], atol=1e-5)
+
+
+def test_the_tracks_score_the_turns():
+  """Masks that never change (the rest silhouette) and tracks on part 2 that follow its turn by 25 degrees in the
+  image plane: scored by the silhouette alone the part stays; with the tracks, it turns with them. The tracks'
+  pixels are projected here with the camera's own pinhole model (`ops.projection.project`)."""
+  verts, faces, weights = _strip()
+  view = np.eye(4)
+  view[2, 3] = -6.0
+  camera = fit_camera.FitCamera(view, 40.0, SIZE, SIZE)
+  rng = np.random.default_rng(0)
+  on_2 = np.nonzero(weights[faces].mean(axis=1)[:, 2] > 0.99)[0]
+  face = rng.choice(on_2, 200)
+  bary = rng.dirichlet(np.ones(3), 200)
+  points = np.einsum("nj,njc->nc", bary, verts[faces[face]])
+  angle = np.radians(25.0)
+  pixels = []
+  for a in (0.0, angle):
+    moved = (points - [1.0, 0.0, 0.0]) @ Rotation.from_rotvec([0.0, 0.0, a]).as_matrix().T + [1.0, 0.0, 0.0]
+    eye = moved @ view[:3, :3].T + view[:3, 3]
+    pixels.append(np.asarray(proj.project(jnp.asarray(eye), jnp.asarray(camera.intrinsics))[0]))
+  tracks = SimpleNamespace(track_born=np.zeros(200, np.int64), tracks=SimpleNamespace(face=face, bary=bary),
+                           track_pixels=np.stack(pixels).astype(np.float32), track_alive=np.ones((2, 200), bool))
+  masks = np.repeat(stage.silhouettes(verts[None], faces, camera), 2, axis=0)
+  still_rot = np.broadcast_to(np.eye(3), (2, 3, 3)).copy()
+  found = {}
+  for weight in (0.0, 2.0):
+    settings = pose_search.SearchSettings(track_weight=weight)
+    rot, _, _ = pose_search.search_turns(verts, faces, weights, camera, masks, still_rot, np.zeros((2, 3)), settings,
+                                         tracks=tracks)
+    found[weight] = np.degrees(Rotation.from_matrix(rot[1, 2]).as_rotvec())
+  assert np.abs(found[0.0]).max() < 1e-3, found
+  assert abs(found[2.0][2] - 25.0) < 4.0 and np.abs(found[2.0][:2]).max() < 4.0, found

@@ -208,3 +208,23 @@ def test_constant_velocity_cost_is_zero_for_a_screw_and_matches_the_vertex_sum()
       return fitting.constant_velocity_cost(r, t, moments)
     check_grads(cost, (jnp.asarray(rng.normal(0, 0.3, 6 * 3 * 6)),), order=1, modes=("fwd", "rev"), atol=1e-5,
                 rtol=1e-5, eps=1e-6)
+
+
+def test_edge_length_cost_closed_form_and_gradient():
+  with jax.enable_x64(True):
+    rng = np.random.default_rng(6)
+    rest = rng.uniform(-1, 1, (6, 3))
+    edges = np.array([[0, 1], [1, 2], [2, 3], [3, 4], [4, 5], [5, 0], [0, 3]])
+    verts = rest[None] * np.array([1.0, 1.1, 0.7])[:, None, None] + rng.normal(0, 0.05, (3, 6, 3))
+    rest_len = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
+    for tolerance in (0.0, 0.15):
+      expected = 0.0
+      for frame in verts:
+        change = np.abs(np.linalg.norm(frame[edges[:, 0]] - frame[edges[:, 1]], axis=1) - rest_len)
+        expected += np.sum(np.maximum(change - tolerance * rest_len, 0.0) ** 2)
+      got = fitting.edge_length_cost(jnp.asarray(verts), jnp.asarray(rest), jnp.asarray(edges), tolerance)
+      np.testing.assert_allclose(float(got), expected, rtol=1e-12)
+      assert tolerance == 0.0 or expected < 0.5 * float(fitting.edge_length_cost(
+          jnp.asarray(verts), jnp.asarray(rest), jnp.asarray(edges)))
+      check_grads(lambda v, t=tolerance: fitting.edge_length_cost(v, jnp.asarray(rest), jnp.asarray(edges), t),
+                  (jnp.asarray(verts),), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5, eps=1e-6)
