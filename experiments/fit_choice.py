@@ -1,9 +1,6 @@
 """What the stage's choice costs: every candidate's error beside the one the image terms keep, per window.
 
-  python experiments/fit_choice.py [--synthetic 12] [--out experiments/results/fit_choice] [--only UID,UID]
-      [--cameras known,estimated] [--second-search track_weight=0.5 ...]
-  (`--second-search`: a third start of the articulation, turns with these `pose_search.SearchSettings` fields,
-  `FitSettings.second_search`)
+  python experiments/fit_choice.py [--synthetic 12] [--out experiments/results/fit_choice]
 
 The windows, videos, model predictions and cameras are the benchmark's (`python -m blarm_jax.eval run --fit` on
 the four real assets and 12 synthetic test objects: the first window of each clip, 16 frames, the model's video
@@ -20,14 +17,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import dataclasses
 import os
-import shlex
 import sys
 
 import numpy as np
 
-from blarm_jax.fit import pose_search, stage
+from blarm_jax.fit import stage
 from blarm_jax.io import atomic
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -40,28 +35,18 @@ def main(argv=None) -> int:
   p.add_argument("--synthetic", type=int, default=12)
   p.add_argument("--out", default="experiments/results/fit_choice")
   p.add_argument("--only", default=None, help="comma-separated window uids")
-  p.add_argument("--cameras", default="known,estimated")
-  p.add_argument("--second-search", action="append", default=None, metavar="FIELD=VALUE")
   args = p.parse_args(argv)
-  settings = stage.FitSettings()
-  if args.second_search is not None:
-    defaults = pose_search.SearchSettings()
-    settings = dataclasses.replace(settings, second_search=dataclasses.replace(defaults, **{
-        k: type(getattr(defaults, k))(v) for k, v in (item.split("=", 1) for item in args.second_search)}))
-  cameras = args.cameras.split(",")
   rows: dict[str, dict] = {}
   for win in fit_windows(args.gltf_dir, args.synthetic, args.only):
     rows[win.uid] = {}
     for label, camera in (("known camera", win.camera), ("estimated camera", None)):
-      if label.split()[0] not in cameras:
-        continue
       pred = win.prediction
       fitted = stage.fit_animation(win.norm[0], win.faces, win.frames, win.masks, pred.rotations,
                                    pred.translations, pred.weights, camera=camera, views=win.views,
-                                   keep_candidates=True, settings=settings)
+                                   keep_candidates=True)
       l2 = {name: float(np.linalg.norm(fitted.candidate_vertices(name) - win.norm, axis=-1).mean())
-            for name in fitted.costs}
-      cost = {name: fitted.costs[name]["total"] for name in fitted.costs}
+            for name in stage.CHOICES}
+      cost = {name: fitted.costs[name]["total"] for name in stage.CHOICES}
       rows[win.uid][label] = {"vertex_l2": l2, "image_terms": cost, "choice": fitted.choice,
                               "nearest": min(l2, key=l2.get)}
       print(f"{win.uid} ({label}): kept {fitted.choice} {l2[fitted.choice]:.4f}, nearest "
@@ -71,18 +56,18 @@ def main(argv=None) -> int:
   for label in ("known camera", "estimated camera"):
     for group, keep in (("synthetic", lambda uid: uid.startswith("synthetic")),
                         ("real", lambda uid: not uid.startswith("synthetic"))):
-      picked = [r[label] for uid, r in rows.items() if keep(uid) and label in r]
+      picked = [r[label] for uid, r in rows.items() if keep(uid)]
       if not picked:
         continue
       summary[f"{label}, {group}"] = {
           "chosen": float(np.mean([r["vertex_l2"][r["choice"]] for r in picked])),
           "nearest": float(np.mean([min(r["vertex_l2"].values()) for r in picked])),
-          **{f"always {name}": float(np.mean([r["vertex_l2"][name] for r in picked])) for name in picked[0]["vertex_l2"]},
+          **{f"always {name}": float(np.mean([r["vertex_l2"][name] for r in picked])) for name in stage.CHOICES},
           "chose the nearest": int(sum(r["choice"] == r["nearest"] for r in picked)), "windows": len(picked)}
       print(f"{label}, {group}: " + ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}"
                                              for k, v in summary[f"{label}, {group}"].items()))
   atomic.write_text(args.out + ".json", json.dumps(
-      {"command": shlex.join(["python", "experiments/fit_choice.py", *(argv if argv is not None else sys.argv[1:])]),
+      {"command": "python experiments/fit_choice.py " + " ".join(argv if argv is not None else sys.argv[1:]),
        "windows": rows, "summary": summary}, indent=1))
   return 0
 

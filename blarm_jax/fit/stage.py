@@ -39,9 +39,6 @@ class FitSettings:
   rigid: rigid.RigidSettings = rigid.RigidSettings()
   articulation: articulate.ArticulationSettings = articulate.ArticulationSettings()
   search: pose_search.SearchSettings | None = pose_search.SearchSettings()  # None: no turns in the first start
-  # A third start: turns found with these settings (e.g. scored by the tracks too), its articulation one more
-  # candidate of the choice ("fitted_second_turns"). Off: measured in docs/FITTING.md.
-  second_search: pose_search.SearchSettings | None = None
   seed: int = 0
 
 
@@ -62,9 +59,8 @@ class FitResult:
   costs: dict  # image terms of every candidate
   losses: dict  # the articulation's terms at its start and end
   seconds: dict
-  # With `keep_candidates`: every candidate of the choice (`CHOICES`, and "fitted_second_turns" with
-  # `FitSettings.second_search`), (T, W, 3) on the welded mesh in its unit box, and the map of such an array to
-  # the input's vertices in mesh coordinates (`candidate_vertices`).
+  # With `keep_candidates`: every candidate of the choice (`CHOICES`), (T, W, 3) on the welded mesh in its unit
+  # box, and the map of such an array to the input's vertices in mesh coordinates (`candidate_vertices`).
   candidates: dict = dataclasses.field(default_factory=dict, repr=False)
   to_mesh: Callable[[np.ndarray], np.ndarray] | None = dataclasses.field(default=None, repr=False)
 
@@ -174,21 +170,15 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
     lap("search")
   prepared = articulate.prepare(rest.astype(np.float32), welded.faces, cam_box, obs, track, settings.articulation,
                                 seed=settings.seed)
-  starts = [("fitted", (turned_rot, turned_trans)), ("fitted_from_static", (identity_rot, np.zeros((num_t, num_k, 3))))]
-  if settings.second_search is not None:
-    second_rot, second_trans, _ = pose_search.search_turns(rest, welded.faces, net_weights, cam_box, obs.masks,
-                                                           track.rotations, track.translations,
-                                                           settings.second_search, seed=settings.seed, tracks=track)
-    starts.append(("fitted_second_turns", (second_rot, second_trans)))
-    lap("search")
   fits = {}
-  for name, (srot, strans) in starts:
+  for name, (srot, strans) in (("fitted", (turned_rot, turned_trans)),
+                               ("fitted_from_static", (identity_rot, np.zeros((num_t, num_k, 3))))):
     fits[name] = articulate.articulate(rest.astype(np.float32), welded.faces, cam_box, obs, track, srot, strans,
                                        net_weights.astype(np.float32), settings.articulation, seed=settings.seed,
                                        prepared=prepared)
     if progress is not None:
-      progress("articulation", len(fits), len(starts))
-  log(f"fit: articulated {num_k} components over {num_t} frames from {len(starts)} starts "
+      progress("articulation", len(fits), 2)
+  log(f"fit: articulated {num_k} components over {num_t} frames from two starts "
       f"({settings.articulation.steps} steps each)")
   lap("articulate")
 
@@ -207,16 +197,15 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                      articulate.with_contours(data, welded_verts[name], settings.articulation), hyper)
     costs[name] = {k: float(v) for k, v in terms.items()}
     costs[name]["total"] = float(sum(terms.values()))
-  choice = min(candidates, key=lambda name: costs[name]["total"])
-  log("fit: image terms " + ", ".join(f"{n} {costs[n]['total']:.4g}" for n in candidates) + f": keeping '{choice}'")
+  choice = min(CHOICES, key=lambda name: costs[name]["total"])
+  log("fit: image terms " + ", ".join(f"{n} {costs[n]['total']:.4g}" for n in CHOICES) + f": keeping '{choice}'")
   lap("choose")
 
   rot_w, trans_w, weights_w = candidates[choice]
   # The root: the tracked pose where the choice moved from it, the model's own root, or none.
-  on_track = choice in ("rigid", "fitted", "fitted_second_turns")
-  root_rot = track.rotations if on_track else (
+  root_rot = track.rotations if choice in ("rigid", "fitted") else (
       m_rot[:, 0] if choice == "model" else np.broadcast_to(np.eye(3), (num_t, 3, 3)))
-  root_trans = track.translations if on_track else (
+  root_trans = track.translations if choice in ("rigid", "fitted") else (
       m_trans[:, 0] if choice == "model" else np.zeros((num_t, 3)))
   inv_rot = np.swapaxes(root_rot, -1, -2)
   rel_rot = np.einsum("tij,tkjl->tkil", inv_rot, rot_w)
