@@ -66,7 +66,7 @@ class ArticulationSettings:
   logit_weight: float = 0.1
   edge_weight: float = 1e5  # per unit-box unit^2 of edge length change, per edge and frame
   # A change of an edge's length up to this fraction of its rest length is free (a skinned character's own blend
-  # stretches its edges near the joints: the Fox's walk by up to 18% on a tenth of them); 0: every change pays.
+  # stretches its edges near the joints: in the Fox's walk a tenth of them by more than 18%); 0: every change pays.
   edge_tolerance: float = 0.0
   max_tracks: int = 2048
   # The weights of `scheduled_terms` in each round of `contour_every` steps are their settings times this (rounds

@@ -136,7 +136,7 @@ def constant_velocity_cost(rot_TxKx3x3: jax.Array, trans_TxKx3: jax.Array, momen
 
   Zero for every motion of constant velocity (a rigid object turning steadily about a fixed axis, a screw), where
   the vertices' second differences are not (each vertex accelerates towards the axis); for small motions it is
-  the weighted sum of each component's own second differences of its vertices."""
+  close to the weighted sum of the squared second differences of each component's own motion of the vertices."""
   r0, r1, r2 = rot_TxKx3x3[:-2], rot_TxKx3x3[1:-1], rot_TxKx3x3[2:]
   t0, t1, t2 = trans_TxKx3[:-2], trans_TxKx3[1:-1], trans_TxKx3[2:]
   step = r1 @ jnp.swapaxes(r0, -1, -2)  # G_t G_{t-1}^-1 = (step, t1 - step t0)
