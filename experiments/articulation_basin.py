@@ -38,6 +38,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from fit_windows import fit_windows  # noqa: E402  (the benchmark's windows)
 
 IMAGE_TERMS = ("track", "colour", "inside", "coverage")
+START_NAMES = ("from the oracle", "from the turns", "from the tracked pose", "from the model on the track")
 
 
 def main(argv=None) -> int:
@@ -52,6 +53,10 @@ def main(argv=None) -> int:
                  help="comma-separated start names (the network's components on the tracked pose: "
                       "'from the model on the track')")
   args = p.parse_args(argv)
+  starts = args.starts.split(",")
+  unknown = sorted(set(starts) - set(START_NAMES))
+  if unknown:
+    p.error(f"unknown start(s) {', '.join(unknown)}: choose from {', '.join(START_NAMES)}")
   art_settings = _replaced(articulate.ArticulationSettings(), args.set)
   search_settings = _replaced(pose_search.SearchSettings(), args.search_set)
   rows: dict[str, dict] = {}
@@ -85,7 +90,7 @@ def main(argv=None) -> int:
                                  ("from the turns", (turned_rot, turned_trans)),
                                  ("from the tracked pose", (rigid_rot, rigid_trans)),
                                  ("from the model on the track", (model_rot, model_trans))):
-      if name not in args.starts.split(","):
+      if name not in starts:
         continue
       fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, srot, strans,
                                   weights.astype(np.float32), art_settings, prepared=prepared)

@@ -172,10 +172,11 @@ def search_turns(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.nd
   # A cell is the mask's where any of its pixels is, as it is the drawing's where any sample lands.
   grids = cells.reshape(num_t, gh, div, gw, div).max(axis=(2, 4)).astype(np.float32)
   # The tracks seeded in frame 0 (surface points followed by the flow), padded to `max_tracks` dead ones.
-  limit = settings.max_tracks if settings.track_weight > 0 and tracks is not None else 1
+  use_tracks = settings.track_weight > 0 and tracks is not None
+  limit = settings.max_tracks if use_tracks else 1
   track_pts, track_w = np.zeros((limit, 3)), np.zeros((limit, weights.shape[1]))
   track_px, track_alive = np.zeros((num_t, limit, 2), np.float32), np.zeros((num_t, limit), np.float32)
-  if settings.track_weight > 0 and tracks is not None:
+  if use_tracks:
     keep = np.nonzero(tracks.track_born == 0)[0][:limit]
     tri = np.asarray(faces_Fx3)[tracks.tracks.face[keep]]
     bary = np.asarray(tracks.tracks.bary[keep], np.float64)
