@@ -206,8 +206,8 @@ def test_constant_velocity_cost_is_zero_for_a_screw_and_matches_the_vertex_sum()
     def cost(xi):
       r, t = proj.pose_from_vector(xi.reshape(6, 3, 6))
       return fitting.constant_velocity_cost(r, t, moments)
-    check_grads(cost, (jnp.asarray(rng.normal(0, 0.3, 6 * 3 * 6)),), order=1, modes=("fwd", "rev"), atol=1e-5,
-                rtol=1e-5, eps=1e-6)
+    check_grads(jax.jit(cost), (jnp.asarray(rng.normal(0, 0.3, 6 * 3 * 6)),), order=1, modes=("fwd", "rev"),
+                atol=1e-5, rtol=1e-5, eps=1e-6)
 
 
 def test_edge_length_cost_closed_form_and_gradient():
@@ -226,5 +226,5 @@ def test_edge_length_cost_closed_form_and_gradient():
       np.testing.assert_allclose(float(got), expected, rtol=1e-12)
       assert tolerance == 0.0 or expected < 0.5 * float(fitting.edge_length_cost(
           jnp.asarray(verts), jnp.asarray(rest), jnp.asarray(edges)))
-      check_grads(lambda v, t=tolerance: fitting.edge_length_cost(v, jnp.asarray(rest), jnp.asarray(edges), t),
+      check_grads(jax.jit(lambda v, t=tolerance: fitting.edge_length_cost(v, jnp.asarray(rest), jnp.asarray(edges), t)),
                   (jnp.asarray(verts),), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5, eps=1e-6)
