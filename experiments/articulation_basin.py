@@ -1,9 +1,11 @@
 """Is the articulation held back by its objective or by its starts? The articulation started at the bound.
 
   python experiments/articulation_basin.py [--synthetic 12] [--out experiments/results/articulation_basin]
-      [--only UID,UID] [--set smooth_weight=0 ...] [--search-set scales=1,0.5 ...] [--starts NAME,NAME]
+      [--only UID,UID] [--set smooth_weight=0 ...] [--search-set scales=1,0.5 ...] [--rigid-set shading_weight=100 ...]
+  [--starts NAME,NAME]
   (`--set`: a field of `ArticulationSettings`, for every start; `--search-set`: one of `pose_search.SearchSettings`,
-  a tuple as comma-separated numbers; `--starts`: some of the starts below, by name)
+  a tuple as comma-separated numbers; `--rigid-set`: one of `rigid.RigidSettings`; `--starts`: some of the starts
+  below, by name)
 
 Windows, videos and cameras are the benchmark's (`python -m blarm_jax.eval run --fit`: the four real assets and
 the synthetic test objects, the first window of each clip, the fit's video at 256 px with the render's masks),
@@ -35,7 +37,7 @@ from blarm_jax.geometry import blend_world, refit_bone_transforms
 from blarm_jax.io import atomic
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from fit_windows import fit_windows  # noqa: E402  (the benchmark's windows)
+from fit_windows import fit_windows, replaced  # noqa: E402  (the benchmark's windows)
 
 IMAGE_TERMS = ("track", "colour", "inside", "coverage")
 START_NAMES = ("from the oracle", "from the turns", "from the tracked pose", "from the model on the track")
@@ -49,6 +51,7 @@ def main(argv=None) -> int:
   p.add_argument("--only", default=None, help="comma-separated window uids")
   p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--search-set", action="append", default=[], metavar="FIELD=VALUE")
+  p.add_argument("--rigid-set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--starts", default="from the oracle,from the turns,from the tracked pose",
                  help="comma-separated start names (the network's components on the tracked pose: "
                       "'from the model on the track')")
@@ -57,8 +60,9 @@ def main(argv=None) -> int:
   unknown = sorted(set(starts) - set(START_NAMES))
   if unknown:
     p.error(f"unknown start(s) {', '.join(unknown)}: choose from {', '.join(START_NAMES)}")
-  art_settings = _replaced(articulate.ArticulationSettings(), args.set)
-  search_settings = _replaced(pose_search.SearchSettings(), args.search_set)
+  art_settings = replaced(articulate.ArticulationSettings(), args.set)
+  search_settings = replaced(pose_search.SearchSettings(), args.search_set)
+  rigid_settings = replaced(rigid.RigidSettings(), args.rigid_set)
   rows: dict[str, dict] = {}
   for win in fit_windows(args.gltf_dir, args.synthetic, args.only):
     norm, camera = win.norm, win.camera
@@ -68,7 +72,7 @@ def main(argv=None) -> int:
     weights = welded.average(np.asarray(win.prediction.weights, np.float64))
     weights /= weights.sum(axis=1, keepdims=True)
     obs = observe.observe(win.frames, win.masks)
-    track = rigid.track_rigid(rest, welded.faces, camera, obs)
+    track = rigid.track_rigid(rest, welded.faces, camera, obs, rigid_settings)
     num_k = weights.shape[1]
     rigid_rot = np.repeat(track.rotations[:, None], num_k, axis=1)
     rigid_trans = np.repeat(track.translations[:, None], num_k, axis=1)
@@ -124,15 +128,6 @@ def main(argv=None) -> int:
                                     *(argv if argv is not None else sys.argv[1:])]),
        "windows": rows, "summary": summary}, indent=1))
   return 0
-
-
-def _replaced(defaults, items):
-  """`defaults` with FIELD=VALUE items, each value read as its field's type (an int stays an int; a tuple from
-  comma-separated numbers)."""
-  def value(field, text):
-    kind = type(getattr(defaults, field))
-    return tuple(float(x) for x in text.split(",")) if kind is tuple else kind(text)
-  return dataclasses.replace(defaults, **{k: value(k, v) for k, v in (item.split("=", 1) for item in items)})
 
 
 if __name__ == "__main__":

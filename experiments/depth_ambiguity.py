@@ -54,6 +54,8 @@ def main(argv=None):
   p.add_argument("--out", default="experiments/results/depth_ambiguity")
   p.add_argument("--synthetic", type=int, default=4)
   p.add_argument("--size", type=int, default=256)
+  p.add_argument("--shading-weight", type=float, default=0.0,
+                 help="the articulation's shading term among the image terms (`ArticulationSettings.shading_weight`)")
   args = p.parse_args(argv)
   predictor = Runner.from_checkpoint(None)
   renderer = Renderer(args.size, args.size)
@@ -64,7 +66,7 @@ def main(argv=None):
     seq = synthetic.generate(2000000 + k, num_frames=16, fps=predictor.fps)
     scenes.append((f"synthetic_{2000000 + k}", seq, (float(rng.uniform(*predictor.views["azimuth_deg"])),
                                                      float(rng.uniform(*predictor.views["elevation_deg"])))))
-  settings = articulate.ArticulationSettings()
+  settings = articulate.ArticulationSettings(shading_weight=args.shading_weight)
   terms_of = jax.jit(articulate.data_terms)
   rows = []
   for name, seq, view in scenes:
@@ -81,7 +83,8 @@ def main(argv=None):
                   "tracked rigid pose": pose, "static": np.broadcast_to(rest, truth.shape)}
     row = {"window": name}
     for label, verts in candidates.items():
-      terms = terms_of(jnp.asarray(verts, jnp.float32), articulate.with_contours(data, verts, settings), hyper)
+      terms = terms_of(jnp.asarray(verts, jnp.float32), articulate.with_contours(data, verts, settings, camera),
+                       hyper)
       terms = {k: round(float(v), 1) for k, v in terms.items()}
       drawn, coverage = renderer.render_sequence(welded.gather(np.asarray(verts, np.float32)), seq.faces,
                                                  camera.render_camera(), width=args.size,

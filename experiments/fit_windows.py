@@ -56,3 +56,12 @@ def fit_windows(gltf_dir: str, synthetic: int, only: str | None = None) -> Itera
     frames, coverage = large.render_sequence(norm, seq.faces, view, width=size, height=size)
     yield FitWindow(win.uid, norm, seq.faces, model.last_prediction, np.asarray(frames),
                     np.asarray(coverage) > 0.5, FitCamera(view.view_4x4, view.fov_deg, size, size), views)
+
+
+def replaced(defaults, items):
+  """`defaults` with FIELD=VALUE items, each value read as its field's type (an int stays an int; a tuple from
+  comma-separated numbers)."""
+  def value(field, text):
+    kind = type(getattr(defaults, field))
+    return tuple(float(x) for x in text.split(",")) if kind is tuple else kind(text)
+  return dataclasses.replace(defaults, **{k: value(k, v) for k, v in (item.split("=", 1) for item in items)})

@@ -1,11 +1,12 @@
 """The global tracking alone, with the true camera, and how much its result moves under a negligible perturbation.
 
   python experiments/rigid_stability.py [--synthetic 12] [--jitters 3] [--out experiments/results/rigid_stability]
+      [--set FIELD=VALUE ...]  (a field of `fit.rigid.RigidSettings`)
 
 Windows: the demo's Fox "Walk" (16 frames, the demo's camera), synthetic test objects (seeds from 2000000, a
 camera drawn in the bundled model's band of views, as `fit_probe.py` draws them), both with masks found from the
 plain background, and CesiumMan's walk as the benchmark renders it (its window camera, the render's masks).
-Each window is tracked (`fit.rigid.track_rigid`, default settings) from frame 0's exact pose, and again from that
+Each window is tracked (`fit.rigid.track_rigid`, default settings or those `--set` gives) from frame 0's exact pose, and again from that
 pose turned by 1e-4 rad about a random axis and moved by 1e-5 of the box per jitter: far below anything the
 frames can show, about what float32 rounding changes. A tracker whose figures move with that is choosing between
 near-ties, and a benchmark figure of one run carries the spread. Printed and saved: per window and start, the mean
@@ -38,6 +39,7 @@ from blarm_jax.runner import Runner
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from fit_probe import mean_l2, scene_of  # noqa: E402  (the same scenes as the probe)
+from fit_windows import replaced  # noqa: E402
 
 SIZE = 256
 CESIUM = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "data", "gltf",
@@ -82,7 +84,9 @@ def main(argv=None) -> int:
   p.add_argument("--jitters", type=int, default=3, help="starts per window: the exact one and jitters - 1 more")
   p.add_argument("--cesium", default=CESIUM, help="CesiumMan.glb ('' to leave it out)")
   p.add_argument("--out", default="experiments/results/rigid_stability")
+  p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="a field of rigid.RigidSettings")
   args = p.parse_args(argv)
+  settings = replaced(rigid.RigidSettings(), args.set)
   rows, seconds = {}, 0.0
   for name, gt, faces, camera, obs in scenes(args.synthetic, args.cesium):
     rest = gt[0]
@@ -90,7 +94,7 @@ def main(argv=None) -> int:
     row = {"global_bound": mean_l2(np.einsum("tij,vj->tvi", rot, rest) + trans[:, None], gt), "tracked": []}
     for j in range(args.jitters):
       t0 = time.perf_counter()
-      track = rigid.track_rigid(rest, faces, camera, obs, initial=jittered(j))
+      track = rigid.track_rigid(rest, faces, camera, obs, settings, initial=jittered(j))
       seconds += time.perf_counter() - t0
       row["tracked"].append(mean_l2(np.einsum("tij,vj->tvi", track.rotations, rest) + track.translations[:, None],
                                     gt))
@@ -102,7 +106,7 @@ def main(argv=None) -> int:
   print(f"mean over {len(rows)} windows, per start: {' '.join(f'{v:.4f}' for v in per_start)}; bound {bound:.4f}; "
         f"{seconds:.0f} s of tracking")
   result = {"command": "python experiments/rigid_stability.py " + " ".join(argv or sys.argv[1:]),
-            "settings": rigid.RigidSettings().__dict__, "windows": rows, "mean_per_start": per_start,
+            "settings": settings.__dict__, "windows": rows, "mean_per_start": per_start,
             "mean_bound": bound, "tracking_seconds": seconds}
   atomic.write_text(args.out + ".json", json.dumps(result, indent=1, default=str))
   return 0

@@ -16,6 +16,12 @@ All frames are optimized together with Adam, the objective the sum of:
   faces within `contour_band` of edge-on), up to `num_contour`, chosen again every `contour_every` steps; which
   of them are contours is decided again at every step;
 - colour: tracked points keep the colour they had where they were seeded;
+- shading (off unless `shading_weight` > 0): surface points seen in frame 0 (on a pixel grid, textured or not)
+  must show, where they are seen in frame t, their frame-0 colour times the ratio of their Lambert shading at t
+  and at 0 (`ops.fitting.lambert`, one directional light plus ambient estimated from frame 0, whose pose is
+  exact; normals of their faces, turned towards the camera). Silhouettes and tracks cannot tell a part turned
+  towards the camera from its mirror turned away; the shading can. Which points frame t sees is decided from a
+  face-id render of the current animation whenever the contour candidates are chosen;
 - in vertex space: closeness to the starting animation and temporal smoothness (second differences), and the
   logits' closeness to the network's. Regularizing vertices, not parameters: two components (or root and
   component) can trade a motion without moving any vertex.
@@ -34,11 +40,13 @@ import optax
 
 from blarm_jax.fit.camera import FitCamera
 from blarm_jax.fit.observe import Observations, outline_points
+from blarm_jax.fit import rigid
 from blarm_jax.fit.rigid import RigidTrack
 from blarm_jax.geometry import blend_world
 from blarm_jax.io import mesh as mesh_io
 from blarm_jax.ops import fitting
 from blarm_jax.ops import projection as proj
+from blarm_jax.render.face_ids import render_face_ids
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,6 +77,9 @@ class ArticulationSettings:
   # stretches its edges near the joints: in the Fox's walk a tenth of them by more than 18%); 0: every change pays.
   edge_tolerance: float = 0.0
   max_tracks: int = 2048
+  shading_weight: float = 0.0
+  shading_scale: float = 0.1  # Geman-McClure scale of the squared RGB residual in [0, 1] units
+  num_shading: int = 1024  # surface points of the shading term
   # The weights of `scheduled_terms` in each round of `contour_every` steps are their settings times this (rounds
   # past its end: the last factor; empty: 1): strong first, then weaker (started at the truth, the full smoothness
   # and edge terms pull a fast object or a skinned character away from it). Off: (1, 0.3, 0.1) moved the
@@ -114,7 +125,24 @@ def data_terms(verts_TxVx3, data: dict, hyper: dict) -> dict:
   nearest = contour_distance(verts_TxVx3, data)
   coverage = jnp.sum(data["outline_w"] * frame_mask[:, None]
                      * jnp.square(jax.nn.relu(nearest - hyper["coverage_tol"]))) * hyper["coverage_weight"]
-  return {"track": track, "colour": colour, "inside": inside, "coverage": coverage}
+  terms = {"track": track, "colour": colour, "inside": inside, "coverage": coverage}
+  if "shade_face" in data:
+    terms["shading"] = shading_cost(verts_TxVx3, data, hyper)
+  return terms
+
+
+def shading_cost(verts_TxVx3, data: dict, hyper: dict):
+  """The shading term (module docstring): robust squared RGB residuals of the points each frame t > 0 sees."""
+  faces = data["faces"][data["shade_face"]]
+  points = jnp.einsum("nc,tncd->tnd", data["shade_bary"], verts_TxVx3[:, faces])
+  normals = fitting.facing_normals(data["view"], verts_TxVx3[:, faces])
+  ratio = fitting.lambert(normals, data["light"]) / data["shade_s0"][None]
+  pixels = jax.vmap(lambda p: fitting.pixels_of(data["view"], data["intrinsics"], p))(points)
+  colours = jax.vmap(proj.bilinear)(data["images"], pixels)
+  residual = jnp.sum(jnp.square(colours - data["shade_template"][None] * ratio[..., None]), axis=-1)
+  frame_mask = (jnp.arange(verts_TxVx3.shape[0]) > 0).astype(jnp.float32)
+  return jnp.sum(frame_mask[:, None] * data["shade_visible"] * proj.geman_mcclure(residual, hyper["shading_scale"])
+                 ) * hyper["shading_weight"]
 
 
 def facing(verts_TxVx3, faces_Fx3, eye_3):
@@ -166,9 +194,13 @@ def edge_faces(faces_Fx3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   return edges, out
 
 
-def with_contours(data: dict, verts_TxVx3: np.ndarray, settings: ArticulationSettings) -> dict:
+def with_contours(data: dict, verts_TxVx3: np.ndarray, settings: ArticulationSettings,
+                  camera: FitCamera | None = None) -> dict:
   """`data` with the coverage term's candidate edges for an animation near `verts` (module docstring): per frame
-  its contour edges, then the edges whose faces are nearest edge-on (within `contour_band`), up to `num_contour`."""
+  its contour edges, then the edges whose faces are nearest edge-on (within `contour_band`), up to `num_contour`;
+  and, with the shading term on and `camera` given, which of its points each frame of `verts` sees."""
+  if "shade_face" in data and camera is not None:
+    data = {**data, "shade_visible": shading_visibility(verts_TxVx3, data, camera)}
   cos_TxF = np.asarray(facing(jnp.asarray(verts_TxVx3, jnp.float32), data["faces"], data["eye"]))
   ef = np.asarray(data["edge_faces"])
   cos_TxEx2 = cos_TxF[:, np.maximum(ef, 0)]
@@ -182,6 +214,17 @@ def with_contours(data: dict, verts_TxVx3: np.ndarray, settings: ArticulationSet
     order = np.pad(order, ((0, 0), (0, pad)))
     valid = np.pad(valid, ((0, 0), (0, pad)))
   return {**data, "contour_edges": jnp.asarray(order, jnp.int32), "contour_valid": jnp.asarray(valid)}
+
+
+def shading_visibility(verts_TxVx3: np.ndarray, data: dict, camera: FitCamera) -> jnp.ndarray:
+  """(T, N) float: whether each frame's face-id render of `verts` sees each point of the shading term."""
+  verts = np.asarray(verts_TxVx3, np.float32)
+  faces = np.asarray(data["faces"])
+  face_ids, barys = render_face_ids(verts, faces, camera.render_camera(), camera.width, camera.height)
+  points = rigid.Tracks(face=np.asarray(data["shade_face"]), bary=np.asarray(data["shade_bary"]), pixels=None,
+                        template=None, alive=None)
+  return jnp.asarray(np.stack([rigid.visible(points, verts[t], faces, camera, face_ids[t], barys[t])
+                               for t in range(len(verts))]), jnp.float32)
 
 
 def _optimizer(hyper) -> optax.GradientTransformation:
@@ -272,13 +315,29 @@ def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: R
       "outline": jnp.asarray(np.stack([o[0] for o in outline])),
       "outline_w": jnp.asarray(np.stack([o[1] for o in outline])),
       "view": jnp.asarray(camera.view_4x4, jnp.float32), "intrinsics": jnp.asarray(camera.intrinsics, jnp.float32)}
+  extra = {}
+  if settings.shading_weight > 0:
+    data.update(shading_points(verts_Vx3, faces_Fx3, camera, obs, settings, seed))
+    extra = {"shading_weight": settings.shading_weight, "shading_scale": settings.shading_scale}
   hyper = {"track_scale": settings.track_scale_px * px, "track_weight": settings.track_weight,
            "inside_weight": settings.inside_weight, "coverage_weight": settings.coverage_weight,
            "coverage_tol": settings.coverage_tolerance_px * px, "colour_weight": settings.colour_weight,
            "colour_scale": settings.colour_scale, "prior_weight": settings.prior_weight,
            "smooth_weight": settings.smooth_weight, "edge_weight": settings.edge_weight, "logit_weight": settings.logit_weight,
-           "lr": settings.learning_rate, "logit_lr": settings.logit_learning_rate}
+           "lr": settings.learning_rate, "logit_lr": settings.logit_learning_rate, **extra}
   return data, {k: jnp.float32(v) for k, v in hyper.items()}
+
+
+def shading_points(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, settings: ArticulationSettings,
+                   seed: int = 0) -> dict:
+  """The shading term's arrays (`rigid.shading_points` of frame 0), every point taken as seen in every frame until
+  `with_contours` decides again."""
+  points = rigid.shading_points(verts_Vx3, faces_Fx3, camera, obs.frames[0], obs.masks[0], settings.num_shading,
+                                seed)
+  return {"shade_face": jnp.asarray(points.face, jnp.int32), "shade_bary": jnp.asarray(points.bary, jnp.float32),
+          "shade_template": jnp.asarray(points.template, jnp.float32), "light": jnp.asarray(points.light, jnp.float32),
+          "shade_s0": jnp.asarray(points.shade0),
+          "shade_visible": jnp.ones((obs.frames.shape[0], len(points.face)), jnp.float32)}
 
 
 def articulate(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, obs: Observations,
@@ -306,7 +365,7 @@ def articulate(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, 
       factor = settings.regularizer_schedule[min(r, len(settings.regularizer_schedule) - 1)]
       round_hyper = {**hyper, **{k: hyper[k] * factor for k in settings.scheduled_terms}}
     params, state, rot, trans, weights, verts_t, start_terms, final, values = _optimize(
-        params, state, *args, with_contours(data, verts_now, settings), round_hyper, steps=steps,
+        params, state, *args, with_contours(data, verts_now, settings, camera), round_hyper, steps=steps,
         smoothness=settings.smoothness, edge_tolerance=float(settings.edge_tolerance))
     first = start_terms if first is None else first
     verts_now = np.asarray(verts_t)

@@ -10,6 +10,10 @@ IRLS weights) over 6 numbers, the sum of:
 - silhouette: points of the rendered outline at the current pose must lie on the observed mask's outline
   (its signed distance, sampled at sub-pixel positions).
 - colour: each tracked point's colour in this frame must match its colour where it was first seen.
+- shading (off unless `shading_weight` > 0): surface points seen in frame 0 on a pixel grid, textured or not,
+  must show their frame-0 colour times the ratio of their Lambert shading now and then, under one light plus
+  ambient estimated from frame 0 (`shading_points`; the articulation's shading term, for the whole object): on a
+  smooth grey object, whose tracks are few, this is what sees an outline-preserving turn.
 Contours and visibility depend on the pose: they are recomputed from a face-id render `outer_rounds` times, the
 first rounds with wider robust scales (`scale_schedule`: graduated robustness, a wider basin for fast turns).
 An update is kept only where it lowers the objective against staying put (the previous pose).
@@ -80,6 +84,8 @@ class RigidSettings:
   # structure tensor (5 x 5 window, grey levels 0-255 squared) at least this. On smooth shading the flow follows
   # the shading, which slides over a turning surface, not the surface.
   min_texture: float = 4.0
+  shading_weight: float = 0.0  # (pixels / colour unit)^2, as `colour_weight`
+  num_shading: int = 1024
 
 
 @dataclasses.dataclass
@@ -194,13 +200,53 @@ def _pad(array: np.ndarray, size: int) -> np.ndarray:
   return out
 
 
+@dataclasses.dataclass
+class ShadingPoints:
+  """Surface points seen in frame 0 and what the shading terms need of them (`shading_points`)."""
+  face: np.ndarray  # (N,)
+  bary: np.ndarray  # (N, 3)
+  template: np.ndarray  # (N, 3) colour in [0, 1] in frame 0
+  light: np.ndarray  # (4,) the `ops.fitting.lambert` light estimated from frame 0
+  shade0: np.ndarray  # (N,) each point's shading in frame 0 (floored at 5% of the light's strength)
+
+
+def shading_points(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, frame_HxWx3: np.ndarray,
+                   mask_HxW: np.ndarray, limit: int, seed: int = 0) -> ShadingPoints:
+  """About `limit` surface points on a pixel grid of the mask where frame 0 (posed as `verts`) sees the mesh,
+  their colours, and the light that best explains their grey levels from their faces' normals."""
+  verts = np.asarray(verts_Vx3, np.float32)
+  faces = np.asarray(faces_Fx3, np.int64)
+  stride = max(1.0, float(np.floor(np.sqrt(max(1, int(mask_HxW.sum())) / max(1, limit)))))
+  points = seed_tracks(verts, faces, camera, frame_HxWx3, mask_HxW, stride, limit, np.random.default_rng(seed + 1))
+  normals = np.asarray(fitting.facing_normals(jnp.asarray(camera.view_4x4, jnp.float32),
+                                              jnp.asarray(verts[faces[points.face]])))
+  light = fitting.estimate_light(normals, points.template.mean(axis=-1))
+  shade0 = np.asarray(fitting.lambert(jnp.asarray(normals), jnp.asarray(light, jnp.float32)))
+  floor = 0.05 * (abs(light[0]) + np.linalg.norm(light[1:]))
+  return ShadingPoints(face=points.face, bary=points.bary, template=points.template, light=light,
+                       shade0=np.maximum(shade0, floor).astype(np.float32))
+
+
+def shading_residuals(eye_rot, eye_trans, corners_Nx3x3, points_Nx3, image_HxWx3, intrinsics, template_Nx3,
+                      shade0_N, light_4, weights_N):
+  """The frame's colour at each point, posed by the eye transform, minus its frame-0 colour times the ratio of
+  its shading now and in frame 0 (`shading_points`), weighted: (3N,)."""
+  eye_corners = proj.apply_rigid(eye_rot, eye_trans, corners_Nx3x3.reshape(-1, 3), unrolled=True)
+  normals = fitting.facing_normals(jnp.eye(4), eye_corners.reshape(corners_Nx3x3.shape))
+  ratio = fitting.lambert(normals, light_4) / shade0_N
+  pixels = proj.project(proj.apply_rigid(eye_rot, eye_trans, points_Nx3, unrolled=True), intrinsics)[0]
+  return ((proj.bilinear(image_HxWx3, pixels) - template_Nx3 * ratio[:, None]) * jnp.sqrt(weights_N)[:, None]
+          ).reshape(-1)
+
+
 @functools.partial(jax.jit, static_argnames=("iterations",))
 def solve_pose(rot0, trans0, center, track_points, track_targets, track_w, track_templates, contour_points,
                contour_w, sdf, image, view, intrinsics, scales, term_weights, depth_weight, observed_outline,
-               observed_outline_w, iterations: int):
+               observed_outline_w, iterations: int, shade=None):
   """Robust Levenberg-Marquardt over a rigid update about `center`: returns (rotation, translation, cost0, cost).
 
   The pose is x -> R(w) (R0 x + t0 - c) + c + tau for canonical points x; the update (w, tau) starts at zero.
+  `shade`: the shading term's `(points, corners, templates, shade0, weights, light, weight, scale)`, or None.
   """
   track_scale, contour_scale, colour_scale = scales[0], scales[1], scales[2]
   w_track, w_contour, w_colour, w_coverage = term_weights[0], term_weights[1], term_weights[2], term_weights[3]
@@ -223,12 +269,19 @@ def solve_pose(rot0, trans0, center, track_points, track_targets, track_w, track
     r_coverage = fitting.coverage_residuals(cp, contour_w, observed_outline, observed_outline_w * w_coverage)
     depth = -(view[:3, :3] @ center + view[:3, 3])[2]
     r_depth = jnp.sqrt(depth_weight) * intrinsics[1] / depth * (view[2, :3] @ tau)[None]
-    return r_track, r_contour, r_colour, r_coverage, r_depth
+    if shade is None:
+      return r_track, r_contour, r_colour, r_coverage, r_depth
+    s_points, s_corners, s_template, s_shade0, s_w, s_light, s_weight, _ = shade
+    r_shade = shading_residuals(to_eye_rot, to_eye_trans, s_corners, s_points, image, intrinsics, s_template,
+                                s_shade0, s_light, s_w * s_weight)
+    return r_track, r_contour, r_colour, r_coverage, r_depth, r_shade
 
   # A term of weight 0 has residuals 0: its scale is floored so that 0 / 0 never appears.
   block_scales = tuple(jnp.maximum(s * jnp.sqrt(w), 1e-6) for s, w in (
       (track_scale, w_track), (contour_scale, w_contour), (colour_scale, w_colour),
       (contour_scale, w_coverage))) + (jnp.asarray(1e6),)
+  if shade is not None:
+    block_scales = block_scales + (jnp.maximum(shade[7] * jnp.sqrt(shade[6]), 1e-6),)
 
   def cost(xi):
     return sum(jnp.sum(proj.geman_mcclure(jnp.square(r), s)) for r, s in zip(blocks(xi), block_scales))
@@ -268,6 +321,10 @@ class RigidTrack:
   track_born: np.ndarray  # (N,) the frame each track was seeded in
 
 
+def _cost_at(shade, args):
+  return solve_pose(*args, iterations=0, shade=shade)[2]
+
+
 def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, obs: Observations,
                 settings: RigidSettings = RigidSettings(), seed: int = 0,
                 initial: tuple[np.ndarray, np.ndarray] | None = None,
@@ -288,6 +345,14 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   trans = np.zeros(3) if initial is None else np.asarray(initial[1], np.float64)
   rotations, translations = [rot], [trans]
   costs, counts = [0.0], []
+  shading = None
+  if settings.shading_weight > 0:
+    shading = shading_points(posed(rot, trans, verts), faces, camera, obs.frames[0], obs.masks[0],
+                             settings.num_shading, seed)
+    shade_corners = jnp.asarray(verts[faces[shading.face]])
+    shade_points = surface_points(verts, faces, shading.face, shading.bary)
+    shade_fixed = (jnp.asarray(shading.template), jnp.asarray(shading.shade0))
+    shade_light = jnp.asarray(shading.light, jnp.float32)
   tracks = seed_tracks(posed(rot, trans, verts), faces, camera, obs.frames[0], obs.masks[0],
                        settings.track_stride_px * px, settings.max_tracks, rng, obs.grey[0], settings.min_texture)
   initial_count = max(tracks.count, 1)
@@ -317,7 +382,12 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
       c_face, c_bary = outline(face[0], bary[0], settings.max_contour, rng)
       canon_contour = surface_points(verts, faces, c_face, c_bary)
       center = posed_verts.mean(axis=0)
-      return (jnp.asarray(cur_rot, jnp.float32), jnp.asarray(cur_trans, jnp.float32),
+      shade = None
+      if shading is not None:
+        seen_shading = visible(shading, posed_verts, faces, camera, face[0], bary[0])
+        shade = (jnp.asarray(shade_points), shade_corners, *shade_fixed, jnp.asarray(seen_shading, jnp.float32),
+                 shade_light, jnp.float32(settings.shading_weight), jnp.float32(settings.colour_scale * factor))
+      return shade, (jnp.asarray(cur_rot, jnp.float32), jnp.asarray(cur_trans, jnp.float32),
               jnp.asarray(center, jnp.float32),
               jnp.asarray(_pad(canon_track, settings.max_tracks)),
               jnp.asarray(_pad(tracks.pixels[idx], settings.max_tracks)),
@@ -331,8 +401,8 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
     def solve_from(cur_rot, cur_trans):
       for r in range(settings.outer_rounds):
         factor = settings.scale_schedule[r] if r < len(settings.scale_schedule) else 1.0
-        new_rot, new_trans, _, cost = solve_pose(*frame_args(cur_rot, cur_trans, factor=factor),
-                                                 iterations=settings.iterations)
+        shade, args = frame_args(cur_rot, cur_trans, factor=factor)
+        new_rot, new_trans, _, cost = solve_pose(*args, iterations=settings.iterations, shade=shade)
         cur_rot, cur_trans = np.asarray(new_rot, np.float64), np.asarray(new_trans, np.float64)
       return cur_rot, cur_trans, cost
 
@@ -358,7 +428,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
       # The silhouette's IoU decides (a robust cost saturates once a pose is far off, so it cannot tell a runaway
       # from a near miss); within `iou_tie` of the best, the objective on the same tracks (every live one, whatever
       # each pose hides) and each pose's own outline.
-      scores = [float(solve_pose(*frame_args(r, tr, all_tracks=True), iterations=0)[2]) if iou >= ious.max()
+      scores = [float(_cost_at(*frame_args(r, tr, all_tracks=True))) if iou >= ious.max()
                 - settings.iou_tie else np.inf for (r, tr, _), iou in zip(solved, ious)]
       pick = int(np.argmin(scores))
     else:

@@ -18,6 +18,10 @@ residual vector, so that Gauss-Newton (rigid stage) and gradient descent (articu
   against webs and tears), with a tolerance.
 - `constant_velocity_cost`: how far each component's motion departs from a constant screw motion, measured on the
   vertices it moves (the articulation's temporal smoothness).
+- `facing_normals`, `lambert`, `estimate_light`: the shading of a surface point under one directional light plus
+  ambient, as the renderer draws it (`render.renderer`: two-sided, so a normal is turned towards the camera), and
+  that light estimated from one frame whose pose is known (the articulation's shading term: a point's colour in a
+  later frame is its frame-0 colour times the ratio of its shading then and there).
 """
 
 from __future__ import annotations
@@ -157,3 +161,41 @@ def edge_length_cost(verts_TxVx3: jax.Array, rest_Vx3: jax.Array, edges_Ex2: jax
   if tolerance:
     change = jax.nn.relu(jnp.abs(change) - tolerance * rest_lengths[None])
   return jnp.sum(jnp.square(change))
+
+
+def facing_normals(view_4x4: jax.Array, corners_Nx3x3: jax.Array) -> jax.Array:
+  """Unit normals in eye space of triangles given by their world corners, each turned towards the camera (the
+  renderer lights a back face as seen from the camera); the sign is taken without gradient."""
+  eye = jax.vmap(lambda c: to_eye(view_4x4, c))(corners_Nx3x3.reshape(-1, 3, 3))
+  normal = jnp.cross(eye[:, 1] - eye[:, 0], eye[:, 2] - eye[:, 0])
+  normal = normal / jnp.maximum(jnp.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+  towards = jax.lax.stop_gradient(jnp.sign(jnp.sum(normal * -eye.mean(axis=1), axis=-1)))
+  return (normal * jnp.where(towards == 0, 1.0, towards)[:, None]).reshape(corners_Nx3x3.shape[:-2] + (3,))
+
+
+def lambert(normals_xNx3: jax.Array, light_4: jax.Array) -> jax.Array:
+  """`a + max(n . b, 0)` for `light_4 = (a, b)`: ambient a, and b the light's eye-space direction (towards the
+  light) times its diffuse strength."""
+  return light_4[0] + jax.nn.relu(jnp.einsum("...i,i->...", normals_xNx3, light_4[1:]))
+
+
+def estimate_light(normals_Nx3, intensity_N, iterations: int = 10):
+  """The `lambert` light (numpy, (4,)) that best explains `intensity` at points of those eye-space normals: linear
+  least squares with the points the last estimate does not light (n . b <= 0) explained by the ambient alone
+  (first pass: all lit), each pass reweighted by Geman-McClure weights of its residuals (scale: 1.4826 times their
+  median absolute value). Albedo is taken as constant: on a textured object its variation is noise to this fit."""
+  import numpy as np  # (a host-side fit of 4 numbers)
+  normals = np.asarray(normals_Nx3, np.float64)
+  intensity = np.asarray(intensity_N, np.float64)
+  design = np.concatenate([np.ones((len(normals), 1)), normals], axis=1)
+  lit = np.ones(len(normals), bool)
+  weights = np.ones(len(normals))
+  light = np.zeros(4)
+  for _ in range(iterations):
+    rows = np.where(lit[:, None], design, np.eye(4)[:1]) * np.sqrt(weights)[:, None]
+    light = np.linalg.lstsq(rows, intensity * np.sqrt(weights), rcond=None)[0]
+    lit = normals @ light[1:] > 0
+    residual = np.where(lit, design @ light, light[0]) - intensity
+    scale = max(float(np.median(np.abs(residual))) * 1.4826, 1e-3)
+    weights = 1.0 / np.square(1.0 + np.square(residual / scale))
+  return light

@@ -153,3 +153,19 @@ def test_the_articulation_terms_prefer_the_true_motion():
   assert total(truth) < total(perturbed)
   # The true silhouette covers the observed outline: its coverage term is almost nothing.
   assert of(truth)["coverage"] < 0.04 * total(truth)
+
+  # The shading term tells the truth from its mirror in depth about the tracked pose (each vertex moved along its
+  # line of sight to the other side of the pose: the same pixels, so the silhouette and the tracks cannot).
+  shaded = articulate.ArticulationSettings(shading_weight=1.0)
+  data, hyper = articulate.prepare(welded.verts, welded.faces, camera, obs, track, shaded)
+  pose = np.einsum("tij,vj->tvi", track.rotations, truth[0]) + track.translations[:, None]
+  eye_truth = truth @ camera.view_4x4[:3, :3].T + camera.view_4x4[:3, 3]
+  eye_pose = pose @ camera.view_4x4[:3, :3].T + camera.view_4x4[:3, 3]
+  mirrored = (eye_truth * ((2.0 * eye_pose[..., 2] - eye_truth[..., 2]) / eye_truth[..., 2])[..., None]
+              - camera.view_4x4[:3, 3]) @ camera.view_4x4[:3, :3]
+
+  def shading(verts):
+    return float(terms(jnp.asarray(verts, jnp.float32), articulate.with_contours(data, verts, shaded, camera),
+                       hyper)["shading"])
+  assert shading(truth) < 0.7 * shading(mirrored)
+  assert shading(truth) < shading(perturbed)

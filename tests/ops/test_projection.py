@@ -228,3 +228,28 @@ def test_edge_length_cost_closed_form_and_gradient():
           jnp.asarray(verts), jnp.asarray(rest), jnp.asarray(edges)))
       check_grads(jax.jit(lambda v, t=tolerance: fitting.edge_length_cost(v, jnp.asarray(rest), jnp.asarray(edges), t)),
                   (jnp.asarray(verts),), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5, eps=1e-6)
+
+
+def test_shading_normals_light_and_its_estimate():
+  with jax.enable_x64(True):
+    rng = np.random.default_rng(7)
+    view = np.eye(4)
+    view[:3, 3] = [0.1, -0.2, -3.0]  # the camera at (-0.1, 0.2, 3) looking down -z
+    corners = rng.uniform(-1, 1, (400, 3, 3)) * 0.3 + rng.uniform(-1, 1, (400, 1, 3))
+    got = np.asarray(fitting.facing_normals(jnp.asarray(view), jnp.asarray(corners)))
+    eye = corners + view[:3, 3]
+    normal = np.cross(eye[:, 1] - eye[:, 0], eye[:, 2] - eye[:, 0])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    normal *= np.where(np.sum(normal * -eye.mean(axis=1), axis=1) < 0, -1.0, 1.0)[:, None]
+    np.testing.assert_allclose(got, normal, atol=1e-12)
+    light = np.array([0.3, *(0.6 * np.array([0.3, 0.5, 0.81]) / np.linalg.norm([0.3, 0.5, 0.81]))])
+    shade = light[0] + np.maximum(normal @ light[1:], 0.0)
+    np.testing.assert_allclose(np.asarray(fitting.lambert(jnp.asarray(normal), jnp.asarray(light))), shade,
+                               atol=1e-12)
+    np.testing.assert_allclose(fitting.estimate_light(normal, shade), light, atol=1e-9)
+    # A tenth of the points wrong (texture, a highlight): the robust passes still find the light.
+    spoiled = shade + np.where(rng.uniform(size=len(shade)) < 0.1, rng.uniform(-0.5, 0.5, len(shade)), 0.0)
+    np.testing.assert_allclose(fitting.estimate_light(normal, spoiled), light, atol=0.02)
+    assert np.abs(np.linalg.lstsq(np.c_[np.ones(len(normal)), normal], spoiled, rcond=None)[0] - light).max() > 0.02
+    check_grads(jax.jit(lambda c: fitting.lambert(fitting.facing_normals(jnp.asarray(view), c), jnp.asarray(light))),
+                (jnp.asarray(corners[:50]),), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5, eps=1e-6)
