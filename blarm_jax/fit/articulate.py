@@ -16,7 +16,7 @@ All frames are optimized together with Adam, the objective the sum of:
   faces within `contour_band` of edge-on), up to `num_contour`, chosen again every `contour_every` steps; which
   of them are contours is decided again at every step;
 - colour: tracked points keep the colour they had where they were seeded;
-- shading (off unless `shading_weight` > 0): surface points seen in frame 0 (on a pixel grid, textured or not)
+- shading (`shading_weight`; 0 turns it off): surface points seen in frame 0 (on a pixel grid, textured or not)
   must show, where they are seen in frame t, their frame-0 colour times the ratio of their Lambert shading at t
   and at 0 (`ops.fitting.lambert`, one directional light plus ambient estimated from frame 0, whose pose is
   exact; normals of their faces, turned towards the camera). Silhouettes and tracks cannot tell a part turned
@@ -77,7 +77,8 @@ class ArticulationSettings:
   # stretches its edges near the joints: in the Fox's walk a tenth of them by more than 18%); 0: every change pays.
   edge_tolerance: float = 0.0
   max_tracks: int = 2048
-  shading_weight: float = 0.0
+  # Per frame and point of the robust squared RGB residual (the Geman-McClure cost saturates at the weight); 0: off.
+  shading_weight: float = 2000.0
   shading_scale: float = 0.1  # Geman-McClure scale of the squared RGB residual in [0, 1] units
   num_shading: int = 1024  # surface points of the shading term
   # The weights of `scheduled_terms` in each round of `contour_every` steps are their settings times this (rounds

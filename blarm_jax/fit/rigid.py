@@ -85,6 +85,7 @@ class RigidSettings:
   # the shading, which slides over a turning surface, not the surface.
   min_texture: float = 4.0
   shading_weight: float = 0.0  # (pixels / colour unit)^2, as `colour_weight`
+  shading_from_round: int = 0  # the shading term is on in a frame's solves from this round on (a narrow basin)
   num_shading: int = 1024
 
 
@@ -372,7 +373,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
     def _iou(cur_rot, cur_trans):
       return silhouette_iou(posed(cur_rot, cur_trans, verts), faces, camera, obs.masks[t])
 
-    def frame_args(cur_rot, cur_trans, all_tracks=False, factor=1.0):
+    def frame_args(cur_rot, cur_trans, all_tracks=False, factor=1.0, round_index=settings.outer_rounds):
       posed_verts = posed(cur_rot, cur_trans, verts)
       face, bary = render_face_ids(posed_verts[None], faces, camera.render_camera(), camera.width, height)
       seen = tracks.alive if all_tracks else tracks.alive & visible(tracks, posed_verts, faces, camera, face[0],
@@ -383,7 +384,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
       canon_contour = surface_points(verts, faces, c_face, c_bary)
       center = posed_verts.mean(axis=0)
       shade = None
-      if shading is not None:
+      if shading is not None and round_index >= settings.shading_from_round:
         seen_shading = visible(shading, posed_verts, faces, camera, face[0], bary[0])
         shade = (jnp.asarray(shade_points), shade_corners, *shade_fixed, jnp.asarray(seen_shading, jnp.float32),
                  shade_light, jnp.float32(settings.shading_weight), jnp.float32(settings.colour_scale * factor))
@@ -401,7 +402,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
     def solve_from(cur_rot, cur_trans):
       for r in range(settings.outer_rounds):
         factor = settings.scale_schedule[r] if r < len(settings.scale_schedule) else 1.0
-        shade, args = frame_args(cur_rot, cur_trans, factor=factor)
+        shade, args = frame_args(cur_rot, cur_trans, factor=factor, round_index=r)
         new_rot, new_trans, _, cost = solve_pose(*args, iterations=settings.iterations, shade=shade)
         cur_rot, cur_trans = np.asarray(new_rot, np.float64), np.asarray(new_trans, np.float64)
       return cur_rot, cur_trans, cost
