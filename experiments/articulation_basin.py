@@ -39,7 +39,7 @@ from blarm_jax.io import atomic
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from fit_windows import fit_windows, replaced  # noqa: E402  (the benchmark's windows)
 
-IMAGE_TERMS = ("track", "colour", "inside", "coverage")
+IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading")  # what the stage's choice reads (shading: when on)
 START_NAMES = ("from the oracle", "from the turns", "from the tracked pose", "from the model on the track")
 
 
@@ -100,8 +100,8 @@ def main(argv=None) -> int:
                                   weights.astype(np.float32), art_settings, prepared=prepared)
       final = fit.losses["final"]
       row[name] = {"start_l2": l2(blend_world(srot, strans, weights, rest)), "final_l2": l2(fit.vertices),
-                   "start_image_terms": float(sum(fit.losses["start"][k] for k in IMAGE_TERMS)),
-                   "image_terms": float(sum(final[k] for k in IMAGE_TERMS)),
+                   "start_image_terms": float(sum(fit.losses["start"].get(k, 0.0) for k in IMAGE_TERMS)),
+                   "image_terms": float(sum(final.get(k, 0.0) for k in IMAGE_TERMS)),
                    "objective": float(sum(final.values())),
                    "objective_but_prior": float(sum(v for k, v in final.items() if k != "prior")), "terms": final}
     rows[win.uid] = row

@@ -10,7 +10,7 @@ skinning weights in the mesh's coordinates). In the mesh's unit box, on the weld
    frames at once (`fit.articulate`), from two starts: all components on the tracked pose, each turned about its
    joint where the silhouette gains (`fit.pose_search`), and no motion;
 5. the choice: among no motion, the model alone, the tracked rigid motion and the two articulated fits, the one
-   whose image terms (tracks, silhouette, colour) are lowest; the video is the only evidence used.
+   whose image terms (tracks, silhouette, colour, shading) are lowest; the video is the only evidence used.
 The result is one weight set for the whole video, shared by copies of a vertex, and root-relative transforms
 (root = the tracked pose) in the mesh's coordinates.
 """
