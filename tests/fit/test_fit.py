@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation
 
 from blarm_jax.data import synthetic
@@ -50,6 +51,37 @@ def test_a_turning_rigid_object_is_tracked_within_two_degrees(turning):
   moved = np.einsum("tij,vj->tvi", track.rotations, rest) + track.translations[:, None]
   truth = np.einsum("tij,vj->tvi", rots, rest) + shifts[:, None]
   assert np.linalg.norm(moved - truth, axis=-1).mean() < 0.01
+
+
+def test_the_rigid_shading_residuals_prefer_the_true_pose_and_have_their_gradients(turning):
+  """Grey and smooth-shaded, so only the shading changes as the object turns; at frame 4's true pose the residuals
+  are below those of frame 3's pose, and their gradients match finite differences."""
+  seq, rest, rots, shifts, camera, _, _ = turning
+  verts = np.einsum("tij,vj->tvi", rots, rest) + shifts[:, None]
+  frames, coverage = render_sequence(verts.astype(np.float32), seq.faces, camera.render_camera(), width=TRACK_SIZE)
+  points = rigid.shading_points(rest, seq.faces, camera, np.asarray(frames[0]), np.asarray(coverage[0]) > 0.5, 256)
+  # The renderer's headlight, ambient 0.35 and diffuse 0.65 on grey 0.7: (0.245, 0, 0, 0.455), up to what face
+  # normals in place of the render's smooth ones cost.
+  np.testing.assert_allclose(points.light, [0.245, 0.0, 0.0, 0.455], atol=0.03)
+  faces = np.asarray(seq.faces)
+  args = (jnp.asarray(rest[faces[points.face]], jnp.float32), jnp.asarray(rigid.surface_points(
+      rest, faces, points.face, points.bary), jnp.float32), jnp.asarray(frames[4], jnp.float32) / 255.0,
+      jnp.asarray(camera.intrinsics, jnp.float32), jnp.asarray(points.template), jnp.asarray(points.shade0),
+      jnp.asarray(points.light, jnp.float32), jnp.ones(len(points.face)))
+  view = camera.view_4x4
+
+  def residuals(t, trans=None):
+    eye_rot = view[:3, :3] @ rots[t]
+    eye_trans = view[:3, :3] @ shifts[t] + view[:3, 3] if trans is None else trans
+    return rigid.shading_residuals(jnp.asarray(eye_rot, jnp.float32), jnp.asarray(eye_trans, jnp.float32), *args)
+  at_truth, at_previous = (float(jnp.sum(jnp.square(residuals(t)))) for t in (4, 3))
+  assert at_truth < 0.5 * at_previous
+  with jax.enable_x64(True):  # (bilinear sampling is piecewise linear: small steps in float64)
+    wide = [jnp.asarray(a, jnp.float64) for a in args]
+    eye_rot = jnp.asarray(view[:3, :3] @ rots[4])
+    check_grads(jax.jit(lambda tr: rigid.shading_residuals(eye_rot, tr, *wide)),
+                (jnp.asarray(view[:3, :3] @ shifts[4] + view[:3, 3]),), order=1, modes=("fwd", "rev"), atol=1e-6,
+                rtol=1e-6, eps=1e-8)
 
 
 def test_an_untextured_object_turning_fast_is_tracked_by_its_silhouette():
