@@ -1,6 +1,6 @@
 """What the stage's choice costs: every candidate's error beside the one the image terms keep, per window.
 
-  python experiments/fit_choice.py [--synthetic 12] [--out experiments/results/fit_choice]
+  python experiments/fit_choice.py [--synthetic 12] [--cameras known,estimated] [--out experiments/results/fit_choice]
 
 The windows, videos, model predictions and cameras are the benchmark's (`python -m blarm_jax.eval run --fit` on
 the four real assets and 12 synthetic test objects: the first window of each clip, 16 frames, the model's video
@@ -8,7 +8,7 @@ at its size, the fit's at 256 px with the render's masks). For each window and e
 estimated from the video, as `model+fit` and `model+fit known camera` run), the fit keeps every candidate of its
 choice (`fit.stage.CHOICES`: no motion, the model alone, the tracked rigid motion, the articulation from the turns
 and from no motion); printed and saved: each one's mean vertex L2 in the unit box of frame 0 (the benchmark's
-`Vtx L2 box`), its image terms (what the choice minimizes), the one kept and the one nearest the truth. The means
+`Vtx L2 box`), its image terms (what the choice minimizes; `terms`: each of them), the one kept and the one nearest the truth. The means
 over windows: the choice, each candidate always, and the best candidate per window (a choice that knew the
 truth: the bound of any choice among these candidates).
 """
@@ -35,11 +35,15 @@ def main(argv=None) -> int:
   p.add_argument("--synthetic", type=int, default=12)
   p.add_argument("--out", default="experiments/results/fit_choice")
   p.add_argument("--only", default=None, help="comma-separated window uids")
+  p.add_argument("--cameras", default="known,estimated", help="which of the two cameras to fit with")
   args = p.parse_args(argv)
+  cameras = [f"{c.strip()} camera" for c in args.cameras.split(",")]
   rows: dict[str, dict] = {}
   for win in fit_windows(args.gltf_dir, args.synthetic, args.only):
     rows[win.uid] = {}
     for label, camera in (("known camera", win.camera), ("estimated camera", None)):
+      if label not in cameras:
+        continue
       pred = win.prediction
       fitted = stage.fit_animation(win.norm[0], win.faces, win.frames, win.masks, pred.rotations,
                                    pred.translations, pred.weights, camera=camera, views=win.views,
@@ -47,13 +51,13 @@ def main(argv=None) -> int:
       l2 = {name: float(np.linalg.norm(fitted.candidate_vertices(name) - win.norm, axis=-1).mean())
             for name in stage.CHOICES}
       cost = {name: fitted.costs[name]["total"] for name in stage.CHOICES}
-      rows[win.uid][label] = {"vertex_l2": l2, "image_terms": cost, "choice": fitted.choice,
+      rows[win.uid][label] = {"vertex_l2": l2, "image_terms": cost, "terms": fitted.costs, "choice": fitted.choice,
                               "nearest": min(l2, key=l2.get)}
       print(f"{win.uid} ({label}): kept {fitted.choice} {l2[fitted.choice]:.4f}, nearest "
             f"{rows[win.uid][label]['nearest']} {min(l2.values()):.4f}; "
             + " ".join(f"{name} {value:.4f}" for name, value in l2.items()), flush=True)
   summary = {}
-  for label in ("known camera", "estimated camera"):
+  for label in cameras:
     for group, keep in (("synthetic", lambda uid: uid.startswith("synthetic")),
                         ("real", lambda uid: not uid.startswith("synthetic"))):
       picked = [r[label] for uid, r in rows.items() if keep(uid)]
