@@ -173,7 +173,7 @@ def test_the_articulation_terms_prefer_the_true_motion():
   terms = jax.jit(articulate.data_terms)
 
   def of(verts):
-    with_contours = articulate.with_contours(data, verts, articulate.ArticulationSettings())
+    with_contours = articulate.with_contours(data, verts, articulate.ArticulationSettings(), camera)
     return {k: float(v) for k, v in terms(jnp.asarray(verts, jnp.float32), with_contours, hyper).items()}
 
   def total(verts):
