@@ -1,8 +1,8 @@
 """Is the articulation held back by its objective or by its starts? The articulation started at the bound.
 
   python experiments/articulation_basin.py [--synthetic 12] [--out experiments/results/articulation_basin]
-      [--only UID,UID] [--set smooth_weight=0 ...] [--search-set scales=1,0.5 ...] [--rigid-set shading_weight=100 ...]
-  [--starts NAME,NAME]
+      [--only UID,UID] [--set smooth_weight=0 ...] [--search-set scales=1,0.5 ...]
+      [--rigid-set shading_weight=100 ...] [--starts NAME,NAME]
   (`--set`: a field of `ArticulationSettings`, for every start; `--search-set`: one of `pose_search.SearchSettings`,
   a tuple as comma-separated numbers; `--rigid-set`: one of `rigid.RigidSettings`; `--starts`: some of the starts
   below, by name)

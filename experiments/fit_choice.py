@@ -1,6 +1,7 @@
 """What the stage's choice costs: every candidate's error beside the one the image terms keep, per window.
 
-  python experiments/fit_choice.py [--synthetic 12] [--cameras known,estimated] [--out experiments/results/fit_choice]
+  python experiments/fit_choice.py [--synthetic 12] [--cameras known,estimated]
+      [--out experiments/results/fit_choice]
 
 The windows, videos, model predictions and cameras are the benchmark's (`python -m blarm_jax.eval run --fit` on
 the four real assets and 12 synthetic test objects: the first window of each clip, 16 frames, the model's video
@@ -8,9 +9,9 @@ at its size, the fit's at 256 px with the render's masks). For each window and e
 estimated from the video, as `model+fit` and `model+fit known camera` run), the fit keeps every candidate of its
 choice (`fit.stage.CHOICES`: no motion, the model alone, the tracked rigid motion, the articulation from the turns
 and from no motion); printed and saved: each one's mean vertex L2 in the unit box of frame 0 (the benchmark's
-`Vtx L2 box`), its image terms (what the choice minimizes; `terms`: each of them), the one kept and the one nearest the truth. The means
-over windows: the choice, each candidate always, and the best candidate per window (a choice that knew the
-truth: the bound of any choice among these candidates).
+`Vtx L2 box`), its image terms (what the choice minimizes; `terms`: each of them), the one kept and the one
+nearest the truth. The means over windows: the choice, each candidate always, and the best candidate per window
+(a choice that knew the truth: the bound of any choice among these candidates).
 """
 
 from __future__ import annotations

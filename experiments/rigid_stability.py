@@ -3,15 +3,15 @@
   python experiments/rigid_stability.py [--synthetic 12] [--jitters 3] [--out experiments/results/rigid_stability]
       [--set FIELD=VALUE ...]  (a field of `fit.rigid.RigidSettings`)
 
-Windows: the demo's Fox "Walk" (16 frames, the demo's camera), synthetic test objects (seeds from 2000000, a
-camera drawn in the bundled model's band of views, as `fit_probe.py` draws them), both with masks found from the
-plain background, and CesiumMan's walk as the benchmark renders it (its window camera, the render's masks).
-Each window is tracked (`fit.rigid.track_rigid`, default settings or those `--set` gives) from frame 0's exact pose, and again from that
-pose turned by 1e-4 rad about a random axis and moved by 1e-5 of the box per jitter: far below anything the
+Windows: the demo's Fox "Walk" (16 frames, the demo's camera), synthetic test objects (seeds from 2000000, a camera
+drawn in the bundled model's band of views, as `fit_probe.py` draws them), both with masks found from the plain
+background, and CesiumMan's walk as the benchmark renders it (its window camera, the render's masks). Each window is
+tracked (`fit.rigid.track_rigid`, default settings or those `--set` gives) from frame 0's exact pose, and again from
+that pose turned by 1e-4 rad about a random axis and moved by 1e-5 of the box per jitter: far below anything the
 frames can show, about what float32 rounding changes. A tracker whose figures move with that is choosing between
 near-ties, and a benchmark figure of one run carries the spread. Printed and saved: per window and start, the mean
-vertex L2 in the unit box of frame 0, beside the global bound (the L2-optimal rigid motion per frame), and the
-mean over windows per start.
+vertex L2 in the unit box of frame 0, beside the global bound (the L2-optimal rigid motion per frame), and the mean
+over windows per start.
 """
 
 from __future__ import annotations

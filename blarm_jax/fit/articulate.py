@@ -137,10 +137,10 @@ def shading_cost(verts_TxVx3, data: dict, hyper: dict):
   faces = data["faces"][data["shade_face"]]
   points = jnp.einsum("nc,tncd->tnd", data["shade_bary"], verts_TxVx3[:, faces])
   normals = fitting.facing_normals(data["view"], verts_TxVx3[:, faces])
-  ratio = fitting.lambert(normals, data["light"]) / data["shade_s0"][None]
   pixels = jax.vmap(lambda p: fitting.pixels_of(data["view"], data["intrinsics"], p))(points)
   colours = jax.vmap(proj.bilinear)(data["images"], pixels)
-  residual = jnp.sum(jnp.square(colours - data["shade_template"][None] * ratio[..., None]), axis=-1)
+  residual = jnp.sum(jnp.square(fitting.shading_residuals(colours, normals, data["shade_template"][None],
+                                                          data["shade_s0"][None], data["light"])), axis=-1)
   frame_mask = (jnp.arange(verts_TxVx3.shape[0]) > 0).astype(jnp.float32)
   return jnp.sum(frame_mask[:, None] * data["shade_visible"] * proj.geman_mcclure(residual, hyper["shading_scale"])
                  ) * hyper["shading_weight"]
@@ -222,9 +222,8 @@ def shading_visibility(verts_TxVx3: np.ndarray, data: dict, camera: FitCamera) -
   verts = np.asarray(verts_TxVx3, np.float32)
   faces = np.asarray(data["faces"])
   face_ids, barys = render_face_ids(verts, faces, camera.render_camera(), camera.width, camera.height)
-  points = rigid.Tracks(face=np.asarray(data["shade_face"]), bary=np.asarray(data["shade_bary"]), pixels=None,
-                        template=None, alive=None)
-  return jnp.asarray(np.stack([rigid.visible(points, verts[t], faces, camera, face_ids[t], barys[t])
+  face, bary = np.asarray(data["shade_face"]), np.asarray(data["shade_bary"])
+  return jnp.asarray(np.stack([rigid.visible(face, bary, verts[t], faces, camera, face_ids[t], barys[t])
                                for t in range(len(verts))]), jnp.float32)
 
 

@@ -165,10 +165,11 @@ def advect(tracks: Tracks, flow_HxWx2: np.ndarray, valid_HxW: np.ndarray, grey_f
   return dataclasses.replace(tracks, pixels=moved.astype(np.float32), alive=alive & inside)
 
 
-def visible(tracks: Tracks, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
-            face_HxW: np.ndarray, bary_HxWx3: np.ndarray, tolerance: float = 0.02) -> np.ndarray:
-  """Whether each track's surface point is what the render sees at its projection (depth within tolerance)."""
-  points = surface_points(verts_Vx3, faces_Fx3, tracks.face, tracks.bary)
+def visible(face_N: np.ndarray, bary_Nx3: np.ndarray, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray,
+            camera: FitCamera, face_HxW: np.ndarray, bary_HxWx3: np.ndarray, tolerance: float = 0.02) -> np.ndarray:
+  """Whether each surface point (face, barycentrics: a track's, a shading point's) is what the render sees at its
+  projection (depth within tolerance)."""
+  points = surface_points(verts_Vx3, faces_Fx3, face_N, bary_Nx3)
   eye = points @ camera.view_4x4[:3, :3].T + camera.view_4x4[:3, 3]
   # `ops.projection.project` in numpy: the number of tracks changes from call to call, and each new shape would
   # cost jax a dispatch of its own.
@@ -230,14 +231,13 @@ def shading_points(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCame
 
 def shading_residuals(eye_rot, eye_trans, corners_Nx3x3, points_Nx3, image_HxWx3, intrinsics, template_Nx3,
                       shade0_N, light_4, weights_N):
-  """The frame's colour at each point, posed by the eye transform, minus its frame-0 colour times the ratio of
-  its shading now and in frame 0 (`shading_points`), weighted: (3N,)."""
+  """`ops.fitting.shading_residuals` of canonical points and their faces' corners posed by the eye transform,
+  weighted and flattened: (3N,)."""
   eye_corners = proj.apply_rigid(eye_rot, eye_trans, corners_Nx3x3.reshape(-1, 3), unrolled=True)
   normals = fitting.facing_normals(jnp.eye(4), eye_corners.reshape(corners_Nx3x3.shape))
-  ratio = fitting.lambert(normals, light_4) / shade0_N
   pixels = proj.project(proj.apply_rigid(eye_rot, eye_trans, points_Nx3, unrolled=True), intrinsics)[0]
-  return ((proj.bilinear(image_HxWx3, pixels) - template_Nx3 * ratio[:, None]) * jnp.sqrt(weights_N)[:, None]
-          ).reshape(-1)
+  residual = fitting.shading_residuals(proj.bilinear(image_HxWx3, pixels), normals, template_Nx3, shade0_N, light_4)
+  return (residual * jnp.sqrt(weights_N)[:, None]).reshape(-1)
 
 
 @functools.partial(jax.jit, static_argnames=("iterations",))
@@ -376,8 +376,8 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
     def frame_args(cur_rot, cur_trans, all_tracks=False, factor=1.0, round_index=settings.outer_rounds):
       posed_verts = posed(cur_rot, cur_trans, verts)
       face, bary = render_face_ids(posed_verts[None], faces, camera.render_camera(), camera.width, height)
-      seen = tracks.alive if all_tracks else tracks.alive & visible(tracks, posed_verts, faces, camera, face[0],
-                                                                    bary[0])
+      seen = tracks.alive if all_tracks else tracks.alive & visible(tracks.face, tracks.bary, posed_verts, faces,
+                                                                    camera, face[0], bary[0])
       idx = np.nonzero(seen)[0][:settings.max_tracks]
       canon_track = surface_points(verts, faces, tracks.face[idx], tracks.bary[idx])
       c_face, c_bary = outline(face[0], bary[0], settings.max_contour, rng)
@@ -385,7 +385,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
       center = posed_verts.mean(axis=0)
       shade = None
       if shading is not None and round_index >= settings.shading_from_round:
-        seen_shading = visible(shading, posed_verts, faces, camera, face[0], bary[0])
+        seen_shading = visible(shading.face, shading.bary, posed_verts, faces, camera, face[0], bary[0])
         shade = (jnp.asarray(shade_points), shade_corners, *shade_fixed, jnp.asarray(seen_shading, jnp.float32),
                  shade_light, jnp.float32(settings.shading_weight), jnp.float32(settings.colour_scale * factor))
       return shade, (jnp.asarray(cur_rot, jnp.float32), jnp.asarray(cur_trans, jnp.float32),
@@ -442,7 +442,7 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
     # Tracks hidden at the new pose die; new ones are seeded when too few are left.
     posed_verts = posed(rot, trans, verts)
     face, bary = render_face_ids(posed_verts[None], faces, camera.render_camera(), camera.width, height)
-    tracks.alive &= visible(tracks, posed_verts, faces, camera, face[0], bary[0])
+    tracks.alive &= visible(tracks.face, tracks.bary, posed_verts, faces, camera, face[0], bary[0])
     history.append((slot[tracks.alive], tracks.pixels[tracks.alive]))
     if progress is not None:
       progress(t, num_t - 1)

@@ -20,8 +20,9 @@ residual vector, so that Gauss-Newton (rigid stage) and gradient descent (articu
   vertices it moves (the articulation's temporal smoothness).
 - `facing_normals`, `lambert`, `estimate_light`: the shading of a surface point under one directional light plus
   ambient, as the renderer draws it (`render.renderer`: two-sided, so a normal is turned towards the camera), and
-  that light estimated from one frame whose pose is known (the articulation's shading term: a point's colour in a
-  later frame is its frame-0 colour times the ratio of its shading then and there).
+  that light estimated from one frame whose pose is known.
+- `shading_residuals`: a point's colour in a later frame minus its frame-0 colour times the ratio of its shading
+  then and there (the shading terms of the global tracking and of the articulation).
 """
 
 from __future__ import annotations
@@ -177,6 +178,14 @@ def lambert(normals_xNx3: jax.Array, light_4: jax.Array) -> jax.Array:
   """`a + max(n . b, 0)` for `light_4 = (a, b)`: ambient a, and b the light's eye-space direction (towards the
   light) times its diffuse strength."""
   return light_4[0] + jax.nn.relu(jnp.einsum("...i,i->...", normals_xNx3, light_4[1:]))
+
+
+def shading_residuals(colours_xNxC: jax.Array, normals_xNx3: jax.Array, template_NxC: jax.Array,
+                      shade0_N: jax.Array, light_4: jax.Array) -> jax.Array:
+  """(..., N, C): the colour a frame shows at each surface point minus the point's frame-0 colour times the ratio
+  of its `lambert` shading now (`normals`: its face's, `facing_normals`) to its shading in frame 0."""
+  ratio = lambert(normals_xNx3, light_4) / shade0_N
+  return colours_xNxC - template_NxC * ratio[..., None]
 
 
 def estimate_light(normals_Nx3, intensity_N, iterations: int = 10):
