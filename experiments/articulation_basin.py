@@ -78,7 +78,8 @@ def main(argv=None) -> int:
     rigid_trans = np.repeat(track.translations[:, None], num_k, axis=1)
     turned_rot, turned_trans, _ = pose_search.search_turns(rest, welded.faces, weights, camera, obs.masks,
                                                            track.rotations, track.translations,
-                                                           search_settings, tracks=track)
+                                                           search_settings, tracks=track,
+                                                           frames_TxHxWx3=obs.frames)
     oracle_rot, oracle_trans = refit_bone_transforms(rest, weights, truth)
     # The network's components (root-relative, component 0 its root) carried by the tracked pose instead.
     rel_rot = np.asarray(win.prediction.rotations, np.float64)[:, 1:]

@@ -31,7 +31,6 @@ Frame 0 is held at the identity (the mesh is frame 0).
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +39,7 @@ import optax
 
 from blarm_jax.fit.camera import FitCamera
 from blarm_jax.fit.observe import Observations, outline_points
-from blarm_jax.fit import rigid
+from blarm_jax.fit import rigid, xla
 from blarm_jax.fit.rigid import RigidTrack
 from blarm_jax.geometry import blend_world
 from blarm_jax.io import mesh as mesh_io
@@ -232,12 +231,12 @@ def _optimizer(hyper) -> optax.GradientTransformation:
                                {"xi": "xi", "logits": "logits"})
 
 
-@jax.jit
+@xla.jit
 def _init(params, hyper):
   return _optimizer(hyper).init(params)
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "smoothness", "edge_tolerance"))
+@xla.jit(static_argnames=("steps", "smoothness", "edge_tolerance"))
 def _optimize(params, state, logits0_VxK, start_rot, start_trans, verts, data, hyper, steps: int,
               smoothness: str = "vertices", edge_tolerance: float = 0.0):
   """`steps` Adam steps from `params` (xi: (T, K, 6) motion from the start, logits: (V, K)) and the optimizer's

@@ -26,8 +26,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from blarm_jax.fit import rigid, xla
 from blarm_jax.fit.camera import FitCamera
 from blarm_jax.io import mesh as mesh_io
+from blarm_jax.ops import fitting
 from blarm_jax.ops import projection as proj
 from blarm_jax.ops.rotations import axis_angle_to_matrix
 
@@ -46,6 +48,13 @@ class SearchSettings:
   track_weight: float = 0.0
   track_scale_px: float = 2.0
   max_tracks: int = 2048  # tracks seeded in frame 0 the score reads (padded to this, so one compilation serves all)
+  # IoU per unit of the shading's mean Geman-McClure cost charged to a candidate (0: off): surface points seen in
+  # frame 0 (`rigid.shading_points`) must show in frame t their frame-0 colour times the ratio of their Lambert
+  # shading then and there (`ops.fitting.lambert`, the light estimated from frame 0), where they face the camera.
+  # A turn in depth leaves the silhouette as it was and turns the part's faces to or from the light.
+  shading_weight: float = 0.0
+  shading_scale: float = 0.1  # of the RGB residual's norm, colours in [0, 1]
+  num_shading: int = 1024  # padded to this
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,12 +161,12 @@ def _grown(grid_xHxW: jax.Array) -> jax.Array:
 
 def search_turns(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarray, camera: FitCamera,
                  masks_TxHxW: np.ndarray, track_rot_Tx3x3: np.ndarray, track_trans_Tx3: np.ndarray,
-                 settings: SearchSettings = SearchSettings(), seed: int = 0, tracks=None
-                 ) -> tuple[np.ndarray, np.ndarray, JointTree]:
+                 settings: SearchSettings = SearchSettings(), seed: int = 0, tracks=None,
+                 frames_TxHxWx3: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, JointTree]:
   """World transforms (T, K, 3, 3), (T, K, 3) of every component (module docstring), and the tree.
 
   `tracks`: the global tracking's `rigid.RigidTrack`, whose tracks seeded in frame 0 then also score each
-  candidate (`SearchSettings.track_weight`)."""
+  candidate (`SearchSettings.track_weight`). `frames`: the video (uint8), for `SearchSettings.shading_weight`."""
   rest = np.asarray(rest_Vx3, np.float64)
   weights = np.asarray(weights_VxK, np.float64)
   tree = joint_tree(rest, faces_Fx3, weights, settings.min_mass)
@@ -186,12 +195,21 @@ def search_turns(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.nd
     track_px[:, :n] = tracks.track_pixels[:, keep]
     track_alive[:, :n] = tracks.track_alive[:, keep]
   scale_px = settings.track_scale_px * height / 256.0
-  rot_t, trans_t = _search(jnp.asarray(np.concatenate([samples, track_pts]), jnp.float32),
-                           jnp.asarray(np.concatenate([sample_w, track_w]), jnp.float32),
+  points, point_w = [samples, track_pts], [sample_w, track_w]
+  shading = None
+  if settings.shading_weight > 0:
+    if frames_TxHxWx3 is None:
+      raise ValueError("the shading score needs the frames")
+    points_sh, weights_sh, shading = _shading_inputs(rest, faces_Fx3, weights, camera, frames_TxHxWx3,
+                                                     masks_TxHxW[0], settings, seed)
+    points.append(points_sh)
+    point_w.append(weights_sh)
+  rot_t, trans_t = _search(jnp.asarray(np.concatenate(points), jnp.float32),
+                           jnp.asarray(np.concatenate(point_w), jnp.float32),
                            jnp.asarray(camera.view_4x4, jnp.float32), jnp.asarray(camera.intrinsics, jnp.float32),
                            jnp.asarray(grids), jnp.asarray(track_rot_Tx3x3, jnp.float32),
                            jnp.asarray(track_trans_Tx3, jnp.float32), jnp.asarray(track_px),
-                           jnp.asarray(track_alive), jnp.float32(scale_px), tree, settings)
+                           jnp.asarray(track_alive), jnp.float32(scale_px), tree, settings, shading)
   rot_t, trans_t = np.asarray(rot_t, np.float64), np.asarray(trans_t, np.float64)
   world_rot = np.einsum("tij,tkjl->tkil", np.asarray(track_rot_Tx3x3, np.float64), rot_t)
   world_trans = (np.einsum("tij,tkj->tki", np.asarray(track_rot_Tx3x3, np.float64), trans_t)
@@ -199,8 +217,36 @@ def search_turns(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.nd
   return world_rot, world_trans, tree
 
 
+def _shading_inputs(rest_Vx3, faces_Fx3, weights_VxK, camera: FitCamera, frames_TxHxWx3, mask_HxW,
+                    settings: SearchSettings, seed: int):
+  """The shading score's points (rest positions, blend weights; padded to `num_shading`) and a dict of the rest:
+  each point's rest normal turned towards the camera in frame 0 (where it was seen), frame-0 colour and shading,
+  whether it is a point or padding, the light, and the frames in [0, 1]."""
+  found = rigid.shading_points(rest_Vx3, faces_Fx3, camera, frames_TxHxWx3[0], mask_HxW, settings.num_shading,
+                               seed)
+  n, limit = len(found.face), settings.num_shading
+  tri = np.asarray(faces_Fx3)[found.face]
+  corners = np.asarray(rest_Vx3, np.float64)[tri]
+  points = np.einsum("nj,njc->nc", found.bary, corners)
+  normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+  normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-12)
+  view = np.asarray(camera.view_4x4, np.float64)
+  eye_pos = -view[:3, :3].T @ view[:3, 3]
+  normals *= np.where(np.sum(normals * (eye_pos - points), axis=-1) < 0, -1.0, 1.0)[:, None]
+
+  def padded(array, fill=0.0):
+    out = np.full((limit,) + array.shape[1:], fill, np.float32)
+    out[:n] = array[:limit]
+    return out
+  weights = np.einsum("nj,njk->nk", found.bary, np.asarray(weights_VxK, np.float64)[tri])
+  extra = {"normals": padded(normals), "template": padded(found.template), "shade0": padded(found.shade0, 1.0),
+           "on": padded(np.ones(n)), "light": np.asarray(found.light, np.float32),
+           "images": np.asarray(frames_TxHxWx3, np.float32) / 255.0}
+  return padded(points), padded(weights), {k: jnp.asarray(v) for k, v in extra.items()}
+
+
 def _search(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, track_px, track_alive, scale_px,
-            tree: JointTree, settings: SearchSettings):
+            tree: JointTree, settings: SearchSettings, shading: dict | None = None):
   # Every component is visited in every sweep (in the tree's order, so a parent before its children); the ones
   # the search does not turn are skipped.
   turned = np.isin(np.asarray(tree.order), tree.movable)
@@ -211,7 +257,7 @@ def _search(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, 
             jnp.asarray(tree.pivots, jnp.float32), jnp.asarray(subtrees(tree.parents), jnp.float32),
             jnp.asarray(schedule_k), jnp.asarray(schedule_on), jnp.asarray(schedule_s))
   return _compiled(settings)(samples, sample_w, view, intrinsics, grids, track_rot, track_trans, track_px,
-                             track_alive, scale_px, *arrays)
+                             track_alive, scale_px, *arrays, shading=shading)
 
 
 @functools.cache
@@ -220,23 +266,44 @@ def _compiled(settings: SearchSettings):
   signed = np.concatenate([angles, -angles])  # (2A,)
   div = settings.grid_div
 
+  use_shading = settings.shading_weight > 0
+
   def run(points_in, points_w, view, intrinsics, grids, track_rot, track_trans, track_px, track_alive, scale_px,
-          parents, order, pivots, subtree, schedule_k, schedule_on, schedule_s):
+          parents, order, pivots, subtree, schedule_k, schedule_on, schedule_s, shading=None):
     gh, gw = grids.shape[1:]
-    num_s = points_in.shape[0] - track_px.shape[1]  # the surface samples, then the tracks
+    num_sh = shading["normals"].shape[0] if use_shading else 0
+    num_tr = track_px.shape[1]
+    num_s = points_in.shape[0] - num_tr - num_sh  # the surface samples, then the tracks, then the shading's
 
     def fk(local):
       return forward(local, parents, order, pivots)
 
-    def score(points, g_rot, g_trans, grid, px_track, alive):
+    def shading_cost(eye_Nx3, px_N, py_N, normals_Nx3, to_eye, image):
+      # Each point's normal in the eye's frame; it faces the camera where it points towards the eye (at the origin).
+      normal = normals_Nx3 @ to_eye.T
+      normal = normal / jnp.maximum(jnp.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+      facing = (jnp.sum(normal * eye_Nx3, axis=-1) < 0).astype(jnp.float32)
+      ratio = fitting.lambert(normal, shading["light"]) / shading["shade0"]
+      seen = proj.bilinear(image, jnp.stack([px_N, py_N], axis=-1))
+      r_sq = jnp.sum(jnp.square(seen - shading["template"] * ratio[:, None]), axis=-1)
+      s_sq = settings.shading_scale * settings.shading_scale
+      w = shading["on"] * facing
+      return jnp.sum(w * r_sq / (r_sq + s_sq)) / jnp.maximum(jnp.sum(w), 1.0)
+
+    def score(points, normals, g_rot, g_trans, grid, px_track, alive, image):
       # The tracked pose and the camera as one transform, unrolled (`proj.apply_rigid`).
       to_eye = view[:3, :3] @ g_rot
       eye = proj.apply_rigid(to_eye, view[:3, :3] @ g_trans + view[:3, 3], points, unrolled=True)
       depth = jnp.maximum(-eye[:, 2], 1e-4)
       px_all = intrinsics[2] + intrinsics[0] * eye[:, 0] / depth
       py_all = intrinsics[3] - intrinsics[1] * eye[:, 1] / depth
-      r_sq = jnp.square(px_all[num_s:] - px_track[:, 0]) + jnp.square(py_all[num_s:] - px_track[:, 1])
+      tr = slice(num_s, num_s + num_tr)
+      r_sq = jnp.square(px_all[tr] - px_track[:, 0]) + jnp.square(py_all[tr] - px_track[:, 1])
       track_cost = jnp.sum(alive * r_sq / (r_sq + scale_px * scale_px)) / jnp.maximum(jnp.sum(alive), 1.0)
+      shade_cost = 0.0
+      if use_shading:
+        sh = slice(num_s + num_tr, None)
+        shade_cost = shading_cost(eye[sh], px_all[sh], py_all[sh], normals, to_eye, image)
       px, py = px_all[:num_s], py_all[:num_s]
       ix = jnp.clip(jnp.floor(px / div), -1, gw).astype(jnp.int32)
       iy = jnp.clip(jnp.floor(py / div), -1, gh).astype(jnp.int32)
@@ -246,14 +313,15 @@ def _compiled(settings: SearchSettings):
       outside = jnp.sum(~inside)  # samples off the grid count as drawn outside the mask
       occ = _grown(occ)
       inter = jnp.sum(occ * grid)
-      return inter / (jnp.sum(jnp.maximum(occ, grid)) + outside) - settings.track_weight * track_cost
+      return (inter / (jnp.sum(jnp.maximum(occ, grid)) + outside) - settings.track_weight * track_cost
+              - settings.shading_weight * shade_cost)
 
-    scores = jax.vmap(score, in_axes=(0, None, None, None, None, None))
+    scores = jax.vmap(score, in_axes=(0, 0, None, None, None, None, None, None))
     grids = _grown(grids)
 
     def frame(carry, inputs):
       prev = carry
-      g_rot, g_trans, grid, px_track, alive = inputs
+      g_rot, g_trans, grid, px_track, alive, image = inputs
 
       def turn_one(i, local):
         k, scale = schedule_k[i], schedule_s[i]
@@ -276,7 +344,14 @@ def _compiled(settings: SearchSettings):
         delta = jnp.einsum("ij,cjk,lk->cil", rot_p, turns, rot_p) - jnp.eye(3, dtype=rot.dtype)[None]
         shifts = proj.apply_rigid(delta, jnp.zeros(delta.shape[:1] + (3,)), about, unrolled=True)  # (C-1, N, 3)
         points = moved[0][None] + jnp.concatenate([jnp.zeros((1,) + about.shape, about.dtype), shifts])
-        gain = scores(points, g_rot, g_trans, grid, px_track, alive)
+        normals = jnp.zeros((cands.shape[0], 0, 3))
+        if use_shading:
+          # A normal turns with the linear part of the blend: L n + (A - I) L_sub n, L_sub the subtree's share.
+          lin = per_sample[:, -num_sh:] @ shading["normals"][None, :, :, None]  # (2, S, 3, 1)
+          own, sub = lin[0, ..., 0], lin[1, ..., 0]
+          normals = own[None] + jnp.concatenate([jnp.zeros((1,) + sub.shape, sub.dtype),
+                                                 jnp.einsum("cij,sj->csi", delta, sub)])
+        gain = scores(points, normals, g_rot, g_trans, grid, px_track, alive, image)
         cos = (jnp.einsum("cij,ij->c", cands, prev[k]) - 1.0) / 2.0
         turn = jnp.arccos(jnp.clip(cos, -1.0, 1.0))
         objective = gain - settings.turn_cost * turn - settings.margin * (jnp.arange(cands.shape[0]) > 0)
@@ -290,10 +365,11 @@ def _compiled(settings: SearchSettings):
       return local, (rot, trans)
 
     eye3 = jnp.broadcast_to(jnp.eye(3, dtype=jnp.float32), (len(parents), 3, 3))
+    images = shading["images"][1:] if use_shading else jnp.zeros((grids.shape[0] - 1, 0))
     _, (rot, trans) = jax.lax.scan(frame, eye3, (track_rot[1:], track_trans[1:], grids[1:], track_px[1:],
-                                                 track_alive[1:]))
+                                                 track_alive[1:], images))
     rest_rot, rest_trans = fk(eye3)
     return (jnp.concatenate([rest_rot[None], rot]), jnp.concatenate([rest_trans[None], trans]))
 
-  return jax.jit(run)
+  return xla.jit(run)
 

@@ -26,7 +26,6 @@ among near ties.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from typing import Callable
 
@@ -35,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from blarm_jax.fit import xla
 from blarm_jax.fit.camera import FitCamera, silhouette_iou
 from blarm_jax.geometry import nearest_rotation
 from blarm_jax.fit.observe import Observations, eroded, outline_points
@@ -240,7 +240,7 @@ def shading_residuals(eye_rot, eye_trans, corners_Nx3x3, points_Nx3, image_HxWx3
   return (residual * jnp.sqrt(weights_N)[:, None]).reshape(-1)
 
 
-@functools.partial(jax.jit, static_argnames=("iterations",))
+@xla.jit(static_argnames=("iterations",))
 def solve_pose(rot0, trans0, center, track_points, track_targets, track_w, track_templates, contour_points,
                contour_w, sdf, image, view, intrinsics, scales, term_weights, depth_weight, observed_outline,
                observed_outline_w, iterations: int, shade=None):

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from blarm_jax.errors import UserError
-from blarm_jax.fit import articulate, observe, pose_search, rigid, weld
+from blarm_jax.fit import articulate, observe, pose_search, rigid, weld, xla
 from blarm_jax.fit.camera import MIN_IOU, FitCamera, estimate_camera, resized, silhouette_iou
 from blarm_jax.geometry import blend_world, unit_box_transform, unnormalize_transforms
 from blarm_jax.render.face_ids import render_face_ids
@@ -166,7 +166,8 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   if settings.search is not None:
     turned_rot, turned_trans, _ = pose_search.search_turns(rest, welded.faces, net_weights, cam_box, obs.masks,
                                                            track.rotations, track.translations, settings.search,
-                                                           seed=settings.seed, tracks=track)
+                                                           seed=settings.seed, tracks=track,
+                                                           frames_TxHxWx3=obs.frames)
     lap("search")
   prepared = articulate.prepare(rest.astype(np.float32), welded.faces, cam_box, obs, track, settings.articulation,
                                 seed=settings.seed)
@@ -189,7 +190,7 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
       **{name: (f.rotations, f.translations, f.weights.astype(np.float64)) for name, f in fits.items()},
   }
   data, hyper = prepared
-  terms_of = jax.jit(articulate.data_terms)
+  terms_of = xla.jit(articulate.data_terms)
   costs, welded_verts = {}, {}
   for name, (rot, trans, w) in candidates.items():
     welded_verts[name] = blend_world(rot, trans, w, rest)

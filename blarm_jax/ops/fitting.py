@@ -81,12 +81,13 @@ def first_argmin(values_xN: jax.Array, group: int = 8) -> jax.Array:
 def nearest_distance(queries_Qx2: jax.Array, points_Px2: jax.Array, valid_P: jax.Array | None = None) -> jax.Array:
   """Distance from each query to the nearest (valid) point, `sqrt(min_p |q - p|^2 + 1e-6)`.
 
-  The nearest point is chosen without a gradient (from `|q|^2 + |p|^2 - 2 q.p`, one matrix product) and the
-  distance to it is then computed exactly: the same value and gradient as the minimum over all pairs (away from
-  ties), without differentiating through the Q x P matrix."""
+  The nearest point is chosen without a gradient (the Q x P squared distances as differences per axis: XLA's CPU
+  backend runs a matrix product over 2 coordinates several times slower) and the distance to it is then computed
+  exactly: the same value and gradient as the minimum over all pairs (away from ties), without differentiating
+  through the Q x P matrix."""
   q = jax.lax.stop_gradient(queries_Qx2)
   p = jax.lax.stop_gradient(points_Px2)
-  d2 = jnp.sum(q * q, axis=-1)[:, None] + jnp.sum(p * p, axis=-1)[None, :] - 2.0 * q @ p.T
+  d2 = jnp.square(q[:, None, 0] - p[None, :, 0]) + jnp.square(q[:, None, 1] - p[None, :, 1])
   if valid_P is not None:
     d2 = jnp.where(valid_P[None, :], d2, jnp.inf)
   nearest = jnp.take(points_Px2, first_argmin(d2), axis=0)
@@ -100,16 +101,16 @@ def nearest_segment_distance(queries_Qx2: jax.Array, start_Px2: jax.Array, end_P
   As `nearest_distance`: the nearest segment is chosen without a gradient (all Q x P point-segment distances),
   then the distance to its closest point is computed exactly (gradient to the query and both ends). With no valid
   segment the distance is 0."""
-  origin = jax.lax.stop_gradient(jnp.mean(queries_Qx2, axis=0))  # small coordinates for the products below
-  q, a, b = (jax.lax.stop_gradient(x) - origin[None, :] for x in (queries_Qx2, start_Px2, end_Px2))
-  # Every pair from two matrix products: with d = b - a and s = (q - a).d, the closest point is a + u d,
-  # u = clip(s / |d|^2, 0, 1), at squared distance |q - a|^2 - 2 u s + u^2 |d|^2.
+  q, a, b = (jax.lax.stop_gradient(x) for x in (queries_Qx2, start_Px2, end_Px2))
+  # Every pair, per axis (as in `nearest_distance`): with d = b - a and s = (q - a).d, the closest point is
+  # a + u d, u = clip(s / |d|^2, 0, 1), at squared distance |q - a|^2 - 2 u s + u^2 |d|^2.
   d = b - a
   dd_P = jnp.maximum(jnp.sum(d * d, axis=-1), 1e-12)
-  s_QxP = q @ d.T - jnp.sum(a * d, axis=-1)[None, :]
-  qa2_QxP = jnp.sum(q * q, axis=-1)[:, None] + jnp.sum(a * a, axis=-1)[None, :] - 2.0 * q @ a.T
+  qa_x = q[:, None, 0] - a[None, :, 0]
+  qa_y = q[:, None, 1] - a[None, :, 1]
+  s_QxP = qa_x * d[None, :, 0] + qa_y * d[None, :, 1]
   u_QxP = jnp.clip(s_QxP / dd_P[None, :], 0.0, 1.0)
-  d2 = qa2_QxP - u_QxP * (2.0 * s_QxP - u_QxP * dd_P[None, :])
+  d2 = jnp.square(qa_x) + jnp.square(qa_y) - u_QxP * (2.0 * s_QxP - u_QxP * dd_P[None, :])
   d2 = jnp.where(valid_P[None, :], d2, jnp.inf)
   index = first_argmin(d2)
 
