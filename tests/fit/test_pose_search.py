@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from blarm_jax.fit import camera as fit_camera, pose_search, stage
 from blarm_jax.ops import projection as proj
+from blarm_jax.render import render_sequence
 
 SIZE = 128
 
@@ -134,3 +135,36 @@ def test_the_tracks_score_the_turns():
     found[weight] = np.degrees(Rotation.from_matrix(rot[1, 2]).as_rotvec())
   assert np.abs(found[0.0]).max() < 1e-3, found
   assert abs(found[2.0][2] - 25.0) < 4.0 and np.abs(found[2.0][:2]).max() < 4.0, found
+
+
+def test_the_shading_tells_a_turn_towards_the_camera_from_one_away():
+  """Part 2 of the strip turns about the camera's vertical axis by 35 degrees, towards the camera in one video and
+  away from it in the other, under a light from the right (rendered by the renderer, not the search). Seen from
+  far away with a narrow view the two silhouettes differ only by the perspective, and the silhouette alone gets
+  one of the two signs wrong; the shading does not (the turned faces point to or from the light): with it the
+  search finds both."""
+  verts, faces, weights = _strip(num_y=7)
+  # Bumps on parts 0 and 1, so that frame 0 shows the light on normals of every direction; part 2 stays flat.
+  bumpy = verts[:, 0] < 1.0
+  verts[bumpy, 2] = 0.1 * np.sin(2.0 * np.pi * verts[bumpy, 0]) + 0.6 * np.square(verts[bumpy, 1])
+  view = np.eye(4)
+  view[2, 3] = -90.0
+  camera = fit_camera.FitCamera(view, 3.1, SIZE, SIZE)
+  on_2 = weights[:, 2] > 0.5
+  wrong = {0.0: 0, 1.0: 0}
+  for angle in (35.0, -35.0):
+    turn = Rotation.from_rotvec([0.0, np.radians(angle), 0.0]).as_matrix()
+    moved = verts.copy()
+    moved[on_2] = (verts[on_2] - [1.0, 0.0, 0.0]) @ turn.T + [1.0, 0.0, 0.0]
+    frames, coverage = render_sequence(np.stack([verts, moved]).astype(np.float32), faces, camera.render_camera(),
+                                       width=SIZE, height=SIZE, light_dir=(1.0, 0.0, 1.0))
+    masks = np.asarray(coverage) > 0.5
+    still_rot = np.broadcast_to(np.eye(3), (2, 3, 3)).copy()
+    for weight in wrong:
+      rot, _, _ = pose_search.search_turns(verts, faces, weights, camera, masks, still_rot, np.zeros((2, 3)),
+                                           pose_search.SearchSettings(shading_weight=weight),
+                                           frames_TxHxWx3=np.asarray(frames))
+      found = np.degrees(Rotation.from_matrix(rot[1, 2]).as_rotvec())
+      ok = abs(found[1] - angle) < 6.0 and abs(found[0]) < 6.0 and abs(found[2]) < 6.0
+      wrong[weight] += int(not ok)
+  assert wrong[1.0] == 0 and wrong[0.0] >= 1, wrong
