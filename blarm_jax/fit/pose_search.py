@@ -13,7 +13,9 @@ splatting surface samples into a grid of `grid_div`-pixel cells (a cell is drawn
 mask's where any of its pixels is), both grown by one cell; it is the projection of the whole surface, so no
 visibility is needed. With `track_weight` (off: it moved the articulation both ways, docs/FITTING.md), each
 candidate also pays for the global tracking's frame-0 tracks that its blend puts far from where the flow followed
-them. It all runs in one jitted scan over the frames, whose shapes depend only on the number of
+them; with `shading_weight` (off: under the benchmark's headlight a part turned towards the camera and one turned
+away shade alike, and it made the articulation worse, docs/FITTING.md), for the shading of the surface points seen
+in frame 0. It all runs in one jitted scan over the frames, whose shapes depend only on the number of
 components and the frame size, so it compiles once for every mesh.
 """
 
