@@ -101,11 +101,14 @@ def test_one_device_and_four_devices_give_the_same_parameters(toy_data):
 
 
 def _env(num_devices=None):
+  """The environment of a training subprocess: its number of CPU devices, and the lowest backend optimization
+  level (these tests compare runs made with the same flags, and their few steps cost less than compiling)."""
   env = dict(os.environ)
   env["PYTHONPATH"] = REPO + os.pathsep + env.get("PYTHONPATH", "")
-  env.pop("XLA_FLAGS", None)
+  flags = ["--xla_backend_optimization_level=0"]
   if num_devices:
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={num_devices}"
+    flags.append(f"--xla_force_host_platform_device_count={num_devices}")
+  env["XLA_FLAGS"] = " ".join(flags)
   return env
 
 
