@@ -82,7 +82,7 @@ def nearest_distance(queries_Qx2: jax.Array, points_Px2: jax.Array, valid_P: jax
   """Distance from each query to the nearest (valid) point, `sqrt(min_p |q - p|^2 + 1e-6)`.
 
   The nearest point is chosen without a gradient (the Q x P squared distances as differences per axis: XLA's CPU
-  backend runs a matrix product over 2 coordinates several times slower) and the distance to it is then computed
+  backend runs a matrix product over 2 coordinates up to 3 times slower) and the distance to it is then computed
   exactly: the same value and gradient as the minimum over all pairs (away from ties), without differentiating
   through the Q x P matrix."""
   q = jax.lax.stop_gradient(queries_Qx2)
