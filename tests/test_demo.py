@@ -7,6 +7,8 @@ import hashlib
 import json
 import os
 import re
+import subprocess
+import sys
 
 import infer_testing as it
 import numpy as np
@@ -92,7 +94,16 @@ def _model_card_demo_errors() -> tuple[float, float, float]:
 @pytest.mark.skipif(not os.path.isfile(os.path.join(model_io.BUNDLED_MODEL, "params.msgpack")),
                     reason="the bundled model is not installed")
 def test_demo_with_the_bundled_model_scores_what_the_model_card_says(tmp_path):
-  summary = demo.run_demo(str(tmp_path / "out"), preview_size=64, log=lambda s: None)
+  # Run as `make demo` runs it: one CPU device and no test-wide compilation cache (the fit's floats, and so its
+  # figure in the last digit, depend on the number of devices the backend is split into).
+  env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
+  env["PYTHONPATH"] = it.REPO + os.pathsep + env.get("PYTHONPATH", "")
+  out = tmp_path / "out"
+  proc = subprocess.run([sys.executable, "-m", "blarm_jax.demo", "--out", str(out)], env=env, capture_output=True,
+                        text=True, timeout=1200)
+  assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+  with open(out / "demo.json") as f:
+    summary = json.load(f)
   assert summary["num_frames"] == 18
   model, fitted, static = _model_card_demo_errors()
   # The card rounds to two decimals, as the demo prints them.
