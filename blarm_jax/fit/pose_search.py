@@ -230,11 +230,9 @@ def _shading_inputs(rest_Vx3, faces_Fx3, weights_VxK, camera: FitCamera, frames_
   tri = np.asarray(faces_Fx3)[found.face]
   corners = np.asarray(rest_Vx3, np.float64)[tri]
   points = np.einsum("nj,njc->nc", found.bary, corners)
-  normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-  normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-12)
-  view = np.asarray(camera.view_4x4, np.float64)
-  eye_pos = -view[:3, :3].T @ view[:3, 3]
-  normals *= np.where(np.sum(normals * (eye_pos - points), axis=-1) < 0, -1.0, 1.0)[:, None]
+  # Eye-space normals turned towards the camera, taken back to the mesh's coordinates (n R for R^T n).
+  view = np.asarray(camera.view_4x4, np.float32)
+  normals = np.asarray(fitting.facing_normals(jnp.asarray(view), jnp.asarray(corners, jnp.float32))) @ view[:3, :3]
 
   def padded(array, fill=0.0):
     out = np.full((limit,) + array.shape[1:], fill, np.float32)
@@ -285,9 +283,9 @@ def _compiled(settings: SearchSettings):
       normal = normals_Nx3 @ to_eye.T
       normal = normal / jnp.maximum(jnp.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
       facing = (jnp.sum(normal * eye_Nx3, axis=-1) < 0).astype(jnp.float32)
-      ratio = fitting.lambert(normal, shading["light"]) / shading["shade0"]
       seen = proj.bilinear(image, jnp.stack([px_N, py_N], axis=-1))
-      r_sq = jnp.sum(jnp.square(seen - shading["template"] * ratio[:, None]), axis=-1)
+      r_sq = jnp.sum(jnp.square(fitting.shading_residuals(seen, normal, shading["template"], shading["shade0"],
+                                                          shading["light"])), axis=-1)
       s_sq = settings.shading_scale * settings.shading_scale
       w = shading["on"] * facing
       return jnp.sum(w * r_sq / (r_sq + s_sq)) / jnp.maximum(jnp.sum(w), 1.0)
