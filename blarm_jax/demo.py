@@ -29,7 +29,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from blarm_jax import infer
+from blarm_jax import compile_cache, infer
 from blarm_jax.data.sequence import load_sequence
 from blarm_jax.errors import UserError, run_cli
 from blarm_jax.io import atomic, export, video as video_io
@@ -151,4 +151,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+  compile_cache.enable()
   run_cli(main)

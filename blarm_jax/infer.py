@@ -33,6 +33,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from blarm_jax import compile_cache
 from blarm_jax.errors import UserError, run_cli
 from blarm_jax.fit import observe
 from blarm_jax.fit.camera import read_camera
@@ -213,4 +214,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+  compile_cache.enable()
   run_cli(main)

@@ -14,7 +14,7 @@ import infer_testing as it
 import numpy as np
 import pytest
 
-from blarm_jax import demo, model_io
+from blarm_jax import compile_cache, demo, model_io
 from blarm_jax.data.sequence import load_sequence
 from blarm_jax.io import mesh as mesh_io, video as video_io
 from blarm_jax.render import camera as cam, render_sequence
@@ -94,9 +94,10 @@ def _model_card_demo_errors() -> tuple[float, float, float]:
 @pytest.mark.skipif(not os.path.isfile(os.path.join(model_io.BUNDLED_MODEL, "params.msgpack")),
                     reason="the bundled model is not installed")
 def test_demo_with_the_bundled_model_scores_what_the_model_card_says(tmp_path):
-  # Run as `make demo` runs it: one CPU device and no test-wide compilation cache (the fit's floats, and so its
-  # figure in the last digit, depend on the number of devices the backend is split into).
+  # Run as `make demo` runs it the first time: one CPU device (the fit's floats, and so its figure in the last digit,
+  # depend on the number of devices the backend is split into) and an empty compilation cache of its own.
   env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
+  env[compile_cache.ENV] = str(tmp_path / "xla")
   env["PYTHONPATH"] = it.REPO + os.pathsep + env.get("PYTHONPATH", "")
   out = tmp_path / "out"
   proc = subprocess.run([sys.executable, "-m", "blarm_jax.demo", "--out", str(out)], env=env, capture_output=True,

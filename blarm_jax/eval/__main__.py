@@ -20,6 +20,7 @@ import os
 import shlex
 import sys
 
+from blarm_jax import compile_cache
 from blarm_jax.errors import UserError, run_cli
 from blarm_jax.eval import benchmark, metrics
 from blarm_jax.io import atomic
@@ -143,4 +144,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+  compile_cache.enable()
   run_cli(main)

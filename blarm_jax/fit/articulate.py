@@ -26,6 +26,10 @@ All frames are optimized together with Adam, the objective the sum of:
   logits' closeness to the network's. Regularizing vertices, not parameters: two components (or root and
   component) can trade a motion without moving any vertex.
 Frame 0 is held at the identity (the mesh is frame 0).
+
+The arrays that grow with the mesh (vertices, faces, edges, tracks, shading points) are padded to a few sizes
+(`xla.bucket`), their padding weighted 0, so that meshes of similar sizes share the compiled programs (within one
+process, and across runs through the command line's compilation cache, `blarm_jax.compile_cache`).
 """
 
 from __future__ import annotations
@@ -97,6 +101,18 @@ class Articulation:
   losses: dict
 
 
+def padded_vertices(verts_TxVx3, data: dict) -> np.ndarray:
+  """(T, V', 3) float32: an animation of the mesh's vertices padded to the vertex count `prepare` chose (copies of
+  vertex 0, weighted 0 wherever vertices are summed)."""
+  verts = np.asarray(verts_TxVx3, np.float32)
+  return np.swapaxes(xla.pad_rows(np.swapaxes(verts, 0, 1), data["vert_w"].shape[0]), 0, 1)
+
+
+def padded_columns(array_TxN, size: int) -> np.ndarray:
+  """(T, size, ...): per-frame rows of `array` padded with zeros along its second axis."""
+  return np.swapaxes(xla.pad_rows(np.swapaxes(np.asarray(array_TxN), 0, 1), size, fill=0), 0, 1)
+
+
 def blend(rot_TxKx3x3, trans_TxKx3, weights_VxK, verts_Vx3):
   """World LBS of every frame, moving the vertices by each component and then blending the positions (the
   order the fit's figures were measured with; `ops.skinning.blend_world` blends the transforms first, which
@@ -154,6 +170,9 @@ def facing(verts_TxVx3, faces_Fx3, eye_3):
       jnp.linalg.norm(normal, axis=-1) * jnp.linalg.norm(sight, axis=-1), 1e-12)
 
 
+_facing = xla.jit(facing)
+
+
 def is_contour(cos_x2, border):
   """Whether an edge is an occluding contour: a border edge, or its two faces' `facing` cosines of opposite signs
   (numpy or jnp arrays, (..., 2) and (...))."""
@@ -200,12 +219,13 @@ def with_contours(data: dict, verts_TxVx3: np.ndarray, settings: ArticulationSet
   its contour edges, then the edges whose faces are nearest edge-on (within `contour_band`), up to `num_contour`;
   and, with the shading term on and `camera` given, which of its points each frame of `verts` sees."""
   if "shade_face" in data and camera is not None:
-    data = {**data, "shade_visible": shading_visibility(verts_TxVx3, data, camera)}
-  cos_TxF = np.asarray(facing(jnp.asarray(verts_TxVx3, jnp.float32), data["faces"], data["eye"]))
+    data = {**data, "shade_visible": shading_visibility(verts_TxVx3, data, camera) * data["shade_w"][None]}
+  cos_TxF = np.asarray(_facing(jnp.asarray(padded_vertices(verts_TxVx3, data)), data["faces"], data["eye"]))
   ef = np.asarray(data["edge_faces"])
   cos_TxEx2 = cos_TxF[:, np.maximum(ef, 0)]
   contour = is_contour(cos_TxEx2, (ef[:, 1] < 0)[None])
   score = np.where(contour, -1.0, np.abs(cos_TxEx2).min(axis=-1))
+  score = np.where(np.asarray(data["edge_w"])[None] > 0, score, np.inf)  # padding is never a candidate
   limit = settings.num_contour
   order = np.argsort(score, axis=1, kind="stable")[:, :limit]
   valid = np.take_along_axis(score, order, axis=1) <= settings.contour_band
@@ -236,6 +256,40 @@ def _init(params, hyper):
   return _optimizer(hyper).init(params)
 
 
+def transforms(xi_TxKx6, start_rot, start_trans, verts, vert_w):
+  """World transforms (T, K, 3, 3), (T, K, 3) of the motion `xi` from the start (each turn about the mesh's
+  centre; frame 0 stays at the start)."""
+  frame_mask = (jnp.arange(start_rot.shape[0]) > 0).astype(jnp.float32)  # frame 0 is fixed
+  rot_d, tau = proj.pose_from_vector(xi_TxKx6 * frame_mask[:, None, None])
+  center = (jnp.sum(vert_w[:, None] * verts, axis=0) / jnp.sum(vert_w))[None, None]
+  rot = rot_d @ start_rot
+  trans = jnp.einsum("tkij,tkj->tki", rot_d, start_trans - center) + center + tau * frame_mask[:, None, None]
+  return rot, trans
+
+
+def objective_terms(params, start_verts, logits0_VxK, start_rot, start_trans, verts, data, hyper,
+                    smoothness: str = "vertices", edge_tolerance: float = 0.0) -> dict:
+  """The articulation's objective (module docstring) at `params` (xi: (T, K, 6) motion from the start, logits:
+  (V, K)), term by term; `start_verts` is the start's blend. Padded vertices and edges (`prepare`) count 0."""
+  vert_w = data["vert_w"]  # 1 for a vertex of the mesh, 0 for padding
+  rot, trans = transforms(params["xi"], start_rot, start_trans, verts, vert_w)
+  weights = jax.nn.softmax(params["logits"], axis=-1)
+  verts_t = blend(rot, trans, weights, verts)
+  terms = data_terms(verts_t, data, hyper)
+  # (In this order: the order of the traced operations moves the result in its last bits.)
+  accel = verts_t[2:] - 2.0 * verts_t[1:-1] + verts_t[:-2]
+  terms["prior"] = hyper["prior_weight"] * jnp.sum(vert_w[None, :, None] * jnp.square(verts_t - start_verts))
+  if smoothness == "screw":
+    smooth = fitting.constant_velocity_cost(rot, trans, fitting.second_moments(weights * vert_w[:, None], verts))
+  else:
+    smooth = jnp.sum(vert_w[None, :, None] * jnp.square(accel))
+  terms["smooth"] = hyper["smooth_weight"] * smooth
+  terms["edge"] = hyper["edge_weight"] * fitting.edge_length_cost(verts_t, verts, data["edges"], edge_tolerance,
+                                                                  data["edge_w"])
+  terms["logit"] = hyper["logit_weight"] * jnp.sum(vert_w[:, None] * jnp.square(params["logits"] - logits0_VxK))
+  return terms
+
+
 @xla.jit(static_argnames=("steps", "smoothness", "edge_tolerance"))
 def _optimize(params, state, logits0_VxK, start_rot, start_trans, verts, data, hyper, steps: int,
               smoothness: str = "vertices", edge_tolerance: float = 0.0):
@@ -243,32 +297,10 @@ def _optimize(params, state, logits0_VxK, start_rot, start_trans, verts, data, h
   state; returns the new params and state, the motion, weights and vertices, the terms before and after, and the
   objective at every step."""
   start_verts = blend(start_rot, start_trans, jax.nn.softmax(logits0_VxK, axis=-1), verts)
-  num_t = start_rot.shape[0]
-  frame_mask = (jnp.arange(num_t) > 0).astype(jnp.float32)  # frame 0 is fixed
-
-  def transforms(xi):
-    rot_d, tau = proj.pose_from_vector(xi * frame_mask[:, None, None])
-    center = jnp.mean(verts, axis=0)[None, None]
-    rot = rot_d @ start_rot
-    trans = jnp.einsum("tkij,tkj->tki", rot_d, start_trans - center) + center + tau * frame_mask[:, None, None]
-    return rot, trans
 
   def loss_terms(params):
-    rot, trans = transforms(params["xi"])
-    weights = jax.nn.softmax(params["logits"], axis=-1)
-    verts_t = blend(rot, trans, weights, verts)
-    terms = data_terms(verts_t, data, hyper)
-    # (In this order: the order of the traced operations moves the result in its last bits.)
-    accel = verts_t[2:] - 2.0 * verts_t[1:-1] + verts_t[:-2]
-    terms["prior"] = hyper["prior_weight"] * jnp.sum(jnp.square(verts_t - start_verts))
-    if smoothness == "screw":
-      smooth = fitting.constant_velocity_cost(rot, trans, fitting.second_moments(weights, verts))
-    else:
-      smooth = jnp.sum(jnp.square(accel))
-    terms["smooth"] = hyper["smooth_weight"] * smooth
-    terms["edge"] = hyper["edge_weight"] * fitting.edge_length_cost(verts_t, verts, data["edges"], edge_tolerance)
-    terms["logit"] = hyper["logit_weight"] * jnp.sum(jnp.square(params["logits"] - logits0_VxK))
-    return terms
+    return objective_terms(params, start_verts, logits0_VxK, start_rot, start_trans, verts, data, hyper,
+                           smoothness, edge_tolerance)
 
   def total(params):
     terms = loss_terms(params)
@@ -285,7 +317,7 @@ def _optimize(params, state, logits0_VxK, start_rot, start_trans, verts, data, h
   _, first_terms = total(params)
   (params, state), values = jax.lax.scan(step, (params, state), None, length=steps)
   _, final_terms = total(params)
-  rot, trans = transforms(params["xi"])
+  rot, trans = transforms(params["xi"], start_rot, start_trans, verts, data["vert_w"])
   weights = jax.nn.softmax(params["logits"], axis=-1)
   return params, state, rot, trans, weights, blend(rot, trans, weights, verts), first_terms, final_terms, values
 
@@ -302,14 +334,23 @@ def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: R
   edges, faces_of_edge = edge_faces(faces_Fx3)
   view = np.asarray(camera.view_4x4, np.float64)
   eye = -view[:3, :3].T @ view[:3, 3]
+  # Padded (module docstring): vertices and edges by copies of the first (weighted 0), faces by degenerate ones
+  # (no pixel, no edge), tracks by dead ones, to `max_tracks`.
+  num_v, num_e = len(verts_Vx3), len(edges)
+  size_n = xla.bucket(len(keep), settings.max_tracks)  # the track count varies with the video, not only the mesh
   data = {
-      "edge_faces": jnp.asarray(faces_of_edge, jnp.int32), "eye": jnp.asarray(eye, jnp.float32),
-      "faces": jnp.asarray(faces_Fx3, jnp.int32), "edges": jnp.asarray(edges, jnp.int32), "sample_face": jnp.asarray(sample_face, jnp.int32),
-      "sample_bary": jnp.asarray(sample_bary), "track_face": jnp.asarray(track.tracks.face[keep], jnp.int32),
-      "track_bary": jnp.asarray(track.tracks.bary[keep], jnp.float32),
-      "track_pixels": jnp.asarray(track.track_pixels[:, keep]),
-      "track_w": jnp.asarray(track.track_alive[:, keep], jnp.float32),
-      "track_template": jnp.asarray(track.tracks.template[keep], jnp.float32),
+      "edge_faces": jnp.asarray(xla.pad_rows(faces_of_edge, xla.bucket(num_e)), jnp.int32),
+      "eye": jnp.asarray(eye, jnp.float32),
+      "faces": jnp.asarray(xla.pad_rows(faces_Fx3, xla.bucket(len(faces_Fx3)), fill=0), jnp.int32),
+      "edges": jnp.asarray(xla.pad_rows(edges, xla.bucket(num_e)), jnp.int32),
+      "edge_w": jnp.asarray(xla.pad_rows(np.ones(num_e, np.float32), xla.bucket(num_e), fill=0.0)),
+      "vert_w": jnp.asarray(xla.pad_rows(np.ones(num_v, np.float32), xla.bucket(num_v), fill=0.0)),
+      "sample_face": jnp.asarray(sample_face, jnp.int32), "sample_bary": jnp.asarray(sample_bary),
+      "track_face": jnp.asarray(xla.pad_rows(track.tracks.face[keep], size_n, 0), jnp.int32),
+      "track_bary": jnp.asarray(xla.pad_rows(track.tracks.bary[keep], size_n, 1.0 / 3.0), jnp.float32),
+      "track_pixels": jnp.asarray(padded_columns(track.track_pixels[:, keep], size_n)),
+      "track_w": jnp.asarray(padded_columns(track.track_alive[:, keep], size_n), jnp.float32),
+      "track_template": jnp.asarray(xla.pad_rows(track.tracks.template[keep], size_n, 0.0), jnp.float32),
       "images": jnp.asarray(obs.frames, jnp.float32) / 255.0, "sdf": jnp.asarray(obs.signed_distance),
       "outline": jnp.asarray(np.stack([o[0] for o in outline])),
       "outline_w": jnp.asarray(np.stack([o[1] for o in outline])),
@@ -333,10 +374,14 @@ def shading_points(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, s
   `with_contours` decides again."""
   points = rigid.shading_points(verts_Vx3, faces_Fx3, camera, obs.frames[0], obs.masks[0], settings.num_shading,
                                 seed)
-  return {"shade_face": jnp.asarray(points.face, jnp.int32), "shade_bary": jnp.asarray(points.bary, jnp.float32),
-          "shade_template": jnp.asarray(points.template, jnp.float32), "light": jnp.asarray(points.light, jnp.float32),
-          "shade_s0": jnp.asarray(points.shade0),
-          "shade_visible": jnp.ones((obs.frames.shape[0], len(points.face)), jnp.float32)}
+  size = xla.bucket(len(points.face), settings.num_shading)  # padded by points of face 0 never seen
+  on = xla.pad_rows(np.ones(len(points.face), np.float32), size, fill=0.0)
+  return {"shade_face": jnp.asarray(xla.pad_rows(points.face, size, 0), jnp.int32),
+          "shade_bary": jnp.asarray(xla.pad_rows(points.bary, size, 1.0 / 3.0), jnp.float32),
+          "shade_template": jnp.asarray(xla.pad_rows(points.template, size, 0.5), jnp.float32),
+          "light": jnp.asarray(points.light, jnp.float32),
+          "shade_s0": jnp.asarray(xla.pad_rows(points.shade0, size, 1.0)),
+          "shade_w": jnp.asarray(on), "shade_visible": jnp.asarray(np.broadcast_to(on, (obs.frames.shape[0], size)))}
 
 
 def articulate(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, obs: Observations,
@@ -347,11 +392,12 @@ def articulate(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, 
 
   `prepared`: what `prepare` returns for the same arguments, when the caller has it already."""
   data, hyper = prepare(verts_Vx3, faces_Fx3, camera, obs, track, settings, seed) if prepared is None else prepared
-  logits0 = np.log(np.clip(start_weights_VxK, 1e-4, 1.0)).astype(np.float32)
+  num_v, size_v = len(verts_Vx3), data["vert_w"].shape[0]
+  logits0 = xla.pad_rows(np.log(np.clip(start_weights_VxK, 1e-4, 1.0)).astype(np.float32), size_v)
   num_t, num_k = start_rot_TxKx3x3.shape[:2]
   verts_now = blend_world(start_rot_TxKx3x3, start_trans_TxKx3, start_weights_VxK, verts_Vx3)
   args = (jnp.asarray(logits0), jnp.asarray(start_rot_TxKx3x3, jnp.float32),
-          jnp.asarray(start_trans_TxKx3, jnp.float32), jnp.asarray(verts_Vx3, jnp.float32))
+          jnp.asarray(start_trans_TxKx3, jnp.float32), jnp.asarray(xla.pad_rows(verts_Vx3, size_v), jnp.float32))
   params = {"xi": jnp.zeros((num_t, num_k, 6), jnp.float32), "logits": jnp.asarray(logits0)}
   state = _init(params, hyper)
   # The coverage term's candidate edges are chosen again from the current animation every `contour_every` steps.
@@ -367,7 +413,7 @@ def articulate(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, 
         params, state, *args, with_contours(data, verts_now, settings, camera), round_hyper, steps=steps,
         smoothness=settings.smoothness, edge_tolerance=float(settings.edge_tolerance))
     first = start_terms if first is None else first
-    verts_now = np.asarray(verts_t)
+    verts_now = np.asarray(verts_t)[:, :num_v]
   losses = {"start": {k: float(v) for k, v in first.items()}, "final": {k: float(v) for k, v in final.items()}}
   return Articulation(rotations=np.asarray(rot, np.float64), translations=np.asarray(trans, np.float64),
-                      weights=np.asarray(weights), vertices=np.asarray(verts_t), losses=losses)
+                      weights=np.asarray(weights)[:num_v], vertices=verts_now, losses=losses)

@@ -111,7 +111,9 @@ def posed(rot_3x3: np.ndarray, trans_3: np.ndarray, verts_Vx3: np.ndarray) -> np
 
 
 def _sample(image_HxWxC: np.ndarray, pixels_Nx2: np.ndarray) -> np.ndarray:
-  return np.asarray(proj.bilinear(jnp.asarray(image_HxWxC, jnp.float32), jnp.asarray(pixels_Nx2, jnp.float32)))
+  # Padded to `xla.bucket` points: the track count changes from frame to frame, and every new count compiled anew.
+  padded = xla.pad_rows(np.asarray(pixels_Nx2, np.float32), xla.bucket(len(pixels_Nx2)), fill=0.0)
+  return np.asarray(proj.bilinear(jnp.asarray(image_HxWxC, jnp.float32), jnp.asarray(padded)))[:len(pixels_Nx2)]
 
 
 def seed_tracks(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, frame_HxWx3: np.ndarray,

@@ -194,7 +194,7 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   costs, welded_verts = {}, {}
   for name, (rot, trans, w) in candidates.items():
     welded_verts[name] = blend_world(rot, trans, w, rest)
-    terms = terms_of(jnp.asarray(welded_verts[name], jnp.float32),
+    terms = terms_of(jnp.asarray(articulate.padded_vertices(welded_verts[name], data)),
                      articulate.with_contours(data, welded_verts[name], settings.articulation, cam_box), hyper)
     costs[name] = {k: float(v) for k, v in terms.items()}
     costs[name]["total"] = float(sum(terms.values()))

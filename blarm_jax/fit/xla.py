@@ -1,9 +1,12 @@
-"""How the fitting stage's programs are compiled.
+"""How the fitting stage's programs are compiled, and the sizes its arrays are padded to.
 
 XLA's CPU backend hands elementwise fusions to the YNNPACK library by default. On the fit's arrays (thousands of
 points of 2 or 3 coordinates, a few hundred vertices) that ran an articulation step about 1.6 times slower
 (docs/FITTING.md, Speed), so on the CPU the fit's own programs are compiled without it. Other backends compile
 them as `jax.jit` does.
+
+Arrays whose length varies with the mesh or the video are padded to a few sizes (`bucket`), so that one compiled
+program serves many inputs (in one process, and across runs through `blarm_jax.compile_cache`).
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 import functools
 
 import jax
+import numpy as np
 
 CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
@@ -27,3 +31,24 @@ def jit(fun=None, **kwargs):
   def call(*args, **kw):
     return (tuned if jax.default_backend() == "cpu" else plain)(*args, **kw)
   return call
+
+
+def bucket(n: int, at_least: int = 8) -> int:
+  """`n` rounded up to one of four sizes per octave (a multiple of a quarter of the power of two at or below it),
+  and to `at_least`: padded to it, inputs of similar sizes share the compiled programs, for at most a quarter more
+  work (and a count that varies from input to input, bounded by `at_least`, is one size)."""
+  if n <= at_least:
+    return at_least
+  step = 1 << (int(n).bit_length() - 3)
+  return -(-int(n) // step) * step
+
+
+def pad_rows(array, size: int, fill=None) -> np.ndarray:
+  """`array` (N, ...) padded to `size` rows along its first axis: copies of its first row, or `fill`."""
+  array = np.asarray(array)
+  extra = size - len(array)
+  if extra <= 0:
+    return array
+  rows = np.repeat(array[:1], extra, axis=0) if fill is None else np.full((extra,) + array.shape[1:], fill,
+                                                                          array.dtype)
+  return np.concatenate([array, rows], axis=0)

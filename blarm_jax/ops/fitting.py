@@ -153,15 +153,17 @@ def constant_velocity_cost(rot_TxKx3x3: jax.Array, trans_TxKx3: jax.Array, momen
 
 
 def edge_length_cost(verts_TxVx3: jax.Array, rest_Vx3: jax.Array, edges_Ex2: jax.Array,
-                     tolerance: float = 0.0) -> jax.Array:
+                     tolerance: float = 0.0, weights_E: jax.Array | None = None) -> jax.Array:
   """sum over frames and edges of the squared change of each edge's length from its rest length, less `tolerance`
   (a Python number) times the rest length: a change within it is free; with `tolerance` 0, the plain squared
-  change."""
+  change. `weights_E`: each edge's weight (0 for padding; its edge must not be degenerate); None: all 1."""
   lengths = jnp.linalg.norm(verts_TxVx3[:, edges_Ex2[:, 0]] - verts_TxVx3[:, edges_Ex2[:, 1]], axis=-1)
   rest_lengths = jnp.linalg.norm(rest_Vx3[edges_Ex2[:, 0]] - rest_Vx3[edges_Ex2[:, 1]], axis=-1)
   change = lengths - rest_lengths[None]
   if tolerance:
     change = jax.nn.relu(jnp.abs(change) - tolerance * rest_lengths[None])
+  if weights_E is not None:
+    return jnp.sum(weights_E[None] * jnp.square(change))
   return jnp.sum(jnp.square(change))
 
 

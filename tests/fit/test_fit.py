@@ -13,7 +13,7 @@ from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation
 
 from blarm_jax.data import synthetic
-from blarm_jax.fit import articulate, camera as fit_camera, observe, rigid, weld
+from blarm_jax.fit import articulate, camera as fit_camera, observe, rigid, weld, xla
 from blarm_jax.render import camera as cam
 from blarm_jax.render import render_sequence
 
@@ -100,6 +100,54 @@ def test_an_untextured_object_turning_fast_is_tracked_by_its_silhouette():
   track = rigid.track_rigid(rest, seq.faces, camera, observe.observe(np.asarray(frames), np.asarray(coverage) > 0.5))
   errors = [_angle_deg(track.rotations[t], rots[t]) for t in range(len(rots))]
   assert max(errors) < 3.0, errors
+
+
+def test_padding_the_mesh_and_the_tracks_leaves_the_articulation_s_objective_as_it_is(turning, monkeypatch):
+  """The articulation pads its arrays to shared sizes (`fit.xla.bucket`), the padding weighted 0: away from the
+  start, its objective's terms and their gradients are those without any padding (to float32 rounding)."""
+  seq, rest, _, _, camera, frames, masks = turning
+  welded = weld.weld(rest, seq.faces)
+  num_v = len(welded.verts)
+  obs = observe.observe(frames[:4], masks[:4])
+  track = rigid.track_rigid(welded.verts, welded.faces, camera, obs)
+  x = welded.verts[:, 0] - np.median(welded.verts[:, 0])
+  logits0 = np.stack([-2.0 * x, 2.0 * x], axis=1).astype(np.float32)  # soft: every edge stretches
+  start_rot = np.repeat(track.rotations[:, None], 2, axis=1).astype(np.float32)
+  start_trans = np.repeat(track.translations[:, None], 2, axis=1).astype(np.float32)
+  rng = np.random.default_rng(3)
+  xi = rng.normal(0.0, 0.02, (4, 2, 6)).astype(np.float32)
+  logits = logits0 + rng.normal(0.0, 0.5, logits0.shape).astype(np.float32)
+  settings = articulate.ArticulationSettings()
+  start = np.einsum("tkij,vj->tkvi", start_rot, welded.verts) + start_trans[:, :, None]
+  start = np.einsum("vk,tkvi->tvi", jax.nn.softmax(logits0, axis=-1), start)
+
+  def objective():
+    data, hyper = articulate.prepare(welded.verts.astype(np.float32), welded.faces, camera, obs, track, settings)
+    data = articulate.with_contours(data, start, settings, camera)
+    size = data["vert_w"].shape[0]
+    pad = lambda a: jnp.asarray(np.concatenate([a, rng.normal(0.0, 1.0, (size - num_v,) + a.shape[1:])]),
+                                jnp.float32)
+    verts, logits0_p = pad(welded.verts), pad(logits0)
+    start_verts = articulate.blend(start_rot, start_trans, jax.nn.softmax(logits0_p, axis=-1), verts)
+
+    def total(params):
+      terms = articulate.objective_terms(params, start_verts, logits0_p, start_rot, start_trans, verts, data, hyper)
+      return sum(terms.values()), terms
+    (_, terms), grads = jax.jit(jax.value_and_grad(total, has_aux=True))({"xi": jnp.asarray(xi),
+                                                                          "logits": pad(logits)})
+    return data, {k: float(v) for k, v in terms.items()}, np.asarray(grads["xi"]), np.asarray(grads["logits"])
+
+  padded_data, padded, padded_xi, padded_logits = objective()
+  monkeypatch.setattr(xla, "bucket", lambda n, at_least=8: n)
+  plain_data, plain, plain_xi, plain_logits = objective()
+  # (The shading term's points are padded only where fewer than `num_shading` are found; here they all are.)
+  assert all(padded_data[k].shape[0] > plain_data[k].shape[0] for k in ("vert_w", "faces", "edges", "track_face"))
+  assert plain_logits.shape[0] == num_v
+  for term, value in plain.items():
+    assert value > 0.0 and padded[term] == pytest.approx(value, rel=1e-4), term
+  np.testing.assert_allclose(padded_xi, plain_xi, rtol=1e-3, atol=1e-4 * np.abs(plain_xi).max())
+  np.testing.assert_allclose(padded_logits[:num_v], plain_logits, rtol=1e-3, atol=1e-4 * np.abs(plain_logits).max())
+  np.testing.assert_array_equal(padded_logits[num_v:], 0.0)
 
 
 def test_the_objective_prefers_the_truth(turning):

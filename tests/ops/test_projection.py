@@ -228,6 +228,15 @@ def test_edge_length_cost_closed_form_and_gradient():
           jnp.asarray(verts), jnp.asarray(rest), jnp.asarray(edges)))
       check_grads(jax.jit(lambda v, t=tolerance: fitting.edge_length_cost(v, jnp.asarray(rest), jnp.asarray(edges), t)),
                   (jnp.asarray(verts),), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5, eps=1e-6)
+    # Weighted per edge (0 for padding): the closed form's sum with each edge's term times its weight.
+    weights = np.array([1.0, 0.0, 0.5, 1.0, 0.0, 2.0, 1.0])
+    expected = sum(np.sum(weights * (np.linalg.norm(f[edges[:, 0]] - f[edges[:, 1]], axis=1) - rest_len) ** 2)
+                   for f in verts)
+    got = fitting.edge_length_cost(jnp.asarray(verts), jnp.asarray(rest), jnp.asarray(edges), 0.0, jnp.asarray(weights))
+    np.testing.assert_allclose(float(got), expected, rtol=1e-12)
+    check_grads(jax.jit(lambda v: fitting.edge_length_cost(v, jnp.asarray(rest), jnp.asarray(edges), 0.0,
+                                                           jnp.asarray(weights))),
+                (jnp.asarray(verts),), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5, eps=1e-6)
 
 
 def test_shading_normals_light_and_its_estimate():
