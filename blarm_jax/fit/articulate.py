@@ -335,9 +335,11 @@ def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: R
   view = np.asarray(camera.view_4x4, np.float64)
   eye = -view[:3, :3].T @ view[:3, 3]
   # Padded (module docstring): vertices and edges by copies of the first (weighted 0), faces by degenerate ones
-  # (no pixel, no edge), tracks by dead ones, to `max_tracks`.
+  # (no pixel, no edge), tracks by dead ones.
   num_v, num_e = len(verts_Vx3), len(edges)
-  size_n = xla.bucket(len(keep), settings.max_tracks)  # the track count varies with the video, not only the mesh
+  # The track count varies with the video, not only with the mesh: two sizes per octave (padding to `max_tracks`
+  # cost 0.5 s an articulation for 421 tracks).
+  size_n = min(xla.bucket(len(keep), 256, per_octave=2), max(settings.max_tracks, len(keep)))
   data = {
       "edge_faces": jnp.asarray(xla.pad_rows(faces_of_edge, xla.bucket(num_e)), jnp.int32),
       "eye": jnp.asarray(eye, jnp.float32),

@@ -33,13 +33,13 @@ def jit(fun=None, **kwargs):
   return call
 
 
-def bucket(n: int, at_least: int = 8) -> int:
-  """`n` rounded up to one of four sizes per octave (a multiple of a quarter of the power of two at or below it),
-  and to `at_least`: padded to it, inputs of similar sizes share the compiled programs, for at most a quarter more
-  work (and a count that varies from input to input, bounded by `at_least`, is one size)."""
+def bucket(n: int, at_least: int = 8, per_octave: int = 4) -> int:
+  """`n` rounded up to one of `per_octave` sizes per octave (1, 2 or 4: multiples of that fraction of the power of
+  two at or below it), and to `at_least`: padded to it, inputs of similar sizes share the compiled programs, for at
+  most 1 / `per_octave` more work."""
   if n <= at_least:
     return at_least
-  step = 1 << (int(n).bit_length() - 3)
+  step = max(1, (1 << (int(n).bit_length() - 1)) // per_octave)
   return -(-int(n) // step) * step
 
 

@@ -138,7 +138,7 @@ def test_padding_the_mesh_and_the_tracks_leaves_the_articulation_s_objective_as_
     return data, {k: float(v) for k, v in terms.items()}, np.asarray(grads["xi"]), np.asarray(grads["logits"])
 
   padded_data, padded, padded_xi, padded_logits = objective()
-  monkeypatch.setattr(xla, "bucket", lambda n, at_least=8: n)
+  monkeypatch.setattr(xla, "bucket", lambda n, at_least=8, per_octave=4: n)
   plain_data, plain, plain_xi, plain_logits = objective()
   # (The shading term's points are padded only where fewer than `num_shading` are found; here they all are.)
   assert all(padded_data[k].shape[0] > plain_data[k].shape[0] for k in ("vert_w", "faces", "edges", "track_face"))
