@@ -13,22 +13,19 @@ the camera is estimated, as `python -m blarm_jax.infer` runs it.
 from __future__ import annotations
 
 import collections
-import json
 import os
 import sys
 import time
 
-import numpy as np
 from jax import monitoring
 
 from blarm_jax import demo
 from blarm_jax.data import synthetic
 from blarm_jax.data.sequence import load_sequence
 from blarm_jax.fit.stage import fit_animation
-from blarm_jax.io import atomic, video as video_io
-from blarm_jax.render import camera as cam
 from blarm_jax.render.renderer import Renderer
 from blarm_jax.runner import Runner
+from fit_speed import rendered_window, save_results  # this folder: the same windows, rendered the same way
 
 SIZE = 256
 FRAMES = 16
@@ -54,13 +51,7 @@ def main() -> int:
       seq = load_sequence(demo.EXAMPLE, clip=demo.CLIP, fps=runner.fps).window(0, FRAMES)
     else:
       seq = synthetic.generate(int(name.split("_")[1]), num_frames=FRAMES, fps=runner.fps)
-    seq = seq.normalized()
-    view = demo.demo_view(demo.VIEW_SEED, runner.views)
-    camera = cam.orbit(*view, cam.framing_distance(seq.vertices.reshape(-1, 3), *view, 40.0), fov_deg=40.0)
-    frames, _ = renderer.render_sequence(seq.vertices, seq.faces, camera, vertex_colors=seq.vertex_colors, uv=seq.uv,
-                                         texture=seq.texture)
-    frames = np.asarray(frames)
-    anim = runner.predict(video_io.center_square_crop(frames, runner.config.image_size), seq.vertices[0], seq.faces)
+    seq, frames, anim = rendered_window(seq, runner, renderer)
     _compile.clear()
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
@@ -71,9 +62,7 @@ def main() -> int:
              "stages": {k: round(v, 2) for k, v in result.seconds.items()}, "load_average": round(load, 2)}
     results["windows"][name] = entry
     print(f"{name}: {entry}", flush=True)
-  path = os.path.join("experiments", "results", "fit_compile.json")
-  atomic.write_text(path, json.dumps(results, indent=1))
-  print(f"wrote {path}")
+  save_results(results, "fit_compile.json")
   return 0
 
 

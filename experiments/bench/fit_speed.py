@@ -33,6 +33,24 @@ SIZE = 256
 FRAMES = 16
 
 
+def rendered_window(seq, runner: Runner, renderer: Renderer):
+  """The normalized window, its frames rendered from the demo's viewpoint and the model's prediction from them."""
+  seq = seq.normalized()
+  view = demo.demo_view(demo.VIEW_SEED, runner.views)
+  camera = cam.orbit(*view, cam.framing_distance(seq.vertices.reshape(-1, 3), *view, 40.0), fov_deg=40.0)
+  frames, _ = renderer.render_sequence(seq.vertices, seq.faces, camera, vertex_colors=seq.vertex_colors, uv=seq.uv,
+                                       texture=seq.texture)
+  frames = np.asarray(frames)
+  model_in = video_io.center_square_crop(frames, runner.config.image_size)
+  return seq, frames, runner.predict(model_in, seq.vertices[0], seq.faces)
+
+
+def save_results(results: dict, file_name: str) -> None:
+  path = os.path.join("experiments", "results", file_name)
+  atomic.write_text(path, json.dumps(results, indent=1))
+  print(f"wrote {path}")
+
+
 def main() -> int:
   runner = Runner.from_checkpoint(None)
   renderer = Renderer(SIZE, SIZE)
@@ -41,14 +59,7 @@ def main() -> int:
   results = {"command": " ".join([os.path.basename(sys.executable), *sys.argv]), "size": SIZE, "frames": FRAMES,
              "runs": {}}
   for name, seq in windows.items():
-    seq = seq.normalized()
-    view = demo.demo_view(demo.VIEW_SEED, runner.views)
-    camera = cam.orbit(*view, cam.framing_distance(seq.vertices.reshape(-1, 3), *view, 40.0), fov_deg=40.0)
-    frames, _ = renderer.render_sequence(seq.vertices, seq.faces, camera, vertex_colors=seq.vertex_colors, uv=seq.uv,
-                                         texture=seq.texture)
-    frames = np.asarray(frames)
-    model_in = video_io.center_square_crop(frames, runner.config.image_size)
-    anim = runner.predict(model_in, seq.vertices[0], seq.faces)
+    seq, frames, anim = rendered_window(seq, runner, renderer)
     for run in ("cold", "warm"):
       load = os.getloadavg()[0]
       t0, c0 = time.perf_counter(), time.process_time()
@@ -59,9 +70,7 @@ def main() -> int:
                "choice": result.choice}
       results["runs"][f"{name}/{run}"] = entry
       print(f"{name} {run}: {entry}", flush=True)
-  path = os.path.join("experiments", "results", "fit_speed.json")
-  atomic.write_text(path, json.dumps(results, indent=1))
-  print(f"wrote {path}")
+  save_results(results, "fit_speed.json")
   return 0
 
 
