@@ -101,16 +101,16 @@ class Articulation:
   losses: dict
 
 
+def padded_columns(array_TxN, size: int, fill=0) -> np.ndarray:
+  """(T, size, ...): `array` padded along its second axis (`xla.pad_rows`: with `fill`, or copies of its first
+  column where `fill` is None)."""
+  return np.swapaxes(xla.pad_rows(np.swapaxes(np.asarray(array_TxN), 0, 1), size, fill=fill), 0, 1)
+
+
 def padded_vertices(verts_TxVx3, data: dict) -> np.ndarray:
   """(T, V', 3) float32: an animation of the mesh's vertices padded to the vertex count `prepare` chose (copies of
   vertex 0, weighted 0 wherever vertices are summed)."""
-  verts = np.asarray(verts_TxVx3, np.float32)
-  return np.swapaxes(xla.pad_rows(np.swapaxes(verts, 0, 1), data["vert_w"].shape[0]), 0, 1)
-
-
-def padded_columns(array_TxN, size: int) -> np.ndarray:
-  """(T, size, ...): per-frame rows of `array` padded with zeros along its second axis."""
-  return np.swapaxes(xla.pad_rows(np.swapaxes(np.asarray(array_TxN), 0, 1), size, fill=0), 0, 1)
+  return padded_columns(np.asarray(verts_TxVx3, np.float32), data["vert_w"].shape[0], fill=None)
 
 
 def blend(rot_TxKx3x3, trans_TxKx3, weights_VxK, verts_Vx3):
@@ -337,15 +337,16 @@ def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: R
   # Padded (module docstring): vertices and edges by copies of the first (weighted 0), faces by degenerate ones
   # (no pixel, no edge), tracks by dead ones.
   num_v, num_e = len(verts_Vx3), len(edges)
+  size_e = xla.bucket(num_e)
   # The track count varies with the video, not only with the mesh: two sizes per octave (padding to `max_tracks`
   # cost 0.5 s an articulation for 421 tracks).
   size_n = min(xla.bucket(len(keep), 256, per_octave=2), max(settings.max_tracks, len(keep)))
   data = {
-      "edge_faces": jnp.asarray(xla.pad_rows(faces_of_edge, xla.bucket(num_e)), jnp.int32),
+      "edge_faces": jnp.asarray(xla.pad_rows(faces_of_edge, size_e), jnp.int32),
       "eye": jnp.asarray(eye, jnp.float32),
       "faces": jnp.asarray(xla.pad_rows(faces_Fx3, xla.bucket(len(faces_Fx3)), fill=0), jnp.int32),
-      "edges": jnp.asarray(xla.pad_rows(edges, xla.bucket(num_e)), jnp.int32),
-      "edge_w": jnp.asarray(xla.pad_rows(np.ones(num_e, np.float32), xla.bucket(num_e), fill=0.0)),
+      "edges": jnp.asarray(xla.pad_rows(edges, size_e), jnp.int32),
+      "edge_w": jnp.asarray(xla.pad_rows(np.ones(num_e, np.float32), size_e, fill=0.0)),
       "vert_w": jnp.asarray(xla.pad_rows(np.ones(num_v, np.float32), xla.bucket(num_v), fill=0.0)),
       "sample_face": jnp.asarray(sample_face, jnp.int32), "sample_bary": jnp.asarray(sample_bary),
       "track_face": jnp.asarray(xla.pad_rows(track.tracks.face[keep], size_n, 0), jnp.int32),
