@@ -1,0 +1,145 @@
+"""Where the fit's error lies: in the image plane or in depth, and how much of it the network's weights bound.
+
+  python experiments/error_split.py [--synthetic 12] [--only UID,UID] [--out experiments/results/error_split]
+      [--rigid-set depth_weight=10 ...] [--translation-free-prior]
+
+Windows, videos and cameras are the benchmark's (`fit_windows.py`), with the true camera; on the welded mesh in its
+unit box. Per window, mean vertex L2 in the unit box against the true vertices:
+
+- The articulation oracle (each component's rigid motion per frame fitted to the true vertices by least squares,
+  `geometry.refit_bone_transforms`) under other weight sets of the same number of components: the network's, its
+  softmax temperature changed (its log-weights times 0.5, 2, and 50: nearly one-hot), and k-means parts of the
+  welded positions (`eval.fit_methods.kmeans_weights`, as `static+fit` takes them). Beside them, how many
+  components dominate at least 1% of the vertices in each.
+- The stage's own steps from the tracked pose (`fit.rigid`, with `--rigid-set`), the turns (`fit.pose_search`) and
+  the articulation from the turns (`fit.articulate`, default settings), each error split in the camera's frame:
+  the mean absolute offset across the line of sight (x, y) and along it (depth); the whole object's depth drift
+  (the mean over vertices of the signed depth offset, per frame, its absolute value averaged over frames) and the
+  error once that drift is taken out.
+
+`--translation-free-prior`: the articulation's closeness to its start measured on each frame's vertex
+displacements less their mean, so that a move of the whole object (in depth, among others) is free of it and the
+image terms alone decide it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from blarm_jax.eval import fit_methods
+from blarm_jax.fit import articulate, observe, pose_search, rigid, weld
+from blarm_jax.geometry import blend_world, refit_bone_transforms
+from blarm_jax.io import atomic
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from fit_windows import fit_windows, replaced  # noqa: E402  (the benchmark's windows)
+
+TEMPERATURES = {"network": 1.0, "network x0.5": 0.5, "network x2": 2.0, "network x50": 50.0}
+
+
+def tempered(weights_VxK: np.ndarray, factor: float) -> np.ndarray:
+  logits = np.log(np.maximum(weights_VxK, 1e-12)) * factor
+  e = np.exp(logits - logits.max(axis=1, keepdims=True))
+  return e / e.sum(axis=1, keepdims=True)
+
+
+def translation_free_prior(objective_terms):
+  """`articulate.objective_terms` with its `prior` on displacements less their per-frame mean (module docstring)."""
+  def terms(params, start_verts, logits0, start_rot, start_trans, verts, data, hyper, *args, **kwargs):
+    out = objective_terms(params, start_verts, logits0, start_rot, start_trans, verts, data, hyper, *args, **kwargs)
+    vert_w = data["vert_w"]
+    rot, trans = articulate.transforms(params["xi"], start_rot, start_trans, verts, vert_w)
+    moved = articulate.blend(rot, trans, jax.nn.softmax(params["logits"], axis=-1), verts) - start_verts
+    mean = jnp.sum(vert_w[None, :, None] * moved, axis=1, keepdims=True) / jnp.sum(vert_w)
+    out["prior"] = hyper["prior_weight"] * jnp.sum(vert_w[None, :, None] * jnp.square(moved - mean))
+    return out
+  return terms
+
+
+def split(verts_TxVx3, truth_TxVx3, rot_3x3) -> dict:
+  off = (np.asarray(verts_TxVx3, np.float64) - truth_TxVx3) @ rot_3x3.T  # in the camera's frame
+  drift = off[..., 2].mean(axis=1, keepdims=True)
+  steady = off.copy()
+  steady[..., 2] -= drift
+  return {"l2": float(np.linalg.norm(off, axis=-1).mean()), "across": float(np.abs(off[..., :2]).mean()),
+          "depth": float(np.abs(off[..., 2]).mean()), "depth_drift": float(np.abs(drift).mean()),
+          "l2_without_drift": float(np.linalg.norm(steady, axis=-1).mean())}
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser()
+  p.add_argument("--gltf-dir", default="../shared/data/gltf")
+  p.add_argument("--synthetic", type=int, default=12)
+  p.add_argument("--only", default=None, help="comma-separated window uids")
+  p.add_argument("--out", default="experiments/results/error_split")
+  p.add_argument("--rigid-set", action="append", default=[], metavar="FIELD=VALUE")
+  p.add_argument("--translation-free-prior", action="store_true")
+  args = p.parse_args(argv)
+  if args.translation_free_prior:  # looked up when `articulate._optimize` is first traced
+    articulate.objective_terms = translation_free_prior(articulate.objective_terms)
+  rigid_settings = replaced(rigid.RigidSettings(), args.rigid_set)
+  art_settings = articulate.ArticulationSettings()
+  rows: dict[str, dict] = {}
+  for win in fit_windows(args.gltf_dir, args.synthetic, args.only):
+    camera = win.camera
+    welded = weld.weld(win.norm[0].astype(np.float64), win.faces)
+    rest = welded.verts.astype(np.float64)
+    truth = np.stack([welded.average(frame.astype(np.float64)) for frame in win.norm])
+    weights = welded.average(np.asarray(win.prediction.weights, np.float64))
+    weights /= weights.sum(axis=1, keepdims=True)
+    num_k = weights.shape[1]
+    sets = {name: tempered(weights, factor) for name, factor in TEMPERATURES.items()}
+    sets["k-means"] = welded.average(fit_methods.kmeans_weights(win.norm[0], win.faces, num_k))
+    bound, parts = {}, {}
+    for name, w in sets.items():
+      rot, trans = refit_bone_transforms(rest, w, truth)
+      bound[name] = float(np.linalg.norm(blend_world(rot, trans, w, rest) - truth, axis=-1).mean())
+      parts[name] = int((np.bincount(w.argmax(axis=1), minlength=num_k) >= 0.01 * len(rest)).sum())
+    obs = observe.observe(win.frames, win.masks)
+    track = rigid.track_rigid(rest, welded.faces, camera, obs, rigid_settings)
+    turned_rot, turned_trans, _ = pose_search.search_turns(rest, welded.faces, weights, camera, obs.masks,
+                                                           track.rotations, track.translations,
+                                                           pose_search.SearchSettings(), tracks=track,
+                                                           frames_TxHxWx3=obs.frames)
+    fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, turned_rot, turned_trans,
+                                weights.astype(np.float32), art_settings)
+    eye_rot = np.asarray(camera.view_4x4, np.float64)[:3, :3]
+    tracked = np.einsum("tij,vj->tvi", track.rotations, rest) + track.translations[:, None]
+    stages = {"static": split(np.repeat(rest[None], len(truth), axis=0), truth, eye_rot),
+              "tracked": split(tracked, truth, eye_rot),
+              "turns": split(blend_world(turned_rot, turned_trans, weights, rest), truth, eye_rot),
+              "articulation": split(fit.vertices, truth, eye_rot)}
+    rows[win.uid] = {"components": num_k, "bound": bound, "dominant_parts": parts, "stages": stages}
+    print(f"{win.uid}: bound " + ", ".join(f"{k} {v:.4f} ({parts[k]} parts)" for k, v in bound.items()) + "; "
+          + "; ".join(f"{k} {s['l2']:.4f} (across {s['across']:.4f}, depth {s['depth']:.4f}, drift "
+                      f"{s['depth_drift']:.4f})" for k, s in stages.items()), flush=True)
+  summary = {}
+  for group, keep in (("synthetic", lambda uid: uid.startswith("synthetic")),
+                      ("real", lambda uid: not uid.startswith("synthetic"))):
+    picked = [r for uid, r in rows.items() if keep(uid)]
+    if not picked:
+      continue
+    summary[group] = {
+        "bound": {k: float(np.mean([r["bound"][k] for r in picked])) for k in picked[0]["bound"]},
+        "dominant_parts": {k: float(np.mean([r["dominant_parts"][k] for r in picked])) for k in picked[0]["bound"]},
+        "stages": {s: {k: float(np.mean([r["stages"][s][k] for r in picked])) for k in picked[0]["stages"][s]}
+                   for s in picked[0]["stages"]},
+        "windows": len(picked)}
+    print(f"{group}: " + json.dumps(summary[group]))
+  atomic.write_text(args.out + ".json", json.dumps(
+      {"command": shlex.join(["python", "experiments/error_split.py",
+                                    *(argv if argv is not None else sys.argv[1:])]),
+       "windows": rows, "summary": summary}, indent=1))
+  return 0
+
+
+if __name__ == "__main__":
+  raise SystemExit(main())
