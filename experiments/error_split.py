@@ -1,7 +1,7 @@
 """Where the fit's error lies: in the image plane or in depth, and how much of it the network's weights bound.
 
   python experiments/error_split.py [--synthetic 12] [--only UID,UID] [--out experiments/results/error_split]
-      [--rigid-set depth_weight=10 ...] [--translation-free-prior]
+      [--rigid-set depth_weight=10 ...] [--translation-free-prior] [--mirrored]
 
 Windows, videos and cameras are the benchmark's (`fit_windows.py`), with the true camera; on the welded mesh in its
 unit box. Per window, mean vertex L2 in the unit box against the true vertices:
@@ -19,7 +19,10 @@ unit box. Per window, mean vertex L2 in the unit box against the true vertices:
 
 `--translation-free-prior`: the articulation's closeness to its start measured on each frame's vertex
 displacements less their mean, so that a move of the whole object (in depth, among others) is free of it and the
-image terms alone decide it.
+image terms alone decide it. `--mirrored`: also the articulation from the turns mirrored in depth (`mirrored`:
+each component's motion relative to the tracked pose, in the camera's frame, reflected through the plane at the
+depth of the component's centre; the two reflections make a rigid motion that moves the centre across the line of
+sight as before and along it the other way), and which of the two articulations the image terms prefer.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from blarm_jax.io import atomic
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from fit_windows import fit_windows, replaced  # noqa: E402  (the benchmark's windows)
 
+IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading")  # what the stage's choice reads
 TEMPERATURES = {"network": 1.0, "network x0.5": 0.5, "network x2": 2.0, "network x50": 50.0}
 
 
@@ -64,6 +68,23 @@ def translation_free_prior(objective_terms):
   return terms
 
 
+def mirrored(rot_TxKx3x3, trans_TxKx3, track_rot_Tx3x3, track_trans_Tx3, view_4x4, centres_Kx3):
+  """World transforms (T, K, 3, 3), (T, K, 3): the components' motion mirrored in depth (module docstring)."""
+  eye_rot, eye_trans = view_4x4[:3, :3], view_4x4[:3, 3]
+  flip = np.diag([1.0, 1.0, -1.0])
+  out_rot, out_trans = np.empty_like(rot_TxKx3x3), np.empty_like(trans_TxKx3)
+  for t in range(rot_TxKx3x3.shape[0]):
+    pose_rot, pose_trans = eye_rot @ track_rot_Tx3x3[t], eye_rot @ track_trans_Tx3[t] + eye_trans  # tracked, in eye
+    for k in range(rot_TxKx3x3.shape[1]):
+      shift = np.array([0.0, 0.0, 2.0 * (pose_rot @ centres_Kx3[k] + pose_trans)[2]])
+      dev_rot = eye_rot @ rot_TxKx3x3[t, k] @ pose_rot.T  # the component's pose = dev o tracked, in eye
+      dev_trans = eye_rot @ trans_TxKx3[t, k] + eye_trans - dev_rot @ pose_trans
+      new_rot, new_trans = flip @ dev_rot @ flip, flip @ dev_rot @ shift + flip @ dev_trans + shift
+      out_rot[t, k] = eye_rot.T @ new_rot @ pose_rot
+      out_trans[t, k] = eye_rot.T @ (new_rot @ pose_trans + new_trans - eye_trans)
+  return out_rot, out_trans
+
+
 def split(verts_TxVx3, truth_TxVx3, rot_3x3) -> dict:
   off = (np.asarray(verts_TxVx3, np.float64) - truth_TxVx3) @ rot_3x3.T  # in the camera's frame
   drift = off[..., 2].mean(axis=1, keepdims=True)
@@ -82,6 +103,7 @@ def main(argv=None) -> int:
   p.add_argument("--out", default="experiments/results/error_split")
   p.add_argument("--rigid-set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--translation-free-prior", action="store_true")
+  p.add_argument("--mirrored", action="store_true")
   args = p.parse_args(argv)
   if args.translation_free_prior:  # looked up when `articulate._optimize` is first traced
     articulate.objective_terms = translation_free_prior(articulate.objective_terms)
@@ -109,15 +131,29 @@ def main(argv=None) -> int:
                                                            track.rotations, track.translations,
                                                            pose_search.SearchSettings(), tracks=track,
                                                            frames_TxHxWx3=obs.frames)
+    prepared = articulate.prepare(rest.astype(np.float32), welded.faces, camera, obs, track, art_settings)
     fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, turned_rot, turned_trans,
-                                weights.astype(np.float32), art_settings)
+                                weights.astype(np.float32), art_settings, prepared=prepared)
     eye_rot = np.asarray(camera.view_4x4, np.float64)[:3, :3]
     tracked = np.einsum("tij,vj->tvi", track.rotations, rest) + track.translations[:, None]
     stages = {"static": split(np.repeat(rest[None], len(truth), axis=0), truth, eye_rot),
               "tracked": split(tracked, truth, eye_rot),
               "turns": split(blend_world(turned_rot, turned_trans, weights, rest), truth, eye_rot),
               "articulation": split(fit.vertices, truth, eye_rot)}
-    rows[win.uid] = {"components": num_k, "bound": bound, "dominant_parts": parts, "stages": stages}
+    row = {"components": num_k, "bound": bound, "dominant_parts": parts, "stages": stages}
+    if args.mirrored:
+      centres = (weights.T @ rest) / np.maximum(weights.sum(axis=0), 1e-12)[:, None]
+      mirror_rot, mirror_trans = mirrored(turned_rot, turned_trans, track.rotations, track.translations,
+                                          np.asarray(camera.view_4x4, np.float64), centres)
+      other = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, mirror_rot,
+                                    mirror_trans, weights.astype(np.float32), art_settings, prepared=prepared)
+      stages["mirrored turns"] = split(blend_world(mirror_rot, mirror_trans, weights, rest), truth, eye_rot)
+      stages["articulation from the mirrored turns"] = split(other.vertices, truth, eye_rot)
+      image = {name: float(sum(f.losses["final"].get(k, 0.0) for k in IMAGE_TERMS))
+               for name, f in (("articulation", fit), ("articulation from the mirrored turns", other))}
+      row["image_terms"] = image
+      stages["the one of the two the image terms prefer"] = stages[min(image, key=image.get)]
+    rows[win.uid] = row
     print(f"{win.uid}: bound " + ", ".join(f"{k} {v:.4f} ({parts[k]} parts)" for k, v in bound.items()) + "; "
           + "; ".join(f"{k} {s['l2']:.4f} (across {s['across']:.4f}, depth {s['depth']:.4f}, drift "
                       f"{s['depth_drift']:.4f})" for k, s in stages.items()), flush=True)
