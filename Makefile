@@ -40,7 +40,7 @@ node_modules/.installed: package.json package-lock.json
 $(THREE_ASSET): $(STAMP) node_modules/.installed blarm_jax/io/viewer.py
 	$(PY) -m blarm_jax.io.viewer node_modules/three --out $@
 
-# Two workers, each test file on one of them (its module fixtures built once): 11 min on 2 cores against 16.6 min
+# Two workers, each test file on one of them (its module fixtures built once): 11.0 min on 2 cores against 15.4 min
 # in one process. TEST_WORKERS=0 runs the suite in one process.
 TEST_WORKERS ?= 2
 test: setup
