@@ -27,17 +27,15 @@ import argparse
 import dataclasses
 import json
 import os
-import shlex
 import sys
 
 import numpy as np
 
 from blarm_jax.fit import articulate, observe, pose_search, rigid, weld
 from blarm_jax.geometry import blend_world, refit_bone_transforms
-from blarm_jax.io import atomic
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from fit_windows import fit_windows, replaced  # noqa: E402  (the benchmark's windows)
+from fit_windows import by_group, fit_windows, replaced, write_results  # noqa: E402  (the benchmark's windows)
 
 IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading")  # what the stage's choice reads (shading: when on)
 START_NAMES = ("from the oracle", "from the turns", "from the tracked pose", "from the model on the track")
@@ -111,11 +109,7 @@ def main(argv=None) -> int:
         f"all but the prior {r['objective_but_prior']:.0f})"
         for name, r in row.items()), flush=True)
   summary = {}
-  for group, keep in (("synthetic", lambda uid: uid.startswith("synthetic")),
-                      ("real", lambda uid: not uid.startswith("synthetic"))):
-    picked = [r for uid, r in rows.items() if keep(uid)]
-    if not picked:
-      continue
+  for group, picked in by_group(rows):
     summary[group] = {name: {"start_l2": float(np.mean([r[name]["start_l2"] for r in picked])),
                              "final_l2": float(np.mean([r[name]["final_l2"] for r in picked]))} for name in picked[0]}
     for key in ("image_terms", "objective_but_prior"):
@@ -124,10 +118,7 @@ def main(argv=None) -> int:
             r["from the oracle"][key] < min(v[key] for n, v in r.items() if n != "from the oracle") for r in picked))
     summary[group]["windows"] = len(picked)
     print(f"{group}: " + json.dumps(summary[group]))
-  atomic.write_text(args.out + ".json", json.dumps(
-      {"command": shlex.join(["python", "experiments/articulation_basin.py",
-                                    *(argv if argv is not None else sys.argv[1:])]),
-       "windows": rows, "summary": summary}, indent=1))
+  write_results(args.out, "experiments/articulation_basin.py", argv, rows, summary)
   return 0
 
 

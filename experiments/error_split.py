@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shlex
 import sys
 
 import jax
@@ -40,10 +39,9 @@ import numpy as np
 from blarm_jax.eval import fit_methods
 from blarm_jax.fit import articulate, observe, pose_search, rigid, weld
 from blarm_jax.geometry import blend_world, refit_bone_transforms
-from blarm_jax.io import atomic
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from fit_windows import fit_windows, replaced  # noqa: E402  (the benchmark's windows)
+from fit_windows import by_group, fit_windows, replaced, write_results  # noqa: E402  (the benchmark's windows)
 
 IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading")  # what the stage's choice reads
 TEMPERATURES = {"network": 1.0, "network x0.5": 0.5, "network x2": 2.0, "network x50": 50.0}
@@ -158,11 +156,7 @@ def main(argv=None) -> int:
           + "; ".join(f"{k} {s['l2']:.4f} (across {s['across']:.4f}, depth {s['depth']:.4f}, drift "
                       f"{s['depth_drift']:.4f})" for k, s in stages.items()), flush=True)
   summary = {}
-  for group, keep in (("synthetic", lambda uid: uid.startswith("synthetic")),
-                      ("real", lambda uid: not uid.startswith("synthetic"))):
-    picked = [r for uid, r in rows.items() if keep(uid)]
-    if not picked:
-      continue
+  for group, picked in by_group(rows):
     summary[group] = {
         "bound": {k: float(np.mean([r["bound"][k] for r in picked])) for k in picked[0]["bound"]},
         "dominant_parts": {k: float(np.mean([r["dominant_parts"][k] for r in picked])) for k in picked[0]["bound"]},
@@ -170,10 +164,7 @@ def main(argv=None) -> int:
                    for s in picked[0]["stages"]},
         "windows": len(picked)}
     print(f"{group}: " + json.dumps(summary[group]))
-  atomic.write_text(args.out + ".json", json.dumps(
-      {"command": shlex.join(["python", "experiments/error_split.py",
-                                    *(argv if argv is not None else sys.argv[1:])]),
-       "windows": rows, "summary": summary}, indent=1))
+  write_results(args.out, "experiments/error_split.py", argv, rows, summary)
   return 0
 
 

@@ -65,3 +65,24 @@ def replaced(defaults, items):
     kind = type(getattr(defaults, field))
     return tuple(float(x) for x in text.split(",")) if kind is tuple else kind(text)
   return dataclasses.replace(defaults, **{k: value(k, v) for k, v in (item.split("=", 1) for item in items)})
+
+
+def by_group(rows: dict) -> Iterator[tuple[str, list]]:
+  """("synthetic", rows of the synthetic windows) and ("real", those of the real clips), each where there are any;
+  `rows` maps a window's uid to its row."""
+  for group, synthetic_uid in (("synthetic", True), ("real", False)):
+    picked = [row for uid, row in rows.items() if uid.startswith("synthetic") == synthetic_uid]
+    if picked:
+      yield group, picked
+
+
+def write_results(out: str, script: str, argv, rows: dict, summary: dict) -> None:
+  """`out`.json: the command that made it (`script` and its arguments), the rows per window and the summary."""
+  import json
+  import shlex
+  import sys
+
+  from blarm_jax.io import atomic
+  atomic.write_text(out + ".json", json.dumps(
+      {"command": shlex.join(["python", script, *(argv if argv is not None else sys.argv[1:])]),
+       "windows": rows, "summary": summary}, indent=1))
