@@ -1,16 +1,18 @@
 """Where the fit's error lies: in the image plane or in depth, and how much of it the network's weights bound.
 
   python experiments/error_split.py [--synthetic 12] [--only UID,UID] [--out experiments/results/error_split]
-      [--rigid-set depth_weight=10 ...] [--translation-free-prior] [--mirrored]
+      [--rigid-set depth_weight=10 ...] [--translation-free-prior] [--mirrored] [--fill-components]
 
 Windows, videos and cameras are the benchmark's (`fit_windows.py`), with the true camera; on the welded mesh in its
 unit box. Per window, mean vertex L2 in the unit box against the true vertices:
 
 - The articulation oracle (each component's rigid motion per frame fitted to the true vertices by least squares,
   `geometry.refit_bone_transforms`) under other weight sets of the same number of components: the network's, its
-  softmax temperature changed (its log-weights times 0.5, 2, and 50: nearly one-hot), and k-means parts of the
-  welded positions (`eval.fit_methods.kmeans_weights`, as `static+fit` takes them). Beside them, how many
-  components dominate at least 1% of the vertices in each.
+  softmax temperature changed (its log-weights times 0.5, 2, and 50: nearly one-hot), the network's with its
+  unused components filled (`filled`: while a component dominates under 1% of the vertices, the largest part is
+  split in two by 2-means of its vertices' positions and one half handed to it, the network's blend kept
+  elsewhere), and k-means parts of the welded positions (`eval.fit_methods.kmeans_weights`, as `static+fit`
+  takes them). Beside them, how many components dominate at least 1% of the vertices in each.
 - The stage's own steps from the tracked pose (`fit.rigid`, with `--rigid-set`), the turns (`fit.pose_search`) and
   the articulation from the turns (`fit.articulate`, default settings), each error split in the camera's frame:
   the mean absolute offset across the line of sight (x, y) and along it (depth); the whole object's depth drift
@@ -19,7 +21,8 @@ unit box. Per window, mean vertex L2 in the unit box against the true vertices:
 
 `--translation-free-prior`: the articulation's closeness to its start measured on each frame's vertex
 displacements less their mean, so that a move of the whole object (in depth, among others) is free of it and the
-image terms alone decide it. `--mirrored`: also the articulation from the turns mirrored in depth (`mirrored`:
+image terms alone decide it. `--fill-components`: the stages run with the filled weights instead of the
+network's. `--mirrored`: also the articulation from the turns mirrored in depth (`mirrored`:
 each component's motion relative to the tracked pose, in the camera's frame, reflected through the plane at the
 depth of the component's centre; the two reflections make a rigid motion that moves the centre across the line of
 sight as before and along it the other way), and which of the two articulations the image terms prefer.
@@ -37,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from blarm_jax.eval import fit_methods
+from blarm_jax.eval.oracle import kmeans
 from blarm_jax.fit import articulate, observe, pose_search, rigid, weld
 from blarm_jax.geometry import blend_world, refit_bone_transforms
 
@@ -51,6 +55,26 @@ def tempered(weights_VxK: np.ndarray, factor: float) -> np.ndarray:
   logits = np.log(np.maximum(weights_VxK, 1e-12)) * factor
   e = np.exp(logits - logits.max(axis=1, keepdims=True))
   return e / e.sum(axis=1, keepdims=True)
+
+
+def filled(weights_VxK: np.ndarray, rest_Vx3: np.ndarray, min_fraction: float = 0.01) -> np.ndarray:
+  """The network's weights with its unused components filled (module docstring)."""
+  weights = np.array(weights_VxK, np.float64)
+  num_v, num_k = weights.shape
+  for _ in range(num_k):
+    dominant = weights.argmax(axis=1)
+    counts = np.bincount(dominant, minlength=num_k)
+    unused = np.flatnonzero(counts < min_fraction * num_v)
+    if not len(unused):
+      break
+    largest = counts.argmax()
+    members = np.flatnonzero(dominant == largest)
+    half = members[kmeans(rest_Vx3[members], 2, 20, np.random.default_rng(0)) == 1]
+    weights[half, unused[0]] += weights[half, largest]
+    weights[half, largest] = 0.0
+    weights[half] = np.maximum(weights[half], 1e-6)
+    weights /= weights.sum(axis=1, keepdims=True)
+  return weights
 
 
 def translation_free_prior(objective_terms):
@@ -102,6 +126,7 @@ def main(argv=None) -> int:
   p.add_argument("--rigid-set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--translation-free-prior", action="store_true")
   p.add_argument("--mirrored", action="store_true")
+  p.add_argument("--fill-components", action="store_true")
   args = p.parse_args(argv)
   if args.translation_free_prior:  # looked up when `articulate._optimize` is first traced
     articulate.objective_terms = translation_free_prior(articulate.objective_terms)
@@ -117,12 +142,15 @@ def main(argv=None) -> int:
     weights /= weights.sum(axis=1, keepdims=True)
     num_k = weights.shape[1]
     sets = {name: tempered(weights, factor) for name, factor in TEMPERATURES.items()}
+    sets["network, filled"] = filled(weights, rest)
     sets["k-means"] = welded.average(fit_methods.kmeans_weights(win.norm[0], win.faces, num_k))
     bound, parts = {}, {}
     for name, w in sets.items():
       rot, trans = refit_bone_transforms(rest, w, truth)
       bound[name] = float(np.linalg.norm(blend_world(rot, trans, w, rest) - truth, axis=-1).mean())
       parts[name] = int((np.bincount(w.argmax(axis=1), minlength=num_k) >= 0.01 * len(rest)).sum())
+    if args.fill_components:
+      weights = sets["network, filled"]
     obs = observe.observe(win.frames, win.masks)
     track = rigid.track_rigid(rest, welded.faces, camera, obs, rigid_settings)
     turned_rot, turned_trans, _ = pose_search.search_turns(rest, welded.faces, weights, camera, obs.masks,
