@@ -1,7 +1,8 @@
 """Where the fit's error lies: in the image plane or in depth, and how much of it the network's weights bound.
 
   python experiments/error_split.py [--synthetic 12] [--only UID,UID] [--out experiments/results/error_split]
-      [--rigid-set depth_weight=10 ...] [--translation-free-prior] [--mirrored] [--fill-components]
+      [--rigid-set depth_weight=10 ...] [--translation-free-prior] [--mirrored]
+      [--fill-components | --fill-after-turns]
 
 Windows, videos and cameras are the benchmark's (`fit_windows.py`), with the true camera; on the welded mesh in its
 unit box. Per window, mean vertex L2 in the unit box against the true vertices:
@@ -22,7 +23,8 @@ unit box. Per window, mean vertex L2 in the unit box against the true vertices:
 `--translation-free-prior`: the articulation's closeness to its start measured on each frame's vertex
 displacements less their mean, so that a move of the whole object (in depth, among others) is free of it and the
 image terms alone decide it. `--fill-components`: the stages run with the filled weights instead of the
-network's. `--mirrored`: also the articulation from the turns mirrored in depth (`mirrored`:
+network's; `--fill-after-turns`: the turns with the network's weights, then the articulation with the filled
+ones, each new component started at the turns' motion of the one it took its part from. `--mirrored`: also the articulation from the turns mirrored in depth (`mirrored`:
 each component's motion relative to the tracked pose, in the camera's frame, reflected through the plane at the
 depth of the component's centre; the two reflections make a rigid motion that moves the centre across the line of
 sight as before and along it the other way), and which of the two articulations the image terms prefer.
@@ -57,10 +59,12 @@ def tempered(weights_VxK: np.ndarray, factor: float) -> np.ndarray:
   return e / e.sum(axis=1, keepdims=True)
 
 
-def filled(weights_VxK: np.ndarray, rest_Vx3: np.ndarray, min_fraction: float = 0.01) -> np.ndarray:
-  """The network's weights with its unused components filled (module docstring)."""
+def filled(weights_VxK: np.ndarray, rest_Vx3: np.ndarray, min_fraction: float = 0.01):
+  """The network's weights with its unused components filled (module docstring), and for each component the one
+  whose part it took (itself where it took none)."""
   weights = np.array(weights_VxK, np.float64)
   num_v, num_k = weights.shape
+  source = np.arange(num_k)
   for _ in range(num_k):
     dominant = weights.argmax(axis=1)
     counts = np.bincount(dominant, minlength=num_k)
@@ -71,10 +75,11 @@ def filled(weights_VxK: np.ndarray, rest_Vx3: np.ndarray, min_fraction: float = 
     members = np.flatnonzero(dominant == largest)
     half = members[kmeans(rest_Vx3[members], 2, 20, np.random.default_rng(0)) == 1]
     weights[half, unused[0]] += weights[half, largest]
+    source[unused[0]] = source[largest]
     weights[half, largest] = 0.0
     weights[half] = np.maximum(weights[half], 1e-6)
     weights /= weights.sum(axis=1, keepdims=True)
-  return weights
+  return weights, source
 
 
 def translation_free_prior(objective_terms):
@@ -127,6 +132,7 @@ def main(argv=None) -> int:
   p.add_argument("--translation-free-prior", action="store_true")
   p.add_argument("--mirrored", action="store_true")
   p.add_argument("--fill-components", action="store_true")
+  p.add_argument("--fill-after-turns", action="store_true")
   args = p.parse_args(argv)
   if args.translation_free_prior:  # looked up when `articulate._optimize` is first traced
     articulate.objective_terms = translation_free_prior(articulate.objective_terms)
@@ -142,7 +148,7 @@ def main(argv=None) -> int:
     weights /= weights.sum(axis=1, keepdims=True)
     num_k = weights.shape[1]
     sets = {name: tempered(weights, factor) for name, factor in TEMPERATURES.items()}
-    sets["network, filled"] = filled(weights, rest)
+    sets["network, filled"], source = filled(weights, rest)
     sets["k-means"] = welded.average(fit_methods.kmeans_weights(win.norm[0], win.faces, num_k))
     bound, parts = {}, {}
     for name, w in sets.items():
@@ -158,6 +164,8 @@ def main(argv=None) -> int:
                                                            pose_search.SearchSettings(), tracks=track,
                                                            frames_TxHxWx3=obs.frames)
     prepared = articulate.prepare(rest.astype(np.float32), welded.faces, camera, obs, track, art_settings)
+    if args.fill_after_turns:  # a new component starts where the one it took its part from was turned
+      weights, turned_rot, turned_trans = sets["network, filled"], turned_rot[:, source], turned_trans[:, source]
     fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, turned_rot, turned_trans,
                                 weights.astype(np.float32), art_settings, prepared=prepared)
     eye_rot = np.asarray(camera.view_4x4, np.float64)[:3, :3]
