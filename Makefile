@@ -41,7 +41,8 @@ $(THREE_ASSET): $(STAMP) node_modules/.installed blarm_jax/io/viewer.py
 	$(PY) -m blarm_jax.io.viewer node_modules/three --out $@
 
 # Two workers, each test file on one of them (its module fixtures built once): 11.0 min on 2 cores against 15.4 min
-# in one process. TEST_WORKERS=0 runs the suite in one process.
+# in one process, 13.3 min with the files split between the workers (--dist worksteal: module fixtures built
+# twice). TEST_WORKERS=0 runs the suite in one process.
 TEST_WORKERS ?= 2
 test: setup
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
