@@ -24,10 +24,11 @@ unit box. Per window, mean vertex L2 in the unit box against the true vertices:
 displacements less their mean, so that a move of the whole object (in depth, among others) is free of it and the
 image terms alone decide it. `--fill-components`: the stages run with the filled weights instead of the
 network's; `--fill-after-turns`: the turns with the network's weights, then the articulation with the filled
-ones, each new component started at the turns' motion of the one it took its part from. `--mirrored`: also the articulation from the turns mirrored in depth (`mirrored`:
-each component's motion relative to the tracked pose, in the camera's frame, reflected through the plane at the
-depth of the component's centre; the two reflections make a rigid motion that moves the centre across the line of
-sight as before and along it the other way), and which of the two articulations the image terms prefer.
+ones, each new component started at the turns' motion of the one it took its part from. `--mirrored`: also the
+articulation from the turns mirrored in depth (`mirrored`: each component's motion relative to the tracked pose,
+in the camera's frame, reflected through the plane at the depth of the component's centre; the two reflections
+make a rigid motion that moves the centre across the line of sight as before and along it the other way), and
+which of the two articulations the image terms prefer.
 """
 
 from __future__ import annotations
@@ -131,8 +132,9 @@ def main(argv=None) -> int:
   p.add_argument("--rigid-set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--translation-free-prior", action="store_true")
   p.add_argument("--mirrored", action="store_true")
-  p.add_argument("--fill-components", action="store_true")
-  p.add_argument("--fill-after-turns", action="store_true")
+  fill = p.add_mutually_exclusive_group()
+  fill.add_argument("--fill-components", action="store_true")
+  fill.add_argument("--fill-after-turns", action="store_true")
   args = p.parse_args(argv)
   if args.translation_free_prior:  # looked up when `articulate._optimize` is first traced
     articulate.objective_terms = translation_free_prior(articulate.objective_terms)
