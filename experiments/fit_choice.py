@@ -17,17 +17,15 @@ nearest the truth. The means over windows: the choice, each candidate always, an
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
 import numpy as np
 
 from blarm_jax.fit import stage
-from blarm_jax.io import atomic
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from fit_windows import fit_windows  # noqa: E402  (the benchmark's windows)
+from fit_windows import by_group, fit_windows, write_results  # noqa: E402  (the benchmark's windows)
 
 
 def main(argv=None) -> int:
@@ -59,11 +57,7 @@ def main(argv=None) -> int:
             + " ".join(f"{name} {value:.4f}" for name, value in l2.items()), flush=True)
   summary = {}
   for label in cameras:
-    for group, keep in (("synthetic", lambda uid: uid.startswith("synthetic")),
-                        ("real", lambda uid: not uid.startswith("synthetic"))):
-      picked = [r[label] for uid, r in rows.items() if keep(uid)]
-      if not picked:
-        continue
+    for group, picked in by_group({uid: r[label] for uid, r in rows.items()}):
       summary[f"{label}, {group}"] = {
           "chosen": float(np.mean([r["vertex_l2"][r["choice"]] for r in picked])),
           "nearest": float(np.mean([min(r["vertex_l2"].values()) for r in picked])),
@@ -71,9 +65,7 @@ def main(argv=None) -> int:
           "chose the nearest": int(sum(r["choice"] == r["nearest"] for r in picked)), "windows": len(picked)}
       print(f"{label}, {group}: " + ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}"
                                              for k, v in summary[f"{label}, {group}"].items()))
-  atomic.write_text(args.out + ".json", json.dumps(
-      {"command": "python experiments/fit_choice.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-       "windows": rows, "summary": summary}, indent=1))
+  write_results(args.out, "experiments/fit_choice.py", argv, rows, summary)
   return 0
 
 

@@ -9,12 +9,16 @@ camera.
 from __future__ import annotations
 
 import dataclasses
+import json
+import shlex
+import sys
 from typing import Iterator
 
 import numpy as np
 
 from blarm_jax.eval import benchmark, fit_methods
 from blarm_jax.fit.camera import FitCamera
+from blarm_jax.io import atomic
 from blarm_jax.render.renderer import Renderer
 
 ASSETS = ("Fox.glb", "CesiumMan.glb", "RiggedFigure.glb", "greenman.glb")
@@ -78,11 +82,6 @@ def by_group(rows: dict) -> Iterator[tuple[str, list]]:
 
 def write_results(out: str, script: str, argv, rows: dict, summary: dict) -> None:
   """`out`.json: the command that made it (`script` and its arguments), the rows per window and the summary."""
-  import json
-  import shlex
-  import sys
-
-  from blarm_jax.io import atomic
   atomic.write_text(out + ".json", json.dumps(
       {"command": shlex.join(["python", script, *(argv if argv is not None else sys.argv[1:])]),
        "windows": rows, "summary": summary}, indent=1))
