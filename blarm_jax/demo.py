@@ -75,15 +75,19 @@ def mean_error_percent(pred_TxVx3: np.ndarray, gt_TxVx3: np.ndarray, diagonal: f
 def run_demo(out_dir: str = os.path.join("out", "demo"), *, checkpoint: str | None = None, clip: str = CLIP,
              max_frames: int = MAX_FRAMES, seed: int = VIEW_SEED, preview_size: int = 256,
              log: Callable[[str], None] = print, runner: Runner | None = None, fit: bool = True,
-             video_size: int | None = None) -> dict[str, Any]:
-  """Renders the example, runs the inference into `out_dir` (replacing it) and returns the summary it writes."""
+             video_size: int | None = None, view: tuple[float, float] | None = None,
+             camera_path: str | None = None) -> dict[str, Any]:
+  """Renders the example, runs the inference into `out_dir` (replacing it) and returns the summary it writes.
+
+  `view`: the camera's (azimuth, elevation) in degrees instead of the one `seed` draws. `camera_path`: a camera
+  file (docs/FITTING.md) for the fit instead of the camera it estimates."""
   t_start = time.perf_counter()
   if runner is None:
     runner = Runner.from_checkpoint(checkpoint)
   fps = runner.fps
   seq = load_sequence(EXAMPLE, clip=clip, fps=fps)
   seq = seq.window(0, max_frames)
-  view = demo_view(seed, runner.views)
+  view = demo_view(seed, runner.views) if view is None else (float(view[0]), float(view[1]))
   frames, distance = render_input_video(seq, VIDEO_SIZE if video_size is None else video_size, view)
   out_dir = os.path.abspath(out_dir)
   os.makedirs(os.path.dirname(out_dir), exist_ok=True)
@@ -96,7 +100,7 @@ def run_demo(out_dir: str = os.path.join("out", "demo"), *, checkpoint: str | No
     log(f"rendered {seq.num_frames} frames of '{clip}' at {fps:g} fps, {frames.shape[1]} px, azimuth {view[0]:.1f}, "
         f"elevation {view[1]:.1f} degrees")
     report = infer.run(mesh_path, video_path, out_dir, runner=runner, overwrite=True,
-                       preview_size=preview_size, preview_view=view, fit=fit, log=log)
+                       preview_size=preview_size, preview_view=view, fit=fit, camera_path=camera_path, log=log)
     for name in ("input.mp4", "input_mesh.glb"):
       with atomic.atomic_path(os.path.join(out_dir, name)) as tmp:
         shutil.copyfile(os.path.join(staging, name), tmp)

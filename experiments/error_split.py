@@ -1,7 +1,7 @@
 """Where the fit's error lies: in the image plane or in depth, and how much of it the network's weights bound.
 
   python experiments/error_split.py [--synthetic 12] [--only UID,UID] [--out experiments/results/error_split]
-      [--rigid-set depth_weight=10 ...] [--translation-free-prior] [--mirrored]
+      [--rigid-set depth_weight=10 ...] [--search-set margin=0.004 ...] [--translation-free-prior] [--mirrored]
       [--fill-components | --fill-after-turns]
 
 Windows, videos and cameras are the benchmark's (`fit_windows.py`), with the true camera; on the welded mesh in its
@@ -14,7 +14,8 @@ unit box. Per window, mean vertex L2 in the unit box against the true vertices:
   split in two by 2-means of its vertices' positions and one half handed to it, the network's blend kept
   elsewhere), and k-means parts of the welded positions (`eval.fit_methods.kmeans_weights`, as `static+fit`
   takes them). Beside them, how many components dominate at least 1% of the vertices in each.
-- The stage's own steps from the tracked pose (`fit.rigid`, with `--rigid-set`), the turns (`fit.pose_search`) and
+- The stage's own steps from the tracked pose (`fit.rigid`, with `--rigid-set`), the turns (`fit.pose_search`, with
+  `--search-set`) and
   the articulation from the turns (`fit.articulate`, default settings), each error split in the camera's frame:
   the mean absolute offset across the line of sight (x, y) and along it (depth); the whole object's depth drift
   (the mean over vertices of the signed depth offset, per frame, its absolute value averaged over frames) and the
@@ -130,6 +131,7 @@ def main(argv=None) -> int:
   p.add_argument("--only", default=None, help="comma-separated window uids")
   p.add_argument("--out", default="experiments/results/error_split")
   p.add_argument("--rigid-set", action="append", default=[], metavar="FIELD=VALUE")
+  p.add_argument("--search-set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--translation-free-prior", action="store_true")
   p.add_argument("--mirrored", action="store_true")
   fill = p.add_mutually_exclusive_group()
@@ -139,6 +141,7 @@ def main(argv=None) -> int:
   if args.translation_free_prior:  # looked up when `articulate._optimize` is first traced
     articulate.objective_terms = translation_free_prior(articulate.objective_terms)
   rigid_settings = replaced(rigid.RigidSettings(), args.rigid_set)
+  search_settings = replaced(pose_search.SearchSettings(), args.search_set)
   art_settings = articulate.ArticulationSettings()
   rows: dict[str, dict] = {}
   for win in fit_windows(args.gltf_dir, args.synthetic, args.only):
@@ -163,7 +166,7 @@ def main(argv=None) -> int:
     track = rigid.track_rigid(rest, welded.faces, camera, obs, rigid_settings)
     turned_rot, turned_trans, _ = pose_search.search_turns(rest, welded.faces, weights, camera, obs.masks,
                                                            track.rotations, track.translations,
-                                                           pose_search.SearchSettings(), tracks=track,
+                                                           search_settings, tracks=track,
                                                            frames_TxHxWx3=obs.frames)
     prepared = articulate.prepare(rest.astype(np.float32), welded.faces, camera, obs, track, art_settings)
     if args.fill_after_turns:  # a new component starts where the one it took its part from was turned

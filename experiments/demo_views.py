@@ -1,0 +1,222 @@
+"""The demo from other viewpoints: how the fit's error depends on how much of the motion the camera sees.
+
+  python experiments/demo_views.py [--seeds 0-7 | --views "AZ,EL;AZ,EL"] [--known-camera] [--kmeans-weights]
+      [--search-set FIELD=VALUE ...] [--image-terms] [--clip Walk] [--out experiments/results/demo_views]
+
+`make demo` renders the Fox's walk from the view its seed draws (seed 0: azimuth 12, elevation 8 degrees, nearly
+head-on, so the legs swing mostly along the line of sight). This runs the same demo (`demo.run_demo`: the
+textured render at 256 px, the estimated camera, the fit) for each seed, in one process with one model, and
+prints per view the demo's three errors (model alone, fitted, static mesh; mean vertex L2 in % of the frame-0
+bounding-box diagonal) beside where the true motion lies in that view: its mean absolute offset from frame 0 per
+axis of the true camera's frame, across the line of sight (x, y) and along it (depth), and the same split of the
+fitted animation's error; and in the image: the mean distance in pixels between each vertex's projection through
+the true camera in frame t and in frame 0 (the motion the video shows, visible or not), and between the fitted
+and the true projections in each frame, beside the image chamfer (`image_chamfer`: the same projections compared
+as unlabelled point sets). Where the chamfer is small and the error large, the fit looks like the frames but has
+put vertices in each other's places (a near leg where the far one is).
+
+The views are drawn as the demo draws them (`demo.demo_view`), or given (`--views`). `--known-camera` gives the
+fit the true camera (a camera file) instead of the one it estimates, which searches only the model's band of
+views; `--kmeans-weights` starts the fit from k-means parts of the same count (`eval.fit_methods.kmeans_weights`,
+as `static+fit` does; the model alone is unchanged); `--search-set` changes a field of the turns' settings
+(`fit.pose_search.SearchSettings`). `--image-terms` adds the sum of the fit's image terms
+(`fit.articulate.data_terms`: tracks, inside, coverage, colour, shading; the true camera) of the truth, the fitted
+animation, the static mesh and the articulation oracle (each component's motion fitted to the true vertices by
+least squares, `geometry.refit_bone_transforms`) with the network's weights and with the fitted ones: where the
+fit's terms are lower than an animation nearer the truth, the objective, not the search, keeps the fit where it is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import sys
+import tempfile
+
+import jax.numpy as jnp
+import numpy as np
+from scipy.spatial import cKDTree
+
+from blarm_jax import demo, infer
+from blarm_jax.data.sequence import load_sequence
+from blarm_jax.eval import fit_methods
+from blarm_jax.fit import articulate, observe, pose_search, rigid, weld
+from blarm_jax.fit.camera import FitCamera
+from blarm_jax.fit.stage import FitSettings
+from blarm_jax.geometry import blend_world, refit_bone_transforms
+from blarm_jax.io import atomic
+from blarm_jax.render import camera as cam
+from blarm_jax.runner import Runner
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from fit_windows import replaced, write_results  # noqa: E402
+
+
+def seeds_of(text: str) -> list[int]:
+  out = []
+  for part in text.split(","):
+    lo, _, hi = part.partition("-")
+    out.extend(range(int(lo), int(hi or lo) + 1))
+  return out
+
+
+def split_percent(offset_TxVx3: np.ndarray, eye_rot_3x3: np.ndarray, diagonal: float) -> dict:
+  """Mean absolute offset per axis of the camera's frame, across (x, y) and along (depth), in % of `diagonal`."""
+  off = np.asarray(offset_TxVx3, np.float64) @ eye_rot_3x3.T
+  return {"across": float(100.0 * np.abs(off[..., :2]).mean() / diagonal),
+          "depth": float(100.0 * np.abs(off[..., 2]).mean() / diagonal)}
+
+
+def pixels(verts_TxVx3: np.ndarray, view_4x4: np.ndarray, fov_deg: float, size: int) -> np.ndarray:
+  """(T, V, 2) the vertices' pixel positions in a `size`-pixel square frame (OpenGL eye space, looking down -z)."""
+  eye = np.asarray(verts_TxVx3, np.float64) @ view_4x4[:3, :3].T + view_4x4[:3, 3]
+  focal = 0.5 * size / np.tan(np.radians(fov_deg) / 2.0)
+  return focal * eye[..., :2] / -eye[..., 2:3]
+
+
+def image_chamfer(a_TxVx2: np.ndarray, b_TxVx2: np.ndarray) -> float:
+  """Mean over frames of the two-sided mean distance from each projected vertex of one set to the nearest of the
+  other's: how far apart the two look in the image, whichever vertex lands where."""
+  out = []
+  for a, b in zip(a_TxVx2, b_TxVx2):
+    out.append(0.5 * (cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()))
+  return float(np.mean(out))
+
+
+def image_terms(seq, frames_TxHxWx3: np.ndarray, view: dict, animations: dict) -> dict:
+  """The fit's image terms (`fit.articulate.data_terms`, default settings, the true camera, the tracks and masks
+  of the video) of each (T, V, 3) animation in the mesh's coordinates, on the welded mesh in its unit box."""
+  center, scale = seq.normalization()
+  rest = (seq.vertices[0].astype(np.float64) - center) * scale
+  welded = weld.weld(rest, seq.faces)
+  view_4x4 = np.asarray(cam.orbit(view["azimuth_deg"], view["elevation_deg"], view["distance"],
+                                  target=(0.0, 0.0, 0.0), fov_deg=view["fov_deg"]).view_4x4, np.float64)
+  size = frames_TxHxWx3.shape[1]
+  camera = FitCamera(view_4x4, view["fov_deg"], size, size)
+  obs = observe.observe(frames_TxHxWx3, None)
+  track = rigid.track_rigid(welded.verts, welded.faces, camera, obs)
+  settings = articulate.ArticulationSettings()
+  data, hyper = articulate.prepare(welded.verts.astype(np.float32), welded.faces, camera, obs, track, settings)
+  out = {}
+  for name, verts in animations.items():
+    box = np.stack([welded.average((frame - center) * scale) for frame in np.asarray(verts, np.float64)])
+    terms = articulate.data_terms(jnp.asarray(articulate.padded_vertices(box, data)),
+                                  articulate.with_contours(data, box, settings, camera), hyper)
+    out[name] = float(sum(float(v) for v in terms.values()))
+  return out
+
+
+def true_camera(seq, view: tuple[float, float]) -> dict:
+  """The demo's camera for `view` as a camera file (docs/FITTING.md) for the mesh's own coordinates."""
+  normalized = seq.normalized()
+  distance = cam.framing_distance(normalized.vertices.reshape(-1, 3), view[0], view[1], demo.FOV_DEG)
+  view_4x4 = np.array(cam.orbit(view[0], view[1], distance, target=(0.0, 0.0, 0.0), fov_deg=demo.FOV_DEG).view_4x4,
+                      np.float64)
+  center, scale = seq.normalization()  # x_n = (x - c) s; eye space scaled by 1 / s projects the same
+  view_4x4[:3, 3] = view_4x4[:3, 3] / scale - view_4x4[:3, :3] @ np.asarray(center, np.float64)
+  return {"fov_y_deg": demo.FOV_DEG, "width": demo.VIDEO_SIZE, "height": demo.VIDEO_SIZE,
+          "world_to_camera": view_4x4.tolist()}
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser()
+  p.add_argument("--seeds", default="0-7")
+  p.add_argument("--views", default=None, metavar="AZ,EL;AZ,EL",
+                 help="(azimuth, elevation) pairs in degrees instead of the seeds' views")
+  p.add_argument("--known-camera", action="store_true", help="the fit is given the true camera (a camera file)")
+  p.add_argument("--kmeans-weights", action="store_true",
+                 help="the fit starts from k-means parts (as static+fit does) instead of the network's weights")
+  p.add_argument("--search-set", action="append", default=[], metavar="FIELD=VALUE",
+                 help="a field of the turns' settings (fit.pose_search.SearchSettings), e.g. margin=0.004")
+  p.add_argument("--image-terms", action="store_true",
+                 help="also the fit's image terms of the truth, the fit, the static mesh and the oracles")
+  p.add_argument("--clip", default=demo.CLIP)
+  p.add_argument("--out", default="experiments/results/demo_views")
+  args = p.parse_args(argv)
+  if args.kmeans_weights:
+    fit_animation = infer.fit_animation
+
+    def with_kmeans(verts, faces, frames, masks, rotations, translations, weights, **kwargs):
+      parts = fit_methods.kmeans_weights(np.asarray(verts, np.float32), faces, weights.shape[1])
+      return fit_animation(verts, faces, frames, masks, rotations, translations, parts.astype(np.float32), **kwargs)
+    infer.fit_animation = with_kmeans
+  if args.search_set:  # the settings `infer.run` fits with
+    search = replaced(pose_search.SearchSettings(), args.search_set)
+    infer.FitSettings = functools.partial(FitSettings, search=search)
+  runner = Runner.from_checkpoint(None)
+  seq = load_sequence(demo.EXAMPLE, clip=args.clip, fps=runner.fps).window(0, demo.MAX_FRAMES)
+  truth = seq.vertices.astype(np.float64)
+  rows = {}
+  with tempfile.TemporaryDirectory(prefix="demo_views.") as tmp:
+    views = ([(f"view {pair}", 0, tuple(float(x) for x in pair.split(","))) for pair in args.views.split(";")]
+             if args.views else [(f"seed {seed}", seed, None) for seed in seeds_of(args.seeds)])
+    for name, seed, given in views:
+      out = os.path.join(tmp, f"run{len(rows)}")
+      camera_path = None
+      if args.known_camera:
+        camera_path = os.path.join(tmp, f"camera{len(rows)}.json")
+        atomic.write_text(camera_path, json.dumps(true_camera(seq, given or demo.demo_view(seed, runner.views))))
+      summary = demo.run_demo(out, seed=seed, clip=args.clip, runner=runner, log=lambda _: None, view=given,
+                              camera_path=camera_path)
+      view = summary["view"]
+      # The true camera's rotation in the normalized frame equals the one in the file's (normalizing only moves
+      # and scales the mesh).
+      view_4x4 = np.asarray(cam.orbit(view["azimuth_deg"], view["elevation_deg"], view["distance"],
+                                      target=(0.0, 0.0, 0.0), fov_deg=view["fov_deg"]).view_4x4, np.float64)
+      eye = view_4x4[:3, :3]
+      with np.load(os.path.join(out, "animation.npz")) as z:
+        fitted = z["vertices"].astype(np.float64)
+        weights_of = {key: z[key].astype(np.float64) for key in ("model_weights", "weights")}
+      diag = summary["bbox_diagonal"]
+      center, scale = seq.normalization()
+      def px(verts):  # in the video's pixels, through the true camera (the render's normalized frame)
+        return pixels((verts - center) * scale, view_4x4, view["fov_deg"], summary["image_size"])
+      row = {"azimuth_deg": view["azimuth_deg"], "elevation_deg": view["elevation_deg"],
+             "model": summary["model_error_percent"], "fitted": summary["fitted_error_percent"],
+             "static": summary["static_error_percent"], "choice": summary["fit"]["choice"],
+             "camera_iou": summary["fit"]["camera_iou"],
+             "motion": split_percent(truth - truth[:1], eye, diag),
+             "fitted_error": split_percent(fitted - truth, eye, diag),
+             "motion_px": float(np.linalg.norm(px(truth) - px(truth[:1]), axis=-1).mean()),
+             "fitted_error_px": float(np.linalg.norm(px(fitted) - px(truth), axis=-1).mean()),
+             "fitted_chamfer_px": image_chamfer(px(fitted), px(truth)),
+             "static_chamfer_px": image_chamfer(px(np.repeat(truth[:1], len(truth), axis=0)), px(truth))}
+      if args.image_terms:
+        oracle = {}
+        for key in ("model_weights", "weights"):
+          weights = weights_of[key] / weights_of[key].sum(axis=1, keepdims=True)
+          rot, trans = refit_bone_transforms(truth[0], weights, truth)
+          oracle[key] = blend_world(rot, trans, weights, truth[0])
+        frames, _ = demo.render_input_video(seq, summary["image_size"], (view["azimuth_deg"], view["elevation_deg"]))
+        row["image_terms"] = image_terms(seq, frames, view, {
+            "truth": truth, "fitted": fitted, "static": np.repeat(truth[:1], len(truth), axis=0),
+            "articulation oracle, the network's weights": oracle["model_weights"],
+            "articulation oracle, the fitted weights": oracle["weights"]})
+        row["oracle_fitted_weights"] = float(100.0 * np.linalg.norm(oracle["weights"] - truth, axis=-1).mean() / diag)
+        print(f"{name}: image terms " + ", ".join(f"{k} {v:.4g}" for k, v in row["image_terms"].items())
+              + f"; the articulation oracle with the fitted weights {row['oracle_fitted_weights']:.2f}%", flush=True)
+      rows[name] = row
+      print(f"{name}: azimuth {row['azimuth_deg']:.1f}, elevation {row['elevation_deg']:.1f}; model "
+            f"{row['model']:.2f}%, fitted {row['fitted']:.2f}% ({row['choice']}), static {row['static']:.2f}%; "
+            f"motion across {row['motion']['across']:.2f}%, depth {row['motion']['depth']:.2f}%; fitted error "
+            f"across {row['fitted_error']['across']:.2f}%, depth {row['fitted_error']['depth']:.2f}%; in the image, "
+            f"motion {row['motion_px']:.2f} px, fitted error {row['fitted_error_px']:.2f} px; image chamfer fitted "
+            f"{row['fitted_chamfer_px']:.2f} px, static {row['static_chamfer_px']:.2f} px", flush=True)
+  picked = list(rows.values())
+  summary = {k: float(np.mean([r[k] for r in picked]))
+             for k in ("model", "fitted", "static", "motion_px", "fitted_error_px", "fitted_chamfer_px",
+                       "static_chamfer_px")}
+  summary["views_below_half_static"] = sum(r["fitted"] < 0.5 * r["static"] for r in picked)
+  summary["views"] = len(picked)
+  print("mean over views: " + ", ".join(f"{k} {summary[k]:.2f}%" for k in ("model", "fitted", "static"))
+        + f"; in the image, motion {summary['motion_px']:.2f} px, fitted error {summary['fitted_error_px']:.2f} px"
+        + f", chamfer fitted {summary['fitted_chamfer_px']:.2f} px, static {summary['static_chamfer_px']:.2f} px"
+        + f"; fitted below half the static mesh's on {summary['views_below_half_static']} of {len(picked)} views")
+  write_results(args.out, "experiments/demo_views.py", argv, rows, summary)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
