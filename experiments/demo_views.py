@@ -13,17 +13,20 @@ fitted animation's error; and in the image: the mean distance in pixels between 
 the true camera in frame t and in frame 0 (the motion the video shows, visible or not), and between the fitted
 and the true projections in each frame, beside the image chamfer (`image_chamfer`: the same projections compared
 as unlabelled point sets). Where the chamfer is small and the error large, the fit looks like the frames but has
-put vertices in each other's places (a near leg where the far one is).
+put vertices in each other's places: `swapped_legs` lists the frames where a pair of the Fox's legs is drawn the
+wrong way round, for the fit and for the static mesh, beside the legs' mean error in pixels.
 
 The views are drawn as the demo draws them (`demo.demo_view`), or given (`--views`). `--known-camera` gives the
 fit the true camera (a camera file) instead of the one it estimates, which searches only the model's band of
 views; `--kmeans-weights` starts the fit from k-means parts of the same count (`eval.fit_methods.kmeans_weights`,
 as `static+fit` does; the model alone is unchanged); `--search-set` changes a field of the turns' settings
-(`fit.pose_search.SearchSettings`). `--image-terms` adds the sum of the fit's image terms
-(`fit.articulate.data_terms`: tracks, inside, coverage, colour, shading; the true camera) of the truth, the fitted
-animation, the static mesh and the articulation oracle (each component's motion fitted to the true vertices by
-least squares, `geometry.refit_bone_transforms`) with the network's weights and with the fitted ones: where the
-fit's terms are lower than an animation nearer the truth, the objective, not the search, keeps the fit where it is.
+(`fit.pose_search.SearchSettings`). `--image-terms` adds, with the true camera and
+on the welded mesh (errors over its vertices), the sum of the fit's image terms (`fit.articulate.data_terms`:
+tracks, inside, coverage, colour, shading) of the truth, the fitted animation, the static mesh, the articulation
+oracle (each component's motion fitted to the true vertices by least squares, `geometry.refit_bone_transforms`)
+with the network's weights and with the fitted ones, and the articulation (`fit.articulate`) with each weight set
+started from its oracle and from no motion: where the articulation from the oracle ends nearer the truth and with
+lower image terms than from no motion, the objective prefers the answer and the start is what is missing.
 """
 
 from __future__ import annotations
@@ -85,12 +88,10 @@ def image_chamfer(a_TxVx2: np.ndarray, b_TxVx2: np.ndarray) -> float:
   return float(np.mean(out))
 
 
-def image_terms(seq, frames_TxHxWx3: np.ndarray, view: dict, animations: dict) -> dict:
-  """The fit's image terms (`fit.articulate.data_terms`, default settings, the true camera, the tracks and masks
-  of the video) of each (T, V, 3) animation in the mesh's coordinates, on the welded mesh in its unit box."""
+def fit_scene(seq, frames_TxHxWx3: np.ndarray, view: dict) -> dict:
+  """What the fit's terms need for the video, with the true camera, on the welded mesh in its unit box."""
   center, scale = seq.normalization()
-  rest = (seq.vertices[0].astype(np.float64) - center) * scale
-  welded = weld.weld(rest, seq.faces)
+  welded = weld.weld((seq.vertices[0].astype(np.float64) - center) * scale, seq.faces)
   view_4x4 = np.asarray(cam.orbit(view["azimuth_deg"], view["elevation_deg"], view["distance"],
                                   target=(0.0, 0.0, 0.0), fov_deg=view["fov_deg"]).view_4x4, np.float64)
   size = frames_TxHxWx3.shape[1]
@@ -98,13 +99,70 @@ def image_terms(seq, frames_TxHxWx3: np.ndarray, view: dict, animations: dict) -
   obs = observe.observe(frames_TxHxWx3, None)
   track = rigid.track_rigid(welded.verts, welded.faces, camera, obs)
   settings = articulate.ArticulationSettings()
-  data, hyper = articulate.prepare(welded.verts.astype(np.float32), welded.faces, camera, obs, track, settings)
+  prepared = articulate.prepare(welded.verts.astype(np.float32), welded.faces, camera, obs, track, settings)
+  return {"center": center, "scale": scale, "welded": welded, "camera": camera, "obs": obs, "track": track,
+          "settings": settings, "prepared": prepared}
+
+
+def to_box(scene: dict, verts_TxVx3: np.ndarray) -> np.ndarray:
+  """An animation in the mesh's coordinates as the fit sees it: welded, in the unit box."""
+  return np.stack([scene["welded"].average((frame - scene["center"]) * scene["scale"])
+                   for frame in np.asarray(verts_TxVx3, np.float64)])
+
+
+def image_terms(scene: dict, box_TxWx3: np.ndarray) -> float:
+  """The sum of the fit's image terms (`fit.articulate.data_terms`, default settings) of a welded animation."""
+  data, hyper = scene["prepared"]
+  terms = articulate.data_terms(jnp.asarray(articulate.padded_vertices(box_TxWx3, data)),
+                                articulate.with_contours(data, box_TxWx3, scene["settings"], scene["camera"]), hyper)
+  return float(sum(float(v) for v in terms.values()))
+
+
+def articulated_from(scene: dict, weights_VxK: np.ndarray, truth_TxWx3: np.ndarray) -> dict:
+  """The articulation (`fit.articulate`, default settings) with these weights (input vertices) from two starts:
+  the articulation oracle (each component's motion fitted to the true vertices) and no motion."""
+  welded = scene["welded"]
+  weights = welded.average(np.asarray(weights_VxK, np.float64))
+  weights /= weights.sum(axis=1, keepdims=True)
+  rest = welded.verts.astype(np.float64)
+  rot, trans = refit_bone_transforms(rest, weights, truth_TxWx3)
+  num_t, num_k = rot.shape[:2]
   out = {}
-  for name, verts in animations.items():
-    box = np.stack([welded.average((frame - center) * scale) for frame in np.asarray(verts, np.float64)])
-    terms = articulate.data_terms(jnp.asarray(articulate.padded_vertices(box, data)),
-                                  articulate.with_contours(data, box, settings, camera), hyper)
-    out[name] = float(sum(float(v) for v in terms.values()))
+  for name, (start_rot, start_trans) in (("from the oracle", (rot, trans)), (
+      "from no motion", (np.broadcast_to(np.eye(3), (num_t, num_k, 3, 3)).copy(), np.zeros((num_t, num_k, 3))))):
+    fit = articulate.articulate(rest.astype(np.float32), welded.faces, scene["camera"], scene["obs"],
+                                scene["track"], start_rot, start_trans, weights.astype(np.float32),
+                                scene["settings"], prepared=scene["prepared"])
+    out[name] = fit.vertices
+  return out
+
+
+def leg_vertices(rest_Vx3: np.ndarray) -> np.ndarray:
+  """(V,) bool: the Fox's legs, the vertices in the lowest 30% of the rest pose."""
+  lo, hi = rest_Vx3.min(axis=0), rest_Vx3.max(axis=0)
+  return rest_Vx3[:, 1] < lo[1] + 0.3 * (hi[1] - lo[1])
+
+
+def swapped_legs(fitted_TxVx2: np.ndarray, truth_TxVx2: np.ndarray, rest_Vx3: np.ndarray) -> dict:
+  """The frames in which an animation draws each of the Fox's leg pairs the wrong way round: the legs
+  (`leg_vertices`) split by the box's mid-planes into left and right (x) and front and hind (z), and a pair is
+  swapped where each leg's projections lie nearer to the other leg's true ones than to its own (mean
+  nearest-point distance). In a walk the legs of a pair trade places every half cycle, so the static mesh is
+  swapped there too."""
+  lo, hi = rest_Vx3.min(axis=0), rest_Vx3.max(axis=0)
+  mid = (lo + hi) / 2.0
+  legs = leg_vertices(rest_Vx3)
+  left = rest_Vx3[:, 0] > mid[0]
+  out = {}
+  for end, at_end in (("front", rest_Vx3[:, 2] > mid[2]), ("hind", rest_Vx3[:, 2] <= mid[2])):
+    a, b = legs & at_end & left, legs & at_end & ~left
+    frames = []
+    for t, (fit, true) in enumerate(zip(fitted_TxVx2, truth_TxVx2)):
+      def nearer_other(one, other):
+        return cKDTree(true[other]).query(fit[one])[0].mean() < cKDTree(true[one]).query(fit[one])[0].mean()
+      if nearer_other(a, b) and nearer_other(b, a):
+        frames.append(t)
+    out[end] = frames
   return out
 
 
@@ -131,7 +189,7 @@ def main(argv=None) -> int:
   p.add_argument("--search-set", action="append", default=[], metavar="FIELD=VALUE",
                  help="a field of the turns' settings (fit.pose_search.SearchSettings), e.g. margin=0.004")
   p.add_argument("--image-terms", action="store_true",
-                 help="also the fit's image terms of the truth, the fit, the static mesh and the oracles")
+                 help="also the image terms of the truth, the fit, the oracles and articulations from them")
   p.add_argument("--clip", default=demo.CLIP)
   p.add_argument("--out", default="experiments/results/demo_views")
   args = p.parse_args(argv)
@@ -170,6 +228,7 @@ def main(argv=None) -> int:
         fitted = z["vertices"].astype(np.float64)
         weights_of = {key: z[key].astype(np.float64) for key in ("model_weights", "weights")}
       diag = summary["bbox_diagonal"]
+      legs = leg_vertices(truth[0])
       center, scale = seq.normalization()
       def px(verts):  # in the video's pixels, through the true camera (the render's normalized frame)
         return pixels((verts - center) * scale, view_4x4, view["fov_deg"], summary["image_size"])
@@ -182,28 +241,42 @@ def main(argv=None) -> int:
              "motion_px": float(np.linalg.norm(px(truth) - px(truth[:1]), axis=-1).mean()),
              "fitted_error_px": float(np.linalg.norm(px(fitted) - px(truth), axis=-1).mean()),
              "fitted_chamfer_px": image_chamfer(px(fitted), px(truth)),
-             "static_chamfer_px": image_chamfer(px(np.repeat(truth[:1], len(truth), axis=0)), px(truth))}
+             "static_chamfer_px": image_chamfer(px(np.repeat(truth[:1], len(truth), axis=0)), px(truth)),
+             "swapped_leg_frames": swapped_legs(px(fitted), px(truth), truth[0]),
+             "static_swapped_leg_frames": swapped_legs(px(np.repeat(truth[:1], len(truth), axis=0)), px(truth),
+                                                       truth[0]),
+             "legs_px": {"fitted": float(np.linalg.norm(px(fitted) - px(truth), axis=-1)[:, legs].mean()),
+                         "static": float(np.linalg.norm(px(truth[:1]) - px(truth), axis=-1)[:, legs].mean())}}
       if args.image_terms:
-        oracle = {}
-        for key in ("model_weights", "weights"):
+        frames, _ = demo.render_input_video(seq, summary["image_size"], (view["azimuth_deg"], view["elevation_deg"]))
+        scene = fit_scene(seq, frames, view)
+        box_truth = to_box(scene, truth)
+        box_diag = float(np.linalg.norm(np.ptp(box_truth[0], axis=0)))
+        animations = {"truth": box_truth, "fitted": to_box(scene, fitted),
+                      "static": box_truth[:1].repeat(len(truth), axis=0)}
+        for key, label in (("model_weights", "the network's weights"), ("weights", "the fitted weights")):
           weights = weights_of[key] / weights_of[key].sum(axis=1, keepdims=True)
           rot, trans = refit_bone_transforms(truth[0], weights, truth)
-          oracle[key] = blend_world(rot, trans, weights, truth[0])
-        frames, _ = demo.render_input_video(seq, summary["image_size"], (view["azimuth_deg"], view["elevation_deg"]))
-        row["image_terms"] = image_terms(seq, frames, view, {
-            "truth": truth, "fitted": fitted, "static": np.repeat(truth[:1], len(truth), axis=0),
-            "articulation oracle, the network's weights": oracle["model_weights"],
-            "articulation oracle, the fitted weights": oracle["weights"]})
-        row["oracle_fitted_weights"] = float(100.0 * np.linalg.norm(oracle["weights"] - truth, axis=-1).mean() / diag)
-        print(f"{name}: image terms " + ", ".join(f"{k} {v:.4g}" for k, v in row["image_terms"].items())
-              + f"; the articulation oracle with the fitted weights {row['oracle_fitted_weights']:.2f}%", flush=True)
+          animations[f"articulation oracle, {label}"] = to_box(scene, blend_world(rot, trans, weights, truth[0]))
+          for start, verts in articulated_from(scene, weights_of[key], box_truth).items():
+            animations[f"articulation {start}, {label}"] = verts
+        row["image_terms"] = {k: image_terms(scene, v) for k, v in animations.items()}
+        row["welded_error"] = {k: float(100.0 * np.linalg.norm(v - box_truth, axis=-1).mean() / box_diag)
+                               for k, v in animations.items()}
+        for k in animations:
+          print(f"{name}: {k}: {row['welded_error'][k]:.2f}% (welded), image terms {row['image_terms'][k]:.4g}",
+                flush=True)
       rows[name] = row
       print(f"{name}: azimuth {row['azimuth_deg']:.1f}, elevation {row['elevation_deg']:.1f}; model "
             f"{row['model']:.2f}%, fitted {row['fitted']:.2f}% ({row['choice']}), static {row['static']:.2f}%; "
             f"motion across {row['motion']['across']:.2f}%, depth {row['motion']['depth']:.2f}%; fitted error "
             f"across {row['fitted_error']['across']:.2f}%, depth {row['fitted_error']['depth']:.2f}%; in the image, "
             f"motion {row['motion_px']:.2f} px, fitted error {row['fitted_error_px']:.2f} px; image chamfer fitted "
-            f"{row['fitted_chamfer_px']:.2f} px, static {row['static_chamfer_px']:.2f} px", flush=True)
+            f"{row['fitted_chamfer_px']:.2f} px, static {row['static_chamfer_px']:.2f} px; legs: error fitted "
+            f"{row['legs_px']['fitted']:.2f} px, static {row['legs_px']['static']:.2f} px, swapped in frames "
+            + ", ".join(f"{end} {frames}" for end, frames in row["swapped_leg_frames"].items()) + " (static: "
+            + ", ".join(f"{end} {frames}" for end, frames in row["static_swapped_leg_frames"].items()) + ")",
+            flush=True)
   picked = list(rows.values())
   summary = {k: float(np.mean([r[k] for r in picked]))
              for k in ("model", "fitted", "static", "motion_px", "fitted_error_px", "fitted_chamfer_px",
