@@ -2,6 +2,7 @@
 
   python experiments/error_split.py [--synthetic 12] [--only UID,UID] [--out experiments/results/error_split]
       [--rigid-set depth_weight=10 ...] [--search-set margin=0.004 ...] [--translation-free-prior] [--mirrored]
+      [--from-oracle]
       [--fill-components | --fill-after-turns]
 
 Windows, videos and cameras are the benchmark's (`fit_windows.py`), with the true camera; on the welded mesh in its
@@ -13,7 +14,8 @@ unit box. Per window, mean vertex L2 in the unit box against the true vertices:
   unused components filled (`filled`: while a component dominates under 1% of the vertices, the largest part is
   split in two by 2-means of its vertices' positions and one half handed to it, the network's blend kept
   elsewhere), and k-means parts of the welded positions (`eval.fit_methods.kmeans_weights`, as `static+fit`
-  takes them). Beside them, how many components dominate at least 1% of the vertices in each.
+  takes them), and the weights the articulation from the turns ends with (the articulation's own). Beside them,
+  how many components dominate at least 1% of the vertices in each.
 - The stage's own steps from the tracked pose (`fit.rigid`, with `--rigid-set`), the turns (`fit.pose_search`, with
   `--search-set`) and
   the articulation from the turns (`fit.articulate`, default settings), each error split in the camera's frame:
@@ -29,7 +31,11 @@ ones, each new component started at the turns' motion of the one it took its par
 articulation from the turns mirrored in depth (`mirrored`: each component's motion relative to the tracked pose,
 in the camera's frame, reflected through the plane at the depth of the component's centre; the two reflections
 make a rigid motion that moves the centre across the line of sight as before and along it the other way), and
-which of the two articulations the image terms prefer.
+which of the two articulations the image terms prefer. `--from-oracle`: also the articulation started from the
+articulation oracle of its own weights (the motion of each component fitted to the true vertices under the weights
+the articulation from the turns ended with), with those weights, and the image terms of both articulations: where
+the one from the oracle ends nearer the truth with lower image terms, the objective prefers the answer and the
+start is what the stage lacks.
 """
 
 from __future__ import annotations
@@ -134,6 +140,7 @@ def main(argv=None) -> int:
   p.add_argument("--search-set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--translation-free-prior", action="store_true")
   p.add_argument("--mirrored", action="store_true")
+  p.add_argument("--from-oracle", action="store_true")
   fill = p.add_mutually_exclusive_group()
   fill.add_argument("--fill-components", action="store_true")
   fill.add_argument("--fill-after-turns", action="store_true")
@@ -179,7 +186,21 @@ def main(argv=None) -> int:
               "tracked": split(tracked, truth, eye_rot),
               "turns": split(blend_world(turned_rot, turned_trans, weights, rest), truth, eye_rot),
               "articulation": split(fit.vertices, truth, eye_rot)}
+    own = np.asarray(fit.weights, np.float64)
+    own /= own.sum(axis=1, keepdims=True)
+    own_rot, own_trans = refit_bone_transforms(rest, own, truth)
+    bound["the articulation's own"] = float(np.linalg.norm(blend_world(own_rot, own_trans, own, rest) - truth,
+                                                           axis=-1).mean())
+    parts["the articulation's own"] = int((np.bincount(own.argmax(axis=1), minlength=num_k)
+                                           >= 0.01 * len(rest)).sum())
     row = {"components": num_k, "bound": bound, "dominant_parts": parts, "stages": stages}
+    if args.from_oracle:
+      again = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, own_rot, own_trans,
+                                    own.astype(np.float32), art_settings, prepared=prepared)
+      stages["articulation from the oracle of its own weights"] = split(again.vertices, truth, eye_rot)
+      row["image_terms"] = {name: float(sum(f.losses["final"].get(k, 0.0) for k in IMAGE_TERMS))
+                            for name, f in (("articulation", fit),
+                                            ("articulation from the oracle of its own weights", again))}
     if args.mirrored:
       centres = (weights.T @ rest) / np.maximum(weights.sum(axis=0), 1e-12)[:, None]
       mirror_rot, mirror_trans = mirrored(turned_rot, turned_trans, track.rotations, track.translations,
@@ -190,7 +211,7 @@ def main(argv=None) -> int:
       stages["articulation from the mirrored turns"] = split(other.vertices, truth, eye_rot)
       image = {name: float(sum(f.losses["final"].get(k, 0.0) for k in IMAGE_TERMS))
                for name, f in (("articulation", fit), ("articulation from the mirrored turns", other))}
-      row["image_terms"] = image
+      row.setdefault("image_terms", {}).update(image)
       stages["the one of the two the image terms prefer"] = stages[min(image, key=image.get)]
     rows[win.uid] = row
     print(f"{win.uid}: bound " + ", ".join(f"{k} {v:.4f} ({parts[k]} parts)" for k, v in bound.items()) + "; "
