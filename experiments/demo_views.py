@@ -1,7 +1,8 @@
 """The demo from other viewpoints: how the fit's error depends on how much of the motion the camera sees.
 
   python experiments/demo_views.py [--seeds 0-7 | --views "AZ,EL;AZ,EL"] [--known-camera] [--kmeans-weights]
-      [--search-set FIELD=VALUE ...] [--image-terms] [--clip Walk] [--out experiments/results/demo_views]
+      [--search-set FIELD=VALUE ...] [--image-terms [--sequential]]
+      [--clip Walk] [--out experiments/results/demo_views]
 
 `make demo` renders the Fox's walk from the view its seed draws (seed 0: azimuth 12, elevation 8 degrees, nearly
 head-on, so the legs swing mostly along the line of sight). This runs the same demo (`demo.run_demo`: the
@@ -27,11 +28,14 @@ oracle (each component's motion fitted to the true vertices by least squares, `g
 with the network's weights and with the fitted ones, and the articulation (`fit.articulate`) with each weight set
 started from its oracle and from no motion: where the articulation from the oracle ends nearer the truth and with
 lower image terms than from no motion, the objective prefers the answer and the start is what is missing.
+`--sequential` adds the articulation with the fitted weights grown a frame at a time (`sequential_articulation`),
+as it ends and with each frame's depth set to the tracked rigid pose's: a start that follows the parts.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import os
@@ -137,6 +141,51 @@ def articulated_from(scene: dict, weights_VxK: np.ndarray, truth_TxWx3: np.ndarr
   return out
 
 
+def _first_frames(scene: dict, count: int) -> tuple:
+  """The observations and the tracking of the scene's first `count` frames."""
+  obs, track = scene["obs"], scene["track"]
+  obs = dataclasses.replace(obs, frames=obs.frames[:count], grey=obs.grey[:count], masks=obs.masks[:count],
+                            signed_distance=obs.signed_distance[:count], flow_forward=obs.flow_forward[:count - 1],
+                            flow_valid=obs.flow_valid[:count - 1])
+  track = dataclasses.replace(track, rotations=track.rotations[:count], translations=track.translations[:count],
+                              costs=track.costs[:count], track_counts=track.track_counts[:count],
+                              track_pixels=track.track_pixels[:count], track_alive=track.track_alive[:count])
+  return obs, track
+
+
+def sequential_articulation(scene: dict, weights_WxK: np.ndarray) -> dict:
+  """The articulation (`fit.articulate`, default settings) over frames 0..k for k = 1, 2, ..., T-1, each from the
+  last one's result, the new frame's transforms carried on at the last frame's velocity (each component's world
+  transform: X_k = D X_(k-1), D = X_(k-1) X_(k-2)^-1), from no motion, with these weights (of the welded mesh).
+
+  Each round's closeness to its start holds it to the last round's result, so the whole object can drift along
+  the line of sight, growing as it goes, which the image cannot see: scaled about the camera's centre a frame
+  projects to the same pixels. So also the same result with each frame so scaled that its vertices' mean depth is
+  the tracked rigid pose's. Returns both, welded, in the unit box."""
+  welded, camera = scene["welded"], scene["camera"]
+  weights = np.asarray(weights_WxK, np.float64)
+  weights = (weights / weights.sum(axis=1, keepdims=True)).astype(np.float32)
+  rest = welded.verts.astype(np.float32)
+  num_t, num_k = scene["obs"].frames.shape[0], weights.shape[1]
+  rot, trans = np.broadcast_to(np.eye(3), (2, num_k, 3, 3)).copy(), np.zeros((2, num_k, 3))
+  for count in range(2, num_t + 1):
+    if len(rot) < count:
+      step_rot = np.einsum("kij,klj->kil", rot[-1], rot[-2])
+      step_trans = trans[-1] - np.einsum("kij,kj->ki", step_rot, trans[-2])
+      rot = np.concatenate([rot, np.einsum("kij,kjl->kil", step_rot, rot[-1])[None]])
+      trans = np.concatenate([trans, (np.einsum("kij,kj->ki", step_rot, trans[-1]) + step_trans)[None]])
+    obs, track = _first_frames(scene, count)
+    fit = articulate.articulate(rest, welded.faces, camera, obs, track, rot, trans, weights, scene["settings"],
+                                prepared=scene["prepared"] if count == num_t else None)
+    rot, trans = fit.rotations, fit.translations
+  view = np.asarray(camera.view_4x4, np.float64)
+  eye = fit.vertices @ view[:3, :3].T + view[:3, 3]
+  tracked = np.einsum("tij,vj->tvi", scene["track"].rotations, welded.verts) + scene["track"].translations[:, None]
+  tracked_depth = (tracked @ view[:3, :3].T + view[:3, 3])[..., 2].mean(axis=1)
+  rescaled = (eye * (tracked_depth / eye[..., 2].mean(axis=1))[:, None, None] - view[:3, 3]) @ view[:3, :3]
+  return {"as it ends": np.asarray(fit.vertices, np.float64), "its depth the tracked pose's": rescaled}
+
+
 def leg_vertices(rest_Vx3: np.ndarray) -> np.ndarray:
   """(V,) bool: the Fox's legs, the vertices in the lowest 30% of the rest pose."""
   lo, hi = rest_Vx3.min(axis=0), rest_Vx3.max(axis=0)
@@ -190,6 +239,8 @@ def main(argv=None) -> int:
                  help="a field of the turns' settings (fit.pose_search.SearchSettings), e.g. margin=0.004")
   p.add_argument("--image-terms", action="store_true",
                  help="also the image terms of the truth, the fit, the oracles and articulations from them")
+  p.add_argument("--sequential", action="store_true",
+                 help="with --image-terms: also the sequential articulation with the fitted weights (slow)")
   p.add_argument("--clip", default=demo.CLIP)
   p.add_argument("--out", default="experiments/results/demo_views")
   args = p.parse_args(argv)
@@ -260,6 +311,9 @@ def main(argv=None) -> int:
           animations[f"articulation oracle, {label}"] = to_box(scene, blend_world(rot, trans, weights, truth[0]))
           for start, verts in articulated_from(scene, weights_of[key], box_truth).items():
             animations[f"articulation {start}, {label}"] = verts
+          if args.sequential and key == "weights":
+            for variant, verts in sequential_articulation(scene, scene["welded"].average(weights_of[key])).items():
+              animations[f"sequential articulation, {label}, {variant}"] = verts
         row["image_terms"] = {k: image_terms(scene, v) for k, v in animations.items()}
         row["welded_error"] = {k: float(100.0 * np.linalg.norm(v - box_truth, axis=-1).mean() / box_diag)
                                for k, v in animations.items()}

@@ -2,7 +2,7 @@
 
   python experiments/error_split.py [--synthetic 12] [--only UID,UID] [--out experiments/results/error_split]
       [--rigid-set depth_weight=10 ...] [--search-set margin=0.004 ...] [--translation-free-prior] [--mirrored]
-      [--from-oracle]
+      [--from-oracle] [--sequential]
       [--fill-components | --fill-after-turns]
 
 Windows, videos and cameras are the benchmark's (`fit_windows.py`), with the true camera; on the welded mesh in its
@@ -35,7 +35,9 @@ which of the two articulations the image terms prefer. `--from-oracle`: also the
 articulation oracle of its own weights (the motion of each component fitted to the true vertices under the weights
 the articulation from the turns ended with), with those weights, and the image terms of both articulations: where
 the one from the oracle ends nearer the truth with lower image terms, the objective prefers the answer and the
-start is what the stage lacks.
+start is what the stage lacks. `--sequential`: also the articulation with its own weights grown a frame at a time
+from no motion (`demo_views.sequential_articulation`), as it ends and with each frame's depth set to the tracked
+pose's.
 """
 
 from __future__ import annotations
@@ -55,6 +57,7 @@ from blarm_jax.fit import articulate, observe, pose_search, rigid, weld
 from blarm_jax.geometry import blend_world, refit_bone_transforms
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import demo_views  # noqa: E402
 from fit_windows import by_group, fit_windows, replaced, write_results  # noqa: E402  (the benchmark's windows)
 
 IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading")  # what the stage's choice reads
@@ -141,6 +144,7 @@ def main(argv=None) -> int:
   p.add_argument("--translation-free-prior", action="store_true")
   p.add_argument("--mirrored", action="store_true")
   p.add_argument("--from-oracle", action="store_true")
+  p.add_argument("--sequential", action="store_true")
   fill = p.add_mutually_exclusive_group()
   fill.add_argument("--fill-components", action="store_true")
   fill.add_argument("--fill-after-turns", action="store_true")
@@ -201,6 +205,11 @@ def main(argv=None) -> int:
       row["image_terms"] = {name: float(sum(f.losses["final"].get(k, 0.0) for k in IMAGE_TERMS))
                             for name, f in (("articulation", fit),
                                             ("articulation from the oracle of its own weights", again))}
+    if args.sequential:
+      scene = {"welded": welded, "camera": camera, "obs": obs, "track": track, "settings": art_settings,
+               "prepared": prepared}
+      for variant, verts in demo_views.sequential_articulation(scene, own).items():
+        stages[f"sequential articulation, {variant}"] = split(verts, truth, eye_rot)
     if args.mirrored:
       centres = (weights.T @ rest) / np.maximum(weights.sum(axis=0), 1e-12)[:, None]
       mirror_rot, mirror_trans = mirrored(turned_rot, turned_trans, track.rotations, track.translations,
