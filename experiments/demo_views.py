@@ -244,6 +244,8 @@ def main(argv=None) -> int:
   p.add_argument("--clip", default=demo.CLIP)
   p.add_argument("--out", default="experiments/results/demo_views")
   args = p.parse_args(argv)
+  if args.sequential and not args.image_terms:
+    p.error("--sequential needs --image-terms")
   if args.kmeans_weights:
     fit_animation = infer.fit_animation
 
