@@ -1,7 +1,7 @@
 """The demo from other viewpoints: how the fit's error depends on how much of the motion the camera sees.
 
   python experiments/demo_views.py [--seeds 0-7 | --views "AZ,EL;AZ,EL"] [--known-camera] [--kmeans-weights]
-      [--search-set FIELD=VALUE ...] [--image-terms [--sequential]]
+      [--search-set FIELD=VALUE ...] [--image-terms [--sequential [--pin-depth]]]
       [--clip Walk] [--out experiments/results/demo_views]
 
 `make demo` renders the Fox's walk from the view its seed draws (seed 0: azimuth 12, elevation 8 degrees, nearly
@@ -30,6 +30,7 @@ started from its oracle and from no motion: where the articulation from the orac
 lower image terms than from no motion, the objective prefers the answer and the start is what is missing.
 `--sequential` adds the articulation with the fitted weights grown a frame at a time (`sequential_articulation`),
 as it ends and with each frame's depth set to the tracked rigid pose's: a start that follows the parts.
+`--pin-depth` moves each round's start to the tracked pose's mean depth first.
 """
 
 from __future__ import annotations
@@ -153,7 +154,7 @@ def _first_frames(scene: dict, count: int) -> tuple:
   return obs, track
 
 
-def sequential_articulation(scene: dict, weights_WxK: np.ndarray) -> dict:
+def sequential_articulation(scene: dict, weights_WxK: np.ndarray, pin_depth: bool = False) -> dict:
   """The articulation (`fit.articulate`, default settings) over frames 0..k for k = 1, 2, ..., T-1, each from the
   last one's result, the new frame's transforms carried on at the last frame's velocity (each component's world
   transform: X_k = D X_(k-1), D = X_(k-1) X_(k-2)^-1), from no motion, with these weights (of the welded mesh).
@@ -161,27 +162,32 @@ def sequential_articulation(scene: dict, weights_WxK: np.ndarray) -> dict:
   Each round's closeness to its start holds it to the last round's result, so the whole object can drift along
   the line of sight, growing as it goes, which the image cannot see: scaled about the camera's centre a frame
   projects to the same pixels. So also the same result with each frame so scaled that its vertices' mean depth is
-  the tracked rigid pose's. Returns both, welded, in the unit box."""
+  the tracked rigid pose's. Returns both, welded, in the unit box. `pin_depth`: before each round, every frame's
+  start is moved along the line of sight (every component by one translation) to the tracked pose's mean depth."""
   welded, camera = scene["welded"], scene["camera"]
   weights = np.asarray(weights_WxK, np.float64)
   weights = (weights / weights.sum(axis=1, keepdims=True)).astype(np.float32)
   rest = welded.verts.astype(np.float32)
   num_t, num_k = scene["obs"].frames.shape[0], weights.shape[1]
   rot, trans = np.broadcast_to(np.eye(3), (2, num_k, 3, 3)).copy(), np.zeros((2, num_k, 3))
+  view = np.asarray(camera.view_4x4, np.float64)
+  tracked = np.einsum("tij,vj->tvi", scene["track"].rotations, welded.verts) + scene["track"].translations[:, None]
+  tracked_depth = (tracked @ view[:3, :3].T + view[:3, 3])[..., 2].mean(axis=1)
   for count in range(2, num_t + 1):
     if len(rot) < count:
       step_rot = np.einsum("kij,klj->kil", rot[-1], rot[-2])
       step_trans = trans[-1] - np.einsum("kij,kj->ki", step_rot, trans[-2])
       rot = np.concatenate([rot, np.einsum("kij,kjl->kil", step_rot, rot[-1])[None]])
       trans = np.concatenate([trans, (np.einsum("kij,kj->ki", step_rot, trans[-1]) + step_trans)[None]])
+    if pin_depth:  # every frame's start moved along the line of sight to the tracked pose's mean depth
+      start = blend_world(rot, trans, weights.astype(np.float64), welded.verts) @ view[:3, :3].T + view[:3, 3]
+      shift = tracked_depth[:count] - start[..., 2].mean(axis=1)
+      trans = trans + shift[:, None, None] * view[2, :3][None, None, :]
     obs, track = _first_frames(scene, count)
     fit = articulate.articulate(rest, welded.faces, camera, obs, track, rot, trans, weights, scene["settings"],
                                 prepared=scene["prepared"] if count == num_t else None)
     rot, trans = fit.rotations, fit.translations
-  view = np.asarray(camera.view_4x4, np.float64)
   eye = fit.vertices @ view[:3, :3].T + view[:3, 3]
-  tracked = np.einsum("tij,vj->tvi", scene["track"].rotations, welded.verts) + scene["track"].translations[:, None]
-  tracked_depth = (tracked @ view[:3, :3].T + view[:3, 3])[..., 2].mean(axis=1)
   rescaled = (eye * (tracked_depth / eye[..., 2].mean(axis=1))[:, None, None] - view[:3, 3]) @ view[:3, :3]
   return {"as it ends": np.asarray(fit.vertices, np.float64), "its depth the tracked pose's": rescaled}
 
@@ -241,11 +247,15 @@ def main(argv=None) -> int:
                  help="also the image terms of the truth, the fit, the oracles and articulations from them")
   p.add_argument("--sequential", action="store_true",
                  help="with --image-terms: also the sequential articulation with the fitted weights (slow)")
+  p.add_argument("--pin-depth", action="store_true",
+                 help="with --sequential: each round's start moved to the tracked pose's mean depth")
   p.add_argument("--clip", default=demo.CLIP)
   p.add_argument("--out", default="experiments/results/demo_views")
   args = p.parse_args(argv)
   if args.sequential and not args.image_terms:
     p.error("--sequential needs --image-terms")
+  if args.pin_depth and not args.sequential:
+    p.error("--pin-depth needs --sequential")
   if args.kmeans_weights:
     fit_animation = infer.fit_animation
 
@@ -314,7 +324,8 @@ def main(argv=None) -> int:
           for start, verts in articulated_from(scene, weights_of[key], box_truth).items():
             animations[f"articulation {start}, {label}"] = verts
           if args.sequential and key == "weights":
-            for variant, verts in sequential_articulation(scene, scene["welded"].average(weights_of[key])).items():
+            for variant, verts in sequential_articulation(scene, scene["welded"].average(weights_of[key]),
+                                                          pin_depth=args.pin_depth).items():
               animations[f"sequential articulation, {label}, {variant}"] = verts
         row["image_terms"] = {k: image_terms(scene, v) for k, v in animations.items()}
         row["welded_error"] = {k: float(100.0 * np.linalg.norm(v - box_truth, axis=-1).mean() / box_diag)
