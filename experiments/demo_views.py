@@ -28,15 +28,15 @@ oracle (each component's motion fitted to the true vertices by least squares, `g
 with the network's weights and with the fitted ones, and the articulation (`fit.articulate`) with each weight set
 started from its oracle and from no motion: where the articulation from the oracle ends nearer the truth and with
 lower image terms than from no motion, the objective prefers the answer and the start is what is missing.
-`--sequential` adds the articulation with the fitted weights grown a frame at a time (`sequential_articulation`),
-as it ends and with each frame's depth set to the tracked rigid pose's: a start that follows the parts.
+`--sequential` adds the articulation with the fitted weights grown a frame at a time
+(`fit_windows.sequential_articulation`), as it ends and with each frame's depth set to the tracked rigid pose's: a
+start that follows the parts.
 `--pin-depth` moves each round's start to the tracked pose's mean depth first.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import json
 import os
@@ -55,11 +55,12 @@ from blarm_jax.fit.camera import FitCamera
 from blarm_jax.fit.stage import FitSettings
 from blarm_jax.geometry import blend_world, refit_bone_transforms
 from blarm_jax.io import atomic
+from blarm_jax.ops.fitting import pixels_of
 from blarm_jax.render import camera as cam
 from blarm_jax.runner import Runner
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from fit_windows import replaced, write_results  # noqa: E402
+from fit_windows import replaced, sequential_articulation, split, write_results  # noqa: E402
 
 
 def seeds_of(text: str) -> list[int]:
@@ -70,18 +71,10 @@ def seeds_of(text: str) -> list[int]:
   return out
 
 
-def split_percent(offset_TxVx3: np.ndarray, eye_rot_3x3: np.ndarray, diagonal: float) -> dict:
-  """Mean absolute offset per axis of the camera's frame, across (x, y) and along (depth), in % of `diagonal`."""
-  off = np.asarray(offset_TxVx3, np.float64) @ eye_rot_3x3.T
-  return {"across": float(100.0 * np.abs(off[..., :2]).mean() / diagonal),
-          "depth": float(100.0 * np.abs(off[..., 2]).mean() / diagonal)}
-
-
-def pixels(verts_TxVx3: np.ndarray, view_4x4: np.ndarray, fov_deg: float, size: int) -> np.ndarray:
-  """(T, V, 2) the vertices' pixel positions in a `size`-pixel square frame (OpenGL eye space, looking down -z)."""
-  eye = np.asarray(verts_TxVx3, np.float64) @ view_4x4[:3, :3].T + view_4x4[:3, 3]
-  focal = 0.5 * size / np.tan(np.radians(fov_deg) / 2.0)
-  return focal * eye[..., :2] / -eye[..., 2:3]
+def true_view_4x4(view: dict) -> np.ndarray:
+  """The demo's camera (its summary's `view`) as a world-to-eye matrix in the render's normalized frame."""
+  return np.asarray(cam.orbit(view["azimuth_deg"], view["elevation_deg"], view["distance"], target=(0.0, 0.0, 0.0),
+                              fov_deg=view["fov_deg"]).view_4x4, np.float64)
 
 
 def image_chamfer(a_TxVx2: np.ndarray, b_TxVx2: np.ndarray) -> float:
@@ -97,10 +90,8 @@ def fit_scene(seq, frames_TxHxWx3: np.ndarray, view: dict) -> dict:
   """What the fit's terms need for the video, with the true camera, on the welded mesh in its unit box."""
   center, scale = seq.normalization()
   welded = weld.weld((seq.vertices[0].astype(np.float64) - center) * scale, seq.faces)
-  view_4x4 = np.asarray(cam.orbit(view["azimuth_deg"], view["elevation_deg"], view["distance"],
-                                  target=(0.0, 0.0, 0.0), fov_deg=view["fov_deg"]).view_4x4, np.float64)
   size = frames_TxHxWx3.shape[1]
-  camera = FitCamera(view_4x4, view["fov_deg"], size, size)
+  camera = FitCamera(true_view_4x4(view), view["fov_deg"], size, size)
   obs = observe.observe(frames_TxHxWx3, None)
   track = rigid.track_rigid(welded.verts, welded.faces, camera, obs)
   settings = articulate.ArticulationSettings()
@@ -142,56 +133,6 @@ def articulated_from(scene: dict, weights_VxK: np.ndarray, truth_TxWx3: np.ndarr
   return out
 
 
-def _first_frames(scene: dict, count: int) -> tuple:
-  """The observations and the tracking of the scene's first `count` frames."""
-  obs, track = scene["obs"], scene["track"]
-  obs = dataclasses.replace(obs, frames=obs.frames[:count], grey=obs.grey[:count], masks=obs.masks[:count],
-                            signed_distance=obs.signed_distance[:count], flow_forward=obs.flow_forward[:count - 1],
-                            flow_valid=obs.flow_valid[:count - 1])
-  track = dataclasses.replace(track, rotations=track.rotations[:count], translations=track.translations[:count],
-                              costs=track.costs[:count], track_counts=track.track_counts[:count],
-                              track_pixels=track.track_pixels[:count], track_alive=track.track_alive[:count])
-  return obs, track
-
-
-def sequential_articulation(scene: dict, weights_WxK: np.ndarray, pin_depth: bool = False) -> dict:
-  """The articulation (`fit.articulate`, default settings) over frames 0..k for k = 1, 2, ..., T-1, each from the
-  last one's result, the new frame's transforms carried on at the last frame's velocity (each component's world
-  transform: X_k = D X_(k-1), D = X_(k-1) X_(k-2)^-1), from no motion, with these weights (of the welded mesh).
-
-  Each round's closeness to its start holds it to the last round's result, so the whole object can drift along
-  the line of sight, growing as it goes, which the image cannot see: scaled about the camera's centre a frame
-  projects to the same pixels. So also the same result with each frame so scaled that its vertices' mean depth is
-  the tracked rigid pose's. Returns both, welded, in the unit box. `pin_depth`: before each round, every frame's
-  start is moved along the line of sight (every component by one translation) to the tracked pose's mean depth."""
-  welded, camera = scene["welded"], scene["camera"]
-  weights = np.asarray(weights_WxK, np.float64)
-  weights = (weights / weights.sum(axis=1, keepdims=True)).astype(np.float32)
-  rest = welded.verts.astype(np.float32)
-  num_t, num_k = scene["obs"].frames.shape[0], weights.shape[1]
-  rot, trans = np.broadcast_to(np.eye(3), (2, num_k, 3, 3)).copy(), np.zeros((2, num_k, 3))
-  view = np.asarray(camera.view_4x4, np.float64)
-  tracked = np.einsum("tij,vj->tvi", scene["track"].rotations, welded.verts) + scene["track"].translations[:, None]
-  tracked_depth = (tracked @ view[:3, :3].T + view[:3, 3])[..., 2].mean(axis=1)
-  for count in range(2, num_t + 1):
-    if len(rot) < count:
-      step_rot = np.einsum("kij,klj->kil", rot[-1], rot[-2])
-      step_trans = trans[-1] - np.einsum("kij,kj->ki", step_rot, trans[-2])
-      rot = np.concatenate([rot, np.einsum("kij,kjl->kil", step_rot, rot[-1])[None]])
-      trans = np.concatenate([trans, (np.einsum("kij,kj->ki", step_rot, trans[-1]) + step_trans)[None]])
-    if pin_depth:  # every frame's start moved along the line of sight to the tracked pose's mean depth
-      start = blend_world(rot, trans, weights.astype(np.float64), welded.verts) @ view[:3, :3].T + view[:3, 3]
-      shift = tracked_depth[:count] - start[..., 2].mean(axis=1)
-      trans = trans + shift[:, None, None] * view[2, :3][None, None, :]
-    obs, track = _first_frames(scene, count)
-    fit = articulate.articulate(rest, welded.faces, camera, obs, track, rot, trans, weights, scene["settings"],
-                                prepared=scene["prepared"] if count == num_t else None)
-    rot, trans = fit.rotations, fit.translations
-  eye = fit.vertices @ view[:3, :3].T + view[:3, 3]
-  rescaled = (eye * (tracked_depth / eye[..., 2].mean(axis=1))[:, None, None] - view[:3, 3]) @ view[:3, :3]
-  return {"as it ends": np.asarray(fit.vertices, np.float64), "its depth the tracked pose's": rescaled}
-
-
 def leg_vertices(rest_Vx3: np.ndarray) -> np.ndarray:
   """(V,) bool: the Fox's legs, the vertices in the lowest 30% of the rest pose."""
   lo, hi = rest_Vx3.min(axis=0), rest_Vx3.max(axis=0)
@@ -223,14 +164,11 @@ def swapped_legs(fitted_TxVx2: np.ndarray, truth_TxVx2: np.ndarray, rest_Vx3: np
 
 def true_camera(seq, view: tuple[float, float]) -> dict:
   """The demo's camera for `view` as a camera file (docs/FITTING.md) for the mesh's own coordinates."""
-  normalized = seq.normalized()
-  distance = cam.framing_distance(normalized.vertices.reshape(-1, 3), view[0], view[1], demo.FOV_DEG)
-  view_4x4 = np.array(cam.orbit(view[0], view[1], distance, target=(0.0, 0.0, 0.0), fov_deg=demo.FOV_DEG).view_4x4,
-                      np.float64)
-  center, scale = seq.normalization()  # x_n = (x - c) s; eye space scaled by 1 / s projects the same
-  view_4x4[:3, 3] = view_4x4[:3, 3] / scale - view_4x4[:3, :3] @ np.asarray(center, np.float64)
+  distance = cam.framing_distance(seq.normalized().vertices.reshape(-1, 3), view[0], view[1], demo.FOV_DEG)
+  normalized = FitCamera(true_view_4x4({"azimuth_deg": view[0], "elevation_deg": view[1], "distance": distance,
+                                        "fov_deg": demo.FOV_DEG}), demo.FOV_DEG, demo.VIDEO_SIZE, demo.VIDEO_SIZE)
   return {"fov_y_deg": demo.FOV_DEG, "width": demo.VIDEO_SIZE, "height": demo.VIDEO_SIZE,
-          "world_to_camera": view_4x4.tolist()}
+          "world_to_camera": normalized.to_mesh_coordinates(*seq.normalization()).view_4x4.tolist()}
 
 
 def main(argv=None) -> int:
@@ -282,41 +220,45 @@ def main(argv=None) -> int:
       summary = demo.run_demo(out, seed=seed, clip=args.clip, runner=runner, log=lambda _: None, view=given,
                               camera_path=camera_path)
       view = summary["view"]
-      # The true camera's rotation in the normalized frame equals the one in the file's (normalizing only moves
-      # and scales the mesh).
-      view_4x4 = np.asarray(cam.orbit(view["azimuth_deg"], view["elevation_deg"], view["distance"],
-                                      target=(0.0, 0.0, 0.0), fov_deg=view["fov_deg"]).view_4x4, np.float64)
-      eye = view_4x4[:3, :3]
+      # The true camera in the render's normalized frame: its rotation is the same in the file's (normalizing only
+      # moves and scales the mesh).
+      camera = FitCamera(true_view_4x4(view), view["fov_deg"], summary["image_size"], summary["image_size"])
+      eye = camera.view_4x4[:3, :3]
       with np.load(os.path.join(out, "animation.npz")) as z:
         fitted = z["vertices"].astype(np.float64)
         weights_of = {key: z[key].astype(np.float64) for key in ("model_weights", "weights")}
       diag = summary["bbox_diagonal"]
       legs = leg_vertices(truth[0])
       center, scale = seq.normalization()
-      def px(verts):  # in the video's pixels, through the true camera (the render's normalized frame)
-        return pixels((verts - center) * scale, view_4x4, view["fov_deg"], summary["image_size"])
+      static = np.repeat(truth[:1], len(truth), axis=0)
+      # Each vertex in the video's pixels, through the true camera.
+      px_truth, px_fitted, px_static = (
+          np.asarray(pixels_of(jnp.asarray(camera.view_4x4), jnp.asarray(camera.intrinsics),
+                               jnp.asarray((verts - center) * scale)), np.float64)
+          for verts in (truth, fitted, static))
+
+      def percent(offsets: dict) -> dict:
+        return {k: 100.0 * offsets[k] / diag for k in ("across", "depth")}
       row = {"azimuth_deg": view["azimuth_deg"], "elevation_deg": view["elevation_deg"],
              "model": summary["model_error_percent"], "fitted": summary["fitted_error_percent"],
              "static": summary["static_error_percent"], "choice": summary["fit"]["choice"],
              "camera_iou": summary["fit"]["camera_iou"],
-             "motion": split_percent(truth - truth[:1], eye, diag),
-             "fitted_error": split_percent(fitted - truth, eye, diag),
-             "motion_px": float(np.linalg.norm(px(truth) - px(truth[:1]), axis=-1).mean()),
-             "fitted_error_px": float(np.linalg.norm(px(fitted) - px(truth), axis=-1).mean()),
-             "fitted_chamfer_px": image_chamfer(px(fitted), px(truth)),
-             "static_chamfer_px": image_chamfer(px(np.repeat(truth[:1], len(truth), axis=0)), px(truth)),
-             "swapped_leg_frames": swapped_legs(px(fitted), px(truth), truth[0]),
-             "static_swapped_leg_frames": swapped_legs(px(np.repeat(truth[:1], len(truth), axis=0)), px(truth),
-                                                       truth[0]),
-             "legs_px": {"fitted": float(np.linalg.norm(px(fitted) - px(truth), axis=-1)[:, legs].mean()),
-                         "static": float(np.linalg.norm(px(truth[:1]) - px(truth), axis=-1)[:, legs].mean())}}
+             "motion": percent(split(truth, static, eye)),
+             "fitted_error": percent(split(fitted, truth, eye)),
+             "motion_px": float(np.linalg.norm(px_truth - px_static, axis=-1).mean()),
+             "fitted_error_px": float(np.linalg.norm(px_fitted - px_truth, axis=-1).mean()),
+             "fitted_chamfer_px": image_chamfer(px_fitted, px_truth),
+             "static_chamfer_px": image_chamfer(px_static, px_truth),
+             "swapped_leg_frames": swapped_legs(px_fitted, px_truth, truth[0]),
+             "static_swapped_leg_frames": swapped_legs(px_static, px_truth, truth[0]),
+             "legs_px": {"fitted": float(np.linalg.norm(px_fitted - px_truth, axis=-1)[:, legs].mean()),
+                         "static": float(np.linalg.norm(px_static - px_truth, axis=-1)[:, legs].mean())}}
       if args.image_terms:
         frames, _ = demo.render_input_video(seq, summary["image_size"], (view["azimuth_deg"], view["elevation_deg"]))
         scene = fit_scene(seq, frames, view)
         box_truth = to_box(scene, truth)
         box_diag = float(np.linalg.norm(np.ptp(box_truth[0], axis=0)))
-        animations = {"truth": box_truth, "fitted": to_box(scene, fitted),
-                      "static": box_truth[:1].repeat(len(truth), axis=0)}
+        animations = {"truth": box_truth, "fitted": to_box(scene, fitted), "static": to_box(scene, static)}
         for key, label in (("model_weights", "the network's weights"), ("weights", "the fitted weights")):
           weights = weights_of[key] / weights_of[key].sum(axis=1, keepdims=True)
           rot, trans = refit_bone_transforms(truth[0], weights, truth)

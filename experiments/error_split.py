@@ -36,7 +36,7 @@ articulation oracle of its own weights (the motion of each component fitted to t
 the articulation from the turns ended with), with those weights, and the image terms of both articulations: where
 the one from the oracle ends nearer the truth with lower image terms, the objective prefers the answer and the
 start is what the stage lacks. `--sequential`: also the articulation with its own weights grown a frame at a time
-from no motion (`demo_views.sequential_articulation`), as it ends and with each frame's depth set to the tracked
+from no motion (`fit_windows.sequential_articulation`), as it ends and with each frame's depth set to the tracked
 pose's.
 """
 
@@ -57,8 +57,8 @@ from blarm_jax.fit import articulate, observe, pose_search, rigid, weld
 from blarm_jax.geometry import blend_world, refit_bone_transforms
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import demo_views  # noqa: E402
-from fit_windows import by_group, fit_windows, replaced, write_results  # noqa: E402  (the benchmark's windows)
+from fit_windows import (by_group, fit_windows, replaced, sequential_articulation, split,  # noqa: E402
+                         write_results)
 
 IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading")  # what the stage's choice reads
 TEMPERATURES = {"network": 1.0, "network x0.5": 0.5, "network x2": 2.0, "network x50": 50.0}
@@ -121,16 +121,6 @@ def mirrored(rot_TxKx3x3, trans_TxKx3, track_rot_Tx3x3, track_trans_Tx3, view_4x
       out_rot[t, k] = eye_rot.T @ new_rot @ pose_rot
       out_trans[t, k] = eye_rot.T @ (new_rot @ pose_trans + new_trans - eye_trans)
   return out_rot, out_trans
-
-
-def split(verts_TxVx3, truth_TxVx3, rot_3x3) -> dict:
-  off = (np.asarray(verts_TxVx3, np.float64) - truth_TxVx3) @ rot_3x3.T  # in the camera's frame
-  drift = off[..., 2].mean(axis=1, keepdims=True)
-  steady = off.copy()
-  steady[..., 2] -= drift
-  return {"l2": float(np.linalg.norm(off, axis=-1).mean()), "across": float(np.abs(off[..., :2]).mean()),
-          "depth": float(np.abs(off[..., 2]).mean()), "depth_drift": float(np.abs(drift).mean()),
-          "l2_without_drift": float(np.linalg.norm(steady, axis=-1).mean())}
 
 
 def main(argv=None) -> int:
@@ -208,7 +198,7 @@ def main(argv=None) -> int:
     if args.sequential:
       scene = {"welded": welded, "camera": camera, "obs": obs, "track": track, "settings": art_settings,
                "prepared": prepared}
-      for variant, verts in demo_views.sequential_articulation(scene, own).items():
+      for variant, verts in sequential_articulation(scene, own).items():
         stages[f"sequential articulation, {variant}"] = split(verts, truth, eye_rot)
     if args.mirrored:
       centres = (weights.T @ rest) / np.maximum(weights.sum(axis=0), 1e-12)[:, None]

@@ -1,4 +1,4 @@
-"""The benchmark's fit windows for the experiments that measure the fitting stage's parts.
+"""The benchmark's fit windows for the experiments that measure the fitting stage's parts, and what they share.
 
 The windows, model predictions, videos and cameras of `python -m blarm_jax.eval run --fit` on the four real
 assets and the synthetic test objects: the first window of each clip (16 frames), the model's prediction from its
@@ -17,7 +17,9 @@ from typing import Iterator
 import numpy as np
 
 from blarm_jax.eval import benchmark, fit_methods
+from blarm_jax.fit import articulate
 from blarm_jax.fit.camera import FitCamera
+from blarm_jax.geometry import blend_world
 from blarm_jax.io import atomic
 from blarm_jax.render.renderer import Renderer
 
@@ -85,3 +87,69 @@ def write_results(out: str, script: str, argv, rows: dict, summary: dict) -> Non
   atomic.write_text(out + ".json", json.dumps(
       {"command": shlex.join(["python", script, *(argv if argv is not None else sys.argv[1:])]),
        "windows": rows, "summary": summary}, indent=1))
+
+
+def split(verts_TxVx3, truth_TxVx3, rot_3x3) -> dict:
+  """An animation's offset from the truth in the camera's frame (`rot_3x3`, world to eye): the mean L2, the mean
+  absolute offset across the line of sight (x, y) and along it (depth), the whole object's depth drift (the mean
+  over vertices of the signed depth offset, per frame, its absolute value averaged over frames) and the L2 once
+  that drift is taken out."""
+  off = (np.asarray(verts_TxVx3, np.float64) - truth_TxVx3) @ rot_3x3.T  # in the camera's frame
+  drift = off[..., 2].mean(axis=1, keepdims=True)
+  steady = off.copy()
+  steady[..., 2] -= drift
+  return {"l2": float(np.linalg.norm(off, axis=-1).mean()), "across": float(np.abs(off[..., :2]).mean()),
+          "depth": float(np.abs(off[..., 2]).mean()), "depth_drift": float(np.abs(drift).mean()),
+          "l2_without_drift": float(np.linalg.norm(steady, axis=-1).mean())}
+
+
+def first_frames(scene: dict, count: int) -> tuple:
+  """The observations and the tracking of the first `count` frames of a scene: a dict with the fit's "welded"
+  mesh, "camera", "obs" (`fit.observe.Observations`), "track" (`fit.rigid.RigidTrack`), articulation "settings"
+  and what `fit.articulate.prepare` made of them ("prepared")."""
+  obs, track = scene["obs"], scene["track"]
+  obs = dataclasses.replace(obs, frames=obs.frames[:count], grey=obs.grey[:count], masks=obs.masks[:count],
+                            signed_distance=obs.signed_distance[:count], flow_forward=obs.flow_forward[:count - 1],
+                            flow_valid=obs.flow_valid[:count - 1])
+  track = dataclasses.replace(track, rotations=track.rotations[:count], translations=track.translations[:count],
+                              costs=track.costs[:count], track_counts=track.track_counts[:count],
+                              track_pixels=track.track_pixels[:count], track_alive=track.track_alive[:count])
+  return obs, track
+
+
+def sequential_articulation(scene: dict, weights_WxK: np.ndarray, pin_depth: bool = False) -> dict:
+  """The articulation (`fit.articulate`, default settings) over frames 0..k for k = 1, 2, ..., T-1, each from the
+  last one's result, the new frame's transforms carried on at the last frame's velocity (each component's world
+  transform: X_k = D X_(k-1), D = X_(k-1) X_(k-2)^-1), from no motion, with these weights (of the welded mesh).
+
+  Each round's closeness to its start holds it to the last round's result, so the whole object can drift along
+  the line of sight, growing as it goes, which the image cannot see: scaled about the camera's centre a frame
+  projects to the same pixels. So also the same result with each frame so scaled that its vertices' mean depth is
+  the tracked rigid pose's. Returns both, welded, in the unit box. `pin_depth`: before each round, every frame's
+  start is moved along the line of sight (every component by one translation) to the tracked pose's mean depth."""
+  welded, camera = scene["welded"], scene["camera"]
+  weights = np.asarray(weights_WxK, np.float64)
+  weights = (weights / weights.sum(axis=1, keepdims=True)).astype(np.float32)
+  rest = welded.verts.astype(np.float32)
+  num_t, num_k = scene["obs"].frames.shape[0], weights.shape[1]
+  rot, trans = np.broadcast_to(np.eye(3), (2, num_k, 3, 3)).copy(), np.zeros((2, num_k, 3))
+  view = np.asarray(camera.view_4x4, np.float64)
+  tracked = np.einsum("tij,vj->tvi", scene["track"].rotations, welded.verts) + scene["track"].translations[:, None]
+  tracked_depth = (tracked @ view[:3, :3].T + view[:3, 3])[..., 2].mean(axis=1)
+  for count in range(2, num_t + 1):
+    if len(rot) < count:
+      step_rot = np.einsum("kij,klj->kil", rot[-1], rot[-2])
+      step_trans = trans[-1] - np.einsum("kij,kj->ki", step_rot, trans[-2])
+      rot = np.concatenate([rot, np.einsum("kij,kjl->kil", step_rot, rot[-1])[None]])
+      trans = np.concatenate([trans, (np.einsum("kij,kj->ki", step_rot, trans[-1]) + step_trans)[None]])
+    if pin_depth:  # every frame's start moved along the line of sight to the tracked pose's mean depth
+      start = blend_world(rot, trans, weights.astype(np.float64), welded.verts) @ view[:3, :3].T + view[:3, 3]
+      shift = tracked_depth[:count] - start[..., 2].mean(axis=1)
+      trans = trans + shift[:, None, None] * view[2, :3][None, None, :]
+    obs, track = first_frames(scene, count)
+    fit = articulate.articulate(rest, welded.faces, camera, obs, track, rot, trans, weights, scene["settings"],
+                                prepared=scene["prepared"] if count == num_t else None)
+    rot, trans = fit.rotations, fit.translations
+  eye = fit.vertices @ view[:3, :3].T + view[:3, 3]
+  rescaled = (eye * (tracked_depth / eye[..., 2].mean(axis=1))[:, None, None] - view[:3, 3]) @ view[:3, :3]
+  return {"as it ends": np.asarray(fit.vertices, np.float64), "its depth the tracked pose's": rescaled}
