@@ -125,6 +125,10 @@ def data_terms(verts_TxVx3, data: dict, hyper: dict) -> dict:
   """The image terms of a vertex animation (module docstring): a dict of scalars. Frame 0 counts for tracks only."""
   faces = data["faces"]
   frame_mask = (jnp.arange(verts_TxVx3.shape[0]) > 0).astype(jnp.float32)
+  track_w = data["track_w"]
+  if "frame_w" in data:  # a window of the sequential articulation: frames not yet reached count 0
+    frame_mask = frame_mask * data["frame_w"]
+    track_w = track_w * data["frame_w"][:, None]
 
   def surface(face, bary):
     return jnp.einsum("nc,tncd->tnd", bary, verts_TxVx3[:, faces[face]])
@@ -132,10 +136,10 @@ def data_terms(verts_TxVx3, data: dict, hyper: dict) -> dict:
   tracked = pix(surface(data["track_face"], data["track_bary"]))
   samples = pix(surface(data["sample_face"], data["sample_bary"]))
   r_track = jnp.sum(jnp.square(tracked - data["track_pixels"]), axis=-1)
-  track = jnp.sum(data["track_w"] * proj.geman_mcclure(r_track, hyper["track_scale"])) * hyper["track_weight"]
+  track = jnp.sum(track_w * proj.geman_mcclure(r_track, hyper["track_scale"])) * hyper["track_weight"]
   colours = jax.vmap(proj.bilinear)(data["images"], tracked)
   r_colour = jnp.sum(jnp.square(colours - data["track_template"][None]), axis=-1)
-  colour = jnp.sum(data["track_w"] * proj.geman_mcclure(r_colour, hyper["colour_scale"])) * hyper["colour_weight"]
+  colour = jnp.sum(track_w * proj.geman_mcclure(r_colour, hyper["colour_scale"])) * hyper["colour_weight"]
   inside_d = jax.vmap(lambda f, p: proj.bilinear(f[..., None], p)[:, 0])(data["sdf"], samples)
   inside = jnp.sum(frame_mask[:, None] * jnp.square(jax.nn.relu(inside_d + 0.5))) * hyper["inside_weight"]
   nearest = contour_distance(verts_TxVx3, data)
@@ -143,12 +147,13 @@ def data_terms(verts_TxVx3, data: dict, hyper: dict) -> dict:
                      * jnp.square(jax.nn.relu(nearest - hyper["coverage_tol"]))) * hyper["coverage_weight"]
   terms = {"track": track, "colour": colour, "inside": inside, "coverage": coverage}
   if "shade_face" in data:
-    terms["shading"] = shading_cost(verts_TxVx3, data, hyper)
+    terms["shading"] = shading_cost(verts_TxVx3, data, hyper, frame_mask)
   return terms
 
 
-def shading_cost(verts_TxVx3, data: dict, hyper: dict):
-  """The shading term (module docstring): robust squared RGB residuals of the points each frame t > 0 sees."""
+def shading_cost(verts_TxVx3, data: dict, hyper: dict, frame_mask=None):
+  """The shading term (module docstring): robust squared RGB residuals of the points each frame t > 0 sees
+  (`frame_mask`: each frame's weight; None: 0 for frame 0, 1 for the others)."""
   faces = data["faces"][data["shade_face"]]
   points = jnp.einsum("nc,tncd->tnd", data["shade_bary"], verts_TxVx3[:, faces])
   normals = fitting.facing_normals(data["view"], verts_TxVx3[:, faces])
@@ -156,7 +161,8 @@ def shading_cost(verts_TxVx3, data: dict, hyper: dict):
   colours = jax.vmap(proj.bilinear)(data["images"], pixels)
   residual = jnp.sum(jnp.square(fitting.shading_residuals(colours, normals, data["shade_template"][None],
                                                           data["shade_s0"][None], data["light"])), axis=-1)
-  frame_mask = (jnp.arange(verts_TxVx3.shape[0]) > 0).astype(jnp.float32)
+  if frame_mask is None:
+    frame_mask = (jnp.arange(verts_TxVx3.shape[0]) > 0).astype(jnp.float32)
   return jnp.sum(frame_mask[:, None] * data["shade_visible"] * proj.geman_mcclure(residual, hyper["shading_scale"])
                  ) * hyper["shading_weight"]
 
@@ -256,10 +262,10 @@ def _init(params, hyper):
   return _optimizer(hyper).init(params)
 
 
-def transforms(xi_TxKx6, start_rot, start_trans, verts, vert_w):
+def transforms(xi_TxKx6, start_rot, start_trans, verts, vert_w, free_T=None):
   """World transforms (T, K, 3, 3), (T, K, 3) of the motion `xi` from the start (each turn about the mesh's
-  centre; frame 0 stays at the start)."""
-  frame_mask = (jnp.arange(start_rot.shape[0]) > 0).astype(jnp.float32)  # frame 0 is fixed
+  centre; frame 0 stays at the start, and so does every frame whose `free_T` is 0)."""
+  frame_mask = (jnp.arange(start_rot.shape[0]) > 0).astype(jnp.float32) if free_T is None else free_T
   rot_d, tau = proj.pose_from_vector(xi_TxKx6 * frame_mask[:, None, None])
   center = (jnp.sum(vert_w[:, None] * verts, axis=0) / jnp.sum(vert_w))[None, None]
   rot = rot_d @ start_rot
@@ -272,21 +278,39 @@ def objective_terms(params, start_verts, logits0_VxK, start_rot, start_trans, ve
   """The articulation's objective (module docstring) at `params` (xi: (T, K, 6) motion from the start, logits:
   (V, K)), term by term; `start_verts` is the start's blend. Padded vertices and edges (`prepare`) count 0."""
   vert_w = data["vert_w"]  # 1 for a vertex of the mesh, 0 for padding
-  rot, trans = transforms(params["xi"], start_rot, start_trans, verts, vert_w)
+  rot, trans = transforms(params["xi"], start_rot, start_trans, verts, vert_w, data.get("free_w"))
   weights = jax.nn.softmax(params["logits"], axis=-1)
   verts_t = blend(rot, trans, weights, verts)
   terms = data_terms(verts_t, data, hyper)
   # (In this order: the order of the traced operations moves the result in its last bits.)
   accel = verts_t[2:] - 2.0 * verts_t[1:-1] + verts_t[:-2]
-  terms["prior"] = hyper["prior_weight"] * jnp.sum(vert_w[None, :, None] * jnp.square(verts_t - start_verts))
+  reached = data.get("frame_w")  # a window of the sequential articulation: frames not yet reached count 0
+  if reached is None:
+    terms["prior"] = hyper["prior_weight"] * jnp.sum(vert_w[None, :, None] * jnp.square(verts_t - start_verts))
+  else:
+    terms["prior"] = hyper["prior_weight"] * jnp.sum(reached[:, None, None] * vert_w[None, :, None]
+                                                     * jnp.square(verts_t - start_verts))
   if smoothness == "screw":
     smooth = fitting.constant_velocity_cost(rot, trans, fitting.second_moments(weights * vert_w[:, None], verts))
+  elif reached is not None:  # second differences of frames all reached
+    smooth = jnp.sum((reached[2:] * reached[1:-1] * reached[:-2])[:, None, None] * vert_w[None, :, None]
+                     * jnp.square(accel))
   else:
     smooth = jnp.sum(vert_w[None, :, None] * jnp.square(accel))
   terms["smooth"] = hyper["smooth_weight"] * smooth
-  terms["edge"] = hyper["edge_weight"] * fitting.edge_length_cost(verts_t, verts, data["edges"], edge_tolerance,
-                                                                  data["edge_w"])
+  if reached is None:
+    terms["edge"] = hyper["edge_weight"] * fitting.edge_length_cost(verts_t, verts, data["edges"], edge_tolerance,
+                                                                    data["edge_w"])
+  else:
+    per_frame = jax.vmap(lambda v: fitting.edge_length_cost(v[None], verts, data["edges"], edge_tolerance,
+                                                            data["edge_w"]))(verts_t)
+    terms["edge"] = hyper["edge_weight"] * jnp.sum(reached * per_frame)
   terms["logit"] = hyper["logit_weight"] * jnp.sum(vert_w[:, None] * jnp.square(params["logits"] - logits0_VxK))
+  if "target_depth" in data:  # each free frame's mean vertex depth held to a target (the tracked rigid pose's)
+    free = data.get("free_w", (jnp.arange(verts_t.shape[0]) > 0).astype(jnp.float32))
+    depth = jnp.einsum("tvi,i->tv", verts_t, data["view"][2, :3]) + data["view"][2, 3]
+    mean_depth = jnp.sum(vert_w[None] * depth, axis=1) / jnp.sum(vert_w)
+    terms["depth"] = hyper["depth_weight"] * jnp.sum(free * jnp.square(mean_depth - data["target_depth"]))
   return terms
 
 
@@ -317,7 +341,7 @@ def _optimize(params, state, logits0_VxK, start_rot, start_trans, verts, data, h
   _, first_terms = total(params)
   (params, state), values = jax.lax.scan(step, (params, state), None, length=steps)
   _, final_terms = total(params)
-  rot, trans = transforms(params["xi"], start_rot, start_trans, verts, data["vert_w"])
+  rot, trans = transforms(params["xi"], start_rot, start_trans, verts, data["vert_w"], data.get("free_w"))
   weights = jax.nn.softmax(params["logits"], axis=-1)
   return params, state, rot, trans, weights, blend(rot, trans, weights, verts), first_terms, final_terms, values
 
@@ -397,17 +421,24 @@ def articulate(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, 
   data, hyper = prepare(verts_Vx3, faces_Fx3, camera, obs, track, settings, seed) if prepared is None else prepared
   num_v, size_v = len(verts_Vx3), data["vert_w"].shape[0]
   logits0 = xla.pad_rows(np.log(np.clip(start_weights_VxK, 1e-4, 1.0)).astype(np.float32), size_v)
-  num_t, num_k = start_rot_TxKx3x3.shape[:2]
   verts_now = blend_world(start_rot_TxKx3x3, start_trans_TxKx3, start_weights_VxK, verts_Vx3)
   args = (jnp.asarray(logits0), jnp.asarray(start_rot_TxKx3x3, jnp.float32),
           jnp.asarray(start_trans_TxKx3, jnp.float32), jnp.asarray(xla.pad_rows(verts_Vx3, size_v), jnp.float32))
-  params = {"xi": jnp.zeros((num_t, num_k, 6), jnp.float32), "logits": jnp.asarray(logits0)}
+  return _run(args, data, hyper, verts_now, settings.steps, settings, camera, num_v)
+
+
+def _run(args: tuple, data: dict, hyper: dict, verts_now: np.ndarray, total_steps: int,
+         settings: ArticulationSettings, camera: FitCamera, num_v: int) -> Articulation:
+  """`total_steps` of the articulation from its start (`args`: the start's logits, transforms and the padded rest
+  vertices, as `_optimize` takes them; `verts_now`: the start's vertices), the coverage term's candidate edges
+  chosen again from the current animation every `contour_every` steps."""
+  logits0, start_rot = args[0], args[1]
+  params = {"xi": jnp.zeros(start_rot.shape[:2] + (6,), jnp.float32), "logits": logits0}
   state = _init(params, hyper)
-  # The coverage term's candidate edges are chosen again from the current animation every `contour_every` steps.
-  rounds = max(1, -(-settings.steps // max(1, settings.contour_every)))
+  rounds = max(1, -(-total_steps // max(1, settings.contour_every)))
   first = None
   for r in range(rounds):
-    steps = settings.steps // rounds + (1 if r < settings.steps % rounds else 0)
+    steps = total_steps // rounds + (1 if r < total_steps % rounds else 0)
     round_hyper = hyper
     if settings.regularizer_schedule:
       factor = settings.regularizer_schedule[min(r, len(settings.regularizer_schedule) - 1)]
@@ -420,3 +451,86 @@ def articulate(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, 
   losses = {"start": {k: float(v) for k, v in first.items()}, "final": {k: float(v) for k, v in final.items()}}
   return Articulation(rotations=np.asarray(rot, np.float64), translations=np.asarray(trans, np.float64),
                       weights=np.asarray(weights)[:num_v], vertices=verts_now, losses=losses)
+
+
+@dataclasses.dataclass(frozen=True)
+class SequentialSettings:
+  """The sequential articulation (`articulate_sequential`)."""
+  window: int = 6  # frames solved together, the newest last
+  hold: int = 2  # of them the first, held where the last rounds left them (frame 0 is always held)
+  steps: int = 50  # per new frame
+  # Per frame, per unit-box unit^2 of the whole object's mean depth off the tracked rigid pose's: the image does
+  # not see a frame scaled about the camera's centre; 0: off.
+  depth_weight: float = 1e4
+  # How each new frame starts: "velocity" (each component's world transform carried on at its last step) or
+  # "track" (each component moved by the tracked rigid pose's step).
+  carry: str = "velocity"
+  polish_steps: int = 150  # the articulation of all frames, weights refined, from the sequential result
+
+
+# The arrays of `prepare`'s data with a time axis (their first).
+TIME_KEYS = ("track_pixels", "track_w", "images", "sdf", "outline", "outline_w", "shade_visible")
+
+
+def carried(rot0_Kx3x3, trans0_Kx3, rot1_Kx3x3, trans1_Kx3):
+  """The next frame's world transforms from the last two (0 the older): each component's last step, D = X_1 X_0^-1,
+  applied again (D X_1)."""
+  step_rot = np.einsum("kij,klj->kil", rot1_Kx3x3, rot0_Kx3x3)
+  step_trans = trans1_Kx3 - np.einsum("kij,kj->ki", step_rot, trans0_Kx3)
+  return np.einsum("kij,kjl->kil", step_rot, rot1_Kx3x3), np.einsum("kij,kj->ki", step_rot, trans1_Kx3) + step_trans
+
+
+def articulate_sequential(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, obs: Observations,
+                          track: RigidTrack, weights_VxK: np.ndarray,
+                          settings: ArticulationSettings = ArticulationSettings(),
+                          sequential: SequentialSettings = SequentialSettings(), seed: int = 0,
+                          prepared: tuple[dict, dict] | None = None) -> Articulation:
+  """The articulation grown a frame at a time from no motion, with these weights, then refined over all frames.
+
+  Fitting all frames at once from a far start, parts that trade places (a walk's legs) stay where the start put
+  them; frame by frame, each new frame starts where its neighbour is and the tracks still follow the parts. For
+  each new frame k the frames of a window ending at k (`sequential.window`) are fitted together, its first
+  `hold` frames held, the weights fixed; the window's arrays keep one shape (frames not yet reached weigh 0), so
+  its program compiles once. The whole object's mean depth is held to the tracked rigid pose's
+  (`depth_weight`). Then `articulate` refines all frames and the weights from that result for `polish_steps`."""
+  data, hyper = prepare(verts_Vx3, faces_Fx3, camera, obs, track, settings, seed) if prepared is None else prepared
+  num_v, size_v = len(verts_Vx3), data["vert_w"].shape[0]
+  num_t, num_k = obs.frames.shape[0], weights_VxK.shape[1]
+  window = max(2, min(sequential.window, num_t))
+  weights = np.asarray(weights_VxK, np.float64)
+  weights = weights / weights.sum(axis=1, keepdims=True)
+  logits0 = jnp.asarray(xla.pad_rows(np.log(np.clip(weights, 1e-4, 1.0)).astype(np.float32), size_v))
+  rest = jnp.asarray(xla.pad_rows(verts_Vx3, size_v), jnp.float32)
+  view = np.asarray(camera.view_4x4, np.float64)
+  centroid = np.asarray(verts_Vx3, np.float64).mean(axis=0)
+  tracked_depth = (np.einsum("tij,j->ti", track.rotations, centroid) + track.translations) @ view[2, :3] + view[2, 3]
+  rot = np.broadcast_to(np.eye(3), (num_t, num_k, 3, 3)).copy()
+  trans = np.zeros((num_t, num_k, 3))
+  # The weights stay the start's in the windows: the rounds move the motion only.
+  window_hyper = {**hyper, "logit_lr": jnp.float32(0.0), "depth_weight": jnp.float32(sequential.depth_weight)}
+  for k in range(1, num_t):
+    if sequential.carry == "track":  # the tracked pose's step x -> S x + s applied to every component
+      step_rot = track.rotations[k] @ track.rotations[k - 1].T
+      rot[k] = np.einsum("ij,kjl->kil", step_rot, rot[k - 1])
+      trans[k] = trans[k - 1] @ step_rot.T + track.translations[k] - step_rot @ track.translations[k - 1]
+    elif k >= 2:
+      rot[k], trans[k] = carried(rot[k - 2], trans[k - 2], rot[k - 1], trans[k - 1])
+    else:
+      rot[k], trans[k] = rot[k - 1], trans[k - 1]
+    start = max(0, k - window + 1)
+    frames = np.arange(start, start + window)
+    reached = (frames <= k).astype(np.float32)
+    held = np.arange(window) < (1 if start == 0 else sequential.hold)
+    win_rot, win_trans = rot[np.minimum(frames, k)], trans[np.minimum(frames, k)]
+    win = {**data, **{key: data[key][start:start + window] for key in TIME_KEYS if key in data}}
+    win.update(frame_w=jnp.asarray(reached), free_w=jnp.asarray(reached * ~held),
+               target_depth=jnp.asarray(tracked_depth[np.minimum(frames, k)], jnp.float32))
+    if sequential.depth_weight <= 0:
+      del win["target_depth"]
+    win_verts = blend_world(win_rot, win_trans, weights, verts_Vx3)
+    args = (logits0, jnp.asarray(win_rot, jnp.float32), jnp.asarray(win_trans, jnp.float32), rest)
+    fit = _run(args, win, window_hyper, win_verts, sequential.steps, settings, camera, num_v)
+    upto = frames <= k
+    rot[frames[upto]], trans[frames[upto]] = fit.rotations[upto], fit.translations[upto]
+  return articulate(verts_Vx3, faces_Fx3, camera, obs, track, rot, trans, weights.astype(np.float32),
+                    dataclasses.replace(settings, steps=sequential.polish_steps), seed, prepared=(data, hyper))

@@ -249,3 +249,83 @@ def test_the_articulation_terms_prefer_the_true_motion():
                        hyper)["shading"])
   assert shading(truth) < 0.7 * shading(mirrored)
   assert shading(truth) < shading(perturbed)
+
+
+def test_a_window_s_frames_not_yet_reached_leave_its_objective_as_the_reached_frames_alone(turning):
+  """The sequential articulation fits windows of one shape: frames not yet reached weigh 0 (`frame_w`) and stay at
+  their start (`free_w` 0). Its objective's terms and gradients are those of the reached frames alone; the depth
+  term and its gradient are their closed forms."""
+  seq, rest, _, _, camera, frames, masks = turning
+  welded = weld.weld(rest, seq.faces)
+  obs = observe.observe(frames[:4], masks[:4])
+  track = rigid.track_rigid(welded.verts, welded.faces, camera, obs)
+  x = welded.verts[:, 0] - np.median(welded.verts[:, 0])
+  logits0 = np.stack([-2.0 * x, 2.0 * x], axis=1)
+  start_rot = jnp.asarray(np.repeat(track.rotations[:, None], 2, axis=1), jnp.float32)
+  # The two components apart: every frame's start stretches the edges between them.
+  start_trans = jnp.asarray(np.repeat(track.translations[:, None], 2, axis=1) + [[0.0, 0.0, 0.0], [0.02, 0.0, 0.0]],
+                            jnp.float32)
+  rng = np.random.default_rng(4)
+  xi = jnp.asarray(rng.normal(0.0, 0.02, (4, 2, 6)), jnp.float32)
+  settings = articulate.ArticulationSettings()
+  data, hyper = articulate.prepare(welded.verts.astype(np.float32), welded.faces, camera, obs, track, settings)
+  verts = jnp.asarray(xla.pad_rows(welded.verts, data["vert_w"].shape[0]), jnp.float32)
+  logits0 = jnp.asarray(xla.pad_rows(logits0, data["vert_w"].shape[0]), jnp.float32)
+  start = np.asarray(articulate.blend(start_rot, start_trans, jax.nn.softmax(logits0, axis=-1), verts))
+  data = articulate.with_contours(data, start[:, :len(welded.verts)], settings, camera)
+  hyper = {**hyper, "depth_weight": jnp.float32(1e4)}
+  target = jnp.asarray(rng.normal(-2.4, 0.05, 4), jnp.float32)
+  logits = logits0 + jnp.asarray(rng.normal(0.0, 0.5, logits0.shape), jnp.float32)
+
+  def objective(data, count):
+    def total(params):
+      terms = articulate.objective_terms(params, jnp.asarray(start[:count]), logits0, start_rot[:count],
+                                         start_trans[:count], verts, data, hyper)
+      return sum(terms.values()), terms
+    (_, terms), grads = jax.jit(jax.value_and_grad(total, has_aux=True))({"xi": xi[:count], "logits": logits})
+    return {k: float(v) for k, v in terms.items()}, np.asarray(grads["xi"]), np.asarray(grads["logits"])
+
+  time_keys = articulate.TIME_KEYS + ("contour_edges", "contour_valid")
+  reached = {**{k: v[:3] for k, v in data.items() if k in time_keys}, "target_depth": target[:3]}
+  plain, plain_xi, plain_logits = objective({**data, **reached}, 3)
+  window = {**data, "target_depth": target, "frame_w": jnp.asarray([1.0, 1.0, 1.0, 0.0]),
+            "free_w": jnp.asarray([0.0, 1.0, 1.0, 0.0])}
+  padded, padded_xi, padded_logits = objective(window, 4)
+  for term, value in plain.items():
+    assert value > 0.0 and padded[term] == pytest.approx(value, rel=1e-5), term
+  np.testing.assert_allclose(padded_xi[:3], plain_xi, rtol=1e-4, atol=1e-5 * np.abs(plain_xi).max())
+  np.testing.assert_array_equal(padded_xi[3], 0.0)
+  np.testing.assert_allclose(padded_logits, plain_logits, rtol=1e-4, atol=1e-5 * np.abs(plain_logits).max())
+
+  # Translations d_tk alone: frame t's mean depth is m_t + sum_k a_k (n . d_tk), a_k the mean weight of component k
+  # and n the camera's depth axis, so the term is W sum_t (m_t + ... - target_t)^2 over the free frames.
+  shifts = rng.normal(0.0, 0.05, (4, 2, 3))
+  moved = jnp.asarray(np.concatenate([np.zeros((4, 2, 3)), shifts], axis=-1), jnp.float32)
+  axis, offset = camera.view_4x4[2, :3], camera.view_4x4[2, 3]
+  num_v = len(welded.verts)
+  mean_w = np.asarray(jax.nn.softmax(logits0[:num_v], axis=-1), np.float64).mean(axis=0)
+  residual = (start[:, :num_v] @ axis + offset).mean(axis=1) + shifts @ axis @ mean_w - np.asarray(target)
+  free = np.array([0.0, 1.0, 1.0, 0.0])
+
+  def depth(xi):
+    return articulate.objective_terms({"xi": xi, "logits": logits0}, jnp.asarray(start), logits0, start_rot,
+                                      start_trans, verts, window, hyper)["depth"]
+  value, grad = jax.jit(jax.value_and_grad(depth))(moved)
+  assert float(value) == pytest.approx(1e4 * np.sum(free * residual ** 2), rel=1e-4)
+  expected = 2e4 * (free * residual)[:, None, None] * mean_w[None, :, None] * axis[None, None, :]
+  np.testing.assert_allclose(np.asarray(grad)[..., 3:], expected, rtol=1e-3, atol=1e-3 * np.abs(expected).max())
+
+
+def test_carried_transforms_repeat_the_last_step():
+  """`carried` applies each component's last step again: on a steady screw motion it gives the next frame."""
+  rng = np.random.default_rng(5)
+  axis = rng.normal(size=(3, 3))
+  step = Rotation.from_rotvec(0.2 * axis / np.linalg.norm(axis, axis=1, keepdims=True))
+  step_rot, step_trans = step.as_matrix(), rng.normal(0.0, 0.1, (3, 3))
+  rot, trans = [Rotation.random(3, random_state=6).as_matrix()], [rng.normal(size=(3, 3))]
+  for _ in range(2):  # x_(t+1) = S x_t + s, per component
+    rot.append(np.einsum("kij,kjl->kil", step_rot, rot[-1]))
+    trans.append(np.einsum("kij,kj->ki", step_rot, trans[-1]) + step_trans)
+  next_rot, next_trans = articulate.carried(rot[0], trans[0], rot[1], trans[1])
+  np.testing.assert_allclose(next_rot, rot[2], atol=1e-12)
+  np.testing.assert_allclose(next_trans, trans[2], atol=1e-12)
