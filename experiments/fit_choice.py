@@ -7,9 +7,9 @@ The windows, videos, model predictions and cameras are the benchmark's (`python 
 the four real assets and 12 synthetic test objects: the first window of each clip, 16 frames, the model's video
 at its size, the fit's at 256 px with the render's masks). For each window and each camera (the true one, and
 estimated from the video, as `model+fit` and `model+fit known camera` run), the fit keeps every candidate of its
-choice (`fit.stage.CHOICES`: no motion, the model alone, the tracked rigid motion, the articulation from the turns
-and from no motion); printed and saved: each one's mean vertex L2 in the unit box of frame 0 (the benchmark's
-`Vtx L2 box`), its image terms (what the choice minimizes; `terms`: each of them), the one kept and the one
+choice (`fit.stage.CHOICES`: no motion, the model alone, the tracked rigid motion, the articulation from the turns,
+from no motion and frame by frame); printed and saved: each one's mean vertex L2 in the unit box of frame 0 (the
+benchmark's `Vtx L2 box`), its image terms (what the choice minimizes; `terms`: each of them), the one kept and the one
 nearest the truth. The means over windows: the choice, each candidate always, and the best candidate per window
 (a choice that knew the truth: the bound of any choice among these candidates).
 """
@@ -48,8 +48,8 @@ def main(argv=None) -> int:
                                    pred.translations, pred.weights, camera=camera, views=win.views,
                                    keep_candidates=True)
       l2 = {name: float(np.linalg.norm(fitted.candidate_vertices(name) - win.norm, axis=-1).mean())
-            for name in stage.CHOICES}
-      cost = {name: fitted.costs[name]["total"] for name in stage.CHOICES}
+            for name in fitted.costs}
+      cost = {name: fitted.costs[name]["total"] for name in fitted.costs}
       rows[win.uid][label] = {"vertex_l2": l2, "image_terms": cost, "terms": fitted.costs, "choice": fitted.choice,
                               "nearest": min(l2, key=l2.get)}
       print(f"{win.uid} ({label}): kept {fitted.choice} {l2[fitted.choice]:.4f}, nearest "
@@ -61,7 +61,8 @@ def main(argv=None) -> int:
       summary[f"{label}, {group}"] = {
           "chosen": float(np.mean([r["vertex_l2"][r["choice"]] for r in picked])),
           "nearest": float(np.mean([min(r["vertex_l2"].values()) for r in picked])),
-          **{f"always {name}": float(np.mean([r["vertex_l2"][name] for r in picked])) for name in stage.CHOICES},
+          **{f"always {name}": float(np.mean([r["vertex_l2"][name] for r in picked]))
+             for name in picked[0]["vertex_l2"]},
           "chose the nearest": int(sum(r["choice"] == r["nearest"] for r in picked)), "windows": len(picked)}
       print(f"{label}, {group}: " + ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}"
                                              for k, v in summary[f"{label}, {group}"].items()))

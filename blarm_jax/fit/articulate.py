@@ -27,6 +27,13 @@ All frames are optimized together with Adam, the objective the sum of:
   component) can trade a motion without moving any vertex.
 Frame 0 is held at the identity (the mesh is frame 0).
 
+`articulate_sequential` grows the articulation a frame at a time instead (windows of the last frames, the earlier
+ones held, frames not yet reached weighted 0 so that every window has one shape), with two more terms: the whole
+object's mean depth near the tracked rigid pose's (the image does not see a frame scaled about the camera's
+centre, and the rounds would drift along the line of sight), and every component's motion of the whole mesh near
+the blend ("follow": a component that moves few vertices is otherwise left to Adam's steps, which do not shrink
+with its gradient).
+
 The arrays that grow with the mesh (vertices, faces, edges, tracks, shading points) are padded to a few sizes
 (`xla.bucket`), their padding weighted 0, so that meshes of similar sizes share the compiled programs (within one
 process, and across runs through the command line's compilation cache, `blarm_jax.compile_cache`).
@@ -306,6 +313,10 @@ def objective_terms(params, start_verts, logits0_VxK, start_rot, start_trans, ve
                                                             data["edge_w"]))(verts_t)
     terms["edge"] = hyper["edge_weight"] * jnp.sum(reached * per_frame)
   terms["logit"] = hyper["logit_weight"] * jnp.sum(vert_w[:, None] * jnp.square(params["logits"] - logits0_VxK))
+  if "follow_weight" in hyper:  # each component's motion of the whole mesh near the blend (module docstring)
+    moved = jnp.einsum("tkij,vj->tkvi", rot, verts) + trans[:, :, None, :]
+    apart = jnp.sum(vert_w[None, None, :, None] * jnp.square(moved - verts_t[:, None]), axis=(1, 2, 3))
+    terms["follow"] = hyper["follow_weight"] * jnp.sum(apart if reached is None else reached * apart)
   if "target_depth" in data:  # each free frame's mean vertex depth held to a target (the tracked rigid pose's)
     free = data.get("free_w", (jnp.arange(verts_t.shape[0]) > 0).astype(jnp.float32))
     depth = jnp.einsum("tvi,i->tv", verts_t, data["view"][2, :3]) + data["view"][2, 3]
@@ -462,6 +473,11 @@ class SequentialSettings:
   # Per frame, per unit-box unit^2 of the whole object's mean depth off the tracked rigid pose's: the image does
   # not see a frame scaled about the camera's centre; 0: off.
   depth_weight: float = 1e4
+  # Per vertex, component and frame, per unit-box unit^2 between the component's motion of every vertex and the
+  # blend (module docstring): without it a component that moves few vertices wanders, and a rig that keeps 4
+  # influences a vertex shows it (the demo from its view, true camera: top-4 error 3.8% of the diagonal, 2.2%
+  # with it); 0: off.
+  follow_weight: float = 1.0
   # How each new frame starts: "velocity" (each component's world transform carried on at its last step) or
   # "track" (each component moved by the tracked rigid pose's step).
   carry: str = "velocity"
@@ -507,6 +523,8 @@ def articulate_sequential(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: 
   rot = np.broadcast_to(np.eye(3), (num_t, num_k, 3, 3)).copy()
   trans = np.zeros((num_t, num_k, 3))
   # The weights stay the start's in the windows: the rounds move the motion only.
+  if sequential.follow_weight > 0:
+    hyper = {**hyper, "follow_weight": jnp.float32(sequential.follow_weight)}
   window_hyper = {**hyper, "logit_lr": jnp.float32(0.0), "depth_weight": jnp.float32(sequential.depth_weight)}
   for k in range(1, num_t):
     if sequential.carry == "track":  # the tracked pose's step x -> S x + s applied to every component

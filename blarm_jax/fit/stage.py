@@ -8,8 +8,10 @@ skinning weights in the mesh's coordinates). In the mesh's unit box, on the weld
 3. global tracking: the whole object's rigid pose per frame, frame by frame from frame 0 (`fit.rigid`);
 4. articulation: every component and the skinning weights (from the network's) refined against the video, all
    frames at once (`fit.articulate`), from two starts: all components on the tracked pose, each turned about its
-   joint where the silhouette gains (`fit.pose_search`), and no motion;
-5. the choice: among no motion, the model alone, the tracked rigid motion and the two articulated fits, the one
+   joint where the silhouette gains (`fit.pose_search`), and no motion; then, with the weights the first of them
+   ends with, grown a frame at a time from no motion (`fit.articulate.articulate_sequential`: parts that trade
+   places, a walk's legs, are followed as they go) and refined over all frames;
+5. the choice: among no motion, the model alone, the tracked rigid motion and the three articulated fits, the one
    whose image terms (tracks, silhouette, colour, shading) are lowest; the video is the only evidence used.
 The result is one weight set for the whole video, shared by copies of a vertex, and root-relative transforms
 (root = the tracked pose) in the mesh's coordinates.
@@ -31,7 +33,7 @@ from blarm_jax.fit.camera import MIN_IOU, FitCamera, estimate_camera, resized, s
 from blarm_jax.geometry import blend_world, unit_box_transform, unnormalize_transforms
 from blarm_jax.render.face_ids import render_face_ids
 
-CHOICES = ("static", "model", "rigid", "fitted", "fitted_from_static")
+CHOICES = ("static", "model", "rigid", "fitted", "fitted_from_static", "fitted_sequential")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,6 +41,7 @@ class FitSettings:
   rigid: rigid.RigidSettings = rigid.RigidSettings()
   articulation: articulate.ArticulationSettings = articulate.ArticulationSettings()
   search: pose_search.SearchSettings | None = pose_search.SearchSettings()  # None: no turns in the first start
+  sequential: articulate.SequentialSettings | None = articulate.SequentialSettings()  # None: no third fit
   seed: int = 0
 
 
@@ -178,9 +181,16 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                                        net_weights.astype(np.float32), settings.articulation, seed=settings.seed,
                                        prepared=prepared)
     if progress is not None:
-      progress("articulation", len(fits), 2)
+      progress("articulation", len(fits), 2 if settings.sequential is None else 3)
+  if settings.sequential is not None:
+    fits["fitted_sequential"] = articulate.articulate_sequential(
+        rest.astype(np.float32), welded.faces, cam_box, obs, track, fits["fitted"].weights, settings.articulation,
+        settings.sequential, seed=settings.seed, prepared=prepared)
+    if progress is not None:
+      progress("articulation", 3, 3)
   log(f"fit: articulated {num_k} components over {num_t} frames from two starts "
-      f"({settings.articulation.steps} steps each)")
+      f"({settings.articulation.steps} steps each)"
+      + ("" if settings.sequential is None else ", and frame by frame with the first's weights"))
   lap("articulate")
 
   candidates = {
@@ -198,15 +208,15 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                      articulate.with_contours(data, welded_verts[name], settings.articulation, cam_box), hyper)
     costs[name] = {k: float(v) for k, v in terms.items()}
     costs[name]["total"] = float(sum(terms.values()))
-  choice = min(CHOICES, key=lambda name: costs[name]["total"])
-  log("fit: image terms " + ", ".join(f"{n} {costs[n]['total']:.4g}" for n in CHOICES) + f": keeping '{choice}'")
+  choice = min(costs, key=lambda name: costs[name]["total"])
+  log("fit: image terms " + ", ".join(f"{n} {costs[n]['total']:.4g}" for n in costs) + f": keeping '{choice}'")
   lap("choose")
 
   rot_w, trans_w, weights_w = candidates[choice]
   # The root: the tracked pose where the choice moved from it, the model's own root, or none.
-  root_rot = track.rotations if choice in ("rigid", "fitted") else (
+  root_rot = track.rotations if choice in ("rigid", "fitted", "fitted_sequential") else (
       m_rot[:, 0] if choice == "model" else np.broadcast_to(np.eye(3), (num_t, 3, 3)))
-  root_trans = track.translations if choice in ("rigid", "fitted") else (
+  root_trans = track.translations if choice in ("rigid", "fitted", "fitted_sequential") else (
       m_trans[:, 0] if choice == "model" else np.zeros((num_t, 3)))
   inv_rot = np.swapaxes(root_rot, -1, -2)
   rel_rot = np.einsum("tij,tkjl->tkil", inv_rot, rot_w)
