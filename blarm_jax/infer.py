@@ -175,8 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                   "background is made white")
   p.add_argument("--no-fit", action="store_true", help="skip the fitting stage: write the model's prediction "
                                                        "as it is")
-  p.add_argument("--fit-steps", type=int, default=None, help="optimizer steps of the articulation fit (default "
-                                                              f"{FitSettings().articulation.steps})")
+  p.add_argument("--fit-steps", type=int, default=None, help="optimizer steps of each articulation of all frames "
+                                                              f"(default {FitSettings().articulation.steps})")
   p.add_argument("--camera", default=None, help="camera file (JSON: fov_y_deg or fy, width, height, "
                                                 "world_to_camera in the mesh's coordinates; see docs/FITTING.md); "
                                                 "default: estimated from the first frame")

@@ -481,7 +481,8 @@ class SequentialSettings:
   # How each new frame starts: "velocity" (each component's world transform carried on at its last step) or
   # "track" (each component moved by the tracked rigid pose's step).
   carry: str = "velocity"
-  polish_steps: int = 150  # the articulation of all frames, weights refined, from the sequential result
+  # The articulation of all frames, weights refined, from the sequential result; None: the articulation's steps.
+  polish_steps: int | None = None
 
 
 # The arrays of `prepare`'s data with a time axis (their first).
@@ -508,7 +509,8 @@ def articulate_sequential(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: 
   each new frame k the frames of a window ending at k (`sequential.window`) are fitted together, its first
   `hold` frames held, the weights fixed; the window's arrays keep one shape (frames not yet reached weigh 0), so
   its program compiles once. The whole object's mean depth is held to the tracked rigid pose's
-  (`depth_weight`). Then `articulate` refines all frames and the weights from that result for `polish_steps`."""
+  (`depth_weight`), and every component follows the blend (`follow_weight`). Then `articulate` refines all frames
+  and the weights from that result (`polish_steps`)."""
   data, hyper = prepare(verts_Vx3, faces_Fx3, camera, obs, track, settings, seed) if prepared is None else prepared
   num_v, size_v = len(verts_Vx3), data["vert_w"].shape[0]
   num_t, num_k = obs.frames.shape[0], weights_VxK.shape[1]
@@ -551,4 +553,5 @@ def articulate_sequential(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: 
     upto = frames <= k
     rot[frames[upto]], trans[frames[upto]] = fit.rotations[upto], fit.translations[upto]
   return articulate(verts_Vx3, faces_Fx3, camera, obs, track, rot, trans, weights.astype(np.float32),
-                    dataclasses.replace(settings, steps=sequential.polish_steps), seed, prepared=(data, hyper))
+                    dataclasses.replace(settings, steps=settings.steps if sequential.polish_steps is None
+                                        else sequential.polish_steps), seed, prepared=(data, hyper))
