@@ -182,6 +182,7 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                                        prepared=prepared)
     if progress is not None:
       progress("articulation", len(fits), 2 if settings.sequential is None else 3)
+  lap("articulate")
   if settings.sequential is not None:
     fits["fitted_sequential"] = articulate.articulate_sequential(
         rest.astype(np.float32), welded.faces, cam_box, obs, track, fits["fitted"].weights, settings.articulation,
@@ -191,7 +192,7 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   log(f"fit: articulated {num_k} components over {num_t} frames from two starts "
       f"({settings.articulation.steps} steps each)"
       + ("" if settings.sequential is None else ", and frame by frame with the first's weights"))
-  lap("articulate")
+  lap("sequential")
 
   candidates = {
       "static": (identity_rot, np.zeros((num_t, num_k, 3)), net_weights),

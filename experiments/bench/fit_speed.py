@@ -5,8 +5,8 @@ The input is a 16-frame window rendered at 256 px (the demo's size): the bundled
 start and the camera estimated from the video, as `python -m blarm_jax.infer` runs it. Each runs twice: the
 first includes compilation (`cold`), the second is the steady state (`warm`). Stages: observations (masks from
 the plain background, DIS flow), camera (search + refinement), rigid tracking, the turns about the joints
-(`search`), articulation (two starts), the choice and the outputs. The load average is recorded: the cores are
-shared, so wall time depends on other load.
+(`search`), articulation (two starts), the articulation frame by frame (`sequential`), the choice and the
+outputs. The load average is recorded: the cores are shared, so wall time depends on other load.
 
   .venv/bin/python experiments/bench/fit_speed.py    # writes experiments/results/fit_speed.json
 """
