@@ -1,7 +1,7 @@
 """The demo from other viewpoints: how the fit's error depends on how much of the motion the camera sees.
 
   python experiments/demo_views.py [--seeds 0-7 | --views "AZ,EL;AZ,EL"] [--known-camera] [--kmeans-weights]
-      [--search-set FIELD=VALUE ...] [--image-terms [--sequential [--pin-depth]]]
+      [--search-set FIELD=VALUE ...] [--fit-sequential] [--image-terms [--sequential [--pin-depth]]]
       [--clip Walk] [--out experiments/results/demo_views]
 
 `make demo` renders the Fox's walk from the view its seed draws (seed 0: azimuth 12, elevation 8 degrees, nearly
@@ -21,7 +21,8 @@ The views are drawn as the demo draws them (`demo.demo_view`), or given (`--view
 fit the true camera (a camera file) instead of the one it estimates, which searches only the model's band of
 views; `--kmeans-weights` starts the fit from k-means parts of the same count (`eval.fit_methods.kmeans_weights`,
 as `static+fit` does; the model alone is unchanged); `--search-set` changes a field of the turns' settings
-(`fit.pose_search.SearchSettings`). `--image-terms` adds, with the true camera and
+(`fit.pose_search.SearchSettings`); `--fit-sequential` fits with the stage's frame-by-frame articulation among
+the choice's candidates (`fit.stage.FitSettings.sequential`, off by default). `--image-terms` adds, with the true camera and
 on the welded mesh (errors over its vertices), the sum of the fit's image terms (`fit.articulate.data_terms`:
 tracks, inside, coverage, colour, shading) of the truth, the fitted animation, the static mesh, the articulation
 oracle (each component's motion fitted to the true vertices by least squares, `geometry.refit_bone_transforms`)
@@ -187,6 +188,8 @@ def main(argv=None) -> int:
                  help="with --image-terms: also the sequential articulation with the fitted weights (slow)")
   p.add_argument("--pin-depth", action="store_true",
                  help="with --sequential: each round's start moved to the tracked pose's mean depth")
+  p.add_argument("--fit-sequential", action="store_true",
+                 help="the stage's frame-by-frame articulation among the choice's candidates")
   p.add_argument("--clip", default=demo.CLIP)
   p.add_argument("--out", default="experiments/results/demo_views")
   args = p.parse_args(argv)
@@ -201,9 +204,13 @@ def main(argv=None) -> int:
       parts = fit_methods.kmeans_weights(np.asarray(verts, np.float32), faces, weights.shape[1])
       return fit_animation(verts, faces, frames, masks, rotations, translations, parts.astype(np.float32), **kwargs)
     infer.fit_animation = with_kmeans
-  if args.search_set:  # the settings `infer.run` fits with
-    search = replaced(pose_search.SearchSettings(), args.search_set)
-    infer.FitSettings = functools.partial(FitSettings, search=search)
+  fields = {}  # the settings `infer.run` fits with
+  if args.search_set:
+    fields["search"] = replaced(pose_search.SearchSettings(), args.search_set)
+  if args.fit_sequential:
+    fields["sequential"] = articulate.SequentialSettings()
+  if fields:
+    infer.FitSettings = functools.partial(FitSettings, **fields)
   runner = Runner.from_checkpoint(None)
   seq = load_sequence(demo.EXAMPLE, clip=args.clip, fps=runner.fps).window(0, demo.MAX_FRAMES)
   truth = seq.vertices.astype(np.float64)

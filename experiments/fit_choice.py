@@ -1,6 +1,6 @@
 """What the stage's choice costs: every candidate's error beside the one the image terms keep, per window.
 
-  python experiments/fit_choice.py [--synthetic 12] [--cameras known,estimated]
+  python experiments/fit_choice.py [--synthetic 12] [--cameras known,estimated] [--sequential]
       [--out experiments/results/fit_choice]
 
 The windows, videos, model predictions and cameras are the benchmark's (`python -m blarm_jax.eval run --fit` on
@@ -8,7 +8,7 @@ the four real assets and 12 synthetic test objects: the first window of each cli
 at its size, the fit's at 256 px with the render's masks). For each window and each camera (the true one, and
 estimated from the video, as `model+fit` and `model+fit known camera` run), the fit keeps every candidate of its
 choice (`fit.stage.CHOICES`: no motion, the model alone, the tracked rigid motion, the articulation from the turns,
-from no motion and frame by frame); printed and saved: each one's mean vertex L2 in the unit box of frame 0 (the
+from no motion, and with `--sequential` frame by frame); printed and saved: each one's mean vertex L2 in the unit box of frame 0 (the
 benchmark's `Vtx L2 box`), its image terms (what the choice minimizes; `terms`: each of them), the one kept and the one
 nearest the truth. The means over windows: the choice, each candidate always, and the best candidate per window
 (a choice that knew the truth: the bound of any choice among these candidates).
@@ -22,6 +22,7 @@ import sys
 
 import numpy as np
 
+from blarm_jax.eval import fit_methods
 from blarm_jax.fit import stage
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -35,6 +36,7 @@ def main(argv=None) -> int:
   p.add_argument("--out", default="experiments/results/fit_choice")
   p.add_argument("--only", default=None, help="comma-separated window uids")
   p.add_argument("--cameras", default="known,estimated", help="which of the two cameras to fit with")
+  p.add_argument("--sequential", action="store_true", help="the articulation frame by frame among the candidates")
   args = p.parse_args(argv)
   cameras = [f"{c.strip()} camera" for c in args.cameras.split(",")]
   rows: dict[str, dict] = {}
@@ -46,7 +48,7 @@ def main(argv=None) -> int:
       pred = win.prediction
       fitted = stage.fit_animation(win.norm[0], win.faces, win.frames, win.masks, pred.rotations,
                                    pred.translations, pred.weights, camera=camera, views=win.views,
-                                   keep_candidates=True)
+                                   keep_candidates=True, settings=fit_methods.fit_settings(args.sequential))
       l2 = {name: float(np.linalg.norm(fitted.candidate_vertices(name) - win.norm, axis=-1).mean())
             for name in fitted.costs}
       cost = {name: fitted.costs[name]["total"] for name in fitted.costs}

@@ -92,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--fit", action="store_true", help="also the fitting methods: model+fit (estimated camera), "
                  "model+fit known camera, static+fit, global oracle, articulation oracle, truth (videos at 256 px "
                  "with masks)")
+  r.add_argument("--fit-sequential", action="store_true", help="with --fit: the fits also articulate frame by "
+                 "frame from no motion (a third candidate of the choice; off by default: docs/FITTING.md)")
   r.add_argument("--name", default="benchmark", help="results file name (without extension)")
   r.add_argument("--results-dir", default=os.path.join("experiments", "results"))
   r.add_argument("--export", default=None, metavar="DIR", help="also write gt/, inputs/ (mesh + video) and one "
@@ -115,6 +117,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
   if args.synthetic < 0:
     raise UserError(f"--synthetic must be >= 0, got {args.synthetic}")
+  if args.fit_sequential and not args.fit:
+    raise UserError("--fit-sequential needs --fit")
   if args.oracle_components is not None and args.oracle_components < 2:
     raise UserError(f"--oracle-components must be at least 2, got {args.oracle_components}")
   oracle_iters = args.oracle_iters if args.oracle_iters is not None else (
@@ -135,7 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       checkpoint=args.checkpoint, use_model=not args.no_model, offsets_checkpoint=args.offsets_checkpoint,
       oracle_components=args.oracle_components, oracle_iters=oracle_iters, oracle_init=args.oracle_init,
       protocol=protocol, view_seed=args.view_seed, views=views, name=args.name,
-      results_dir=args.results_dir, export_dir=args.export, fit=args.fit,
+      results_dir=args.results_dir, export_dir=args.export, fit=args.fit, fit_sequential=args.fit_sequential,
       command="python -m blarm_jax.eval " + shlex.join(argv))
   if args.no_model and args.checkpoint:
     raise UserError("--no-model and --checkpoint contradict each other")

@@ -364,6 +364,7 @@ class RunSettings:
   results_dir: str = os.path.join("experiments", "results")
   export_dir: str | None = None
   fit: bool = False  # also the fitting methods (`eval.fit_methods`), from the model's prediction
+  fit_sequential: bool = False  # the fits also articulate frame by frame (`fit.stage.FitSettings.sequential`)
   command: str = ""
 
 
@@ -481,7 +482,8 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
       if FIT_VIDEO_SIZE not in renderers:
         renderers[FIT_VIDEO_SIZE] = Renderer(FIT_VIDEO_SIZE, FIT_VIDEO_SIZE)
       fitted = fit_methods.run(win.uid, norm_TxVx3, seq.faces, model.last_prediction, model.num_components - 1,
-                               settings.view_seed, _model_views(settings, model), renderers[FIT_VIDEO_SIZE])
+                               settings.view_seed, _model_views(settings, model), renderers[FIT_VIDEO_SIZE],
+                               fit_methods.fit_settings(settings.fit_sequential))
       for name, (verts, weights, spent) in fitted.items():
         outputs[name] = MethodOutput(verts, weights)
         seconds[name] += spent

@@ -28,6 +28,7 @@ import numpy as np
 from blarm_jax.data.prepare import PrepareConfig
 from blarm_jax.eval.oracle import kmeans
 from blarm_jax.geometry import blend_world, refit_bone_transforms, rigid_fit
+from blarm_jax.fit import articulate
 from blarm_jax.fit.camera import FitCamera
 from blarm_jax.fit.stage import FitSettings, fit_animation
 from blarm_jax.fit.weld import weld
@@ -58,6 +59,12 @@ def kmeans_weights(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, num_parts: int,
   weights[np.arange(len(points)), labels] = 1.0
   weights /= weights.sum(axis=1, keepdims=True)
   return welded.gather(weights)
+
+
+def fit_settings(sequential: bool = False) -> FitSettings:
+  """The fit's settings: the stage's defaults, with the articulation frame by frame among the candidates where
+  `sequential`."""
+  return FitSettings(sequential=articulate.SequentialSettings()) if sequential else FitSettings()
 
 
 def run(uid: str, norm_TxVx3: np.ndarray, faces_Fx3: np.ndarray, model_pred, num_components: int, view_seed: int,

@@ -8,10 +8,10 @@ skinning weights in the mesh's coordinates). In the mesh's unit box, on the weld
 3. global tracking: the whole object's rigid pose per frame, frame by frame from frame 0 (`fit.rigid`);
 4. articulation: every component and the skinning weights (from the network's) refined against the video, all
    frames at once (`fit.articulate`), from two starts: all components on the tracked pose, each turned about its
-   joint where the silhouette gains (`fit.pose_search`), and no motion; then, with the weights the first of them
-   ends with, grown a frame at a time from no motion (`fit.articulate.articulate_sequential`: parts that trade
-   places, a walk's legs, are followed as they go) and refined over all frames;
-5. the choice: among no motion, the model alone, the tracked rigid motion and the three articulated fits, the one
+   joint where the silhouette gains (`fit.pose_search`), and no motion; with `FitSettings.sequential` (off by
+   default), also with the weights the first of them ends with, grown a frame at a time from no motion
+   (`fit.articulate.articulate_sequential`) and refined over all frames;
+5. the choice: among no motion, the model alone, the tracked rigid motion and the articulated fits, the one
    whose image terms (tracks, silhouette, colour, shading) are lowest; the video is the only evidence used.
 The result is one weight set for the whole video, shared by copies of a vertex, and root-relative transforms
 (root = the tracked pose) in the mesh's coordinates.
@@ -33,6 +33,7 @@ from blarm_jax.fit.camera import MIN_IOU, FitCamera, estimate_camera, resized, s
 from blarm_jax.geometry import blend_world, unit_box_transform, unnormalize_transforms
 from blarm_jax.render.face_ids import render_face_ids
 
+# The choice's candidates (the last only with `FitSettings.sequential`).
 CHOICES = ("static", "model", "rigid", "fitted", "fitted_from_static", "fitted_sequential")
 
 
@@ -41,7 +42,9 @@ class FitSettings:
   rigid: rigid.RigidSettings = rigid.RigidSettings()
   articulation: articulate.ArticulationSettings = articulate.ArticulationSettings()
   search: pose_search.SearchSettings | None = pose_search.SearchSettings()  # None: no turns in the first start
-  sequential: articulate.SequentialSettings | None = articulate.SequentialSettings()  # None: no third fit
+  # The articulation frame by frame, a third candidate (None: off). Measured and not kept: on the benchmark it
+  # moved the real clips from 8.21 to 8.25 and failed the 5% rule on one more window (docs/FITTING.md).
+  sequential: articulate.SequentialSettings | None = None
   seed: int = 0
 
 

@@ -284,3 +284,4 @@ def test_run_errors_are_one_line(tmp_path, capsys):
                                               capsys)
   assert "--name must be a plain file name" in _cli_error(
       ["run", "--no-model", "--synthetic", "1", "--name", "../x"], capsys)
+  assert "--fit-sequential needs --fit" in _cli_error(["run", "--synthetic", "1", "--fit-sequential"], capsys)
