@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import os
+import threading
 import zipfile
 from typing import TYPE_CHECKING, Any, Iterator, Mapping
 
@@ -61,12 +62,21 @@ def encode_example(example: Mapping[str, np.ndarray]) -> bytes:
   return buf.getvalue()
 
 
+# The pipeline's read threads decode records concurrently, and numpy parses each .npy header with
+# `ast.literal_eval`. On CPython 3.11 the AST constructor keeps its recursion depth in state shared by all threads,
+# so two parses at once can fail with "SystemError: AST constructor recursion depth mismatch" (CPython gh-106905;
+# seen here on 3.11.7, in a training run's read thread). Decoding is serialized (its array copies are cheap next to
+# the augmentation, which stays parallel).
+_DECODE_LOCK = threading.Lock()
+
+
 def decode_example(record: bytes, source: str | None = None) -> dict[str, np.ndarray]:
   """The arrays of one record; a damaged one (or one whose headers claim more than it holds) is a UserError."""
   try:
-    _check_record(record)
-    with np.load(io.BytesIO(record), allow_pickle=False) as z:
-      return {k: z[k] for k in z.files}
+    with _DECODE_LOCK:
+      _check_record(record)
+      with np.load(io.BytesIO(record), allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
   except UserError as e:
     raise UserError(f"not a readable prepared example ({e.problem})", source) from None
   except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
