@@ -1,7 +1,7 @@
 """The demo from other viewpoints: how the fit's error depends on how much of the motion the camera sees.
 
   python experiments/demo_views.py [--seeds 0-7 | --views "AZ,EL;AZ,EL"] [--known-camera] [--kmeans-weights]
-      [--search-set FIELD=VALUE ...] [--fit-sequential] [--image-terms [--sequential [--pin-depth]]]
+      [--search-set FIELD=VALUE ...] [--fit-sequential] [--candidates] [--image-terms [--sequential [--pin-depth]]]
       [--clip Walk] [--out experiments/results/demo_views]
 
 `make demo` renders the Fox's walk from the view its seed draws (seed 0: azimuth 12, elevation 8 degrees, nearly
@@ -22,7 +22,9 @@ fit the true camera (a camera file) instead of the one it estimates, which searc
 views; `--kmeans-weights` starts the fit from k-means parts of the same count (`eval.fit_methods.kmeans_weights`,
 as `static+fit` does; the model alone is unchanged); `--search-set` changes a field of the turns' settings
 (`fit.pose_search.SearchSettings`); `--fit-sequential` fits with the stage's frame-by-frame articulation among
-the choice's candidates (`fit.stage.FitSettings.sequential`, off by default). `--image-terms` adds, with the true camera and
+the choice's candidates (`fit.stage.FitSettings.sequential`, off by default); `--candidates` records every
+candidate of the stage's choice (`fit.stage.CHOICES`): its error (as the demo's, over the input vertices) and its
+image terms, the sum the choice minimizes. `--image-terms` adds, with the true camera and
 on the welded mesh (errors over its vertices), the sum of the fit's image terms (`fit.articulate.data_terms`:
 tracks, inside, coverage, colour, shading) of the truth, the fitted animation, the static mesh, the articulation
 oracle (each component's motion fitted to the true vertices by least squares, `geometry.refit_bone_transforms`)
@@ -190,6 +192,8 @@ def main(argv=None) -> int:
                  help="with --sequential: each round's start moved to the tracked pose's mean depth")
   p.add_argument("--fit-sequential", action="store_true",
                  help="the stage's frame-by-frame articulation among the choice's candidates")
+  p.add_argument("--candidates", action="store_true",
+                 help="every candidate of the stage's choice: its error and image terms")
   p.add_argument("--clip", default=demo.CLIP)
   p.add_argument("--out", default="experiments/results/demo_views")
   args = p.parse_args(argv)
@@ -211,6 +215,14 @@ def main(argv=None) -> int:
     fields["sequential"] = articulate.SequentialSettings()
   if fields:
     infer.FitSettings = functools.partial(FitSettings, **fields)
+  fits = []  # with --candidates: the stage's result of each run, with its candidates
+  if args.candidates:
+    fit_plain = infer.fit_animation
+
+    def keeping_candidates(*a, **kwargs):
+      fits.append(fit_plain(*a, keep_candidates=True, **kwargs))
+      return fits[-1]
+    infer.fit_animation = keeping_candidates
   runner = Runner.from_checkpoint(None)
   seq = load_sequence(demo.EXAMPLE, clip=args.clip, fps=runner.fps).window(0, demo.MAX_FRAMES)
   truth = seq.vertices.astype(np.float64)
@@ -260,6 +272,14 @@ def main(argv=None) -> int:
              "static_swapped_leg_frames": swapped_legs(px_static, px_truth, truth[0]),
              "legs_px": {"fitted": float(np.linalg.norm(px_fitted - px_truth, axis=-1)[:, legs].mean()),
                          "static": float(np.linalg.norm(px_static - px_truth, axis=-1)[:, legs].mean())}}
+      if args.candidates:
+        result = fits[-1]
+        row["candidates"] = {
+            cand: {"error": float(100.0 * np.linalg.norm(result.candidate_vertices(cand) - truth, axis=-1).mean()
+                                  / diag),
+                   "image_terms": float(result.costs[cand]["total"])} for cand in result.costs}
+        print(f"{name}: " + ", ".join(f"{cand} {c['error']:.2f}% ({c['image_terms']:.4g})"
+                                      for cand, c in row["candidates"].items()), flush=True)
       if args.image_terms:
         frames, _ = demo.render_input_video(seq, summary["image_size"], (view["azimuth_deg"], view["elevation_deg"]))
         scene = fit_scene(seq, frames, view)

@@ -1,17 +1,20 @@
 """What the stage's choice costs: every candidate's error beside the one the image terms keep, per window.
 
-  python experiments/fit_choice.py [--synthetic 12] [--cameras known,estimated] [--sequential]
-      [--out experiments/results/fit_choice]
+  python experiments/fit_choice.py [--synthetic 12] [--synthetic-seed 2000000] [--no-real] [--all-windows]
+      [--cameras known,estimated] [--sequential] [--out experiments/results/fit_choice]
 
 The windows, videos, model predictions and cameras are the benchmark's (`python -m blarm_jax.eval run --fit` on
 the four real assets and 12 synthetic test objects: the first window of each clip, 16 frames, the model's video
 at its size, the fit's at 256 px with the render's masks). For each window and each camera (the true one, and
 estimated from the video, as `model+fit` and `model+fit known camera` run), the fit keeps every candidate of its
 choice (`fit.stage.CHOICES`: no motion, the model alone, the tracked rigid motion, the articulation from the turns,
-from no motion, and with `--sequential` frame by frame); printed and saved: each one's mean vertex L2 in the unit box of frame 0 (the
-benchmark's `Vtx L2 box`), its image terms (what the choice minimizes; `terms`: each of them), the one kept and the one
-nearest the truth. The means over windows: the choice, each candidate always, and the best candidate per window
-(a choice that knew the truth: the bound of any choice among these candidates).
+from no motion, and with `--sequential` frame by frame); printed and saved: each one's mean vertex L2 in the unit
+box of frame 0 (the benchmark's `Vtx L2 box`), its image terms (what the choice minimizes; `terms`: each of them),
+the one kept and the one nearest the truth. `--synthetic-seed` and `--no-real` fit other synthetic test objects
+than the benchmark's, alone, and `--all-windows` up to 4 windows of each clip (its first, the benchmark's, and
+later ones): checks of a choice rule on windows it was not read from. The means over windows:
+the choice, each candidate always, and the best candidate per window (a choice that knew the truth: the bound of
+any choice among these candidates).
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import sys
 
 import numpy as np
 
-from blarm_jax.eval import fit_methods
+from blarm_jax.eval import benchmark, fit_methods
 from blarm_jax.fit import stage
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -33,6 +36,10 @@ def main(argv=None) -> int:
   p = argparse.ArgumentParser()
   p.add_argument("--gltf-dir", default="../shared/data/gltf")
   p.add_argument("--synthetic", type=int, default=12)
+  p.add_argument("--synthetic-seed", type=int, default=benchmark.SYNTHETIC_TEST_SEED,
+                 help="the first synthetic test object's seed (others than the benchmark's: objects it never saw)")
+  p.add_argument("--no-real", action="store_true", help="the synthetic objects only")
+  p.add_argument("--all-windows", action="store_true", help="up to 4 windows of each clip, not only the first")
   p.add_argument("--out", default="experiments/results/fit_choice")
   p.add_argument("--only", default=None, help="comma-separated window uids")
   p.add_argument("--cameras", default="known,estimated", help="which of the two cameras to fit with")
@@ -40,7 +47,8 @@ def main(argv=None) -> int:
   args = p.parse_args(argv)
   cameras = [f"{c.strip()} camera" for c in args.cameras.split(",")]
   rows: dict[str, dict] = {}
-  for win in fit_windows(args.gltf_dir, args.synthetic, args.only):
+  for win in fit_windows(args.gltf_dir, args.synthetic, args.only, args.synthetic_seed, not args.no_real,
+                         args.all_windows):
     rows[win.uid] = {}
     for label, camera in (("known camera", win.camera), ("estimated camera", None)):
       if label not in cameras:

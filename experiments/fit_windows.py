@@ -38,10 +38,14 @@ class FitWindow:
   views: dict  # the model's band of views (the camera search's)
 
 
-def fit_windows(gltf_dir: str, synthetic: int, only: str | None = None) -> Iterator[FitWindow]:
-  """Every window in the benchmark's order (`only`: comma-separated uids)."""
-  settings = benchmark.RunSettings(inputs=tuple(f"{gltf_dir}/{name}" for name in ASSETS), synthetic=synthetic,
-                                   fit=True)
+def fit_windows(gltf_dir: str, synthetic: int, only: str | None = None,
+                synthetic_seed: int = benchmark.SYNTHETIC_TEST_SEED, real: bool = True,
+                all_windows: bool = False) -> Iterator[FitWindow]:
+  """Every window in the benchmark's order (`only`: comma-separated uids; `real`: the real clips too; `all_windows`:
+  up to 4 windows of each clip, as the benchmark's `--all-windows`, not only the first)."""
+  settings = benchmark.RunSettings(inputs=tuple(f"{gltf_dir}/{name}" for name in ASSETS) if real else (),
+                                   synthetic=synthetic, synthetic_seed=synthetic_seed, fit=True,
+                                   all_windows=all_windows)
   model = benchmark._load_methods(settings, [])["model"]
   views = benchmark._model_views(settings, model)
   windows, _ = benchmark.collect_windows(settings.inputs, settings.synthetic, settings.synthetic_seed,

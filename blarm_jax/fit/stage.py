@@ -37,6 +37,20 @@ from blarm_jax.render.face_ids import render_face_ids
 CHOICES = ("static", "model", "rigid", "fitted", "fitted_from_static", "fitted_sequential")
 
 
+TURNS_MARGIN = 0.15
+
+
+def choose(costs: dict[str, float], turns_margin: float = TURNS_MARGIN) -> str:
+  """The candidate with the lowest image terms (`costs`: name -> their sum), except that where it is the
+  articulation from the turns ("fitted"), the one from no motion ("fitted_from_static") is kept instead unless it
+  costs more than (1 + `turns_margin`) times as much."""
+  choice = min(costs, key=costs.get)
+  if (choice == "fitted" and "fitted_from_static" in costs
+      and costs["fitted_from_static"] <= (1.0 + turns_margin) * costs["fitted"]):
+    return "fitted_from_static"
+  return choice
+
+
 @dataclasses.dataclass(frozen=True)
 class FitSettings:
   rigid: rigid.RigidSettings = rigid.RigidSettings()
@@ -45,6 +59,9 @@ class FitSettings:
   # The articulation frame by frame, a third candidate (None: off). Measured and not kept: on the benchmark it
   # moved the real clips from 8.21 to 8.25 and failed the 5% rule on one more window (docs/FITTING.md).
   sequential: articulate.SequentialSettings | None = None
+  # The articulation from the turns is kept over the one from no motion only where its image terms are lower by
+  # more than this fraction of its own (`choose`): a turned start must earn its turns.
+  turns_margin: float = TURNS_MARGIN
   seed: int = 0
 
 
@@ -212,7 +229,7 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                      articulate.with_contours(data, welded_verts[name], settings.articulation, cam_box), hyper)
     costs[name] = {k: float(v) for k, v in terms.items()}
     costs[name]["total"] = float(sum(terms.values()))
-  choice = min(costs, key=lambda name: costs[name]["total"])
+  choice = choose({name: c["total"] for name, c in costs.items()}, settings.turns_margin)
   log("fit: image terms " + ", ".join(f"{n} {costs[n]['total']:.4g}" for n in costs) + f": keeping '{choice}'")
   lap("choose")
 

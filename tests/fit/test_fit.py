@@ -13,7 +13,7 @@ from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation
 
 from blarm_jax.data import synthetic
-from blarm_jax.fit import articulate, camera as fit_camera, observe, rigid, weld, xla
+from blarm_jax.fit import articulate, camera as fit_camera, observe, rigid, stage, weld, xla
 from blarm_jax.render import camera as cam
 from blarm_jax.render import render_sequence
 
@@ -329,3 +329,16 @@ def test_carried_transforms_repeat_the_last_step():
   next_rot, next_trans = articulate.carried(rot[0], trans[0], rot[1], trans[1])
   np.testing.assert_allclose(next_rot, rot[2], atol=1e-12)
   np.testing.assert_allclose(next_trans, trans[2], atol=1e-12)
+
+
+def test_the_choice_keeps_the_turned_start_only_where_it_earns_its_turns():
+  """`stage.choose`: the lowest image terms, except that the articulation from the turns must beat the one from no
+  motion by more than the margin (costs and expected choices worked out by hand)."""
+  costs = {"static": 50.0, "model": 40.0, "rigid": 30.0, "fitted": 10.0, "fitted_from_static": 11.0}
+  assert stage.choose(costs, 0.0) == "fitted"
+  assert stage.choose(costs, 0.05) == "fitted"  # 11 > 1.05 * 10
+  assert stage.choose(costs, 0.1) == "fitted_from_static"  # 11 <= 1.1 * 10: a tie within the margin
+  assert stage.choose(costs, 0.2) == "fitted_from_static"
+  assert stage.choose({**costs, "rigid": 9.0}, 0.2) == "rigid"  # the margin is only between the two starts
+  assert stage.choose({**costs, "fitted_from_static": 8.0}, 0.0) == "fitted_from_static"
+  assert stage.choose({k: v for k, v in costs.items() if k != "fitted_from_static"}, 0.2) == "fitted"
