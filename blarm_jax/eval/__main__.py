@@ -94,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
                  "with masks)")
   r.add_argument("--fit-sequential", action="store_true", help="with --fit: the fits also articulate frame by "
                  "frame from no motion (a third candidate of the choice; off by default: docs/FITTING.md)")
+  r.add_argument("--fit-turns-margin", type=float, default=None, metavar="M",
+                 help="with --fit: the choice keeps the articulation from the turns over the one from no motion "
+                 "only where its image terms are lower by more than M of its own (default: the stage's, "
+                 "docs/FITTING.md)")
   r.add_argument("--name", default="benchmark", help="results file name (without extension)")
   r.add_argument("--results-dir", default=os.path.join("experiments", "results"))
   r.add_argument("--export", default=None, metavar="DIR", help="also write gt/, inputs/ (mesh + video) and one "
@@ -119,6 +123,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     raise UserError(f"--synthetic must be >= 0, got {args.synthetic}")
   if args.fit_sequential and not args.fit:
     raise UserError("--fit-sequential needs --fit")
+  if args.fit_turns_margin is not None and not args.fit:
+    raise UserError("--fit-turns-margin needs --fit")
+  if args.fit_turns_margin is not None and not args.fit_turns_margin >= 0:
+    raise UserError(f"--fit-turns-margin must be >= 0, got {args.fit_turns_margin}")
   if args.oracle_components is not None and args.oracle_components < 2:
     raise UserError(f"--oracle-components must be at least 2, got {args.oracle_components}")
   oracle_iters = args.oracle_iters if args.oracle_iters is not None else (
@@ -140,6 +148,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       oracle_components=args.oracle_components, oracle_iters=oracle_iters, oracle_init=args.oracle_init,
       protocol=protocol, view_seed=args.view_seed, views=views, name=args.name,
       results_dir=args.results_dir, export_dir=args.export, fit=args.fit, fit_sequential=args.fit_sequential,
+      fit_turns_margin=args.fit_turns_margin,
       command="python -m blarm_jax.eval " + shlex.join(argv))
   if args.no_model and args.checkpoint:
     raise UserError("--no-model and --checkpoint contradict each other")

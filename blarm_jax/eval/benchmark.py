@@ -365,6 +365,7 @@ class RunSettings:
   export_dir: str | None = None
   fit: bool = False  # also the fitting methods (`eval.fit_methods`), from the model's prediction
   fit_sequential: bool = False  # the fits also articulate frame by frame (`fit.stage.FitSettings.sequential`)
+  fit_turns_margin: float | None = None  # the choice's margin for the turned start (None: the stage's default)
   command: str = ""
 
 
@@ -483,7 +484,7 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
         renderers[FIT_VIDEO_SIZE] = Renderer(FIT_VIDEO_SIZE, FIT_VIDEO_SIZE)
       fitted = fit_methods.run(win.uid, norm_TxVx3, seq.faces, model.last_prediction, model.num_components - 1,
                                settings.view_seed, _model_views(settings, model), renderers[FIT_VIDEO_SIZE],
-                               fit_methods.fit_settings(settings.fit_sequential))
+                               fit_methods.fit_settings(settings.fit_sequential, settings.fit_turns_margin))
       for name, (verts, weights, spent) in fitted.items():
         outputs[name] = MethodOutput(verts, weights)
         seconds[name] += spent
@@ -509,6 +510,10 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
           "max_windows": settings.max_windows, "view_seed": settings.view_seed, "gt_seed": GT_SEED,
           "synthetic": settings.synthetic, "synthetic_seed": settings.synthetic_seed,
           "oracle": dataclasses.asdict(oracle_cfg),
+          **({"fit": {"sequential": settings.fit_sequential,
+                      "turns_margin": fit_methods.fit_settings(settings.fit_sequential,
+                                                               settings.fit_turns_margin).turns_margin}}
+             if settings.fit else {}),
           "models": {name: {"path": os.path.abspath(m.path), "representation": m.representation,
                             "num_components": m.num_components, "image_size": m.config.image_size,
                             "step": m.meta.get("step"),

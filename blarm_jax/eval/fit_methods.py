@@ -20,6 +20,7 @@ pixels, and the fit is given the render's object masks.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import zlib
 
@@ -61,10 +62,11 @@ def kmeans_weights(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, num_parts: int,
   return welded.gather(weights)
 
 
-def fit_settings(sequential: bool = False) -> FitSettings:
+def fit_settings(sequential: bool = False, turns_margin: float | None = None) -> FitSettings:
   """The fit's settings: the stage's defaults, with the articulation frame by frame among the candidates where
-  `sequential`."""
-  return FitSettings(sequential=articulate.SequentialSettings()) if sequential else FitSettings()
+  `sequential`, and the choice's margin for the turned start `turns_margin` where given."""
+  settings = FitSettings(sequential=articulate.SequentialSettings()) if sequential else FitSettings()
+  return settings if turns_margin is None else dataclasses.replace(settings, turns_margin=turns_margin)
 
 
 def run(uid: str, norm_TxVx3: np.ndarray, faces_Fx3: np.ndarray, model_pred, num_components: int, view_seed: int,

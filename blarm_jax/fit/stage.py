@@ -12,7 +12,8 @@ skinning weights in the mesh's coordinates). In the mesh's unit box, on the weld
    default), also with the weights the first of them ends with, grown a frame at a time from no motion
    (`fit.articulate.articulate_sequential`) and refined over all frames;
 5. the choice: among no motion, the model alone, the tracked rigid motion and the articulated fits, the one
-   whose image terms (tracks, silhouette, colour, shading) are lowest; the video is the only evidence used.
+   whose image terms (tracks, silhouette, colour, shading) are lowest, except that the articulation from the
+   turns must beat the one from no motion by 15% (`choose`); the video is the only evidence used.
 The result is one weight set for the whole video, shared by copies of a vertex, and root-relative transforms
 (root = the tracked pose) in the mesh's coordinates.
 """
@@ -37,6 +38,8 @@ from blarm_jax.render.face_ids import render_face_ids
 CHOICES = ("static", "model", "rigid", "fitted", "fitted_from_static", "fitted_sequential")
 
 
+# Measured on the recorded candidates of 55 windows (`experiments/choice_margin.py`, docs/FITTING.md): within 15%,
+# the start from no motion was the nearer on 23 of the 28 windows and cameras where the margin changes the choice.
 TURNS_MARGIN = 0.15
 
 

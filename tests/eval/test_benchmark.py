@@ -285,3 +285,7 @@ def test_run_errors_are_one_line(tmp_path, capsys):
   assert "--name must be a plain file name" in _cli_error(
       ["run", "--no-model", "--synthetic", "1", "--name", "../x"], capsys)
   assert "--fit-sequential needs --fit" in _cli_error(["run", "--synthetic", "1", "--fit-sequential"], capsys)
+  assert "--fit-turns-margin needs --fit" in _cli_error(["run", "--synthetic", "1", "--fit-turns-margin", "0"],
+                                                        capsys)
+  assert "--fit-turns-margin must be >= 0" in _cli_error(
+      ["run", "--synthetic", "1", "--fit", "--fit-turns-margin", "-1"], capsys)
