@@ -12,8 +12,9 @@ skinning weights in the mesh's coordinates). In the mesh's unit box, on the weld
    default), also with the weights the first of them ends with, grown a frame at a time from no motion
    (`fit.articulate.articulate_sequential`) and refined over all frames;
 5. the choice: among no motion, the model alone, the tracked rigid motion and the articulated fits, the one
-   whose image terms (tracks, silhouette, colour, shading) are lowest, except that the articulation from the
-   turns must beat the one from no motion by 15% (`choose`); the video is the only evidence used.
+   whose image terms (tracks, silhouette, colour, shading) are lowest (`choose`; `FitSettings.turns_margin` can
+   make the articulation from the turns beat the one from no motion by a margin: off); the video is the only
+   evidence used.
 The result is one weight set for the whole video, shared by copies of a vertex, and root-relative transforms
 (root = the tracked pose) in the mesh's coordinates.
 """
@@ -38,9 +39,10 @@ from blarm_jax.render.face_ids import render_face_ids
 CHOICES = ("static", "model", "rigid", "fitted", "fitted_from_static", "fitted_sequential")
 
 
-# Measured on the recorded candidates of 55 windows (`experiments/choice_margin.py`, docs/FITTING.md): within 15%,
-# the start from no motion was the nearer on 23 of the 28 windows and cameras where the margin changes the choice.
-TURNS_MARGIN = 0.15
+# Measured and not kept (docs/FITTING.md, "The choice"): a margin of 0.15 made the choice nearer on 23 of the 28
+# windows and cameras it changed in recorded candidates (`experiments/choice_margin.py`), but on the benchmark, in
+# one machine's two runs, it moved the real clips' CD-Motion from 8.55 to 9.11: where it is wrong it loses much.
+TURNS_MARGIN = 0.0
 
 
 def choose(costs: dict[str, float], turns_margin: float = TURNS_MARGIN) -> str:
@@ -63,7 +65,7 @@ class FitSettings:
   # moved the real clips from 8.21 to 8.25 and failed the 5% rule on one more window (docs/FITTING.md).
   sequential: articulate.SequentialSettings | None = None
   # The articulation from the turns is kept over the one from no motion only where its image terms are lower by
-  # more than this fraction of its own (`choose`): a turned start must earn its turns.
+  # more than this fraction of its own (`choose`; 0: the lowest image terms, whichever start).
   turns_margin: float = TURNS_MARGIN
   seed: int = 0
 
