@@ -1,20 +1,20 @@
 """What the stage's choice costs: every candidate's error beside the one the image terms keep, per window.
 
   python experiments/fit_choice.py [--synthetic 12] [--synthetic-seed 2000000] [--no-real] [--all-windows]
-      [--cameras known,estimated] [--sequential] [--out experiments/results/fit_choice]
+      [--cameras known,estimated] [--sequential] [--restarts N] [--out experiments/results/fit_choice]
 
 The windows, videos, model predictions and cameras are the benchmark's (`python -m blarm_jax.eval run --fit` on
 the four real assets and 12 synthetic test objects: the first window of each clip, 16 frames, the model's video
 at its size, the fit's at 256 px with the render's masks). For each window and each camera (the true one, and
 estimated from the video, as `model+fit` and `model+fit known camera` run), the fit keeps every candidate of its
 choice (`fit.stage.CHOICES`: no motion, the model alone, the tracked rigid motion, the articulation from the turns,
-from no motion, and with `--sequential` frame by frame); printed and saved: each one's mean vertex L2 in the unit
-box of frame 0 (the benchmark's `Vtx L2 box`), its image terms (what the choice minimizes; `terms`: each of them),
-the one kept and the one nearest the truth. `--synthetic-seed` and `--no-real` fit other synthetic test objects
-than the benchmark's, alone, and `--all-windows` up to 4 windows of each clip (its first, the benchmark's, and
-later ones): checks of a choice rule on windows it was not read from. The means over windows:
-the choice, each candidate always, and the best candidate per window (a choice that knew the truth: the bound of
-any choice among these candidates).
+from no motion, with `--sequential` frame by frame, with `--restarts N` N more from the turns with other
+seeds); printed and saved: each one's mean vertex L2 in the unit box of frame 0 (the benchmark's `Vtx L2 box`),
+its image terms (what the choice minimizes; `terms`: each of them), the one kept and the one nearest the truth.
+`--synthetic-seed` and `--no-real` fit other synthetic test objects than the benchmark's, alone, and
+`--all-windows` up to 4 windows of each clip (its first, the benchmark's, and later ones): checks of a choice rule
+on windows it was not read from. The means over windows: the choice, each candidate always, and the best
+candidate per window (a choice that knew the truth: the bound of any choice among these candidates).
 """
 
 from __future__ import annotations
@@ -44,6 +44,8 @@ def main(argv=None) -> int:
   p.add_argument("--only", default=None, help="comma-separated window uids")
   p.add_argument("--cameras", default="known,estimated", help="which of the two cameras to fit with")
   p.add_argument("--sequential", action="store_true", help="the articulation frame by frame among the candidates")
+  p.add_argument("--restarts", type=int, default=0,
+                 help="more articulations from the turns with other seeds among the candidates")
   args = p.parse_args(argv)
   cameras = [f"{c.strip()} camera" for c in args.cameras.split(",")]
   rows: dict[str, dict] = {}
@@ -54,9 +56,10 @@ def main(argv=None) -> int:
       if label not in cameras:
         continue
       pred = win.prediction
+      settings = fit_methods.fit_settings(args.sequential, restarts=args.restarts)
       fitted = stage.fit_animation(win.norm[0], win.faces, win.frames, win.masks, pred.rotations,
                                    pred.translations, pred.weights, camera=camera, views=win.views,
-                                   keep_candidates=True, settings=fit_methods.fit_settings(args.sequential))
+                                   keep_candidates=True, settings=settings)
       l2 = {name: float(np.linalg.norm(fitted.candidate_vertices(name) - win.norm, axis=-1).mean())
             for name in fitted.costs}
       cost = {name: fitted.costs[name]["total"] for name in fitted.costs}

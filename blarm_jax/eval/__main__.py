@@ -98,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
                  help="with --fit: the choice keeps the articulation from the turns over the one from no motion "
                  "only where its image terms are lower by more than M of its own (default: the stage's, "
                  "docs/FITTING.md)")
+  r.add_argument("--fit-restarts", type=int, default=0, metavar="N",
+                 help="with --fit: N more articulations from the turns, each with its own seed, among the choice's "
+                 "candidates (off by default: docs/FITTING.md)")
   r.add_argument("--name", default="benchmark", help="results file name (without extension)")
   r.add_argument("--results-dir", default=os.path.join("experiments", "results"))
   r.add_argument("--export", default=None, metavar="DIR", help="also write gt/, inputs/ (mesh + video) and one "
@@ -123,6 +126,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     raise UserError(f"--synthetic must be >= 0, got {args.synthetic}")
   if args.fit_sequential and not args.fit:
     raise UserError("--fit-sequential needs --fit")
+  if args.fit_restarts and not args.fit:
+    raise UserError("--fit-restarts needs --fit")
+  if args.fit_restarts < 0:
+    raise UserError(f"--fit-restarts must be >= 0, got {args.fit_restarts}")
   if args.fit_turns_margin is not None and not args.fit:
     raise UserError("--fit-turns-margin needs --fit")
   if args.fit_turns_margin is not None and not args.fit_turns_margin >= 0:
@@ -148,7 +155,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       oracle_components=args.oracle_components, oracle_iters=oracle_iters, oracle_init=args.oracle_init,
       protocol=protocol, view_seed=args.view_seed, views=views, name=args.name,
       results_dir=args.results_dir, export_dir=args.export, fit=args.fit, fit_sequential=args.fit_sequential,
-      fit_turns_margin=args.fit_turns_margin,
+      fit_turns_margin=args.fit_turns_margin, fit_restarts=args.fit_restarts,
       command="python -m blarm_jax.eval " + shlex.join(argv))
   if args.no_model and args.checkpoint:
     raise UserError("--no-model and --checkpoint contradict each other")

@@ -366,6 +366,7 @@ class RunSettings:
   fit: bool = False  # also the fitting methods (`eval.fit_methods`), from the model's prediction
   fit_sequential: bool = False  # the fits also articulate frame by frame (`fit.stage.FitSettings.sequential`)
   fit_turns_margin: float | None = None  # the choice's margin for the turned start (None: the stage's default)
+  fit_restarts: int = 0  # more articulations from the turns with other seeds (`fit.stage.FitSettings.restarts`)
   command: str = ""
 
 
@@ -484,7 +485,8 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
         renderers[FIT_VIDEO_SIZE] = Renderer(FIT_VIDEO_SIZE, FIT_VIDEO_SIZE)
       fitted = fit_methods.run(win.uid, norm_TxVx3, seq.faces, model.last_prediction, model.num_components - 1,
                                settings.view_seed, _model_views(settings, model), renderers[FIT_VIDEO_SIZE],
-                               fit_methods.fit_settings(settings.fit_sequential, settings.fit_turns_margin))
+                               fit_methods.fit_settings(settings.fit_sequential, settings.fit_turns_margin,
+                                                        settings.fit_restarts))
       for name, (verts, weights, spent) in fitted.items():
         outputs[name] = MethodOutput(verts, weights)
         seconds[name] += spent
@@ -512,7 +514,8 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
           "oracle": dataclasses.asdict(oracle_cfg),
           **({"fit": {"sequential": settings.fit_sequential,
                       "turns_margin": fit_methods.fit_settings(settings.fit_sequential,
-                                                               settings.fit_turns_margin).turns_margin}}
+                                                               settings.fit_turns_margin).turns_margin,
+                      "restarts": settings.fit_restarts}}
              if settings.fit else {}),
           "models": {name: {"path": os.path.abspath(m.path), "representation": m.representation,
                             "num_components": m.num_components, "image_size": m.config.image_size,

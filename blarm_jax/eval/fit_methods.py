@@ -62,10 +62,12 @@ def kmeans_weights(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, num_parts: int,
   return welded.gather(weights)
 
 
-def fit_settings(sequential: bool = False, turns_margin: float | None = None) -> FitSettings:
+def fit_settings(sequential: bool = False, turns_margin: float | None = None, restarts: int = 0) -> FitSettings:
   """The fit's settings: the stage's defaults, with the articulation frame by frame among the candidates where
-  `sequential`, and the choice's margin for the turned start `turns_margin` where given."""
+  `sequential`, the choice's margin for the turned start `turns_margin` where given, and `restarts` more
+  articulations from the turns with other seeds."""
   settings = FitSettings(sequential=articulate.SequentialSettings()) if sequential else FitSettings()
+  settings = dataclasses.replace(settings, restarts=restarts)
   return settings if turns_margin is None else dataclasses.replace(settings, turns_margin=turns_margin)
 
 

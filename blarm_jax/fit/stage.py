@@ -10,7 +10,8 @@ skinning weights in the mesh's coordinates). In the mesh's unit box, on the weld
    frames at once (`fit.articulate`), from two starts: all components on the tracked pose, each turned about its
    joint where the silhouette gains (`fit.pose_search`), and no motion; with `FitSettings.sequential` (off by
    default), also with the weights the first of them ends with, grown a frame at a time from no motion
-   (`fit.articulate.articulate_sequential`) and refined over all frames;
+   (`fit.articulate.articulate_sequential`) and refined over all frames; with `FitSettings.restarts` (off),
+   more from the turns, each with its own seed;
 5. the choice: among no motion, the model alone, the tracked rigid motion and the articulated fits, the one
    whose image terms (tracks, silhouette, colour, shading) are lowest (`choose`; `FitSettings.turns_margin` can
    make the articulation from the turns beat the one from no motion by a margin: off); the video is the only
@@ -67,6 +68,10 @@ class FitSettings:
   # The articulation from the turns is kept over the one from no motion only where its image terms are lower by
   # more than this fraction of its own (`choose`; 0: the lowest image terms, whichever start).
   turns_margin: float = TURNS_MARGIN
+  # More articulations from the turns, each with its own seed (the turns' and the articulation's samples:
+  # seed + 1, seed + 2, ...), among the choice's candidates ("fitted_restart1", ...), judged on the same image
+  # terms as the rest (0: none).
+  restarts: int = 0
   seed: int = 0
 
 
@@ -207,6 +212,18 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                                        prepared=prepared)
     if progress is not None:
       progress("articulation", len(fits), 2 if settings.sequential is None else 3)
+  for restart in range(1, settings.restarts + 1):
+    seed = settings.seed + restart
+    srot, strans = rigid_rot, rigid_trans
+    if settings.search is not None:
+      srot, strans, _ = pose_search.search_turns(rest, welded.faces, net_weights, cam_box, obs.masks,
+                                                 track.rotations, track.translations, settings.search, seed=seed,
+                                                 tracks=track, frames_TxHxWx3=obs.frames)
+    fits[f"fitted_restart{restart}"] = articulate.articulate(
+        rest.astype(np.float32), welded.faces, cam_box, obs, track, srot, strans, net_weights.astype(np.float32),
+        settings.articulation, seed=seed,
+        prepared=articulate.prepare(rest.astype(np.float32), welded.faces, cam_box, obs, track,
+                                    settings.articulation, seed=seed))
   lap("articulate")
   if settings.sequential is not None:
     fits["fitted_sequential"] = articulate.articulate_sequential(
@@ -240,9 +257,10 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
 
   rot_w, trans_w, weights_w = candidates[choice]
   # The root: the tracked pose where the choice moved from it, the model's own root, or none.
-  root_rot = track.rotations if choice in ("rigid", "fitted", "fitted_sequential") else (
+  on_track = choice in ("rigid", "fitted", "fitted_sequential") or choice.startswith("fitted_restart")
+  root_rot = track.rotations if on_track else (
       m_rot[:, 0] if choice == "model" else np.broadcast_to(np.eye(3), (num_t, 3, 3)))
-  root_trans = track.translations if choice in ("rigid", "fitted", "fitted_sequential") else (
+  root_trans = track.translations if on_track else (
       m_trans[:, 0] if choice == "model" else np.zeros((num_t, 3)))
   inv_rot = np.swapaxes(root_rot, -1, -2)
   rel_rot = np.einsum("tij,tkjl->tkil", inv_rot, rot_w)
