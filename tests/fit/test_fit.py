@@ -12,6 +12,7 @@ import pytest
 from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation
 
+from blarm_jax import geometry
 from blarm_jax.data import synthetic
 from blarm_jax.fit import articulate, camera as fit_camera, observe, rigid, stage, weld, xla
 from blarm_jax.render import camera as cam
@@ -342,3 +343,26 @@ def test_the_choice_keeps_the_turned_start_only_where_it_earns_its_turns():
   assert stage.choose({**costs, "rigid": 9.0}, 0.2) == "rigid"  # the margin is only between the two starts
   assert stage.choose({**costs, "fitted_from_static": 8.0}, 0.0) == "fitted_from_static"
   assert stage.choose({k: v for k, v in costs.items() if k != "fitted_from_static"}, 0.2) == "fitted"
+
+
+def test_a_restart_kept_by_the_choice_is_what_the_result_blends(turning, monkeypatch):
+  """With `FitSettings.restarts`, a restart is a candidate of its own (another seed: another result), and where
+  the choice keeps it, the returned transforms (root = the tracked pose) and weights blend to the returned
+  vertices by the closed-form skinning sum, as every export reads them."""
+  seq, rest, _, _, camera, frames, masks = turning
+  num_t, num_j = len(frames), 4
+  monkeypatch.setattr(stage, "choose", lambda costs, margin=0.0: "fitted_restart1")
+  weights = np.full((len(rest), num_j - 1), 1.0 / (num_j - 1), np.float32)
+  settings = stage.FitSettings(articulation=articulate.ArticulationSettings(steps=12), search=None, restarts=1)
+  result = stage.fit_animation(rest.astype(np.float32), seq.faces, frames, masks,
+                               np.broadcast_to(np.eye(3), (num_t, num_j, 3, 3)), np.zeros((num_t, num_j, 3)),
+                               weights, camera=camera, settings=settings, keep_candidates=True)
+  assert result.choice == "fitted_restart1"
+  assert np.abs(result.candidate_vertices("fitted_restart1") - result.candidate_vertices("fitted")).max() > 1e-5
+  _, (world_rot, world_trans) = geometry.world_from_relative(result.rotations.astype(np.float64),
+                                                             result.translations.astype(np.float64))
+  blended = geometry.blend_world(world_rot, world_trans, result.weights, rest)
+  np.testing.assert_allclose(result.vertices, blended, atol=1e-4)
+  np.testing.assert_allclose(result.vertices, result.candidate_vertices("fitted_restart1"), atol=1e-5)
+  # The root is the tracked pose (the object has turned 15 degrees by the last frame), not no motion.
+  assert _angle_deg(result.rotations[-1, 0], np.eye(3)) > 10.0
