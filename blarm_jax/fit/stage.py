@@ -36,13 +36,15 @@ from blarm_jax.fit.camera import MIN_IOU, FitCamera, estimate_camera, resized, s
 from blarm_jax.geometry import blend_world, unit_box_transform, unnormalize_transforms
 from blarm_jax.render.face_ids import render_face_ids
 
-# The choice's candidates (the last only with `FitSettings.sequential`).
+# The choice's candidates (the last only with `FitSettings.sequential`; with `FitSettings.restarts`, also
+# "fitted_restart1", ...).
 CHOICES = ("static", "model", "rigid", "fitted", "fitted_from_static", "fitted_sequential")
 
 
-# Measured and not kept (docs/FITTING.md, "The choice"): a margin of 0.15 made the choice nearer on 23 of the 28
-# windows and cameras it changed in recorded candidates (`experiments/choice_margin.py`), but on the benchmark, in
-# one machine's two runs, it moved the real clips' CD-Motion from 8.55 to 9.11: where it is wrong it loses much.
+# Measured and not kept (docs/FITTING.md, "The choice"): a margin of 0.15 made the choice nearer on 24 of the 33
+# windows and cameras it changed in recorded candidates (`experiments/choice_margin.py`), but their mean worse on 5
+# of 9 sets, and on the benchmark, in one machine's two runs, it moved the real clips' CD-Motion from 8.55 to 9.11:
+# where it is wrong it loses much.
 TURNS_MARGIN = 0.0
 
 
@@ -205,13 +207,14 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   prepared = articulate.prepare(rest.astype(np.float32), welded.faces, cam_box, obs, track, settings.articulation,
                                 seed=settings.seed)
   fits = {}
+  num_fits = 2 + settings.restarts + (settings.sequential is not None)
   for name, (srot, strans) in (("fitted", (turned_rot, turned_trans)),
                                ("fitted_from_static", (identity_rot, np.zeros((num_t, num_k, 3))))):
     fits[name] = articulate.articulate(rest.astype(np.float32), welded.faces, cam_box, obs, track, srot, strans,
                                        net_weights.astype(np.float32), settings.articulation, seed=settings.seed,
                                        prepared=prepared)
     if progress is not None:
-      progress("articulation", len(fits), 2 if settings.sequential is None else 3)
+      progress("articulation", len(fits), num_fits)
   for restart in range(1, settings.restarts + 1):
     seed = settings.seed + restart
     srot, strans = rigid_rot, rigid_trans
@@ -224,13 +227,15 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
         settings.articulation, seed=seed,
         prepared=articulate.prepare(rest.astype(np.float32), welded.faces, cam_box, obs, track,
                                     settings.articulation, seed=seed))
+    if progress is not None:
+      progress("articulation", len(fits), num_fits)
   lap("articulate")
   if settings.sequential is not None:
     fits["fitted_sequential"] = articulate.articulate_sequential(
         rest.astype(np.float32), welded.faces, cam_box, obs, track, fits["fitted"].weights, settings.articulation,
         settings.sequential, seed=settings.seed, prepared=prepared)
     if progress is not None:
-      progress("articulation", 3, 3)
+      progress("articulation", num_fits, num_fits)
   log(f"fit: articulated {num_k} components over {num_t} frames from two starts "
       f"({settings.articulation.steps} steps each)"
       + ("" if settings.sequential is None else ", and frame by frame with the first's weights"))
