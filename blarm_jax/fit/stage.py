@@ -197,42 +197,42 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   # Two starts of the articulation: every component on the tracked pose, turned about its joint where the
   # silhouette gains (`pose_search`), and no motion at all (the rigid stage can take an articulated object's part
   # motion for a global one, mostly in depth; the image terms then decide).
-  turned_rot, turned_trans = rigid_rot, rigid_trans
+  rest32, weights32 = rest.astype(np.float32), net_weights.astype(np.float32)
+
+  def turned(seed: int):
+    if settings.search is None:
+      return rigid_rot, rigid_trans
+    rot, trans, _ = pose_search.search_turns(rest, welded.faces, net_weights, cam_box, obs.masks, track.rotations,
+                                             track.translations, settings.search, seed=seed, tracks=track,
+                                             frames_TxHxWx3=obs.frames)
+    return rot, trans
+
+  def prepare(seed: int):
+    return articulate.prepare(rest32, welded.faces, cam_box, obs, track, settings.articulation, seed=seed)
+
+  def articulated(start: tuple, seed: int, prepared_seed: tuple) -> articulate.Articulation:
+    return articulate.articulate(rest32, welded.faces, cam_box, obs, track, *start, weights32,
+                                 settings.articulation, seed=seed, prepared=prepared_seed)
+
+  turned_start = turned(settings.seed)
   if settings.search is not None:
-    turned_rot, turned_trans, _ = pose_search.search_turns(rest, welded.faces, net_weights, cam_box, obs.masks,
-                                                           track.rotations, track.translations, settings.search,
-                                                           seed=settings.seed, tracks=track,
-                                                           frames_TxHxWx3=obs.frames)
     lap("search")
-  prepared = articulate.prepare(rest.astype(np.float32), welded.faces, cam_box, obs, track, settings.articulation,
-                                seed=settings.seed)
+  prepared = prepare(settings.seed)
   fits = {}
   num_fits = 2 + settings.restarts + (settings.sequential is not None)
-  for name, (srot, strans) in (("fitted", (turned_rot, turned_trans)),
-                               ("fitted_from_static", (identity_rot, np.zeros((num_t, num_k, 3))))):
-    fits[name] = articulate.articulate(rest.astype(np.float32), welded.faces, cam_box, obs, track, srot, strans,
-                                       net_weights.astype(np.float32), settings.articulation, seed=settings.seed,
-                                       prepared=prepared)
+  for name, start in (("fitted", turned_start), ("fitted_from_static", (identity_rot, np.zeros((num_t, num_k, 3))))):
+    fits[name] = articulated(start, settings.seed, prepared)
     if progress is not None:
       progress("articulation", len(fits), num_fits)
   for restart in range(1, settings.restarts + 1):
     seed = settings.seed + restart
-    srot, strans = rigid_rot, rigid_trans
-    if settings.search is not None:
-      srot, strans, _ = pose_search.search_turns(rest, welded.faces, net_weights, cam_box, obs.masks,
-                                                 track.rotations, track.translations, settings.search, seed=seed,
-                                                 tracks=track, frames_TxHxWx3=obs.frames)
-    fits[f"fitted_restart{restart}"] = articulate.articulate(
-        rest.astype(np.float32), welded.faces, cam_box, obs, track, srot, strans, net_weights.astype(np.float32),
-        settings.articulation, seed=seed,
-        prepared=articulate.prepare(rest.astype(np.float32), welded.faces, cam_box, obs, track,
-                                    settings.articulation, seed=seed))
+    fits[f"fitted_restart{restart}"] = articulated(turned(seed), seed, prepare(seed))
     if progress is not None:
       progress("articulation", len(fits), num_fits)
   lap("articulate")
   if settings.sequential is not None:
     fits["fitted_sequential"] = articulate.articulate_sequential(
-        rest.astype(np.float32), welded.faces, cam_box, obs, track, fits["fitted"].weights, settings.articulation,
+        rest32, welded.faces, cam_box, obs, track, fits["fitted"].weights, settings.articulation,
         settings.sequential, seed=settings.seed, prepared=prepared)
     if progress is not None:
       progress("articulation", num_fits, num_fits)

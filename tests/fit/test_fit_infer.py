@@ -74,7 +74,7 @@ def test_the_report_and_arrays_hold_the_camera_and_the_silhouettes(fitted):
   out, report = fitted["out"], fitted["report"]
   fit = report["fit"]
   assert fit["camera_source"] == "estimated" and fit["choice"] in ("static", "model", "rigid", "fitted",
-                                                                   "fitted_from_static", "fitted_sequential")
+                                                                   "fitted_from_static")
   assert len(fit["iou_model"]) == len(fit["iou_fitted"]) == NUM_FRAMES
   assert min(fit["iou_fitted"]) > 0.5  # the fit's result lies on the object it was fitted to
   with open(os.path.join(out, "report.json")) as f:
