@@ -14,7 +14,7 @@ with the true camera. On the welded mesh in its unit box, with the network's wei
 oracle (each component's rigid motion per frame fitted to the true vertices by least squares: the bound of the
 articulation with the network's weights), the turns about the joints (`fit.pose_search`, the stage's first start),
 and every component on the tracked pose (and, with `--starts`, the network's own root-relative components on the
-tracked pose). Printed and saved per window and start: the mean vertex L2 in the unit box before and after, the
+tracked pose, no motion, and the turns searched from no motion: the stage's second start and the one before it). Printed and saved per window and start: the mean vertex L2 in the unit box before and after, the
 image terms at the start, and the objective's terms after: the image terms (what the stage's choice reads) and the
 whole objective but its closeness to the start (which each start measures from itself). An articulation that stays
 near the oracle from the oracle, at a lower objective than it reaches from its own starts, has the right minimum
@@ -38,7 +38,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from fit_windows import by_group, fit_windows, replaced, write_results  # noqa: E402  (the benchmark's windows)
 
 IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading")  # what the stage's choice reads (shading: when on)
-START_NAMES = ("from the oracle", "from the turns", "from the tracked pose", "from the model on the track")
+START_NAMES = ("from the oracle", "from the turns", "from the tracked pose", "from the model on the track",
+               "from no motion", "from the turns on no motion")
 
 
 def main(argv=None) -> int:
@@ -51,8 +52,8 @@ def main(argv=None) -> int:
   p.add_argument("--search-set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--rigid-set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--starts", default="from the oracle,from the turns,from the tracked pose",
-                 help="comma-separated start names (the network's components on the tracked pose: "
-                      "'from the model on the track')")
+                 help="comma-separated start names (also: 'from the model on the track', 'from no motion', "
+                      "'from the turns on no motion')")
   args = p.parse_args(argv)
   starts = args.starts.split(",")
   unknown = sorted(set(starts) - set(START_NAMES))
@@ -79,6 +80,14 @@ def main(argv=None) -> int:
                                                            search_settings, tracks=track,
                                                            frames_TxHxWx3=obs.frames)
     oracle_rot, oracle_trans = refit_bone_transforms(rest, weights, truth)
+    identity_rot = np.broadcast_to(np.eye(3), (len(norm), num_k, 3, 3)).copy()
+    zero_trans = np.zeros((len(norm), num_k, 3))
+    if "from the turns on no motion" in starts:  # the turns about the joints from no motion instead of the track
+      still_rot, still_trans, _ = pose_search.search_turns(
+          rest, welded.faces, weights, camera, obs.masks, identity_rot[:, 0], zero_trans[:, 0], search_settings,
+          tracks=track, frames_TxHxWx3=obs.frames)
+    else:
+      still_rot, still_trans = identity_rot, zero_trans
     # The network's components (root-relative, component 0 its root) carried by the tracked pose instead.
     rel_rot = np.asarray(win.prediction.rotations, np.float64)[:, 1:]
     rel_trans = np.asarray(win.prediction.translations, np.float64)[:, 1:]
@@ -92,7 +101,9 @@ def main(argv=None) -> int:
     for name, (srot, strans) in (("from the oracle", (oracle_rot, oracle_trans)),
                                  ("from the turns", (turned_rot, turned_trans)),
                                  ("from the tracked pose", (rigid_rot, rigid_trans)),
-                                 ("from the model on the track", (model_rot, model_trans))):
+                                 ("from the model on the track", (model_rot, model_trans)),
+                                 ("from no motion", (identity_rot, zero_trans)),
+                                 ("from the turns on no motion", (still_rot, still_trans))):
       if name not in starts:
         continue
       fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, srot, strans,

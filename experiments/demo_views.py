@@ -1,7 +1,7 @@
 """The demo from other viewpoints: how the fit's error depends on how much of the motion the camera sees.
 
   python experiments/demo_views.py [--seeds 0-7 | --views "AZ,EL;AZ,EL"] [--known-camera] [--kmeans-weights]
-      [--search-set FIELD=VALUE ...] [--fit-sequential] [--candidates] [--image-terms [--sequential [--pin-depth]]]
+      [--search-set FIELD=VALUE ...] [--fit-set FIELD=VALUE ...] [--fit-sequential] [--candidates] [--image-terms [--sequential [--pin-depth]]]
       [--clip Walk] [--out experiments/results/demo_views]
 
 `make demo` renders the Fox's walk from the view its seed draws (seed 0: azimuth 12, elevation 8 degrees, nearly
@@ -21,7 +21,8 @@ The views are drawn as the demo draws them (`demo.demo_view`), or given (`--view
 fit the true camera (a camera file) instead of the one it estimates, which searches only the model's band of
 views; `--kmeans-weights` starts the fit from k-means parts of the same count (`eval.fit_methods.kmeans_weights`,
 as `static+fit` does; the model alone is unchanged); `--search-set` changes a field of the turns' settings
-(`fit.pose_search.SearchSettings`); `--fit-sequential` fits with the stage's frame-by-frame articulation among
+(`fit.pose_search.SearchSettings`), `--fit-set` one of the stage's (`fit.stage.FitSettings`, a number or a
+word, e.g. `--fit-set second_start=static`); `--fit-sequential` fits with the stage's frame-by-frame articulation among
 the choice's candidates (`fit.stage.FitSettings.sequential`, off by default); `--candidates` records every
 candidate of the stage's choice (`fit.stage.CHOICES`): its error (as the demo's, over the input vertices) and its
 image terms, the sum the choice minimizes. `--image-terms` adds, with the true camera and
@@ -184,6 +185,7 @@ def main(argv=None) -> int:
                  help="the fit starts from k-means parts (as static+fit does) instead of the network's weights")
   p.add_argument("--search-set", action="append", default=[], metavar="FIELD=VALUE",
                  help="a field of the turns' settings (fit.pose_search.SearchSettings), e.g. margin=0.004")
+  p.add_argument("--fit-set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--image-terms", action="store_true",
                  help="also the image terms of the truth, the fit, the oracles and articulations from them")
   p.add_argument("--sequential", action="store_true",
@@ -213,6 +215,8 @@ def main(argv=None) -> int:
     fields["search"] = replaced(pose_search.SearchSettings(), args.search_set)
   if args.fit_sequential:
     fields["sequential"] = articulate.SequentialSettings()
+  given = replaced(FitSettings(), args.fit_set)
+  fields.update({item.split("=", 1)[0]: getattr(given, item.split("=", 1)[0]) for item in args.fit_set})
   if fields:
     infer.FitSettings = functools.partial(FitSettings, **fields)
   fits = []  # with --candidates: the stage's result of each run, with its candidates

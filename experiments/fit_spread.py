@@ -1,7 +1,8 @@
 """How much the fit's result moves with its seed alone: the noise floor that a change to the fit must clear.
 
   python experiments/fit_spread.py [--seeds 0,1,2] [--camera known|estimated] [--synthetic 12] [--only UIDS]
-      [--out experiments/results/fit_spread]
+      [--out experiments/results/fit_spread] [--set FIELD=VALUE ...]
+  (`--set`: a field of `fit.stage.FitSettings` other than the seed, e.g. `--set second_start=turned_static`)
 
 The windows, videos, model predictions and cameras are the benchmark's (as in `experiments/fit_choice.py`). Each
 window is fitted once per seed (`fit.stage.FitSettings.seed`: the surface samples of the camera search, the
@@ -24,7 +25,7 @@ import numpy as np
 from blarm_jax.fit import stage
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from fit_windows import by_group, fit_windows, write_results  # noqa: E402
+from fit_windows import by_group, fit_windows, replaced, write_results  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -35,7 +36,9 @@ def main(argv=None) -> int:
   p.add_argument("--camera", choices=("known", "estimated"), default="known")
   p.add_argument("--only", default=None, help="comma-separated window uids")
   p.add_argument("--out", default="experiments/results/fit_spread")
+  p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
   args = p.parse_args(argv)
+  settings = replaced(stage.FitSettings(), args.set)
   seeds = [int(s) for s in args.seeds.split(",")]
   rows: dict[str, dict] = {}
   for win in fit_windows(args.gltf_dir, args.synthetic, args.only):
@@ -45,7 +48,7 @@ def main(argv=None) -> int:
       fitted = stage.fit_animation(win.norm[0], win.faces, win.frames, win.masks, pred.rotations,
                                    pred.translations, pred.weights,
                                    camera=win.camera if args.camera == "known" else None, views=win.views,
-                                   settings=dataclasses.replace(stage.FitSettings(), seed=seed))
+                                   settings=dataclasses.replace(settings, seed=seed))
       l2.append(float(np.linalg.norm(fitted.vertices - win.norm, axis=-1).mean()))
       kept.append(fitted.choice)
     rows[win.uid] = {"seeds": seeds, "vertex_l2": l2, "kept": kept, "mean": float(np.mean(l2)),

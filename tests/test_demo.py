@@ -109,8 +109,9 @@ def test_demo_with_the_bundled_model_scores_what_the_model_card_says(tmp_path):
   model, fitted, static = _model_card_demo_errors()
   # The card rounds to two decimals, as the demo prints them.
   assert round(summary["model_error_percent"], 2) == model
-  # The fitted figure depends on the CPU in its second decimal: the same code gives 3.81% on one 2-core machine and
-  # 3.97% on another (docs/FITTING.md, which the card cites); the model alone and the static mesh do not.
+  # The fitted figure depends on the CPU in its second decimal: the code before the fit's second start gave 3.81% on
+  # one 2-core machine and 3.97% on another (docs/FITTING.md, which the card cites); the model alone and the static
+  # mesh do not.
   assert abs(summary["fitted_error_percent"] - fitted) <= 0.2
   assert summary["fitted_error_percent"] < summary["static_error_percent"]
   assert round(summary["static_error_percent"], 2) == static

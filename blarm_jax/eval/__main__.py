@@ -23,6 +23,7 @@ import sys
 from blarm_jax import compile_cache
 from blarm_jax.errors import UserError, run_cli
 from blarm_jax.eval import benchmark, metrics
+from blarm_jax.fit.stage import SECOND_STARTS
 from blarm_jax.io import atomic
 from blarm_jax.model_io import DEFAULT_VIEWS
 from blarm_jax.render.camera import check_band
@@ -101,6 +102,10 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--fit-restarts", type=int, default=0, metavar="N",
                  help="with --fit: N more articulations from the turns, each with its own seed, among the choice's "
                  "candidates (off by default: docs/FITTING.md)")
+  r.add_argument("--fit-second-start", choices=SECOND_STARTS, default=None,
+                 help="with --fit: the articulation's second start, no motion ('static') or no motion with the "
+                 "parts turned where the silhouette gains ('turned_static'; default: the stage's, "
+                 "docs/FITTING.md)")
   r.add_argument("--name", default="benchmark", help="results file name (without extension)")
   r.add_argument("--results-dir", default=os.path.join("experiments", "results"))
   r.add_argument("--export", default=None, metavar="DIR", help="also write gt/, inputs/ (mesh + video) and one "
@@ -130,6 +135,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     raise UserError("--fit-restarts needs --fit")
   if args.fit_restarts < 0:
     raise UserError(f"--fit-restarts must be >= 0, got {args.fit_restarts}")
+  if args.fit_second_start is not None and not args.fit:
+    raise UserError("--fit-second-start needs --fit")
   if args.fit_turns_margin is not None and not args.fit:
     raise UserError("--fit-turns-margin needs --fit")
   if args.fit_turns_margin is not None and not args.fit_turns_margin >= 0:
@@ -156,6 +163,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       protocol=protocol, view_seed=args.view_seed, views=views, name=args.name,
       results_dir=args.results_dir, export_dir=args.export, fit=args.fit, fit_sequential=args.fit_sequential,
       fit_turns_margin=args.fit_turns_margin, fit_restarts=args.fit_restarts,
+      fit_second_start=args.fit_second_start,
       command="python -m blarm_jax.eval " + shlex.join(argv))
   if args.no_model and args.checkpoint:
     raise UserError("--no-model and --checkpoint contradict each other")

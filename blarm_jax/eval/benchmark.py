@@ -367,6 +367,7 @@ class RunSettings:
   fit_sequential: bool = False  # the fits also articulate frame by frame (`fit.stage.FitSettings.sequential`)
   fit_turns_margin: float | None = None  # the choice's margin for the turned start (None: the stage's default)
   fit_restarts: int = 0  # more articulations from the turns with other seeds (`fit.stage.FitSettings.restarts`)
+  fit_second_start: str | None = None  # the articulation's second start (None: the stage's default)
   command: str = ""
 
 
@@ -486,7 +487,7 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
       fitted = fit_methods.run(win.uid, norm_TxVx3, seq.faces, model.last_prediction, model.num_components - 1,
                                settings.view_seed, _model_views(settings, model), renderers[FIT_VIDEO_SIZE],
                                fit_methods.fit_settings(settings.fit_sequential, settings.fit_turns_margin,
-                                                        settings.fit_restarts))
+                                                        settings.fit_restarts, settings.fit_second_start))
       for name, (verts, weights, spent) in fitted.items():
         outputs[name] = MethodOutput(verts, weights)
         seconds[name] += spent
@@ -515,7 +516,9 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
           **({"fit": {"sequential": settings.fit_sequential,
                       "turns_margin": fit_methods.fit_settings(settings.fit_sequential,
                                                                settings.fit_turns_margin).turns_margin,
-                      "restarts": settings.fit_restarts}}
+                      "restarts": settings.fit_restarts,
+                      "second_start": fit_methods.fit_settings(
+                          second_start=settings.fit_second_start).second_start}}
              if settings.fit else {}),
           "models": {name: {"path": os.path.abspath(m.path), "representation": m.representation,
                             "num_components": m.num_components, "image_size": m.config.image_size,

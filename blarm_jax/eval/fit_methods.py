@@ -62,12 +62,16 @@ def kmeans_weights(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, num_parts: int,
   return welded.gather(weights)
 
 
-def fit_settings(sequential: bool = False, turns_margin: float | None = None, restarts: int = 0) -> FitSettings:
+def fit_settings(sequential: bool = False, turns_margin: float | None = None, restarts: int = 0,
+                 second_start: str | None = None) -> FitSettings:
   """The fit's settings: the stage's defaults, with the articulation frame by frame among the candidates where
-  `sequential`, the choice's margin for the turned start `turns_margin` where given, and `restarts` more
-  articulations from the turns with other seeds."""
+  `sequential`, the choice's margin for the turned start `turns_margin` where given, `restarts` more
+  articulations from the turns with other seeds, and the articulation's second start `second_start` where given
+  (`FitSettings.second_start`)."""
   settings = FitSettings(sequential=articulate.SequentialSettings()) if sequential else FitSettings()
   settings = dataclasses.replace(settings, restarts=restarts)
+  if second_start is not None:
+    settings = dataclasses.replace(settings, second_start=second_start)
   return settings if turns_margin is None else dataclasses.replace(settings, turns_margin=turns_margin)
 
 

@@ -8,8 +8,9 @@ skinning weights in the mesh's coordinates). In the mesh's unit box, on the weld
 3. global tracking: the whole object's rigid pose per frame, frame by frame from frame 0 (`fit.rigid`);
 4. articulation: every component and the skinning weights (from the network's) refined against the video, all
    frames at once (`fit.articulate`), from two starts: all components on the tracked pose, each turned about its
-   joint where the silhouette gains (`fit.pose_search`), and no motion; with `FitSettings.sequential` (off by
-   default), also with the weights the first of them ends with, grown a frame at a time from no motion
+   joint where the silhouette gains (`fit.pose_search`), and no motion, each component turned the same way
+   (`FitSettings.second_start`; or no motion alone); with `FitSettings.sequential` (off by default), also with
+   the weights the first of them ends with, grown a frame at a time from no motion
    (`fit.articulate.articulate_sequential`) and refined over all frames; with `FitSettings.restarts` (off),
    more from the turns, each with its own seed;
 5. the choice: among no motion, the model alone, the tracked rigid motion and the articulated fits, the one
@@ -47,6 +48,8 @@ CHOICES = ("static", "model", "rigid", "fitted", "fitted_from_static", "fitted_s
 # where it is wrong it loses much.
 TURNS_MARGIN = 0.0
 
+SECOND_STARTS = ("static", "turned_static")  # `FitSettings.second_start`
+
 
 def choose(costs: dict[str, float], turns_margin: float = TURNS_MARGIN) -> str:
   """The candidate with the lowest image terms (`costs`: name -> their sum), except that where it is the
@@ -74,7 +77,18 @@ class FitSettings:
   # seed + 1, seed + 2, ...), among the choice's candidates ("fitted_restart1", ...), judged on the same image
   # terms as the rest (0: none).
   restarts: int = 0
+  # The second start: no motion at all ("static"), or no motion with each component turned about its joint where
+  # the silhouette gains ("turned_static": the turns of the first start, searched from no motion instead of from
+  # the tracked pose; a still object stays still). Measured (docs/FITTING.md, "The second start"): on the
+  # benchmark, in one machine's two runs, the synthetic objects 8.85 to 8.60 and the real clips 8.55 to 8.47; with
+  # the true camera and seeds 1 and 2, the synthetic objects nearer with both and the real clips with one; 0.4-0.6 s
+  # more a window.
+  second_start: str = "turned_static"
   seed: int = 0
+
+  def __post_init__(self):
+    if self.second_start not in SECOND_STARTS:
+      raise ValueError(f"unknown second start {self.second_start!r}: one of {', '.join(SECOND_STARTS)}")
 
 
 @dataclasses.dataclass
@@ -195,16 +209,16 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   rigid_rot = np.repeat(track.rotations[:, None], num_k, axis=1)
   rigid_trans = np.repeat(track.translations[:, None], num_k, axis=1)
   # Two starts of the articulation: every component on the tracked pose, turned about its joint where the
-  # silhouette gains (`pose_search`), and no motion at all (the rigid stage can take an articulated object's part
-  # motion for a global one, mostly in depth; the image terms then decide).
+  # silhouette gains (`pose_search`), and no motion, turned the same way or not at all (`second_start`: the rigid
+  # stage can take an articulated object's part motion for a global one, mostly in depth; the image terms then
+  # decide).
   rest32, weights32 = rest.astype(np.float32), net_weights.astype(np.float32)
 
-  def turned(seed: int):
+  def turned(seed: int, root=(track.rotations, track.translations)):
     if settings.search is None:
-      return rigid_rot, rigid_trans
-    rot, trans, _ = pose_search.search_turns(rest, welded.faces, net_weights, cam_box, obs.masks, track.rotations,
-                                             track.translations, settings.search, seed=seed, tracks=track,
-                                             frames_TxHxWx3=obs.frames)
+      return np.repeat(root[0][:, None], num_k, axis=1), np.repeat(root[1][:, None], num_k, axis=1)
+    rot, trans, _ = pose_search.search_turns(rest, welded.faces, net_weights, cam_box, obs.masks, *root,
+                                             settings.search, seed=seed, tracks=track, frames_TxHxWx3=obs.frames)
     return rot, trans
 
   def prepare(seed: int):
@@ -215,12 +229,15 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                                  settings.articulation, seed=seed, prepared=prepared_seed)
 
   turned_start = turned(settings.seed)
+  static_start = (identity_rot, np.zeros((num_t, num_k, 3)))
+  if settings.second_start == "turned_static":
+    static_start = turned(settings.seed, (identity_rot[:, 0], np.zeros((num_t, 3))))
   if settings.search is not None:
     lap("search")
   prepared = prepare(settings.seed)
   fits = {}
   num_fits = 2 + settings.restarts + (settings.sequential is not None)
-  for name, start in (("fitted", turned_start), ("fitted_from_static", (identity_rot, np.zeros((num_t, num_k, 3))))):
+  for name, start in (("fitted", turned_start), ("fitted_from_static", static_start)):
     fits[name] = articulated(start, settings.seed, prepared)
     if progress is not None:
       progress("articulation", len(fits), num_fits)

@@ -8,11 +8,16 @@ the plain background, DIS flow), camera (search + refinement), rigid tracking, t
 (`search`), articulation (two starts), the articulation frame by frame (`sequential`), the choice and the
 outputs. The load average is recorded: the cores are shared, so wall time depends on other load.
 
-  .venv/bin/python experiments/bench/fit_speed.py    # writes experiments/results/fit_speed.json
+  .venv/bin/python experiments/bench/fit_speed.py [--also FIELD=VALUE ...] [--out fit_speed.json]
+
+writes experiments/results/fit_speed.json. `--also`: each window is then fitted once more, warm, with that field
+of `fit.stage.FitSettings` changed (e.g. `--also second_start=static`), in the same process: a comparison on the
+same cores at the same time.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import sys
@@ -23,7 +28,7 @@ import numpy as np
 from blarm_jax import demo
 from blarm_jax.data import synthetic
 from blarm_jax.data.sequence import load_sequence
-from blarm_jax.fit.stage import fit_animation
+from blarm_jax.fit.stage import FitSettings, fit_animation
 from blarm_jax.io import atomic, video as video_io
 from blarm_jax.render import camera as cam
 from blarm_jax.render.renderer import Renderer
@@ -51,7 +56,15 @@ def save_results(results: dict, file_name: str) -> None:
   print(f"wrote {path}")
 
 
-def main() -> int:
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser()
+  p.add_argument("--also", action="append", default=[], metavar="FIELD=VALUE")
+  p.add_argument("--out", default="fit_speed.json")
+  args = p.parse_args(argv)
+  sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  from fit_windows import replaced  # noqa: E402  (experiments/)
+  variants = {"cold": FitSettings(), "warm": FitSettings(),
+              **{f"warm, {item}": replaced(FitSettings(), [item]) for item in args.also}}
   runner = Runner.from_checkpoint(None)
   renderer = Renderer(SIZE, SIZE)
   windows = {"fox_walk": load_sequence(demo.EXAMPLE, clip=demo.CLIP, fps=runner.fps).window(0, FRAMES),
@@ -60,17 +73,17 @@ def main() -> int:
              "runs": {}}
   for name, seq in windows.items():
     seq, frames, anim = rendered_window(seq, runner, renderer)
-    for run in ("cold", "warm"):
+    for run, settings in variants.items():
       load = os.getloadavg()[0]
       t0, c0 = time.perf_counter(), time.process_time()
       result = fit_animation(seq.vertices[0], seq.faces, frames, None, anim.rotations, anim.translations,
-                             anim.weights, views=runner.views)
+                             anim.weights, views=runner.views, settings=settings)
       entry = {"seconds": round(time.perf_counter() - t0, 2), "cpu_seconds": round(time.process_time() - c0, 2),
                "stages": {k: round(v, 2) for k, v in result.seconds.items()}, "load_average": round(load, 2),
                "choice": result.choice}
       results["runs"][f"{name}/{run}"] = entry
       print(f"{name} {run}: {entry}", flush=True)
-  save_results(results, "fit_speed.json")
+  save_results(results, args.out)
   return 0
 
 

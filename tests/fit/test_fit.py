@@ -366,3 +366,4 @@ def test_a_restart_kept_by_the_choice_is_what_the_result_blends(turning, monkeyp
   np.testing.assert_allclose(result.vertices, result.candidate_vertices("fitted_restart1"), atol=1e-5)
   # The root is the tracked pose (the object has turned 15 degrees by the last frame), not no motion.
   assert _angle_deg(result.rotations[-1, 0], np.eye(3)) > 10.0
+

@@ -6,9 +6,11 @@ from types import SimpleNamespace
 
 import numpy as np
 import jax.numpy as jnp
+import pytest
 from scipy.spatial.transform import Rotation
 
-from blarm_jax.fit import camera as fit_camera, pose_search, stage
+from blarm_jax import geometry
+from blarm_jax.fit import articulate, camera as fit_camera, pose_search, stage
 from blarm_jax.ops import projection as proj
 from blarm_jax.render import render_sequence
 
@@ -168,3 +170,58 @@ def test_the_shading_tells_a_turn_towards_the_camera_from_one_away():
       ok = abs(found[1] - angle) < 6.0 and abs(found[0]) < 6.0 and abs(found[2]) < 6.0
       wrong[weight] += int(not ok)
   assert wrong[1.0] == 0 and wrong[0.0] >= 1, wrong
+
+
+def test_the_second_start_is_the_turns_from_no_motion(monkeypatch):
+  """With `FitSettings.second_start = "turned_static"` (the default), the stage searches the turns twice: from the
+  tracked pose (the first start) and from no motion (identity roots: part 2 of the strip, turned by 20 then 40
+  degrees in the image, is found turned), and each articulation starts where its search ends; where the choice
+  keeps the second, the result's root is no motion and its transforms blend to its vertices."""
+  verts, faces, weights = _strip()
+  view = np.eye(4)
+  view[2, 3] = -6.0
+  camera = fit_camera.FitCamera(view, 40.0, SIZE, SIZE)
+  on_2 = weights[:, 2] > 0.5
+  posed = []
+  for angle in np.radians([0.0, 20.0, 40.0]):
+    moved = verts.copy()
+    moved[on_2] = (verts[on_2] - [1.0, 0.0, 0.0]) @ Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix().T + [1.0, 0, 0]
+    posed.append(moved)
+  frames, coverage = render_sequence(np.stack(posed).astype(np.float32), faces, camera.render_camera(), width=SIZE,
+                                     height=SIZE)
+  searched, started = [], []
+  real_search, real_articulate = pose_search.search_turns, articulate.articulate
+
+  def search(*args, **kwargs):
+    out = real_search(*args, **kwargs)
+    searched.append((np.array(args[5]), np.array(args[6]), out))
+    return out
+
+  def articulated(rest, faces_, camera_, obs, track, start_rot, start_trans, *args, **kwargs):
+    started.append((np.array(start_rot), np.array(start_trans)))
+    return real_articulate(rest, faces_, camera_, obs, track, start_rot, start_trans, *args, **kwargs)
+  monkeypatch.setattr(pose_search, "search_turns", search)
+  monkeypatch.setattr(articulate, "articulate", articulated)
+  monkeypatch.setattr(stage, "choose", lambda costs, margin=0.0: "fitted_from_static")
+  assert stage.FitSettings().second_start == "turned_static"
+  settings = stage.FitSettings(articulation=articulate.ArticulationSettings(steps=12))
+  num_t = len(posed)
+  result = stage.fit_animation(verts.astype(np.float32), faces, np.asarray(frames), np.asarray(coverage) > 0.5,
+                               np.broadcast_to(np.eye(3), (num_t, 4, 3, 3)), np.zeros((num_t, 4, 3)),
+                               weights.astype(np.float32), camera=camera, settings=settings, keep_candidates=True)
+  assert len(searched) == 2 and len(started) == 2
+  np.testing.assert_array_equal(searched[1][0], np.broadcast_to(np.eye(3), (num_t, 3, 3)))
+  np.testing.assert_array_equal(searched[1][1], 0.0)
+  assert np.degrees(Rotation.from_matrix(searched[1][2][0][-1, 2]).magnitude()) > 20.0
+  for (_, _, (rot, trans, _)), (start_rot, start_trans) in zip(searched, started):
+    np.testing.assert_array_equal(start_rot, rot)
+    np.testing.assert_array_equal(start_trans, trans)
+  assert result.choice == "fitted_from_static"
+  np.testing.assert_allclose(result.rotations[:, 0], np.broadcast_to(np.eye(3), (num_t, 3, 3)), atol=1e-6)
+  np.testing.assert_allclose(result.translations[:, 0], 0.0, atol=1e-6)
+  _, (world_rot, world_trans) = geometry.world_from_relative(result.rotations.astype(np.float64),
+                                                             result.translations.astype(np.float64))
+  np.testing.assert_allclose(result.vertices, geometry.blend_world(world_rot, world_trans, result.weights, verts),
+                             atol=1e-4)
+  with pytest.raises(ValueError, match="second start"):
+    stage.FitSettings(second_start="turned")
