@@ -7,18 +7,18 @@
   a tuple as comma-separated numbers; `--rigid-set`: one of `rigid.RigidSettings`; `--starts`: some of the starts
   below, by name)
 
-Windows, videos and cameras are the benchmark's (`python -m blarm_jax.eval run --fit`: the four real assets and
-the synthetic test objects, the first window of each clip, the fit's video at 256 px with the render's masks),
-with the true camera. On the welded mesh in its unit box, with the network's weights: the global tracking
-(`fit.rigid`), then the articulation (`fit.articulate`, default settings) from three starts: the articulation
-oracle (each component's rigid motion per frame fitted to the true vertices by least squares: the bound of the
-articulation with the network's weights), the turns about the joints (`fit.pose_search`, the stage's first start),
-and every component on the tracked pose (and, with `--starts`, the network's own root-relative components on the
-tracked pose, no motion, and the turns searched from no motion: the stage's second start and the one before it). Printed and saved per window and start: the mean vertex L2 in the unit box before and after, the
-image terms at the start, and the objective's terms after: the image terms (what the stage's choice reads) and the
-whole objective but its closeness to the start (which each start measures from itself). An articulation that stays
-near the oracle from the oracle, at a lower objective than it reaches from its own starts, has the right minimum
-and the wrong starts.
+Windows, videos and cameras are the benchmark's (`python -m blarm_jax.eval run --fit`: the four real assets and the
+synthetic test objects, the first window of each clip, the fit's video at 256 px with the render's masks), with the
+true camera. On the welded mesh in its unit box, with the network's weights: the global tracking (`fit.rigid`), then
+the articulation (`fit.articulate`, default settings) from three starts: the articulation oracle (each component's
+rigid motion per frame fitted to the true vertices by least squares: the bound of the articulation with the network's
+weights), the turns about the joints (`fit.pose_search`, the stage's first start), and every component on the tracked
+pose (and, with `--starts`, the network's own root-relative components on the tracked pose, no motion, and the turns
+searched from no motion: the stage's second start and the one before it). Printed and saved per window and start: the
+mean vertex L2 in the unit box before and after, the image terms at the start, and the objective's terms after: the
+image terms (what the stage's choice reads) and the whole objective but its closeness to the start (which each start
+measures from itself). An articulation that stays near the oracle from the oracle, at a lower objective than it
+reaches from its own starts, has the right minimum and the wrong starts.
 """
 
 from __future__ import annotations
@@ -37,7 +37,8 @@ from blarm_jax.geometry import blend_world, refit_bone_transforms
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from fit_windows import by_group, fit_windows, replaced, write_results  # noqa: E402  (the benchmark's windows)
 
-IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading")  # what the stage's choice reads (shading: when on)
+# What the stage's choice reads (shading and image edges: when on).
+IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading", "image_edge")
 START_NAMES = ("from the oracle", "from the turns", "from the tracked pose", "from the model on the track",
                "from no motion", "from the turns on no motion")
 

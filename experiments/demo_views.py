@@ -1,7 +1,8 @@
 """The demo from other viewpoints: how the fit's error depends on how much of the motion the camera sees.
 
   python experiments/demo_views.py [--seeds 0-7 | --views "AZ,EL;AZ,EL"] [--known-camera] [--kmeans-weights]
-      [--search-set FIELD=VALUE ...] [--fit-set FIELD=VALUE ...] [--fit-sequential] [--candidates] [--image-terms [--sequential [--pin-depth]]]
+      [--search-set FIELD=VALUE ...] [--fit-set FIELD=VALUE ...] [--fit-sequential] [--candidates]
+      [--image-terms [--sequential [--pin-depth]]]
       [--clip Walk] [--out experiments/results/demo_views]
 
 `make demo` renders the Fox's walk from the view its seed draws (seed 0: azimuth 12, elevation 8 degrees, nearly
@@ -17,15 +18,15 @@ as unlabelled point sets). Where the chamfer is small and the error large, the f
 put vertices in each other's places: `swapped_legs` lists the frames where a pair of the Fox's legs is drawn the
 wrong way round, for the fit and for the static mesh, beside the legs' mean error in pixels.
 
-The views are drawn as the demo draws them (`demo.demo_view`), or given (`--views`). `--known-camera` gives the
-fit the true camera (a camera file) instead of the one it estimates, which searches only the model's band of
-views; `--kmeans-weights` starts the fit from k-means parts of the same count (`eval.fit_methods.kmeans_weights`,
-as `static+fit` does; the model alone is unchanged); `--search-set` changes a field of the turns' settings
-(`fit.pose_search.SearchSettings`), `--fit-set` one of the stage's (`fit.stage.FitSettings`, a number or a
-word, e.g. `--fit-set second_start=static`); `--fit-sequential` fits with the stage's frame-by-frame articulation among
-the choice's candidates (`fit.stage.FitSettings.sequential`, off by default); `--candidates` records every
-candidate of the stage's choice (`fit.stage.CHOICES`): its error (as the demo's, over the input vertices) and its
-image terms, the sum the choice minimizes. `--image-terms` adds, with the true camera and
+The views are drawn as the demo draws them (`demo.demo_view`), or given (`--views`). `--known-camera` gives the fit
+the true camera (a camera file) instead of the one it estimates, which searches only the model's band of views;
+`--kmeans-weights` starts the fit from k-means parts of the same count (`eval.fit_methods.kmeans_weights`, as
+`static+fit` does; the model alone is unchanged); `--search-set` changes a field of the turns' settings
+(`fit.pose_search.SearchSettings`), `--fit-set` one of the stage's (`fit.stage.FitSettings`, a number or a word, e.g.
+`--fit-set second_start=static`); `--fit-sequential` fits with the stage's frame-by-frame articulation among the
+choice's candidates (`fit.stage.FitSettings.sequential`, off by default); `--candidates` records every candidate of
+the stage's choice (`fit.stage.CHOICES`): its error (as the demo's, over the input vertices) and its image terms, the
+sum the choice minimizes. `--image-terms` adds, with the true camera and
 on the welded mesh (errors over its vertices), the sum of the fit's image terms (`fit.articulate.data_terms`:
 tracks, inside, coverage, colour, shading) of the truth, the fitted animation, the static mesh, the articulation
 oracle (each component's motion fitted to the true vertices by least squares, `geometry.refit_bone_transforms`)

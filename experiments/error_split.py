@@ -60,7 +60,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from fit_windows import (by_group, fit_windows, replaced, sequential_articulation, split,  # noqa: E402
                          write_results)
 
-IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading")  # what the stage's choice reads
+IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading", "image_edge")  # what the choice reads, when on
 TEMPERATURES = {"network": 1.0, "network x0.5": 0.5, "network x2": 2.0, "network x50": 50.0}
 
 

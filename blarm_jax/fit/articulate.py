@@ -22,6 +22,12 @@ All frames are optimized together with Adam, the objective the sum of:
   exact; normals of their faces, turned towards the camera). Silhouettes and tracks cannot tell a part turned
   towards the camera from its mirror turned away; the shading can. Which points frame t sees is decided from a
   face-id render of the current animation whenever the contour candidates are chosen;
+- image edges (`image_edge_weight`; 0, the default: measured and not kept): the visible points of the mesh's occluding
+  contours, the outline's and those inside it where a part passes in front of another, must lie on edges of the
+  frame (Canny), a robust cost of the distance to the nearest one (the silhouette terms see the outline only; a
+  limb drawn across the body leaves the silhouette as it is). Each candidate contour edge's midpoint is visible
+  where the face-id render of the current animation shows nothing nearer the camera at its pixel, decided when
+  the candidates are chosen;
 - in vertex space: closeness to the starting animation and temporal smoothness (second differences), and the
   logits' closeness to the network's. Regularizing vertices, not parameters: two components (or root and
   component) can trade a motion without moving any vertex.
@@ -50,7 +56,7 @@ import optax
 
 from blarm_jax.fit.camera import FitCamera
 from blarm_jax.fit.observe import Observations, outline_points
-from blarm_jax.fit import rigid, xla
+from blarm_jax.fit import observe, rigid, xla
 from blarm_jax.fit.rigid import RigidTrack
 from blarm_jax.geometry import blend_world
 from blarm_jax.io import mesh as mesh_io
@@ -97,6 +103,13 @@ class ArticulationSettings:
   # benchmark both ways and failed the 5% rule on two more windows (docs/FITTING.md).
   regularizer_schedule: tuple = ()
   scheduled_terms: tuple = ("smooth_weight", "edge_weight")
+  # Per frame and visible contour edge of the Geman-McClure cost of its midpoint's distance to the nearest edge of
+  # the frame (module docstring), in pixels^2 per 256 of image height; 0: off. Measured and not kept
+  # (docs/FITTING.md, "Image edges in the articulation"): at 200 every real clip of the benchmark ended farther
+  # from the truth; at 20 it moved them by under 0.001 and the synthetic objects by less than the seed does.
+  image_edge_weight: float = 0.0
+  image_edge_scale_px: float = 2.0  # the Geman-McClure scale, per 256 px of image height
+  image_edge_depth_tol: float = 0.03  # unit-box units nearer the camera than a midpoint that hide it
 
 
 @dataclasses.dataclass
@@ -153,6 +166,8 @@ def data_terms(verts_TxVx3, data: dict, hyper: dict) -> dict:
   coverage = jnp.sum(data["outline_w"] * frame_mask[:, None]
                      * jnp.square(jax.nn.relu(nearest - hyper["coverage_tol"]))) * hyper["coverage_weight"]
   terms = {"track": track, "colour": colour, "inside": inside, "coverage": coverage}
+  if "contour_visible" in data:
+    terms["image_edge"] = image_edge_cost(verts_TxVx3, data, hyper, frame_mask)
   if "shade_face" in data:
     terms["shading"] = shading_cost(verts_TxVx3, data, hyper, frame_mask)
   return terms
@@ -192,9 +207,9 @@ def is_contour(cos_x2, border):
   return border | (cos_x2[..., 0] * cos_x2[..., 1] <= 0)
 
 
-def contour_distance(verts_TxVx3, data):
-  """(T, B): from each observed outline point to the nearest projected contour edge among the frame's candidates
-  (module docstring, coverage); which candidates are contours is read off the current vertices, without gradient."""
+def contour_segments(verts_TxVx3, data):
+  """The frame's candidate edges (module docstring, coverage) projected: their ends' pixels (T, P, 2) twice, and
+  whether each is an occluding contour of the current vertices (T, P) bool, read off them without gradient."""
   cos_TxF = jax.lax.stop_gradient(facing(verts_TxVx3, data["faces"], data["eye"]))
   cand_TxP = data["contour_edges"]
   faces_TxPx2 = data["edge_faces"][cand_TxP]
@@ -205,7 +220,24 @@ def contour_distance(verts_TxVx3, data):
   pix = jax.vmap(lambda p: fitting.pixels_of(data["view"], data["intrinsics"], p))
   start = pix(jnp.take_along_axis(verts_TxVx3, ends_TxPx2[..., 0:1], axis=1))
   end = pix(jnp.take_along_axis(verts_TxVx3, ends_TxPx2[..., 1:2], axis=1))
+  return start, end, contour
+
+
+def contour_distance(verts_TxVx3, data):
+  """(T, B): from each observed outline point to the nearest projected contour edge among the frame's candidates
+  (module docstring, coverage); which candidates are contours is read off the current vertices, without gradient."""
+  start, end, contour = contour_segments(verts_TxVx3, data)
   return jax.vmap(fitting.nearest_segment_distance)(data["outline"], start, end, contour)
+
+
+def image_edge_cost(verts_TxVx3, data: dict, hyper: dict, frame_mask):
+  """The image-edge term (module docstring): over the frames (`frame_mask`: each one's weight) and the candidate
+  edges that are contours now and were seen when chosen (`contour_visible`), the robust cost of their projected
+  midpoints' distance to the frame's nearest edge (`fitting.distance_map_cost`)."""
+  start, end, contour = contour_segments(verts_TxVx3, data)
+  weights = frame_mask[:, None] * data["contour_visible"] * contour.astype(jnp.float32)
+  return jnp.sum(jax.vmap(fitting.distance_map_cost, in_axes=(0, 0, 0, None))(
+      data["edge_distance"], 0.5 * (start + end), weights, hyper["image_edge_scale"])) * hyper["image_edge_weight"]
 
 
 def edge_faces(faces_Fx3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -231,8 +263,12 @@ def with_contours(data: dict, verts_TxVx3: np.ndarray, settings: ArticulationSet
   """`data` with the coverage term's candidate edges for an animation near `verts` (module docstring): per frame
   its contour edges, then the edges whose faces are nearest edge-on (within `contour_band`), up to `num_contour`;
   and, with the shading term on and `camera` given, which of its points each frame of `verts` sees."""
+  rendered = None
+  if camera is not None and ("shade_face" in data or "edge_distance" in data):
+    rendered = render_face_ids(np.asarray(verts_TxVx3, np.float32), np.asarray(data["faces"]),
+                               camera.render_camera(), camera.width, camera.height)
   if "shade_face" in data and camera is not None:
-    data = {**data, "shade_visible": shading_visibility(verts_TxVx3, data, camera) * data["shade_w"][None]}
+    data = {**data, "shade_visible": shading_visibility(verts_TxVx3, data, camera, rendered) * data["shade_w"][None]}
   cos_TxF = np.asarray(_facing(jnp.asarray(padded_vertices(verts_TxVx3, data)), data["faces"], data["eye"]))
   ef = np.asarray(data["edge_faces"])
   cos_TxEx2 = cos_TxF[:, np.maximum(ef, 0)]
@@ -246,14 +282,48 @@ def with_contours(data: dict, verts_TxVx3: np.ndarray, settings: ArticulationSet
     pad = limit - order.shape[1]
     order = np.pad(order, ((0, 0), (0, pad)))
     valid = np.pad(valid, ((0, 0), (0, pad)))
-  return {**data, "contour_edges": jnp.asarray(order, jnp.int32), "contour_valid": jnp.asarray(valid)}
+  out = {**data, "contour_edges": jnp.asarray(order, jnp.int32), "contour_valid": jnp.asarray(valid)}
+  if "edge_distance" in data:
+    seen = np.ones(order.shape, np.float32) if rendered is None else contour_visibility(
+        verts_TxVx3, np.asarray(data["faces"]), np.asarray(data["edges"])[order], camera, rendered,
+        settings.image_edge_depth_tol)
+    out["contour_visible"] = jnp.asarray(seen * valid)
+  return out
 
 
-def shading_visibility(verts_TxVx3: np.ndarray, data: dict, camera: FitCamera) -> jnp.ndarray:
-  """(T, N) float: whether each frame's face-id render of `verts` sees each point of the shading term."""
+def contour_visibility(verts_TxVx3: np.ndarray, faces_Fx3: np.ndarray, ends_TxPx2: np.ndarray, camera: FitCamera,
+                       rendered: tuple, depth_tol: float) -> np.ndarray:
+  """(T, P) float: whether each edge's midpoint is seen in its frame's face-id render (`rendered`: faces and
+  barycentrics per pixel): nothing drawn at its pixel nearer the camera than it by more than `depth_tol` (a
+  contour edge's own faces, or the surface behind it, or nothing at all, as on the outline)."""
+  verts = np.asarray(verts_TxVx3, np.float64)
+  faces = np.asarray(faces_Fx3)
+  face_ids, barys = rendered
+  view = np.asarray(camera.view_4x4, np.float64)
+  fx, fy, cx, cy = camera.intrinsics
+  out = np.zeros(ends_TxPx2.shape[:2], np.float32)
+  for t in range(len(verts)):
+    mid = 0.5 * (verts[t][ends_TxPx2[t, :, 0]] + verts[t][ends_TxPx2[t, :, 1]])
+    eye = mid @ view[:3, :3].T + view[:3, 3]
+    depth = -eye[:, 2]
+    safe = np.maximum(depth, proj.MIN_DEPTH)
+    cols = np.clip(np.floor(cx + fx * eye[:, 0] / safe).astype(int), 0, camera.width - 1)
+    rows = np.clip(np.floor(cy - fy * eye[:, 1] / safe).astype(int), 0, camera.height - 1)
+    seen_face = face_ids[t][rows, cols]
+    seen = rigid.surface_points(verts[t], faces, np.maximum(seen_face, 0), barys[t][rows, cols])
+    seen_depth = -(seen @ view[:3, :3].T + view[:3, 3])[:, 2]
+    out[t] = (seen_face < 0) | (seen_depth > depth - depth_tol)
+  return out
+
+
+def shading_visibility(verts_TxVx3: np.ndarray, data: dict, camera: FitCamera, rendered: tuple | None = None
+                       ) -> jnp.ndarray:
+  """(T, N) float: whether each frame's face-id render of `verts` (`rendered`, or made here) sees each point of the
+  shading term."""
   verts = np.asarray(verts_TxVx3, np.float32)
   faces = np.asarray(data["faces"])
-  face_ids, barys = render_face_ids(verts, faces, camera.render_camera(), camera.width, camera.height)
+  face_ids, barys = rendered if rendered is not None else render_face_ids(verts, faces, camera.render_camera(),
+                                                                         camera.width, camera.height)
   face, bary = np.asarray(data["shade_face"]), np.asarray(data["shade_bary"])
   return jnp.asarray(np.stack([rigid.visible(face, bary, verts[t], faces, camera, face_ids[t], barys[t])
                                for t in range(len(verts))]), jnp.float32)
@@ -397,6 +467,9 @@ def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: R
   if settings.shading_weight > 0:
     data.update(shading_points(verts_Vx3, faces_Fx3, camera, obs, settings, seed))
     extra = {"shading_weight": settings.shading_weight, "shading_scale": settings.shading_scale}
+  if settings.image_edge_weight > 0:
+    data["edge_distance"] = jnp.asarray(np.stack([observe.edge_distance(g) for g in obs.grey]))
+    extra.update(image_edge_weight=settings.image_edge_weight, image_edge_scale=settings.image_edge_scale_px * px)
   hyper = {"track_scale": settings.track_scale_px * px, "track_weight": settings.track_weight,
            "inside_weight": settings.inside_weight, "coverage_weight": settings.coverage_weight,
            "coverage_tol": settings.coverage_tolerance_px * px, "colour_weight": settings.colour_weight,
@@ -486,7 +559,7 @@ class SequentialSettings:
 
 
 # The arrays of `prepare`'s data with a time axis (their first).
-TIME_KEYS = ("track_pixels", "track_w", "images", "sdf", "outline", "outline_w", "shade_visible")
+TIME_KEYS = ("track_pixels", "track_w", "images", "sdf", "outline", "outline_w", "shade_visible", "edge_distance")
 
 
 def carried(rot0_Kx3x3, trans0_Kx3, rot1_Kx3x3, trans1_Kx3):

@@ -116,6 +116,17 @@ def signed_distance(mask_HxW: np.ndarray) -> np.ndarray:
   return np.where(inside > 0, 0.5 - inside_dist, outside_dist - 0.5).astype(np.float32)
 
 
+def edge_distance(grey_HxW: np.ndarray, low: float = 20.0, high: float = 60.0, limit: float = 16.0) -> np.ndarray:
+  """(H, W) float32: the distance in pixels from each pixel to the nearest image edge (OpenCV's Canny with
+  hysteresis thresholds `low`, `high` on the grey image; Euclidean distance transform), at most `limit` (a frame
+  without edges is `limit` everywhere)."""
+  edges = cv2.Canny(np.asarray(grey_HxW, np.uint8), low, high) > 0
+  if not edges.any():
+    return np.full(edges.shape, limit, np.float32)
+  dist = cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+  return np.minimum(dist, limit).astype(np.float32)
+
+
 def grey_frames(frames_TxHxWx3: np.ndarray) -> np.ndarray:
   return np.stack([cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2GRAY) for f in frames_TxHxWx3])
 

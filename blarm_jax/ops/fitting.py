@@ -42,6 +42,14 @@ def pixels_of(view_4x4: jax.Array, intrinsics_4: jax.Array, points_Nx3: jax.Arra
   return pixels
 
 
+def distance_map_cost(distance_HxW: jax.Array, pixels_Nx2: jax.Array, weights_N: jax.Array,
+                      scale: float | jax.Array) -> jax.Array:
+  """sum_n w_n GM(d(p_n)^2, s): the Geman-McClure cost of a distance map (pixels to the nearest feature, sampled
+  bilinearly at each point's pixel, `projection.bilinear`'s convention) at scale `s` pixels."""
+  values = proj.bilinear(distance_HxW[..., None], pixels_Nx2)[:, 0]
+  return jnp.sum(weights_N * proj.geman_mcclure(jnp.square(values), scale))
+
+
 def track_residuals(pixels_Nx2: jax.Array, targets_Nx2: jax.Array, weights_N: jax.Array) -> jax.Array:
   return ((pixels_Nx2 - targets_Nx2) * jnp.sqrt(weights_N)[:, None]).reshape(-1)
 

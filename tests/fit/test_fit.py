@@ -17,6 +17,7 @@ from blarm_jax.data import synthetic
 from blarm_jax.fit import articulate, camera as fit_camera, observe, rigid, stage, weld, xla
 from blarm_jax.render import camera as cam
 from blarm_jax.render import render_sequence
+from blarm_jax.render.face_ids import render_face_ids
 
 SIZE = 128
 TRACK_SIZE = 256  # the turning object: the fit's tracks are sub-pixel at the resolution the demo renders
@@ -251,6 +252,37 @@ def test_the_articulation_terms_prefer_the_true_motion():
   assert shading(truth) < 0.7 * shading(mirrored)
   assert shading(truth) < shading(perturbed)
 
+  # The image-edge term: the true contours lie on the frames' edges, the static mesh's and the perturbed ones' do
+  # not.
+  edged = articulate.ArticulationSettings(image_edge_weight=1.0)
+  data, hyper = articulate.prepare(welded.verts, welded.faces, camera, obs, track, edged)
+
+  def image_edge(verts):
+    return float(terms(jnp.asarray(verts, jnp.float32), articulate.with_contours(data, verts, edged, camera),
+                       hyper)["image_edge"])
+  assert image_edge(truth) < 0.2 * image_edge(static)
+  assert image_edge(truth) < 0.5 * image_edge(perturbed)
+
+
+def test_a_contour_behind_a_nearer_surface_is_not_seen():
+  """`articulate.contour_visibility`: two squares facing the camera, the far one reaching out to the right from
+  behind the near one; the near square's borders are seen, the far one's are where they stick out only (worked out
+  by hand from the layout)."""
+  near = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]])
+  far = np.array([[-0.3, -0.3, -1.0], [1.0, -0.3, -1.0], [1.0, 0.3, -1.0], [-0.3, 0.3, -1.0]])
+  verts = np.concatenate([near, far])
+  faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
+  view = np.eye(4)
+  view[2, 3] = -4.0
+  camera = fit_camera.FitCamera(view, 40.0, 96, 96)
+  rendered = render_face_ids(verts[None].astype(np.float32), faces, camera.render_camera(), 96, 96)
+  edges = np.array([[0, 1], [1, 2], [2, 3], [3, 0],  # the near square: all seen
+                    [4, 5],  # the far one's bottom, from x = -0.3 to 1.0: its midpoint (0.35) behind the near one
+                    [5, 6],  # its right side at x = 1.0: out in the open
+                    [7, 4]])  # its left side at x = -0.3: behind the near one
+  seen = articulate.contour_visibility(verts[None], faces, edges[None], camera, rendered, 0.03)
+  np.testing.assert_array_equal(seen[0], [1, 1, 1, 1, 0, 1, 0])
+
 
 def test_a_window_s_frames_not_yet_reached_leave_its_objective_as_the_reached_frames_alone(turning):
   """The sequential articulation fits windows of one shape: frames not yet reached weigh 0 (`frame_w`) and stay at
@@ -366,4 +398,3 @@ def test_a_restart_kept_by_the_choice_is_what_the_result_blends(turning, monkeyp
   np.testing.assert_allclose(result.vertices, result.candidate_vertices("fitted_restart1"), atol=1e-5)
   # The root is the tracked pose (the object has turned 15 degrees by the last frame), not no motion.
   assert _angle_deg(result.rotations[-1, 0], np.eye(3)) > 10.0
-

@@ -62,6 +62,21 @@ def test_signed_distance_against_brute_force():
   np.testing.assert_allclose(sdf[mask], 0.5 - d_in, atol=1e-3)
 
 
+def test_edge_distance_is_the_distance_to_the_step_capped():
+  """A dark square on a light ground: Canny marks its outline, and every pixel's value is its Euclidean distance
+  to the nearest marked pixel (brute force), at most the cap; an image without edges is the cap everywhere."""
+  grey = np.full((40, 48), 200, np.uint8)
+  grey[12:28, 10:26] = 40
+  dist = observe.edge_distance(grey, limit=6.0)
+  edges = np.argwhere(cv2.Canny(grey, 20, 60) > 0)
+  # The marks are the square's outline, a pixel either side of it.
+  assert edges[:, 0].min() >= 10 and edges[:, 0].max() <= 28 and edges[:, 1].min() >= 8 and edges[:, 1].max() <= 26
+  pixels = np.argwhere(np.ones(grey.shape, bool))
+  brute = np.sqrt(((pixels[:, None] - edges[None]) ** 2).sum(-1)).min(1).reshape(grey.shape)
+  np.testing.assert_allclose(dist, np.minimum(brute, 6.0), atol=1e-3)
+  np.testing.assert_array_equal(observe.edge_distance(np.full((8, 8), 90, np.uint8), limit=5.0), 5.0)
+
+
 def test_flow_of_a_shifted_image_is_the_shift():
   rng = np.random.default_rng(3)
   base = (np.kron(rng.integers(0, 255, (12, 12)), np.ones((8, 8)))).astype(np.uint8)

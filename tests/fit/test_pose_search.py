@@ -185,7 +185,8 @@ def test_the_second_start_is_the_turns_from_no_motion(monkeypatch):
   posed = []
   for angle in np.radians([0.0, 20.0, 40.0]):
     moved = verts.copy()
-    moved[on_2] = (verts[on_2] - [1.0, 0.0, 0.0]) @ Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix().T + [1.0, 0, 0]
+    turn = Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
+    moved[on_2] = (verts[on_2] - [1.0, 0.0, 0.0]) @ turn.T + [1.0, 0.0, 0.0]
     posed.append(moved)
   frames, coverage = render_sequence(np.stack(posed).astype(np.float32), faces, camera.render_camera(), width=SIZE,
                                      height=SIZE)

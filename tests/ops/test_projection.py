@@ -74,7 +74,8 @@ def test_gradients_of_every_term_match_finite_differences():
                  lambda x: fitting.colour_residuals(pix(x), image, template, w),
                  lambda x: fitting.coverage_residuals(pix(x), w, outline, jnp.ones(5)),
                  lambda x: fitting.nearest_segment_distance(outline, pix(x)[:3], pix(x)[3:], w[:3] > 0),
-                 lambda x: proj.geman_mcclure(jnp.square(fitting.track_residuals(pix(x), targets, w)), 2.0)):
+                 lambda x: proj.geman_mcclure(jnp.square(fitting.track_residuals(pix(x), targets, w)), 2.0),
+                 lambda x: fitting.distance_map_cost(jnp.abs(sdf), pix(x), w, 2.0)):
       check_grads(term, (xi,), order=1, modes=("fwd", "rev"), atol=1e-4, rtol=1e-4, eps=1e-6)
 
 
@@ -262,3 +263,15 @@ def test_shading_normals_light_and_its_estimate():
     assert np.abs(np.linalg.lstsq(np.c_[np.ones(len(normal)), normal], spoiled, rcond=None)[0] - light).max() > 0.02
     check_grads(jax.jit(lambda c: fitting.lambert(fitting.facing_normals(jnp.asarray(view), c), jnp.asarray(light))),
                 (jnp.asarray(corners[:50]),), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5, eps=1e-6)
+
+
+def test_distance_map_cost_closed_form():
+  """On a distance map of column j |j - 7.5| (its value at the pixel's centre, x = j + 0.5), a point at x away from
+  the kink between columns 7 and 8 reads d = |x - 8| and pays w s^2 d^2 / (d^2 + s^2)."""
+  dist = jnp.asarray(np.broadcast_to(np.abs(np.arange(16) - 7.5), (12, 16)), jnp.float32)
+  pixels = np.array([[2.0, 3.0], [7.0, 5.0], [11.5, 8.0], [9.25, 1.0]])  # bilinear: exact between integer columns
+  w = np.array([1.0, 0.5, 2.0, 1.5])
+  d = np.abs(pixels[:, 0] - 8.0)
+  want = np.sum(w * 4.0 * d ** 2 / (d ** 2 + 4.0))
+  got = float(fitting.distance_map_cost(dist, jnp.asarray(pixels, jnp.float32), jnp.asarray(w, jnp.float32), 2.0))
+  np.testing.assert_allclose(got, want, rtol=1e-5)
