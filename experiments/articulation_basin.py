@@ -14,11 +14,12 @@ the articulation (`fit.articulate`, default settings) from three starts: the art
 rigid motion per frame fitted to the true vertices by least squares: the bound of the articulation with the network's
 weights), the turns about the joints (`fit.pose_search`, the stage's first start), and every component on the tracked
 pose (and, with `--starts`, the network's own root-relative components on the tracked pose, no motion, and the turns
-searched from no motion: the stage's second start and the one before it). Printed and saved per window and start: the
-mean vertex L2 in the unit box before and after, the image terms at the start, and the objective's terms after: the
-image terms (what the stage's choice reads) and the whole objective but its closeness to the start (which each start
-measures from itself). An articulation that stays near the oracle from the oracle, at a lower objective than it
-reaches from its own starts, has the right minimum and the wrong starts.
+searched from no motion, the stage's second start and the one before it, and the turns from the tracked pose held at
+frame 0's depth, `pinned_track`). Printed and saved per window and start: the mean vertex L2 in the unit box before
+and after, the image terms at the start, and the objective's terms after: the image terms (what the stage's choice
+reads) and the whole objective but its closeness to the start (which each start measures from itself). An articulation
+that stays near the oracle from the oracle, at a lower objective than it reaches from its own starts, has the right
+minimum and the wrong starts.
 """
 
 from __future__ import annotations
@@ -40,7 +41,20 @@ from fit_windows import by_group, fit_windows, replaced, write_results  # noqa: 
 # What the stage's choice reads (shading and image edges: when on).
 IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading", "image_edge")
 START_NAMES = ("from the oracle", "from the turns", "from the tracked pose", "from the model on the track",
-               "from no motion", "from the turns on no motion")
+               "from no motion", "from the turns on no motion", "from the turns on the pinned track")
+
+
+def pinned_track(rest_Vx3, camera, rot_Tx3x3, trans_Tx3):
+  """(T, 3) translations of the tracked pose moved along each frame's line of sight through the object's centre
+  so that the centre keeps its pixel and frame 0's depth (the pose scaled about the camera's centre: the same
+  image up to the perspective of the object's own depth)."""
+  center = np.asarray(rest_Vx3, np.float64).mean(axis=0)
+  view = np.asarray(camera.view_4x4, np.float64)
+  moved = np.einsum("tij,j->ti", rot_Tx3x3, center) + trans_Tx3
+  eye = moved @ view[:3, :3].T + view[:3, 3]
+  depth0 = -(view[:3, :3] @ center + view[:3, 3])[2]
+  eye = eye * (depth0 / -eye[:, 2])[:, None]
+  return (eye - view[:3, 3]) @ view[:3, :3] - np.einsum("tij,j->ti", rot_Tx3x3, center)
 
 
 def main(argv=None) -> int:
@@ -54,7 +68,7 @@ def main(argv=None) -> int:
   p.add_argument("--rigid-set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--starts", default="from the oracle,from the turns,from the tracked pose",
                  help="comma-separated start names (also: 'from the model on the track', 'from no motion', "
-                      "'from the turns on no motion')")
+                      "'from the turns on no motion', 'from the turns on the pinned track')")
   args = p.parse_args(argv)
   starts = args.starts.split(",")
   unknown = sorted(set(starts) - set(START_NAMES))
@@ -89,6 +103,12 @@ def main(argv=None) -> int:
           tracks=track, frames_TxHxWx3=obs.frames)
     else:
       still_rot, still_trans = identity_rot, zero_trans
+    pinned_rot, pinned_trans = rigid_rot, rigid_trans
+    if "from the turns on the pinned track" in starts:  # the tracked pose held at frame 0's depth, then the turns
+      pin_t = pinned_track(rest, camera, track.rotations, track.translations)
+      pinned_rot, pinned_trans, _ = pose_search.search_turns(
+          rest, welded.faces, weights, camera, obs.masks, track.rotations, pin_t, search_settings, tracks=track,
+          frames_TxHxWx3=obs.frames)
     # The network's components (root-relative, component 0 its root) carried by the tracked pose instead.
     rel_rot = np.asarray(win.prediction.rotations, np.float64)[:, 1:]
     rel_trans = np.asarray(win.prediction.translations, np.float64)[:, 1:]
@@ -104,7 +124,8 @@ def main(argv=None) -> int:
                                  ("from the tracked pose", (rigid_rot, rigid_trans)),
                                  ("from the model on the track", (model_rot, model_trans)),
                                  ("from no motion", (identity_rot, zero_trans)),
-                                 ("from the turns on no motion", (still_rot, still_trans))):
+                                 ("from the turns on no motion", (still_rot, still_trans)),
+                                 ("from the turns on the pinned track", (pinned_rot, pinned_trans))):
       if name not in starts:
         continue
       fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, srot, strans,
