@@ -7,11 +7,15 @@ compiling (`/jax/core/compile/backend_compile_duration`, summed over the program
 persistent compilation cache is off, so this is what one process pays. The model's prediction is the start and
 the camera is estimated, as `python -m blarm_jax.infer` runs it.
 
-  .venv/bin/python experiments/bench/fit_compile.py    # writes experiments/results/fit_compile.json
+  .venv/bin/python experiments/bench/fit_compile.py [--set FIELD=VALUE ...] [--out fit_compile.json]
+
+writes experiments/results/fit_compile.json; `--set`: a field of `fit.stage.FitSettings` changed for every fit
+(e.g. `--set second_start=static`).
 """
 
 from __future__ import annotations
 
+import argparse
 import collections
 import os
 import sys
@@ -22,7 +26,7 @@ from jax import monitoring
 from blarm_jax import demo
 from blarm_jax.data import synthetic
 from blarm_jax.data.sequence import load_sequence
-from blarm_jax.fit.stage import fit_animation
+from blarm_jax.fit.stage import FitSettings, fit_animation
 from blarm_jax.render.renderer import Renderer
 from blarm_jax.runner import Runner
 from fit_speed import rendered_window, save_results  # this folder: the same windows, rendered the same way
@@ -40,7 +44,14 @@ def _listen(event: str, seconds: float, **_) -> None:
     _compile["programs"] += 1
 
 
-def main() -> int:
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser()
+  p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+  p.add_argument("--out", default="fit_compile.json")
+  args = p.parse_args(argv)
+  sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  from fit_windows import replaced  # noqa: E402  (experiments/)
+  settings = replaced(FitSettings(), args.set)
   monitoring.register_event_duration_secs_listener(_listen)
   runner = Runner.from_checkpoint(None)
   renderer = Renderer(SIZE, SIZE)
@@ -56,13 +67,13 @@ def main() -> int:
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
     result = fit_animation(seq.vertices[0], seq.faces, frames, None, anim.rotations, anim.translations, anim.weights,
-                           views=runner.views)
+                           views=runner.views, settings=settings)
     entry = {"vertices": int(seq.vertices.shape[1]), "seconds": round(time.perf_counter() - t0, 2),
              "compile_seconds": round(_compile["seconds"], 2), "programs_compiled": _compile["programs"],
              "stages": {k: round(v, 2) for k, v in result.seconds.items()}, "load_average": round(load, 2)}
     results["windows"][name] = entry
     print(f"{name}: {entry}", flush=True)
-  save_results(results, "fit_compile.json")
+  save_results(results, args.out)
   return 0
 
 
