@@ -32,7 +32,7 @@ import sys
 
 import numpy as np
 
-from blarm_jax.fit import articulate, observe, pose_search, rigid, weld
+from blarm_jax.fit import articulate, observe, pose_search, rigid, stage, weld
 from blarm_jax.geometry import blend_world, refit_bone_transforms
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -106,6 +106,10 @@ def main(argv=None) -> int:
     pinned_rot, pinned_trans = rigid_rot, rigid_trans
     if "from the turns on the pinned track" in starts:  # the tracked pose held at frame 0's depth, then the turns
       pin_t = pinned_track(rest, camera, track.rotations, track.translations)
+      # How much of the silhouette the rigid pose loses when pinned: the smallest ratio of IoUs over the frames.
+      posed = [np.einsum("tij,vj->tvi", track.rotations, rest) + tr[:, None] for tr in (track.translations, pin_t)]
+      iou_tracked, iou_pinned = (stage.ious(stage.silhouettes(v, welded.faces, camera), obs.masks) for v in posed)
+      pinned_ratio = float(np.min(iou_pinned[1:] / np.maximum(iou_tracked[1:], 1e-9)))
       pinned_rot, pinned_trans, _ = pose_search.search_turns(
           rest, welded.faces, weights, camera, obs.masks, track.rotations, pin_t, search_settings, tracks=track,
           frames_TxHxWx3=obs.frames)
@@ -136,6 +140,8 @@ def main(argv=None) -> int:
                    "image_terms": float(sum(final.get(k, 0.0) for k in IMAGE_TERMS)),
                    "objective": float(sum(final.values())),
                    "objective_but_prior": float(sum(v for k, v in final.items() if k != "prior")), "terms": final}
+    if "from the turns on the pinned track" in starts:
+      row["from the turns on the pinned track"]["rigid_iou_ratio"] = pinned_ratio
     rows[win.uid] = row
     print(f"{win.uid}: " + "; ".join(
         f"{name} {r['start_l2']:.4f} -> {r['final_l2']:.4f} (image {r['image_terms']:.0f}, "
