@@ -26,10 +26,11 @@ from jax import monitoring
 from blarm_jax import demo
 from blarm_jax.data import synthetic
 from blarm_jax.data.sequence import load_sequence
-from blarm_jax.fit.stage import FitSettings, fit_animation
+from blarm_jax.fit.stage import fit_animation
 from blarm_jax.render.renderer import Renderer
 from blarm_jax.runner import Runner
-from fit_speed import rendered_window, save_results  # this folder: the same windows, rendered the same way
+# This folder: the same windows, rendered the same way.
+from fit_speed import fit_settings, rendered_window, save_results
 
 SIZE = 256
 FRAMES = 16
@@ -49,9 +50,7 @@ def main(argv=None) -> int:
   p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--out", default="fit_compile.json")
   args = p.parse_args(argv)
-  sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-  from fit_windows import replaced  # noqa: E402  (experiments/)
-  settings = replaced(FitSettings(), args.set)
+  settings = fit_settings(args.set)
   monitoring.register_event_duration_secs_listener(_listen)
   runner = Runner.from_checkpoint(None)
   renderer = Renderer(SIZE, SIZE)

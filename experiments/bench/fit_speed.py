@@ -56,15 +56,20 @@ def save_results(results: dict, file_name: str) -> None:
   print(f"wrote {path}")
 
 
+def fit_settings(items: list[str]) -> FitSettings:
+  """The stage's settings with FIELD=VALUE items (`experiments/fit_windows.replaced`)."""
+  sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  from fit_windows import replaced  # noqa: E402  (experiments/)
+  return replaced(FitSettings(), items)
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser()
   p.add_argument("--also", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--out", default="fit_speed.json")
   args = p.parse_args(argv)
-  sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-  from fit_windows import replaced  # noqa: E402  (experiments/)
   variants = {"cold": FitSettings(), "warm": FitSettings(),
-              **{f"warm, {item}": replaced(FitSettings(), [item]) for item in args.also}}
+              **{f"warm, {item}": fit_settings([item]) for item in args.also}}
   runner = Runner.from_checkpoint(None)
   renderer = Renderer(SIZE, SIZE)
   windows = {"fox_walk": load_sequence(demo.EXAMPLE, clip=demo.CLIP, fps=runner.fps).window(0, FRAMES),
