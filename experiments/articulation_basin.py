@@ -14,12 +14,12 @@ the articulation (`fit.articulate`, default settings) from three starts: the art
 rigid motion per frame fitted to the true vertices by least squares: the bound of the articulation with the network's
 weights), the turns about the joints (`fit.pose_search`, the stage's first start), and every component on the tracked
 pose (and, with `--starts`, the network's own root-relative components on the tracked pose, no motion, and the turns
-searched from no motion, the stage's second start and the one before it, and the turns from the tracked pose held at
-frame 0's depth, `pinned_track`). Printed and saved per window and start: the mean vertex L2 in the unit box before
-and after, the image terms at the start, and the objective's terms after: the image terms (what the stage's choice
-reads) and the whole objective but its closeness to the start (which each start measures from itself). An articulation
-that stays near the oracle from the oracle, at a lower objective than it reaches from its own starts, has the right
-minimum and the wrong starts.
+searched from no motion, the stage's second start and the one before it, the turns from the tracked pose held at frame
+0's depth, `pinned_track`, and from the tracked centre's path without the whole object's turn). Printed and saved per
+window and start: the mean vertex L2 in the unit box before and after, the image terms at the start, and the
+objective's terms after: the image terms (what the stage's choice reads) and the whole objective but its closeness to
+the start (which each start measures from itself). An articulation that stays near the oracle from the oracle, at a
+lower objective than it reaches from its own starts, has the right minimum and the wrong starts.
 """
 
 from __future__ import annotations
@@ -41,7 +41,8 @@ from fit_windows import by_group, fit_windows, replaced, write_results  # noqa: 
 # What the stage's choice reads (shading and image edges: when on).
 IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading", "image_edge")
 START_NAMES = ("from the oracle", "from the turns", "from the tracked pose", "from the model on the track",
-               "from no motion", "from the turns on no motion", "from the turns on the pinned track")
+               "from no motion", "from the turns on no motion", "from the turns on the pinned track",
+               "from the turns on the track's translation")
 
 
 def pinned_track(rest_Vx3, camera, rot_Tx3x3, trans_Tx3):
@@ -68,7 +69,8 @@ def main(argv=None) -> int:
   p.add_argument("--rigid-set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--starts", default="from the oracle,from the turns,from the tracked pose",
                  help="comma-separated start names (also: 'from the model on the track', 'from no motion', "
-                      "'from the turns on no motion', 'from the turns on the pinned track')")
+                      "'from the turns on no motion', 'from the turns on the pinned track', "
+                      "\"from the turns on the track's translation\")")
   args = p.parse_args(argv)
   starts = args.starts.split(",")
   unknown = sorted(set(starts) - set(START_NAMES))
@@ -104,6 +106,13 @@ def main(argv=None) -> int:
     else:
       still_rot, still_trans = identity_rot, zero_trans
     pinned_rot, pinned_trans = rigid_rot, rigid_trans
+    moved_rot, moved_trans = rigid_rot, rigid_trans
+    if "from the turns on the track's translation" in starts:  # the tracked centre's path, no turn of the whole
+      centre = rest.mean(axis=0)
+      path = np.einsum("tij,j->ti", track.rotations, centre) + track.translations - centre
+      moved_rot, moved_trans, _ = pose_search.search_turns(
+          rest, welded.faces, weights, camera, obs.masks, identity_rot[:, 0], path, search_settings, tracks=track,
+          frames_TxHxWx3=obs.frames)
     if "from the turns on the pinned track" in starts:  # the tracked pose held at frame 0's depth, then the turns
       pin_t = pinned_track(rest, camera, track.rotations, track.translations)
       # How much of the silhouette the rigid pose loses when pinned: the smallest ratio of IoUs over the frames.
@@ -129,7 +138,8 @@ def main(argv=None) -> int:
                                  ("from the model on the track", (model_rot, model_trans)),
                                  ("from no motion", (identity_rot, zero_trans)),
                                  ("from the turns on no motion", (still_rot, still_trans)),
-                                 ("from the turns on the pinned track", (pinned_rot, pinned_trans))):
+                                 ("from the turns on the pinned track", (pinned_rot, pinned_trans)),
+                                 ("from the turns on the track's translation", (moved_rot, moved_trans))):
       if name not in starts:
         continue
       fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, srot, strans,
