@@ -452,6 +452,8 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
   per_method: dict[str, dict[str, dict[str, float]]] = {m: {} for m in method_names}
   seconds: dict[str, float] = {m: 0.0 for m in method_names}
   fit_seconds: dict[str, list[float]] = {}
+  fit_cfg = fit_methods.fit_settings(settings.fit_sequential, settings.fit_turns_margin, settings.fit_restarts,
+                                     settings.fit_second_start)
   inputs = []
   for i, win in enumerate(windows):
     seq = win.sequence
@@ -486,8 +488,7 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
         renderers[FIT_VIDEO_SIZE] = Renderer(FIT_VIDEO_SIZE, FIT_VIDEO_SIZE)
       fitted = fit_methods.run(win.uid, norm_TxVx3, seq.faces, model.last_prediction, model.num_components - 1,
                                settings.view_seed, _model_views(settings, model), renderers[FIT_VIDEO_SIZE],
-                               fit_methods.fit_settings(settings.fit_sequential, settings.fit_turns_margin,
-                                                        settings.fit_restarts, settings.fit_second_start))
+                               fit_cfg)
       for name, (verts, weights, spent) in fitted.items():
         outputs[name] = MethodOutput(verts, weights)
         seconds[name] += spent
@@ -513,12 +514,8 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
           "max_windows": settings.max_windows, "view_seed": settings.view_seed, "gt_seed": GT_SEED,
           "synthetic": settings.synthetic, "synthetic_seed": settings.synthetic_seed,
           "oracle": dataclasses.asdict(oracle_cfg),
-          **({"fit": {"sequential": settings.fit_sequential,
-                      "turns_margin": fit_methods.fit_settings(settings.fit_sequential,
-                                                               settings.fit_turns_margin).turns_margin,
-                      "restarts": settings.fit_restarts,
-                      "second_start": fit_methods.fit_settings(
-                          second_start=settings.fit_second_start).second_start}}
+          **({"fit": {"sequential": settings.fit_sequential, "turns_margin": fit_cfg.turns_margin,
+                      "restarts": fit_cfg.restarts, "second_start": fit_cfg.second_start}}
              if settings.fit else {}),
           "models": {name: {"path": os.path.abspath(m.path), "representation": m.representation,
                             "num_components": m.num_components, "image_size": m.config.image_size,

@@ -162,12 +162,13 @@ def data_terms(verts_TxVx3, data: dict, hyper: dict) -> dict:
   colour = jnp.sum(track_w * proj.geman_mcclure(r_colour, hyper["colour_scale"])) * hyper["colour_weight"]
   inside_d = jax.vmap(lambda f, p: proj.bilinear(f[..., None], p)[:, 0])(data["sdf"], samples)
   inside = jnp.sum(frame_mask[:, None] * jnp.square(jax.nn.relu(inside_d + 0.5))) * hyper["inside_weight"]
-  nearest = contour_distance(verts_TxVx3, data)
+  segments = contour_segments(verts_TxVx3, data)
+  nearest = jax.vmap(fitting.nearest_segment_distance)(data["outline"], *segments)
   coverage = jnp.sum(data["outline_w"] * frame_mask[:, None]
                      * jnp.square(jax.nn.relu(nearest - hyper["coverage_tol"]))) * hyper["coverage_weight"]
   terms = {"track": track, "colour": colour, "inside": inside, "coverage": coverage}
   if "contour_visible" in data:
-    terms["image_edge"] = image_edge_cost(verts_TxVx3, data, hyper, frame_mask)
+    terms["image_edge"] = image_edge_cost(segments, data, hyper, frame_mask)
   if "shade_face" in data:
     terms["shading"] = shading_cost(verts_TxVx3, data, hyper, frame_mask)
   return terms
@@ -223,18 +224,12 @@ def contour_segments(verts_TxVx3, data):
   return start, end, contour
 
 
-def contour_distance(verts_TxVx3, data):
-  """(T, B): from each observed outline point to the nearest projected contour edge among the frame's candidates
-  (module docstring, coverage); which candidates are contours is read off the current vertices, without gradient."""
-  start, end, contour = contour_segments(verts_TxVx3, data)
-  return jax.vmap(fitting.nearest_segment_distance)(data["outline"], start, end, contour)
-
-
-def image_edge_cost(verts_TxVx3, data: dict, hyper: dict, frame_mask):
-  """The image-edge term (module docstring): over the frames (`frame_mask`: each one's weight) and the candidate
-  edges that are contours now and were seen when chosen (`contour_visible`), the robust cost of their projected
-  midpoints' distance to the frame's nearest edge (`fitting.distance_map_cost`)."""
-  start, end, contour = contour_segments(verts_TxVx3, data)
+def image_edge_cost(segments: tuple, data: dict, hyper: dict, frame_mask):
+  """The image-edge term (module docstring) of the projected candidate edges (`contour_segments`): over the frames
+  (`frame_mask`: each one's weight) and the candidates that are contours now and were seen when chosen
+  (`contour_visible`), the robust cost of their midpoints' distance to the frame's nearest edge
+  (`fitting.distance_map_cost`)."""
+  start, end, contour = segments
   weights = frame_mask[:, None] * data["contour_visible"] * contour.astype(jnp.float32)
   return jnp.sum(jax.vmap(fitting.distance_map_cost, in_axes=(0, 0, 0, None))(
       data["edge_distance"], 0.5 * (start + end), weights, hyper["image_edge_scale"])) * hyper["image_edge_weight"]
@@ -299,19 +294,10 @@ def contour_visibility(verts_TxVx3: np.ndarray, faces_Fx3: np.ndarray, ends_TxPx
   verts = np.asarray(verts_TxVx3, np.float64)
   faces = np.asarray(faces_Fx3)
   face_ids, barys = rendered
-  view = np.asarray(camera.view_4x4, np.float64)
-  fx, fy, cx, cy = camera.intrinsics
   out = np.zeros(ends_TxPx2.shape[:2], np.float32)
   for t in range(len(verts)):
     mid = 0.5 * (verts[t][ends_TxPx2[t, :, 0]] + verts[t][ends_TxPx2[t, :, 1]])
-    eye = mid @ view[:3, :3].T + view[:3, 3]
-    depth = -eye[:, 2]
-    safe = np.maximum(depth, proj.MIN_DEPTH)
-    cols = np.clip(np.floor(cx + fx * eye[:, 0] / safe).astype(int), 0, camera.width - 1)
-    rows = np.clip(np.floor(cy - fy * eye[:, 1] / safe).astype(int), 0, camera.height - 1)
-    seen_face = face_ids[t][rows, cols]
-    seen = rigid.surface_points(verts[t], faces, np.maximum(seen_face, 0), barys[t][rows, cols])
-    seen_depth = -(seen @ view[:3, :3].T + view[:3, 3])[:, 2]
+    depth, seen_face, seen_depth = rigid.seen_at(mid, verts[t], faces, camera, face_ids[t], barys[t])
     out[t] = (seen_face < 0) | (seen_depth > depth - depth_tol)
   return out
 

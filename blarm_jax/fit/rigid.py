@@ -171,8 +171,16 @@ def visible(face_N: np.ndarray, bary_Nx3: np.ndarray, verts_Vx3: np.ndarray, fac
             camera: FitCamera, face_HxW: np.ndarray, bary_HxWx3: np.ndarray, tolerance: float = 0.02) -> np.ndarray:
   """Whether each surface point (face, barycentrics: a track's, a shading point's) is what the render sees at its
   projection (depth within tolerance)."""
-  points = surface_points(verts_Vx3, faces_Fx3, face_N, bary_Nx3)
-  eye = points @ camera.view_4x4[:3, :3].T + camera.view_4x4[:3, 3]
+  depth, seen_face, seen_depth = seen_at(surface_points(verts_Vx3, faces_Fx3, face_N, bary_Nx3), verts_Vx3,
+                                         faces_Fx3, camera, face_HxW, bary_HxWx3)
+  return (seen_face >= 0) & (np.abs(seen_depth - depth) < tolerance)
+
+
+def seen_at(points_Nx3: np.ndarray, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
+            face_HxW: np.ndarray, bary_HxWx3: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """Each point's depth, and what a face-id render of the mesh (`face`, `bary` per pixel) draws at its pixel: the
+  face (-1: nothing) and that surface point's depth."""
+  eye = points_Nx3 @ camera.view_4x4[:3, :3].T + camera.view_4x4[:3, 3]
   # `ops.projection.project` in numpy: the number of tracks changes from call to call, and each new shape would
   # cost jax a dispatch of its own.
   fx, fy, cx, cy = camera.intrinsics
@@ -185,7 +193,7 @@ def visible(face_N: np.ndarray, bary_Nx3: np.ndarray, verts_Vx3: np.ndarray, fac
   seen_face = face_HxW[rows, cols]
   seen = surface_points(verts_Vx3, faces_Fx3, np.maximum(seen_face, 0), bary_HxWx3[rows, cols])
   seen_depth = -(seen @ camera.view_4x4[:3, :3].T + camera.view_4x4[:3, 3])[:, 2]
-  return (seen_face >= 0) & (np.abs(seen_depth - depth) < tolerance)
+  return depth, seen_face, seen_depth
 
 
 def outline(face_HxW: np.ndarray, bary_HxWx3: np.ndarray, limit: int, rng: np.random.Generator):
