@@ -2,7 +2,7 @@
 
   python experiments/articulation_basin.py [--synthetic 12] [--out experiments/results/articulation_basin]
       [--only UID,UID] [--set smooth_weight=0 ...] [--search-set scales=1,0.5 ...]
-      [--rigid-set shading_weight=100 ...] [--starts NAME,NAME]
+      [--rigid-set shading_weight=100 ...] [--starts NAME,NAME] [--true-tracks]
   (`--set`: a field of `ArticulationSettings`, for every start; `--search-set`: one of `pose_search.SearchSettings`,
   a tuple as comma-separated numbers; `--rigid-set`: one of `rigid.RigidSettings`; `--starts`: some of the starts
   below, by name)
@@ -19,7 +19,8 @@ searched from no motion, the stage's second start and the one before it, the tur
 window and start: the mean vertex L2 in the unit box before and after, the image terms at the start, and the
 objective's terms after: the image terms (what the stage's choice reads) and the whole objective but its closeness to
 the start (which each start measures from itself). An articulation that stays near the oracle from the oracle, at a
-lower objective than it reaches from its own starts, has the right minimum and the wrong starts.
+lower objective than it reaches from its own starts, has the right minimum and the wrong starts. With
+`--true-tracks`, the tracks that the turns and the articulation read are the truth's (`experiments/track_bound.py`).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from blarm_jax.geometry import blend_world, refit_bone_transforms
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from fit_windows import by_group, fit_windows, replaced, write_results  # noqa: E402  (the benchmark's windows)
+from track_bound import Truth, with_true_tracks  # noqa: E402
 
 # What the stage's choice reads (shading and image edges: when on).
 IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading", "image_edge")
@@ -67,6 +69,8 @@ def main(argv=None) -> int:
   p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--search-set", action="append", default=[], metavar="FIELD=VALUE")
   p.add_argument("--rigid-set", action="append", default=[], metavar="FIELD=VALUE")
+  p.add_argument("--true-tracks", action="store_true",
+                 help="the tracks seeded in frame 0 at their true projections (`track_bound.with_true_tracks`)")
   p.add_argument("--starts", default="from the oracle,from the turns,from the tracked pose",
                  help="comma-separated start names (also: 'from the model on the track', 'from no motion', "
                       "'from the turns on no motion', 'from the turns on the pinned track', "
@@ -89,6 +93,8 @@ def main(argv=None) -> int:
     weights /= weights.sum(axis=1, keepdims=True)
     obs = observe.observe(win.frames, win.masks)
     track = rigid.track_rigid(rest, welded.faces, camera, obs, rigid_settings)
+    if args.true_tracks:
+      track = with_true_tracks(track, Truth(win))
     num_k = weights.shape[1]
     rigid_rot = np.repeat(track.rotations[:, None], num_k, axis=1)
     rigid_trans = np.repeat(track.translations[:, None], num_k, axis=1)
