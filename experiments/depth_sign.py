@@ -25,7 +25,7 @@ import numpy as np
 
 from blarm_jax.eval import fit_methods
 from blarm_jax.fit import stage
-from blarm_jax.geometry import blend_world, refit_bone_transforms
+from blarm_jax.geometry import blend_world, refit_bone_transforms, rigid_fit
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from fit_windows import by_group, fit_windows, write_results  # noqa: E402
@@ -34,26 +34,15 @@ THRESHOLDS = (0.01, 0.03)
 MIN_PART = 10
 
 
-def best_rigid(a_Nx3: np.ndarray, b_Nx3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-  """R, t minimizing |R a + t - b|^2 (Kabsch)."""
-  ca, cb = a_Nx3.mean(axis=0), b_Nx3.mean(axis=0)
-  u, _, vt = np.linalg.svd((a_Nx3 - ca).T @ (b_Nx3 - cb))
-  d = np.sign(np.linalg.det(vt.T @ u.T))
-  rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-  return rot, cb - rot @ ca
-
-
 def part_depths(verts_TxVx3: np.ndarray, owner_V: np.ndarray, axis_3: np.ndarray) -> np.ndarray:
   """(T-1, P) each part's mean depth offset from frame 0 once the whole object's motion is taken out."""
-  rest = np.asarray(verts_TxVx3[0], np.float64)
+  verts = np.asarray(verts_TxVx3, np.float64)
+  rest = verts[0]
   parts = [k for k in np.unique(owner_V) if (owner_V == k).sum() >= MIN_PART]
-  out = np.zeros((len(verts_TxVx3) - 1, len(parts)))
-  for t in range(1, len(verts_TxVx3)):
-    rot, trans = best_rigid(rest, np.asarray(verts_TxVx3[t], np.float64))
-    back = (np.asarray(verts_TxVx3[t], np.float64) - trans) @ rot
-    for j, k in enumerate(parts):
-      out[t - 1, j] = ((back[owner_V == k] - rest[owner_V == k]) @ axis_3).mean()
-  return out
+  rot, trans = rigid_fit(rest, verts[1:])
+  back = np.einsum("tvj,tji->tvi", verts[1:] - trans[:, None], rot)  # each frame moved back: R^T (x - t)
+  offset = (back - rest) @ axis_3
+  return np.stack([offset[:, owner_V == k].mean(axis=1) for k in parts], axis=1) if parts else offset[:, :0]
 
 
 def main(argv=None) -> int:

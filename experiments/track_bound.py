@@ -17,8 +17,9 @@ it) once per variant of the tracks:
   was seeded by more than 12 grey levels on average (one Lucas-Kanade step's residual: a drift check against the
   seed, not the previous frame).
 Printed and saved per window and variant: the kept candidate and every candidate's mean vertex L2 in the unit box
-of frame 0, and, for the stage's own tracks, how far the frame-0 tracks lie from their true projections (median
-and 90th percentile over the live ones, per 256 px of image height, in the last frame and over all frames).
+of frame 0, and, for the stage's own tracks (those of the "plain" run), how far the frame-0 tracks lie from their
+true projections (median and 90th percentile over the live ones, per 256 px of image height, in the last frame and
+over all frames).
 """
 
 from __future__ import annotations
@@ -62,10 +63,7 @@ class Truth:
 
   def pixels(self, t: int, face_N: np.ndarray, bary_Nx3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     points = rigid.surface_points(self.verts[t], self.faces, face_N, bary_Nx3)
-    eye = points @ self.camera.view_4x4[:3, :3].T + self.camera.view_4x4[:3, 3]
-    fx, fy, cx, cy = self.camera.intrinsics
-    depth = np.maximum(-eye[:, 2], 1e-6)
-    pix = np.stack([cx + fx * eye[:, 0] / depth, cy - fy * eye[:, 1] / depth], axis=-1).astype(np.float32)
+    pix = self.camera.render_camera().project(points, self.camera.width, self.camera.height)[0].astype(np.float32)
     seen = rigid.visible(face_N, bary_Nx3, self.verts[t], self.faces, self.camera, self.face_ids[t], self.bary[t])
     inside = (pix[:, 0] >= 0) & (pix[:, 0] < self.camera.width) & (pix[:, 1] >= 0) & (pix[:, 1] < self.camera.height)
     return pix, seen & inside
@@ -107,30 +105,34 @@ def tracks_of(variant: str, truth: Truth):
       moved.alive[idx[residual[:, 0] > PATCH_TOLERANCE]] = False
     return moved
 
-  def true_in_articulation(*args, **kwargs):
-    return with_true_tracks(track_rigid(*args, **kwargs), truth)
+  recorded = []  # the rigid tracking's result, as the tracking made it
+
+  def recording(*args, **kwargs):
+    track = track_rigid(*args, **kwargs)
+    recorded.append(dataclasses.replace(track, track_pixels=track.track_pixels.copy(),
+                                        track_alive=track.track_alive.copy()))
+    return with_true_tracks(track, truth) if variant == "truth in the articulation" else track
 
   if variant == "truth everywhere":
     rigid.advect = true_advect
   elif variant == "appearance-checked":
     rigid.advect = checked_advect
-  elif variant == "truth in the articulation":
-    rigid.track_rigid = true_in_articulation
+  rigid.track_rigid = recording
   try:
-    yield
+    yield recorded
   finally:
     rigid.advect, rigid.track_rigid = advect, track_rigid
 
 
-def track_error(win, truth: Truth) -> dict:
-  """How far the stage's own frame-0 tracks lie from their true projections (px per 256 of image height)."""
-  track = rigid.track_rigid(truth.verts[0], truth.faces, win.camera, observe.observe(win.frames, win.masks))
+def track_error(track: rigid.RigidTrack, truth: Truth) -> dict:
+  """How far a tracking's frame-0 tracks lie from their true projections (px per 256 of image height)."""
   first = np.nonzero(track.track_born == 0)[0]
   per_frame = []
   for t in range(1, len(track.track_pixels)):
     alive = track.track_alive[t, first]
     pix, _ = truth.pixels(t, track.tracks.face[first][alive], track.tracks.bary[first][alive])
-    per_frame.append(np.linalg.norm(track.track_pixels[t, first][alive] - pix, axis=-1) * 256.0 / win.camera.height)
+    per_frame.append(np.linalg.norm(track.track_pixels[t, first][alive] - pix, axis=-1) * 256.0
+                     / truth.camera.height)
   every = np.concatenate(per_frame)
   last = per_frame[-1]
 
@@ -159,26 +161,30 @@ def main(argv=None) -> int:
   for win in fit_windows(args.gltf_dir, args.synthetic, args.only):
     truth = Truth(win)
     pred = win.prediction
-    row = {"track_error": track_error(win, truth)}
+    row = {}
     for variant in variants:
-      with tracks_of(variant, truth):
+      with tracks_of(variant, truth) as recorded:
         fitted = stage.fit_animation(win.norm[0], win.faces, win.frames, win.masks, pred.rotations,
                                      pred.translations, pred.weights, camera=win.camera, views=win.views,
                                      keep_candidates=True, settings=settings)
       l2 = {name: float(np.linalg.norm(fitted.candidate_vertices(name) - win.norm, axis=-1).mean())
             for name in fitted.costs}
       row[variant] = {"choice": fitted.choice, "kept_l2": l2[fitted.choice], "vertex_l2": l2}
+      if variant == "plain":  # the stage's own tracks, from its own run
+        row["track_error"] = track_error(recorded[0], truth)
     rows[win.uid] = row
-    err = row["track_error"]
-    print(f"{win.uid}: tracks off by {err['median']:.2f} px (p90 {err['p90']:.2f}, {err['alive_last']} alive in "
-          "the last frame); "
+    err = row.get("track_error")
+    print(f"{win.uid}: "
+          + ("" if err is None else f"tracks off by {err['median']:.2f} px (p90 {err['p90']:.2f}, "
+             f"{err['alive_last']} alive in the last frame); ")
           + "; ".join(f"{v} {row[v]['kept_l2']:.4f} ({row[v]['choice']})" for v in variants), flush=True)
   summary = {}
   for group, picked in by_group(rows):
     summary[group] = {v: float(np.mean([r[v]["kept_l2"] for r in picked])) for v in variants}
-    summary[group].update({f"track error {k}": float(np.mean([r["track_error"][k] for r in picked
-                                                               if r["track_error"][k] is not None]))
-                           for k in ("median", "p90")})
+    if "plain" in variants:
+      summary[group].update({f"track error {k}": float(np.mean([r["track_error"][k] for r in picked
+                                                                 if r["track_error"][k] is not None]))
+                             for k in ("median", "p90")})
     summary[group]["windows"] = len(picked)
     print(f"{group}: " + ", ".join(f"{k} {v:.4f}" for k, v in summary[group].items()))
   write_results(args.out, "experiments/track_bound.py", argv, rows, summary)
