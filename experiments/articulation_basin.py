@@ -2,7 +2,7 @@
 
   python experiments/articulation_basin.py [--synthetic 12] [--out experiments/results/articulation_basin]
       [--only UID,UID] [--set smooth_weight=0 ...] [--search-set scales=1,0.5 ...]
-      [--rigid-set shading_weight=100 ...] [--starts NAME,NAME] [--true-tracks]
+      [--rigid-set shading_weight=100 ...] [--starts NAME,NAME] [--true-tracks] [--weights network,oracle,...]
   (`--set`: a field of `ArticulationSettings`, for every start; `--search-set`: one of `pose_search.SearchSettings`,
   a tuple as comma-separated numbers; `--rigid-set`: one of `rigid.RigidSettings`; `--starts`: some of the starts
   below, by name)
@@ -21,6 +21,13 @@ objective's terms after: the image terms (what the stage's choice reads) and the
 the start (which each start measures from itself). An articulation that stays near the oracle from the oracle, at a
 lower objective than it reaches from its own starts, has the right minimum and the wrong starts. With
 `--true-tracks`, the tracks that the turns and the articulation read are the truth's (`experiments/track_bound.py`).
+With `--weights`, every start is run under each of the weight sets named, in one process (the rows' names then
+start with the set's): `network` (the default), `oracle` (the weights of the benchmark's `oracle`, fitted with the
+motion to the true vertices: `eval.oracle.fit_oracle`, J = the network's components + 1, kmeans init, 200 Adam
+iterations), `clusters` (one-hot parts grouped by their true trajectories, `eval.oracle.cluster_trajectories`: what
+an exact motion segmentation would give) and `k-means` (parts of the positions, as `static+fit` takes them). The
+oracle start is then the articulation oracle of that weight set. What the fit would gain from weights better than
+the network's, with its own starts and objective.
 """
 
 from __future__ import annotations
@@ -33,6 +40,8 @@ import sys
 
 import numpy as np
 
+from blarm_jax.eval import fit_methods
+from blarm_jax.eval.oracle import OracleConfig, cluster_trajectories, fit_oracle
 from blarm_jax.fit import articulate, observe, pose_search, rigid, stage, weld
 from blarm_jax.geometry import blend_world, refit_bone_transforms
 
@@ -45,6 +54,22 @@ IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading", "image_edge")
 START_NAMES = ("from the oracle", "from the turns", "from the tracked pose", "from the model on the track",
                "from no motion", "from the turns on no motion", "from the turns on the pinned track",
                "from the turns on the track's translation")
+WEIGHT_SETS = ("network", "oracle", "clusters", "k-means")
+
+
+def weight_set(name, network_VxK, rest_Vx3, faces_Fx3, truth_TxVx3):
+  """(V, K) weights on the welded mesh: the network's, or one of the sets of `--weights` (module docstring)."""
+  num_k = network_VxK.shape[1]
+  if name == "network":
+    return network_VxK
+  if name == "oracle":
+    return np.asarray(fit_oracle(truth_TxVx3, OracleConfig(num_components=num_k + 1, num_iters=200)).weights,
+                      np.float64)
+  if name == "clusters":
+    weights = np.full((len(rest_Vx3), num_k), 1e-3)
+    weights[np.arange(len(rest_Vx3)), cluster_trajectories(truth_TxVx3, num_k)] = 1.0
+    return weights / weights.sum(axis=1, keepdims=True)
+  return np.asarray(fit_methods.kmeans_weights(rest_Vx3, faces_Fx3, num_k), np.float64)
 
 
 def pinned_track(rest_Vx3, camera, rot_Tx3x3, trans_Tx3):
@@ -75,8 +100,12 @@ def main(argv=None) -> int:
                  help="comma-separated start names (also: 'from the model on the track', 'from no motion', "
                       "'from the turns on no motion', 'from the turns on the pinned track', "
                       "\"from the turns on the track's translation\")")
+  p.add_argument("--weights", default="network", help=f"comma-separated weight sets: {', '.join(WEIGHT_SETS)}")
   args = p.parse_args(argv)
   starts = args.starts.split(",")
+  weight_names = args.weights.split(",")
+  if sorted(set(weight_names) - set(WEIGHT_SETS)):
+    p.error(f"unknown weight set(s) in {args.weights!r}: choose from {', '.join(WEIGHT_SETS)}")
   unknown = sorted(set(starts) - set(START_NAMES))
   if unknown:
     p.error(f"unknown start(s) {', '.join(unknown)}: choose from {', '.join(START_NAMES)}")
@@ -95,69 +124,73 @@ def main(argv=None) -> int:
     track = rigid.track_rigid(rest, welded.faces, camera, obs, rigid_settings)
     if args.true_tracks:
       track = with_true_tracks(track, Truth(win))
-    num_k = weights.shape[1]
-    rigid_rot = np.repeat(track.rotations[:, None], num_k, axis=1)
-    rigid_trans = np.repeat(track.translations[:, None], num_k, axis=1)
-    turned_rot, turned_trans, _ = pose_search.search_turns(rest, welded.faces, weights, camera, obs.masks,
-                                                           track.rotations, track.translations,
-                                                           search_settings, tracks=track,
-                                                           frames_TxHxWx3=obs.frames)
-    oracle_rot, oracle_trans = refit_bone_transforms(rest, weights, truth)
-    identity_rot = np.broadcast_to(np.eye(3), (len(norm), num_k, 3, 3)).copy()
-    zero_trans = np.zeros((len(norm), num_k, 3))
-    if "from the turns on no motion" in starts:  # the turns about the joints from no motion instead of the track
-      still_rot, still_trans, _ = pose_search.search_turns(
-          rest, welded.faces, weights, camera, obs.masks, identity_rot[:, 0], zero_trans[:, 0], search_settings,
-          tracks=track, frames_TxHxWx3=obs.frames)
-    else:
-      still_rot, still_trans = identity_rot, zero_trans
-    pinned_rot, pinned_trans = rigid_rot, rigid_trans
-    moved_rot, moved_trans = rigid_rot, rigid_trans
-    if "from the turns on the track's translation" in starts:  # the tracked centre's path, no turn of the whole
-      centre = rest.mean(axis=0)
-      path = np.einsum("tij,j->ti", track.rotations, centre) + track.translations - centre
-      moved_rot, moved_trans, _ = pose_search.search_turns(
-          rest, welded.faces, weights, camera, obs.masks, identity_rot[:, 0], path, search_settings, tracks=track,
-          frames_TxHxWx3=obs.frames)
-    if "from the turns on the pinned track" in starts:  # the tracked pose held at frame 0's depth, then the turns
-      pin_t = pinned_track(rest, camera, track.rotations, track.translations)
-      # How much of the silhouette the rigid pose loses when pinned: the smallest ratio of IoUs over the frames.
-      posed = [np.einsum("tij,vj->tvi", track.rotations, rest) + tr[:, None] for tr in (track.translations, pin_t)]
-      iou_tracked, iou_pinned = (stage.ious(stage.silhouettes(v, welded.faces, camera), obs.masks) for v in posed)
-      pinned_ratio = float(np.min(iou_pinned[1:] / np.maximum(iou_tracked[1:], 1e-9)))
-      pinned_rot, pinned_trans, _ = pose_search.search_turns(
-          rest, welded.faces, weights, camera, obs.masks, track.rotations, pin_t, search_settings, tracks=track,
-          frames_TxHxWx3=obs.frames)
-    # The network's components (root-relative, component 0 its root) carried by the tracked pose instead.
-    rel_rot = np.asarray(win.prediction.rotations, np.float64)[:, 1:]
-    rel_trans = np.asarray(win.prediction.translations, np.float64)[:, 1:]
-    model_rot = np.einsum("tij,tkjl->tkil", track.rotations, rel_rot)
-    model_trans = np.einsum("tij,tkj->tki", track.rotations, rel_trans) + track.translations[:, None]
-    prepared = articulate.prepare(rest.astype(np.float32), welded.faces, camera, obs, track, art_settings)
-
-    def l2(verts_TxVx3):
-      return float(np.linalg.norm(np.asarray(verts_TxVx3, np.float64) - truth, axis=-1).mean())
+    network_weights = weights
     row = {}
-    for name, (srot, strans) in (("from the oracle", (oracle_rot, oracle_trans)),
-                                 ("from the turns", (turned_rot, turned_trans)),
-                                 ("from the tracked pose", (rigid_rot, rigid_trans)),
-                                 ("from the model on the track", (model_rot, model_trans)),
-                                 ("from no motion", (identity_rot, zero_trans)),
-                                 ("from the turns on no motion", (still_rot, still_trans)),
-                                 ("from the turns on the pinned track", (pinned_rot, pinned_trans)),
-                                 ("from the turns on the track's translation", (moved_rot, moved_trans))):
-      if name not in starts:
-        continue
-      fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, srot, strans,
-                                  weights.astype(np.float32), art_settings, prepared=prepared)
-      final = fit.losses["final"]
-      row[name] = {"start_l2": l2(blend_world(srot, strans, weights, rest)), "final_l2": l2(fit.vertices),
-                   "start_image_terms": float(sum(fit.losses["start"].get(k, 0.0) for k in IMAGE_TERMS)),
-                   "image_terms": float(sum(final.get(k, 0.0) for k in IMAGE_TERMS)),
-                   "objective": float(sum(final.values())),
-                   "objective_but_prior": float(sum(v for k, v in final.items() if k != "prior")), "terms": final}
-    if "from the turns on the pinned track" in starts:
-      row["from the turns on the pinned track"]["rigid_iou_ratio"] = pinned_ratio
+    for weights_name in weight_names:
+      weights = weight_set(weights_name, network_weights, rest, welded.faces, truth)
+      prefix = "" if weight_names == ["network"] else f"{weights_name}: "
+      num_k = weights.shape[1]
+      rigid_rot = np.repeat(track.rotations[:, None], num_k, axis=1)
+      rigid_trans = np.repeat(track.translations[:, None], num_k, axis=1)
+      turned_rot, turned_trans, _ = pose_search.search_turns(rest, welded.faces, weights, camera, obs.masks,
+                                                             track.rotations, track.translations,
+                                                             search_settings, tracks=track,
+                                                             frames_TxHxWx3=obs.frames)
+      oracle_rot, oracle_trans = refit_bone_transforms(rest, weights, truth)
+      identity_rot = np.broadcast_to(np.eye(3), (len(norm), num_k, 3, 3)).copy()
+      zero_trans = np.zeros((len(norm), num_k, 3))
+      if "from the turns on no motion" in starts:  # the turns about the joints from no motion instead of the track
+        still_rot, still_trans, _ = pose_search.search_turns(
+            rest, welded.faces, weights, camera, obs.masks, identity_rot[:, 0], zero_trans[:, 0], search_settings,
+            tracks=track, frames_TxHxWx3=obs.frames)
+      else:
+        still_rot, still_trans = identity_rot, zero_trans
+      pinned_rot, pinned_trans = rigid_rot, rigid_trans
+      moved_rot, moved_trans = rigid_rot, rigid_trans
+      if "from the turns on the track's translation" in starts:  # the tracked centre's path, no turn of the whole
+        centre = rest.mean(axis=0)
+        path = np.einsum("tij,j->ti", track.rotations, centre) + track.translations - centre
+        moved_rot, moved_trans, _ = pose_search.search_turns(
+            rest, welded.faces, weights, camera, obs.masks, identity_rot[:, 0], path, search_settings, tracks=track,
+            frames_TxHxWx3=obs.frames)
+      if "from the turns on the pinned track" in starts:  # the tracked pose held at frame 0's depth, then the turns
+        pin_t = pinned_track(rest, camera, track.rotations, track.translations)
+        # How much of the silhouette the rigid pose loses when pinned: the smallest ratio of IoUs over the frames.
+        posed = [np.einsum("tij,vj->tvi", track.rotations, rest) + tr[:, None] for tr in (track.translations, pin_t)]
+        iou_tracked, iou_pinned = (stage.ious(stage.silhouettes(v, welded.faces, camera), obs.masks) for v in posed)
+        pinned_ratio = float(np.min(iou_pinned[1:] / np.maximum(iou_tracked[1:], 1e-9)))
+        pinned_rot, pinned_trans, _ = pose_search.search_turns(
+            rest, welded.faces, weights, camera, obs.masks, track.rotations, pin_t, search_settings, tracks=track,
+            frames_TxHxWx3=obs.frames)
+      # The network's components (root-relative, component 0 its root) carried by the tracked pose instead.
+      rel_rot = np.asarray(win.prediction.rotations, np.float64)[:, 1:]
+      rel_trans = np.asarray(win.prediction.translations, np.float64)[:, 1:]
+      model_rot = np.einsum("tij,tkjl->tkil", track.rotations, rel_rot)
+      model_trans = np.einsum("tij,tkj->tki", track.rotations, rel_trans) + track.translations[:, None]
+      prepared = articulate.prepare(rest.astype(np.float32), welded.faces, camera, obs, track, art_settings)
+
+      def l2(verts_TxVx3):
+        return float(np.linalg.norm(np.asarray(verts_TxVx3, np.float64) - truth, axis=-1).mean())
+      for name, (srot, strans) in (("from the oracle", (oracle_rot, oracle_trans)),
+                                   ("from the turns", (turned_rot, turned_trans)),
+                                   ("from the tracked pose", (rigid_rot, rigid_trans)),
+                                   ("from the model on the track", (model_rot, model_trans)),
+                                   ("from no motion", (identity_rot, zero_trans)),
+                                   ("from the turns on no motion", (still_rot, still_trans)),
+                                   ("from the turns on the pinned track", (pinned_rot, pinned_trans)),
+                                   ("from the turns on the track's translation", (moved_rot, moved_trans))):
+        if name not in starts:
+          continue
+        fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, srot, strans,
+                                    weights.astype(np.float32), art_settings, prepared=prepared)
+        final = fit.losses["final"]
+        row[prefix + name] = {"start_l2": l2(blend_world(srot, strans, weights, rest)), "final_l2": l2(fit.vertices),
+                     "start_image_terms": float(sum(fit.losses["start"].get(k, 0.0) for k in IMAGE_TERMS)),
+                     "image_terms": float(sum(final.get(k, 0.0) for k in IMAGE_TERMS)),
+                     "objective": float(sum(final.values())),
+                     "objective_but_prior": float(sum(v for k, v in final.items() if k != "prior")), "terms": final}
+      if "from the turns on the pinned track" in starts:
+        row[prefix + "from the turns on the pinned track"]["rigid_iou_ratio"] = pinned_ratio
     rows[win.uid] = row
     print(f"{win.uid}: " + "; ".join(
         f"{name} {r['start_l2']:.4f} -> {r['final_l2']:.4f} (image {r['image_terms']:.0f}, "
@@ -168,9 +201,12 @@ def main(argv=None) -> int:
     summary[group] = {name: {"start_l2": float(np.mean([r[name]["start_l2"] for r in picked])),
                              "final_l2": float(np.mean([r[name]["final_l2"] for r in picked]))} for name in picked[0]}
     for key in ("image_terms", "objective_but_prior"):
-      if "from the oracle" in picked[0]:
-        summary[group][f"lowest {key} from the oracle"] = int(sum(
-            r["from the oracle"][key] < min(v[key] for n, v in r.items() if n != "from the oracle") for r in picked))
+      for prefix in ([""] if weight_names == ["network"] else [f"{w}: " for w in weight_names]):
+        oracle = prefix + "from the oracle"
+        if oracle in picked[0]:  # among the starts of the same weight set
+          summary[group][f"lowest {key} {oracle}"] = int(sum(
+              r[oracle][key] < min(v[key] for n, v in r.items() if n != oracle and n.startswith(prefix))
+              for r in picked))
     summary[group]["windows"] = len(picked)
     print(f"{group}: " + json.dumps(summary[group]))
   write_results(args.out, "experiments/articulation_basin.py", argv, rows, summary)
