@@ -2,7 +2,9 @@
 
 `fit_animation` takes the input mesh, the video frames at their own resolution (resampled to the model's frame
 rate), optional object masks, the camera if known, and the model's animation (root-relative transforms and
-skinning weights in the mesh's coordinates). In the mesh's unit box, on the welded mesh (`fit.weld`):
+skinning weights in the mesh's coordinates). In the mesh's unit box, on the welded mesh (`fit.weld`), or on a
+coarse proxy of it where it has more than `FitSettings.max_vertices` vertices (`weld.proxy`; the fit's weights
+then carried back to every vertex):
 1. observations: masks (given or from the plain background), signed distances, dense flow (`fit.observe`);
 2. the camera: given (`--camera`), or estimated from frame 0's silhouette (`fit.camera`), its IoU reported;
 3. global tracking: the whole object's rigid pose per frame, frame by frame from frame 0 (`fit.rigid`);
@@ -84,6 +86,10 @@ class FitSettings:
   # the true camera and seeds 1 and 2, the synthetic objects nearer with both and the real clips with one; 0.4-0.6 s
   # more a window.
   second_start: str = "turned_static"
+  # A welded mesh with more vertices is fitted through a proxy of at most this many (`weld.proxy`; 0: never).
+  # Above every mesh of the benchmark (CesiumMan: 2,338): the demo's fox split into 4,610 positions was held near
+  # its start (`experiments/bench/fit_density.py`).
+  max_vertices: int = 2500
   seed: int = 0
 
   def __post_init__(self):
@@ -170,7 +176,14 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   _, scale = unit_box_transform(verts)
   center = (verts.min(axis=0) + verts.max(axis=0)) / 2.0
   welded = weld.weld((verts - center) * scale, faces_Fx3)
-  rest = welded.verts.astype(np.float64)
+  # A finely cut mesh is fitted through a coarse proxy (`weld.proxy`); `rest` and `fit_faces` are what the fit
+  # works on, `welded` what it answers for.
+  proxy = weld.proxy(welded.verts, welded.faces, settings.max_vertices) if settings.max_vertices else None
+  rest = (welded.verts if proxy is None else proxy.verts).astype(np.float64)
+  # Faces of no area (a collapsed edge, or one welded away) have no pixel; left out of the fit.
+  fit_faces = welded.faces[weld.with_area(welded.verts, welded.faces)] if proxy is None else proxy.faces
+  if proxy is not None:
+    log(f"fit: on a proxy of {len(rest)} vertices for the mesh's {len(welded.verts)} positions")
   num_t = frames_TxHxWx3.shape[0]
   height, width = frames_TxHxWx3.shape[1:3]
   obs = observe.observe(frames_TxHxWx3, masks_TxHxW, source)
@@ -181,18 +194,18 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
     cam_source = "given"
   else:
     band = views or {}
-    cam_box, _ = estimate_camera(rest, welded.faces, obs.masks[0],
+    cam_box, _ = estimate_camera(rest, fit_faces, obs.masks[0],
                                        azimuth_band=tuple(band.get("azimuth_deg", (0.0, 360.0))),
                                        elevation_band=tuple(band.get("elevation_deg", (-30.0, 60.0))))
-    cam_box = rigid.refine_camera(rest, welded.faces, cam_box, obs.masks[0], obs.signed_distance[0],
+    cam_box = rigid.refine_camera(rest, fit_faces, cam_box, obs.masks[0], obs.signed_distance[0],
                                   seed=settings.seed)
     cam_source = "estimated"
-  cam_iou = silhouette_iou(rest, welded.faces, cam_box, obs.masks[0])
+  cam_iou = silhouette_iou(rest, fit_faces, cam_box, obs.masks[0])
   log(f"fit: camera {cam_source}, frame 0 silhouette IoU {cam_iou:.3f}"
       + ("" if cam_iou >= MIN_IOU else f" (below {MIN_IOU}: the camera is doubtful; --camera gives it)"))
   lap("camera")
 
-  track = rigid.track_rigid(rest, welded.faces, cam_box, obs, settings.rigid, seed=settings.seed,
+  track = rigid.track_rigid(rest, fit_faces, cam_box, obs, settings.rigid, seed=settings.seed,
                             progress=None if progress is None else (lambda t, n: progress("tracking", t, n)))
   log(f"fit: tracked the whole object over {num_t} frames ({int(track.track_counts.min())}+ tracks a frame)")
   lap("rigid")
@@ -200,8 +213,9 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   # The model in the unit box, its weights shared by copies of a vertex.
   m_rot, m_trans = to_unit_box(np.asarray(model_rotations, np.float64), np.asarray(model_translations, np.float64),
                                center, scale)
-  net_weights = welded.average(np.asarray(model_weights, np.float64))
-  net_weights /= net_weights.sum(axis=1, keepdims=True)
+  fine_net_weights = welded.average(np.asarray(model_weights, np.float64))
+  fine_net_weights /= fine_net_weights.sum(axis=1, keepdims=True)
+  net_weights = fine_net_weights if proxy is None else proxy.to_proxy(fine_net_weights)
   num_k = net_weights.shape[1]
   model_world_rot = np.einsum("tij,tkjl->tkil", m_rot[:, 0], m_rot[:, 1:])
   model_world_trans = np.einsum("tij,tkj->tki", m_rot[:, 0], m_trans[:, 1:]) + m_trans[:, :1]
@@ -217,15 +231,15 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   def turned(seed: int, root=(track.rotations, track.translations)):
     if settings.search is None:
       return np.repeat(root[0][:, None], num_k, axis=1), np.repeat(root[1][:, None], num_k, axis=1)
-    rot, trans, _ = pose_search.search_turns(rest, welded.faces, net_weights, cam_box, obs.masks, *root,
+    rot, trans, _ = pose_search.search_turns(rest, fit_faces, net_weights, cam_box, obs.masks, *root,
                                              settings.search, seed=seed, tracks=track, frames_TxHxWx3=obs.frames)
     return rot, trans
 
   def prepare(seed: int):
-    return articulate.prepare(rest32, welded.faces, cam_box, obs, track, settings.articulation, seed=seed)
+    return articulate.prepare(rest32, fit_faces, cam_box, obs, track, settings.articulation, seed=seed)
 
   def articulated(start: tuple, seed: int, prepared_seed: tuple) -> articulate.Articulation:
-    return articulate.articulate(rest32, welded.faces, cam_box, obs, track, *start, weights32,
+    return articulate.articulate(rest32, fit_faces, cam_box, obs, track, *start, weights32,
                                  settings.articulation, seed=seed, prepared=prepared_seed)
 
   turned_start = turned(settings.seed)
@@ -249,7 +263,7 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   lap("articulate")
   if settings.sequential is not None:
     fits["fitted_sequential"] = articulate.articulate_sequential(
-        rest32, welded.faces, cam_box, obs, track, fits["fitted"].weights, settings.articulation,
+        rest32, fit_faces, cam_box, obs, track, fits["fitted"].weights, settings.articulation,
         settings.sequential, seed=settings.seed, prepared=prepared)
     if progress is not None:
       progress("articulation", num_fits, num_fits)
@@ -290,6 +304,15 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   all_rot = np.concatenate([root_rot[:, None], rel_rot], axis=1)
   all_trans = np.concatenate([root_trans[:, None], rel_trans], axis=1)
   out_rot, out_trans = unnormalize_transforms(all_rot, all_trans, center, scale)
+  if proxy is not None:  # the fine mesh's own blend: the network's weights, or the fit's carried over
+    fine_rest = welded.verts.astype(np.float64)
+
+    def fine_blend(name):
+      rot, trans, w = candidates[name]
+      fine_w = fine_net_weights if w is net_weights else proxy.to_fine(w)
+      return blend_world(rot, trans, fine_w, fine_rest), fine_w
+    welded_verts = {name: fine_blend(name)[0] for name in (candidates if keep_candidates else (choice, "model"))}
+    weights_w = fine_blend(choice)[1]
   weights = welded.gather(weights_w).astype(np.float32)
   def to_mesh(welded_TxWx3):
     return (welded.gather(welded_TxWx3) / scale + center).astype(np.float32)

@@ -398,3 +398,45 @@ def test_a_restart_kept_by_the_choice_is_what_the_result_blends(turning, monkeyp
   np.testing.assert_allclose(result.vertices, result.candidate_vertices("fitted_restart1"), atol=1e-5)
   # The root is the tracked pose (the object has turned 15 degrees by the last frame), not no motion.
   assert _angle_deg(result.rotations[-1, 0], np.eye(3)) > 10.0
+
+
+def _fit_turning(turning, rest, faces, settings):
+  seq, _, _, _, camera, frames, masks = turning
+  num_t, num_j = len(frames), 4
+  weights = np.full((len(rest), num_j - 1), 1.0 / (num_j - 1), np.float32)
+  return stage.fit_animation(rest.astype(np.float32), faces, frames, masks,
+                             np.broadcast_to(np.eye(3), (num_t, num_j, 3, 3)), np.zeros((num_t, num_j, 3)),
+                             weights, camera=camera, settings=settings)
+
+
+def test_a_face_of_no_area_leaves_the_fit_finite(turning):
+  """A collapsed face (two of its corners at one position: welded into one vertex) has a zero-length edge and no
+  normal, whose gradients are NaN: the stage leaves it out, and both articulations stay finite."""
+  seq, rest = turning[0], turning[1]
+  a, b = seq.faces[0][:2]
+  rest = np.concatenate([rest, rest[a:a + 1]])  # a copy of vertex a, and a face on it
+  faces = np.concatenate([seq.faces, [[a, b, len(rest) - 1]]])
+  settings = stage.FitSettings(articulation=articulate.ArticulationSettings(steps=12), search=None)
+  result = _fit_turning(turning, rest, faces, settings)
+  assert all(np.isfinite(result.costs[name]["total"]) for name in ("fitted", "fitted_from_static"))
+  assert result.choice != "rigid" or result.costs["rigid"]["total"] <= result.costs["fitted"]["total"]
+
+
+def test_a_finely_cut_mesh_is_fitted_through_its_proxy_and_answers_for_every_vertex(turning):
+  """Through a proxy of a third of the mesh's vertices: the whole object's turn is still tracked, and the result's
+  transforms and weights (every input vertex's own, a convex blend) blend to its vertices by the closed-form
+  skinning sum, as every export reads them."""
+  seq, rest, rots = turning[0], turning[1], turning[2]
+  settings = stage.FitSettings(articulation=articulate.ArticulationSettings(steps=12), search=None,
+                               max_vertices=len(rest) // 3)
+  result = _fit_turning(turning, rest, seq.faces, settings)
+  assert result.weights.shape == (len(rest), 3)
+  np.testing.assert_allclose(result.weights.sum(axis=1), 1.0, atol=1e-5)
+  _, (world_rot, world_trans) = geometry.world_from_relative(result.rotations.astype(np.float64),
+                                                             result.translations.astype(np.float64))
+  np.testing.assert_allclose(result.vertices, geometry.blend_world(world_rot, world_trans, result.weights, rest),
+                             atol=1e-4)
+  if result.choice in ("rigid", "fitted"):  # the root is the tracked pose
+    assert _angle_deg(result.rotations[-1, 0], rots[-1]) < 2.0
+  truth = np.einsum("tij,vj->tvi", rots, rest) + turning[3][:, None]
+  assert np.linalg.norm(result.vertices - truth, axis=-1).mean() < 0.02

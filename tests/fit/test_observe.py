@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import cv2
+import trimesh
 import numpy as np
 import pytest
 
@@ -100,3 +101,37 @@ def test_weld_merges_copies_and_scatters_back():
   averaged = w.average(values)
   np.testing.assert_allclose(w.gather(averaged)[[1, 3]], [[3.0], [3.0]])
   np.testing.assert_allclose(w.gather(averaged)[[2, 5]], [[4.5], [4.5]])
+
+
+def test_closest_points_on_faces_match_brute_force():
+  """Each point's nearest face and closest point against every face tried (trimesh's point-triangle distance)."""
+  sphere = trimesh.creation.icosphere(subdivisions=2)
+  rng = np.random.default_rng(0)
+  points = rng.normal(size=(300, 3)) * rng.uniform(0.5, 1.5, size=(300, 1))
+  face, bary = weld.closest_on_faces(points, sphere.vertices, sphere.faces)
+  tris = sphere.vertices[sphere.faces]
+  every = np.stack([trimesh.triangles.closest_point(tris, np.broadcast_to(p, (len(tris), 3))) for p in points])
+  dist = np.linalg.norm(every - points[:, None], axis=-1)
+  found = np.einsum("nj,njc->nc", bary, tris[face])
+  np.testing.assert_allclose(np.linalg.norm(found - points, axis=1), dist.min(axis=1), atol=1e-9)
+  assert np.all(bary >= 0) and np.allclose(bary.sum(axis=1), 1.0)
+
+
+def test_a_fine_mesh_gets_a_coarse_proxy_whose_maps_keep_the_shape_and_the_weights():
+  fine = trimesh.creation.icosphere(subdivisions=4)  # 2,562 vertices on the unit sphere
+  fine.vertices[:, 0] *= 2.0  # an ellipsoid: simplification has curvature to follow
+  assert weld.proxy(fine.vertices, fine.faces, len(fine.vertices)) is None
+  p = weld.proxy(fine.vertices, fine.faces, 300)
+  assert 150 < len(p.verts) <= 300 and p.faces.max() < len(p.verts)
+  # The proxy's surface is near the ellipsoid's (its implicit equation): its vertices, and the fine vertices
+  # carried through it.
+  def off(x):
+    return np.abs(np.sqrt((x[:, 0] / 2.0) ** 2 + x[:, 1] ** 2 + x[:, 2] ** 2) - 1.0)
+  assert off(p.verts).max() < 0.02 and off(p.to_fine(p.verts)).max() < 0.05
+  assert np.linalg.norm(p.to_fine(p.verts) - fine.vertices, axis=1).max() < 0.05
+  # Weights: a smooth field survives the round trip, and a convex blend stays one.
+  field = np.stack([fine.vertices[:, 0], 1.0 + fine.vertices[:, 1] * fine.vertices[:, 2]], axis=1)
+  np.testing.assert_allclose(p.to_proxy(field), field[p.nearest])
+  np.testing.assert_allclose(p.to_fine(p.to_proxy(field)), field, atol=0.1)
+  weights = np.random.default_rng(1).dirichlet(np.ones(4), size=len(p.verts))
+  np.testing.assert_allclose(p.to_fine(weights).sum(axis=1), 1.0)
