@@ -106,6 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
                  help="with --fit: the articulation's second start, no motion ('static') or no motion with the "
                  "parts turned where the silhouette gains ('turned_static'; default: the stage's, "
                  "docs/FITTING.md)")
+  r.add_argument("--fit-proxy", default=None, metavar="MAX:SIZE",
+                 help="with --fit: a welded mesh of more than MAX vertices is fitted through a simplified proxy of "
+                 "at most SIZE (0:0: never; default: the stage's, docs/FITTING.md)")
   r.add_argument("--name", default="benchmark", help="results file name (without extension)")
   r.add_argument("--results-dir", default=os.path.join("experiments", "results"))
   r.add_argument("--export", default=None, metavar="DIR", help="also write gt/, inputs/ (mesh + video) and one "
@@ -137,6 +140,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     raise UserError(f"--fit-restarts must be >= 0, got {args.fit_restarts}")
   if args.fit_second_start is not None and not args.fit:
     raise UserError("--fit-second-start needs --fit")
+  fit_proxy = None
+  if args.fit_proxy is not None:
+    if not args.fit:
+      raise UserError("--fit-proxy needs --fit")
+    try:
+      fit_proxy = tuple(int(n) for n in args.fit_proxy.split(":"))
+    except ValueError:
+      fit_proxy = ()
+    if len(fit_proxy) != 2 or min(fit_proxy) < 0:
+      raise UserError(f"--fit-proxy must be MAX:SIZE, two counts >= 0, got {args.fit_proxy!r}")
   if args.fit_turns_margin is not None and not args.fit:
     raise UserError("--fit-turns-margin needs --fit")
   if args.fit_turns_margin is not None and not args.fit_turns_margin >= 0:
@@ -163,7 +176,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       protocol=protocol, view_seed=args.view_seed, views=views, name=args.name,
       results_dir=args.results_dir, export_dir=args.export, fit=args.fit, fit_sequential=args.fit_sequential,
       fit_turns_margin=args.fit_turns_margin, fit_restarts=args.fit_restarts,
-      fit_second_start=args.fit_second_start,
+      fit_second_start=args.fit_second_start, fit_proxy=fit_proxy,
       command="python -m blarm_jax.eval " + shlex.join(argv))
   if args.no_model and args.checkpoint:
     raise UserError("--no-model and --checkpoint contradict each other")

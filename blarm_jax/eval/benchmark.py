@@ -368,6 +368,8 @@ class RunSettings:
   fit_turns_margin: float | None = None  # the choice's margin for the turned start (None: the stage's default)
   fit_restarts: int = 0  # more articulations from the turns with other seeds (`fit.stage.FitSettings.restarts`)
   fit_second_start: str | None = None  # the articulation's second start (None: the stage's default)
+  # (max, size): a welded mesh of more than max vertices is fitted through a proxy of size (None: the stage's)
+  fit_proxy: tuple | None = None
   command: str = ""
 
 
@@ -453,7 +455,7 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
   seconds: dict[str, float] = {m: 0.0 for m in method_names}
   fit_seconds: dict[str, list[float]] = {}
   fit_cfg = fit_methods.fit_settings(settings.fit_sequential, settings.fit_turns_margin, settings.fit_restarts,
-                                     settings.fit_second_start)
+                                     settings.fit_second_start, settings.fit_proxy)
   inputs = []
   for i, win in enumerate(windows):
     seq = win.sequence
@@ -515,7 +517,8 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
           "synthetic": settings.synthetic, "synthetic_seed": settings.synthetic_seed,
           "oracle": dataclasses.asdict(oracle_cfg),
           **({"fit": {"sequential": settings.fit_sequential, "turns_margin": fit_cfg.turns_margin,
-                      "restarts": fit_cfg.restarts, "second_start": fit_cfg.second_start}}
+                      "restarts": fit_cfg.restarts, "second_start": fit_cfg.second_start,
+                      "max_vertices": fit_cfg.max_vertices, "proxy_vertices": fit_cfg.proxy_vertices}}
              if settings.fit else {}),
           "models": {name: {"path": os.path.abspath(m.path), "representation": m.representation,
                             "num_components": m.num_components, "image_size": m.config.image_size,

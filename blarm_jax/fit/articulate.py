@@ -110,6 +110,11 @@ class ArticulationSettings:
   image_edge_weight: float = 0.0
   image_edge_scale_px: float = 2.0  # the Geman-McClure scale, per 256 px of image height
   image_edge_depth_tol: float = 0.03  # unit-box units nearer the camera than a midpoint that hide it
+  # The vertex-space terms (closeness to the start, smoothness, the logits' closeness) weigh each vertex by this
+  # count over the mesh's, as if it had this many vertices; 0: each vertex 1, so a finer mesh of the same shape
+  # holds its start harder. Measured and not kept: at 290, the demo's fox split finer did worse, not better
+  # (docs/FITTING.md, "Mesh resolution").
+  vertex_reference: int = 0
 
 
 @dataclasses.dataclass
@@ -456,11 +461,13 @@ def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: R
   if settings.image_edge_weight > 0:
     data["edge_distance"] = jnp.asarray(np.stack([observe.edge_distance(g) for g in obs.grey]))
     extra.update(image_edge_weight=settings.image_edge_weight, image_edge_scale=settings.image_edge_scale_px * px)
+  per_vertex = settings.vertex_reference / num_v if settings.vertex_reference > 0 else 1.0
   hyper = {"track_scale": settings.track_scale_px * px, "track_weight": settings.track_weight,
            "inside_weight": settings.inside_weight, "coverage_weight": settings.coverage_weight,
            "coverage_tol": settings.coverage_tolerance_px * px, "colour_weight": settings.colour_weight,
-           "colour_scale": settings.colour_scale, "prior_weight": settings.prior_weight,
-           "smooth_weight": settings.smooth_weight, "edge_weight": settings.edge_weight, "logit_weight": settings.logit_weight,
+           "colour_scale": settings.colour_scale, "prior_weight": settings.prior_weight * per_vertex,
+           "smooth_weight": settings.smooth_weight * per_vertex, "edge_weight": settings.edge_weight,
+           "logit_weight": settings.logit_weight * per_vertex,
            "lr": settings.learning_rate, "logit_lr": settings.logit_learning_rate, **extra}
   return data, {k: jnp.float32(v) for k, v in hyper.items()}
 

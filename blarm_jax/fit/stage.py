@@ -3,8 +3,8 @@
 `fit_animation` takes the input mesh, the video frames at their own resolution (resampled to the model's frame
 rate), optional object masks, the camera if known, and the model's animation (root-relative transforms and
 skinning weights in the mesh's coordinates). In the mesh's unit box, on the welded mesh (`fit.weld`), or on a
-coarse proxy of it where it has more than `FitSettings.max_vertices` vertices (`weld.proxy`; the fit's weights
-then carried back to every vertex):
+coarse proxy of it where it has more than `FitSettings.max_vertices` vertices (`weld.proxy`, of
+`FitSettings.proxy_vertices`; the fit's weights then carried back to every vertex):
 1. observations: masks (given or from the plain background), signed distances, dense flow (`fit.observe`);
 2. the camera: given (`--camera`), or estimated from frame 0's silhouette (`fit.camera`), its IoU reported;
 3. global tracking: the whole object's rigid pose per frame, frame by frame from frame 0 (`fit.rigid`);
@@ -86,10 +86,13 @@ class FitSettings:
   # the true camera and seeds 1 and 2, the synthetic objects nearer with both and the real clips with one; 0.4-0.6 s
   # more a window.
   second_start: str = "turned_static"
-  # A welded mesh with more vertices is fitted through a proxy of at most this many (`weld.proxy`; 0: never).
-  # Above every mesh of the benchmark (CesiumMan: 2,338): the demo's fox split into 4,610 positions was held near
-  # its start (`experiments/bench/fit_density.py`).
+  # A welded mesh with more vertices than `max_vertices` is fitted through a proxy of at most `proxy_vertices`
+  # (`weld.proxy`; max_vertices 0: never). Measured (`experiments/bench/fit_density.py`, docs/FITTING.md, "Mesh
+  # resolution"): the demo's fox split into 18,434 positions scored 4.60% whole, 4.64% through a proxy of 2,500
+  # and 3.88% through one of 1,200 (3.78% as it is, 290); the benchmark's meshes (up to 2,338) are left as they
+  # are: through a proxy of 1,200 they went both ways.
   max_vertices: int = 2500
+  proxy_vertices: int = 1200
   seed: int = 0
 
   def __post_init__(self):
@@ -178,7 +181,9 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   welded = weld.weld((verts - center) * scale, faces_Fx3)
   # A finely cut mesh is fitted through a coarse proxy (`weld.proxy`); `rest` and `fit_faces` are what the fit
   # works on, `welded` what it answers for.
-  proxy = weld.proxy(welded.verts, welded.faces, settings.max_vertices) if settings.max_vertices else None
+  proxy = None
+  if 0 < settings.max_vertices < len(welded.verts):
+    proxy = weld.proxy(welded.verts, welded.faces, min(settings.proxy_vertices, settings.max_vertices))
   rest = (welded.verts if proxy is None else proxy.verts).astype(np.float64)
   # Faces of no area (a collapsed edge, or one welded away) have no pixel; left out of the fit.
   fit_faces = welded.faces[weld.with_area(welded.verts, welded.faces)] if proxy is None else proxy.faces

@@ -5,11 +5,11 @@ positions). Copies of one point that get different skinning weights move apart a
 stage works on the welded mesh and scatters its weights back, so copies share weights exactly.
 
 A fine mesh is fitted through a coarse proxy (`proxy`): the welded mesh simplified by quadric edge collapse
-(`fast_simplification`) to at most a given number of vertices. The fit's cost grows with the mesh, and its
-vertex-space terms weigh every vertex alike, so a finely cut mesh was held near its start (the demo's fox split
-into 4,610 positions: 4.11% error against 3.78%; `experiments/bench/fit_density.py`). Weights go to the proxy from
-the nearest fine vertex, and back by the barycentrics of each fine vertex's closest point on the proxy, a function
-of position: copies of a position still share their weights.
+(`fast_simplification`) to at most a given number of vertices. The fit's cost grows with the mesh, and the same
+shape cut finer was fitted worse (the demo's fox split into 18,434 positions: 4.60% error whole, 3.88% through a
+proxy of 1,200, 3.78% as it is; `experiments/bench/fit_density.py`, docs/FITTING.md). Weights go to the proxy
+from the nearest fine vertex, and back by the barycentrics of each fine vertex's closest point on the proxy, a
+function of position: copies of a position still share their weights.
 """
 
 from __future__ import annotations
@@ -117,7 +117,12 @@ def proxy(verts_Ux3: np.ndarray, faces_Fx3: np.ndarray, max_vertices: int) -> Pr
     return None
   target = 2 * max_vertices  # faces: a closed mesh has about twice as many as vertices
   for _ in range(8):
-    coarse, coarse_faces = fast_simplification.simplify(verts, faces.astype(np.int32), target_count=target)
+    # A quarter of the faces at a time: in one step from 147,456 faces to 2,400 the fox lost the tip of a part
+    # (0.12 of the unit box off the mesh at worst), in steps 0.018.
+    coarse, coarse_faces = verts, faces.astype(np.int32)
+    while len(coarse_faces) > target:
+      coarse, coarse_faces = fast_simplification.simplify(coarse, coarse_faces.astype(np.int32),
+                                                          target_count=max(target, len(coarse_faces) // 4))
     used = np.unique(coarse_faces)
     if len(used) <= max_vertices:
       break

@@ -290,5 +290,8 @@ def test_run_errors_are_one_line(tmp_path, capsys):
   assert "--fit-restarts needs --fit" in _cli_error(["run", "--synthetic", "1", "--fit-restarts", "1"], capsys)
   assert "--fit-second-start needs --fit" in _cli_error(
       ["run", "--synthetic", "1", "--fit-second-start", "static"], capsys)
+  assert "--fit-proxy needs --fit" in _cli_error(["run", "--synthetic", "1", "--fit-proxy", "2500:1200"], capsys)
+  assert "--fit-proxy must be MAX:SIZE" in _cli_error(["run", "--synthetic", "1", "--fit", "--fit-proxy", "12"],
+                                                      capsys)
   assert "--fit-turns-margin must be >= 0" in _cli_error(
       ["run", "--synthetic", "1", "--fit", "--fit-turns-margin", "-1"], capsys)
