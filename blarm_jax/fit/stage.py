@@ -121,6 +121,7 @@ class FitResult:
   # box, and the map of such an array to the input's vertices in mesh coordinates (`candidate_vertices`).
   candidates: dict = dataclasses.field(default_factory=dict, repr=False)
   to_mesh: Callable[[np.ndarray], np.ndarray] | None = dataclasses.field(default=None, repr=False)
+  proxy_vertices: int | None = None  # the vertices of the proxy the fit ran on (`weld.proxy`); None: the mesh's own
 
   def candidate_vertices(self, name: str) -> np.ndarray:
     """(T, V, 3) the candidate `name`'s vertices for every input vertex, in mesh coordinates."""
@@ -131,7 +132,8 @@ class FitResult:
             "camera_iou": self.camera_iou, "iou_model": [round(float(v), 4) for v in self.iou_model],
             "iou_fitted": [round(float(v), 4) for v in self.iou_fitted],
             "costs": {k: {t: round(float(x), 3) for t, x in v.items()} for k, v in self.costs.items()},
-            "losses": self.losses, "seconds": {k: round(v, 3) for k, v in self.seconds.items()}}
+            "losses": self.losses, "seconds": {k: round(v, 3) for k, v in self.seconds.items()},
+            "proxy_vertices": self.proxy_vertices}
 
 
 def to_unit_box(rot, trans, center_3, scale):
@@ -333,4 +335,5 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                    iou_model=iou_model, iou_fitted=iou_fitted, silhouettes=drawn, masks=obs.masks, choice=choice,
                    costs=costs,
                    losses={name: f.losses for name, f in fits.items()},
-                   seconds=seconds, candidates=welded_verts if keep_candidates else {}, to_mesh=to_mesh)
+                   seconds=seconds, candidates=welded_verts if keep_candidates else {}, to_mesh=to_mesh,
+                   proxy_vertices=None if proxy is None else len(proxy.verts))

@@ -430,6 +430,7 @@ def test_a_finely_cut_mesh_is_fitted_through_its_proxy_and_answers_for_every_ver
   settings = stage.FitSettings(articulation=articulate.ArticulationSettings(steps=12), search=None,
                                max_vertices=len(rest) // 3)
   result = _fit_turning(turning, rest, seq.faces, settings)
+  assert 0 < result.report()["proxy_vertices"] <= len(rest) // 3
   assert result.weights.shape == (len(rest), 3)
   np.testing.assert_allclose(result.weights.sum(axis=1), 1.0, atol=1e-5)
   _, (world_rot, world_trans) = geometry.world_from_relative(result.rotations.astype(np.float64),
