@@ -185,7 +185,10 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   # works on, `welded` what it answers for.
   proxy = None
   if 0 < settings.max_vertices < len(welded.verts):
-    proxy = weld.proxy(welded.verts, welded.faces, min(settings.proxy_vertices, settings.max_vertices))
+    try:
+      proxy = weld.proxy(welded.verts, welded.faces, min(settings.proxy_vertices, settings.max_vertices))
+    except ValueError as err:  # a mesh the simplification cannot bring down: fitted whole, only slower
+      log(f"fit: {err}; fitting the whole mesh")
   rest = (welded.verts if proxy is None else proxy.verts).astype(np.float64)
   # Faces of no area (a collapsed edge, or one welded away) have no pixel; left out of the fit.
   fit_faces = welded.faces[weld.with_area(welded.verts, welded.faces)] if proxy is None else proxy.faces
