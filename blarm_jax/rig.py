@@ -175,8 +175,9 @@ class Rig:
 
 
 def moved(rest_Vx3: np.ndarray, rot_Tx3x3: np.ndarray, trans_Tx3: np.ndarray) -> np.ndarray:
-  """(T, V, 3): the vertices carried by one rigid motion, G(t) x_v."""
-  return np.einsum("tij,vj->tvi", rot_Tx3x3, rest_Vx3) + np.asarray(trans_Tx3)[:, None]
+  """(T, V, 3): the vertices carried by one rigid motion, G(t) x_v (a batched matrix product: numpy's einsum
+  without a path is several times slower, and the rig of a dense mesh calls this hundreds of times)."""
+  return np.asarray(rest_Vx3) @ np.swapaxes(np.asarray(rot_Tx3x3), -1, -2) + np.asarray(trans_Tx3)[:, None]
 
 
 def blend(weights_VxK: np.ndarray, rest_Vx3: np.ndarray, rot_TxKx3x3: np.ndarray, trans_TxKx3: np.ndarray
