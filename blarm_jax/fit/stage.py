@@ -317,12 +317,11 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   if proxy is not None:  # the fine mesh's own blend: the network's weights, or the fit's carried over
     fine_rest = welded.verts.astype(np.float64)
 
-    def fine_blend(name):
-      rot, trans, w = candidates[name]
-      fine_w = fine_net_weights if w is net_weights else proxy.to_fine(w)
-      return blend_world(rot, trans, fine_w, fine_rest), fine_w
-    welded_verts = {name: fine_blend(name)[0] for name in (candidates if keep_candidates else (choice, "model"))}
-    weights_w = fine_blend(choice)[1]
+    def fine_weights(w):
+      return fine_net_weights if w is net_weights else proxy.to_fine(w)
+    welded_verts = {name: blend_world(rot, trans, fine_weights(w), fine_rest)
+                    for name, (rot, trans, w) in candidates.items() if keep_candidates or name in (choice, "model")}
+    weights_w = fine_weights(weights_w)
   weights = welded.gather(weights_w).astype(np.float32)
   def to_mesh(welded_TxWx3):
     return (welded.gather(welded_TxWx3) / scale + center).astype(np.float32)

@@ -87,9 +87,9 @@ def closest_on_faces(points_Nx3: np.ndarray, verts_Px3: np.ndarray, faces_Gx3: n
                      candidates: int = 16) -> tuple[np.ndarray, np.ndarray]:
   """The face of a mesh nearest each point and the barycentrics of the closest point on it: (N,), (N, 3).
 
-  Searched among the `candidates` faces whose centroids are nearest the point, and the faces on its nearest
-  vertex (every face whose closest point it is holds one of those, unless the faces are far larger than their
-  neighbours)."""
+  Searched among the `candidates` faces whose centroids are nearest the point: exact unless a face far larger
+  than its neighbours holds the closest point while its centroid is not among those (a simplified mesh's faces
+  are of similar sizes)."""
   points = np.asarray(points_Nx3, np.float64)
   verts, faces = np.asarray(verts_Px3, np.float64), np.asarray(faces_Gx3, np.int64)
   tris = verts[faces]

@@ -419,7 +419,7 @@ def test_a_face_of_no_area_leaves_the_fit_finite(turning):
   settings = stage.FitSettings(articulation=articulate.ArticulationSettings(steps=12), search=None)
   result = _fit_turning(turning, rest, faces, settings)
   assert all(np.isfinite(result.costs[name]["total"]) for name in ("fitted", "fitted_from_static"))
-  assert result.choice != "rigid" or result.costs["rigid"]["total"] <= result.costs["fitted"]["total"]
+  assert np.all(np.isfinite(result.vertices)) and np.all(np.isfinite(result.weights))
 
 
 def test_a_finely_cut_mesh_is_fitted_through_its_proxy_and_answers_for_every_vertex(turning):

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import cv2
-import trimesh
 import numpy as np
 import pytest
+import trimesh
 
 from blarm_jax.data import synthetic
 from blarm_jax.errors import UserError
@@ -131,7 +131,9 @@ def test_a_fine_mesh_gets_a_coarse_proxy_whose_maps_keep_the_shape_and_the_weigh
   assert np.linalg.norm(p.to_fine(p.verts) - fine.vertices, axis=1).max() < 0.05
   # Weights: a smooth field survives the round trip, and a convex blend stays one.
   field = np.stack([fine.vertices[:, 0], 1.0 + fine.vertices[:, 1] * fine.vertices[:, 2]], axis=1)
-  np.testing.assert_allclose(p.to_proxy(field), field[p.nearest])
+  # Each proxy vertex takes the value of the fine vertex nearest it (against every fine vertex).
+  every = np.linalg.norm(p.verts[:, None].astype(np.float64) - fine.vertices[None], axis=-1)
+  np.testing.assert_allclose(p.to_proxy(field), field[np.argmin(every, axis=1)])
   np.testing.assert_allclose(p.to_fine(p.to_proxy(field)), field, atol=0.1)
   weights = np.random.default_rng(1).dirichlet(np.ones(4), size=len(p.verts))
   np.testing.assert_allclose(p.to_fine(weights).sum(axis=1), 1.0)
