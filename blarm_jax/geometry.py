@@ -244,6 +244,13 @@ def rigid_fit(source_Nx3: np.ndarray, target_TxNx3: np.ndarray,
   mu_src_3 = w_N @ source_Nx3
   mu_tgt_Tx3 = np.einsum("n,tnd->td", w_N, target_TxNx3)
   cov_Tx3x3 = np.einsum("n,ni,tnj->tij", w_N, source_Nx3 - mu_src_3, target_TxNx3 - mu_tgt_Tx3[:, None])
+  return rigid_from_moments(mu_src_3, mu_tgt_Tx3, cov_Tx3x3)
+
+
+def rigid_from_moments(mu_src_3: np.ndarray, mu_tgt_Tx3: np.ndarray, cov_Tx3x3: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+  """`rigid_fit` from the weighted sums it needs: the source's and each target's weighted centroids and the
+  weighted cross-covariance sum_n w_n (x_n - mu_src)(y_tn - mu_tgt_t)^T (any positive scale)."""
   u, _, vt = np.linalg.svd(cov_Tx3x3)
   # The reflection fix: flip the last singular direction where V U^T would have det -1.
   sign_T = np.sign(np.linalg.det(np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)))

@@ -72,6 +72,15 @@ the motion of its joint that rotation about its head does not explain, leaves it
 as written, so a dropped slide moves the bone's vertices by at most that and does not accumulate down the tree.
 The hierarchy thus reproduces the bones' world motions to within `slide_tolerance` (and float32).
 
+Cost. Every cost above is a maximum over vertices and frames, and steps 2, 3 and 5 each take the smallest of many
+(the target of a fold, the cheapest pair). On a dense mesh (tens of thousands of vertices) evaluating them all is
+most of the builder's time, so they are found by lazy greedy search: a cost's maximum over a fixed sample of the
+vertices (`BOUND_SAMPLE` of them, `bound_sample`) bounds it from below, and a cost is evaluated on every vertex only
+where its bound could make it the smallest. The choice is the one that evaluating every cost would make, ties
+included (`_lazy_argmin`); on a mesh of at most twice the sample every bound is the cost. The blend and the moves
+are single matrix products over the vertices (`_features`, `_affine`), and the merge's Kabsch fit comes from
+weighted sums of them (`_share_fit`), so no step builds an array of every vertex in every frame but the error.
+
 Pure numpy (scipy's KD-tree for the distances, its NNLS for step 2's new weights); no file formats here (see `blarm_jax.io.rig_export`).
 
 One algorithm, above ~500 lines on purpose: the steps are small functions that only `build_rig` calls, in order,
@@ -182,9 +191,76 @@ def moved(rest_Vx3: np.ndarray, rot_Tx3x3: np.ndarray, trans_Tx3: np.ndarray) ->
 
 def blend(weights_VxK: np.ndarray, rest_Vx3: np.ndarray, rot_TxKx3x3: np.ndarray, trans_TxKx3: np.ndarray
           ) -> np.ndarray:
-  """(T, V, 3): the blend sum_k w_vk G_k(t) x_v."""
-  return (np.einsum("vk,tkij,vj->tvi", weights_VxK, rot_TxKx3x3, rest_Vx3)
-          + np.einsum("vk,tki->tvi", weights_VxK, trans_TxKx3))
+  """(T, V, 3): the blend sum_k w_vk G_k(t) x_v, as one matrix product: the rows w_vk [x_v, 1] (V, 4K) times the
+  motions [R_tk | t_tk] stacked (4K, 3T) (a three-operand einsum is some 50 times slower on a dense mesh)."""
+  weights_VxK = np.asarray(weights_VxK, np.float64)
+  num_v, num_t = weights_VxK.shape[0], np.shape(rot_TxKx3x3)[0]
+  return (_features(weights_VxK, rest_Vx3) @ _affine(rot_TxKx3x3, trans_TxKx3)).reshape(num_v, num_t, 3
+                                                                                        ).transpose(1, 0, 2)
+
+
+def _features(weights_VxM: np.ndarray, rest_Vx3: np.ndarray) -> np.ndarray:
+  """(V, 4M): w_vi [x_v, 1], the rows that `_affine`'s motions multiply."""
+  rest_h = np.concatenate([np.asarray(rest_Vx3, np.float64), np.ones((len(rest_Vx3), 1))], axis=1)
+  return (np.asarray(weights_VxM, np.float64)[:, :, None] * rest_h[:, None, :]).reshape(len(rest_Vx3), -1)
+
+
+def _affine(rot_TxMx3x3: np.ndarray, trans_TxMx3: np.ndarray) -> np.ndarray:
+  """(4M, 3T): the motions [R_ti | t_ti] of M components, row 4i + j, column 3t + r holding [R | t]_{t,i,r,j}."""
+  affine_TxMx3x4 = np.concatenate([np.asarray(rot_TxMx3x3, np.float64),
+                                   np.asarray(trans_TxMx3, np.float64)[..., None]], axis=-1)
+  num_t, num_m = affine_TxMx3x4.shape[:2]
+  return affine_TxMx3x4.transpose(1, 3, 0, 2).reshape(4 * num_m, 3 * num_t)
+
+
+def _shift(weights_OxM: np.ndarray, rest_Ox3: np.ndarray, rot_TxMx3x3: np.ndarray, trans_TxMx3: np.ndarray,
+           motion: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+  """(T, O, 3): how far moving the members' shares of the blend by one motion G moves the vertices,
+  sum_i w_oi (G(t) - G_i(t)) x_o."""
+  delta_rot = np.asarray(motion[0], np.float64)[:, None] - rot_TxMx3x3
+  delta_trans = np.asarray(motion[1], np.float64)[:, None] - trans_TxMx3
+  num_o, num_t = len(rest_Ox3), delta_rot.shape[0]
+  return (_features(weights_OxM, rest_Ox3) @ _affine(delta_rot, delta_trans)).reshape(num_o, num_t, 3
+                                                                                      ).transpose(1, 0, 2)
+
+
+def _largest(error_TxVx3: np.ndarray | None, vertices_O: np.ndarray, shift_TxOx3: np.ndarray) -> float:
+  """max_{t,o} |e_to + shift_to| over the vertices `vertices_O` (no error so far where `error_TxVx3` is None)."""
+  if len(vertices_O) == 0:
+    return 0.0
+  moved_TxOx3 = shift_TxOx3 if error_TxVx3 is None else shift_TxOx3 + error_TxVx3[:, vertices_O]
+  return float(np.sqrt(np.max(np.einsum("toi,toi->to", moved_TxOx3, moved_TxOx3))))
+
+
+def _lazy_argmin(bounds: list[float], evaluate: Callable[[int], float]) -> tuple[int, float]:
+  """The index and value of the smallest of the values `evaluate(i)` (the first index among equal ones, as
+  `np.argmin` over all of them), given lower bounds of them: only values whose bound could make them the
+  smallest are evaluated."""
+  best_i, best = -1, np.inf
+  for i in sorted(range(len(bounds)), key=lambda i: (bounds[i], i)):
+    if best_i >= 0 and bounds[i] > best:
+      break
+    value = evaluate(i)
+    if best_i < 0 or value < best or (value == best and i < best_i):
+      best_i, best = i, value
+  return best_i, best
+
+
+# The vertices whose maximum bounds a cost from below in the greedy steps: every one up to twice this many, else
+# this many spread over the vertex order (a cost's maximum over them is a lower bound of its maximum over all).
+BOUND_SAMPLE = 2048
+
+
+def bound_sample(num_v: int, size: int | None = None) -> np.ndarray:
+  """(V,) bool: the vertices that bound the greedy steps' costs (all of them on a small mesh; `size` defaults to
+  `BOUND_SAMPLE`)."""
+  size = BOUND_SAMPLE if size is None else size
+  sample = np.zeros(num_v, bool)
+  if num_v <= 2 * size:
+    sample[:] = True
+  else:
+    sample[np.unique(np.linspace(0, num_v - 1, size).round().astype(np.int64))] = True
+  return sample
 
 
 def prune_weights(weights_VxK: np.ndarray, min_influence: float, cost_VxK: np.ndarray | None = None,
@@ -212,18 +288,16 @@ def prune_weights(weights_VxK: np.ndarray, min_influence: float, cost_VxK: np.nd
 
 
 def fold_cost(weights_V: np.ndarray, rest_Vx3: np.ndarray, rot_b_Tx3x3: np.ndarray, trans_b_Tx3: np.ndarray,
-              rot_a_Tx3x3: np.ndarray, trans_a_Tx3: np.ndarray, error_TxVx3: np.ndarray | None = None) -> float:
+              rot_a_Tx3x3: np.ndarray, trans_a_Tx3: np.ndarray, error_TxVx3: np.ndarray | None = None,
+              sample_V: np.ndarray | None = None) -> float:
   """The largest vertex displacement (any frame) from giving b's weights to a:  max_{t,v} w_v |G_a(t) x_v -
   G_b(t) x_v|;  with `error_TxVx3` (how far the vertices already are from where they should be), the largest
-  distance after the move instead:  max_{t,v} |e_tv + w_v (G_a(t) - G_b(t)) x_v|  over the vertices b weights."""
-  on = np.flatnonzero(weights_V > 0)
-  if on.size == 0:
-    return 0.0
-  diff_TxOx3 = (np.einsum("tij,oj->toi", rot_a_Tx3x3 - rot_b_Tx3x3, rest_Vx3[on])
-                + (trans_a_Tx3 - trans_b_Tx3)[:, None]) * weights_V[on][None, :, None]
-  if error_TxVx3 is not None:
-    diff_TxOx3 = diff_TxOx3 + error_TxVx3[:, on]
-  return float(np.linalg.norm(diff_TxOx3, axis=-1).max())
+  distance after the move instead:  max_{t,v} |e_tv + w_v (G_a(t) - G_b(t)) x_v|  over the vertices b weights.
+  With `sample_V` (V,) bool, the maximum over the sampled vertices only: a lower bound."""
+  on = np.flatnonzero((weights_V > 0) if sample_V is None else (weights_V > 0) & sample_V)
+  shift_TxOx3 = _shift(weights_V[on, None], rest_Vx3[on], rot_b_Tx3x3[:, None], trans_b_Tx3[:, None],
+                       (rot_a_Tx3x3, trans_a_Tx3))
+  return _largest(error_TxVx3, on, shift_TxOx3)
 
 
 def fold(weights_VxK: np.ndarray, error_TxVx3: np.ndarray, rest_Vx3: np.ndarray, rot_TxKx3x3: np.ndarray,
@@ -234,46 +308,84 @@ def fold(weights_VxK: np.ndarray, error_TxVx3: np.ndarray, rest_Vx3: np.ndarray,
     motion = rot_TxKx3x3[:, a], trans_TxKx3[:, a]
   rot_Tx3x3, trans_Tx3 = np.array(motion[0]), np.array(motion[1])
   on = np.flatnonzero((weights_VxK[:, b] > 0) | (weights_VxK[:, a] > 0))
-  for k in (a, b):
-    error_TxVx3[:, on] += ((np.einsum("tij,oj->toi", rot_Tx3x3 - rot_TxKx3x3[:, k], rest_Vx3[on])
-                            + (trans_Tx3 - trans_TxKx3[:, k])[:, None]) * weights_VxK[on, k][None, :, None])
+  error_TxVx3[:, on] += _shift(weights_VxK[on][:, [a, b]], rest_Vx3[on], rot_TxKx3x3[:, [a, b]],
+                               trans_TxKx3[:, [a, b]], (rot_Tx3x3, trans_Tx3))
   weights_VxK[:, a] += weights_VxK[:, b]
   weights_VxK[:, b] = 0.0
   rot_TxKx3x3[:, a], trans_TxKx3[:, a] = rot_Tx3x3, trans_Tx3
 
 
-def merge(weights_VxK: np.ndarray, error_TxVx3: np.ndarray, rest_Vx3: np.ndarray, rot_TxKx3x3: np.ndarray,
-          trans_TxKx3: np.ndarray, members: list[int] | tuple[int, ...]) -> tuple[float, tuple[np.ndarray, np.ndarray]]:
+def merge(weights_VxK: np.ndarray, error_TxVx3: np.ndarray | None, rest_Vx3: np.ndarray, rot_TxKx3x3: np.ndarray,
+          trans_TxKx3: np.ndarray, members: list[int] | tuple[int, ...], sample_V: np.ndarray | None = None
+          ) -> tuple[float, tuple[np.ndarray, np.ndarray] | None]:
   """The cost of moving components `members` by one motion (step 3's merge, step 5's parts): the cheapest of the
   members' own motions and the least-squares rigid motion of their vertices' blend (the weighted Kabsch fit of
   where the members' share of the blend should take each vertex, the error so far removed). Returns the cost,
-  max_{t,v} |e_tv + s_v G(t) x_v - sum_k w_vk G_k(t) x_v|  (s_v = sum_k w_vk over the members), and that motion."""
+  max_{t,v} |e_tv + s_v G(t) x_v - sum_k w_vk G_k(t) x_v|  (s_v = sum_k w_vk over the members; e = 0 where
+  `error_TxVx3` is None), and that motion.
+
+  With `sample_V` (V,) bool, the same maximum over the sampled vertices only, a lower bound of the cost, and None
+  for the motion; unless the sample holds every vertex the members weight, when the cost is exact as above."""
   members = list(members)
-  w_VxM = weights_VxK[:, members]
-  on = np.flatnonzero((w_VxM > 0).any(axis=1))
-  w_OxM = w_VxM[on]
-  s_O = w_OxM.sum(axis=1)
-  share_TxOx3 = sum(moved(rest_Vx3[on], rot_TxKx3x3[:, k], trans_TxKx3[:, k]) * w_OxM[None, :, i, None]
-                    for i, k in enumerate(members))
-  residual_TxOx3 = error_TxVx3[:, on] - share_TxOx3
-  candidates = [(rot_TxKx3x3[:, k], trans_TxKx3[:, k]) for k in members]
+  on = np.flatnonzero((weights_VxK[:, members] > 0).any(axis=1))
+  w_OxM = weights_VxK[on][:, members]
+  rest_Ox3 = np.asarray(rest_Vx3, np.float64)[on]
+  rot_m, trans_m = rot_TxKx3x3[:, members], trans_TxKx3[:, members]
+  candidates = [(rot_m[:, i], trans_m[:, i]) for i in range(len(members))]
   if len(on) >= 3:
-    candidates.append(geometry.rigid_fit(rest_Vx3[on], -residual_TxOx3 / s_O[None, :, None], s_O ** 2))
-  costs = [float(np.linalg.norm(residual_TxOx3 + s_O[None, :, None] * moved(rest_Vx3[on], *m), axis=-1).max())
-           if len(on) else 0.0 for m in candidates]
-  best = int(np.argmin(costs))
-  return costs[best], candidates[best]
+    candidates.append(_share_fit(w_OxM, rest_Ox3, rot_m, trans_m, error_TxVx3, on))
+
+  def cost(i, where_O):
+    return _largest(error_TxVx3, on[where_O], _shift(w_OxM[where_O], rest_Ox3[where_O], rot_m, trans_m,
+                                                     candidates[i]))
+
+  sampled_O = np.flatnonzero(bound_sample(len(on)) if sample_V is None else sample_V[on])
+  bounds = [cost(i, sampled_O) for i in range(len(candidates))]
+  if len(sampled_O) == len(on):
+    best = int(np.argmin(bounds))
+    return bounds[best], candidates[best]
+  if sample_V is not None:
+    return min(bounds), None
+  best, value = _lazy_argmin(bounds, lambda i: cost(i, slice(None)))
+  return value, candidates[best]
+
+
+def _share_fit(w_OxM: np.ndarray, rest_Ox3: np.ndarray, rot_TxMx3x3: np.ndarray, trans_TxMx3: np.ndarray,
+               error_TxVx3: np.ndarray | None, on_O: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """`merge`'s Kabsch candidate: the rigid motion taking each x_o to y_to = (share_to - e_to) / s_o with weights
+  s_o^2 (share_to = sum_i w_oi G_i(t) x_o), from its weighted sums; every one of them is a matrix product over
+  the vertices, none an array of every vertex in every frame but the error's."""
+  s_O = w_OxM.sum(axis=1)
+  s2_O = s_O ** 2
+  mu_src_3 = s2_O @ rest_Ox3 / s2_O.sum()
+  centred_Ox3 = rest_Ox3 - mu_src_3
+  # sum_o s_o^2 y_to = sum_o s_o (share_to - e_to), and sum_o s_o^2 (x_o - mu) y_to^T likewise; the share's as the
+  # features times the motions.
+  features_OxF = _features(w_OxM, rest_Ox3)
+  affine_Fx3T = _affine(rot_TxMx3x3, trans_TxMx3)
+  num_t = rot_TxMx3x3.shape[0]
+  sum_y_Tx3 = ((s_O @ features_OxF) @ affine_Fx3T).reshape(num_t, 3)
+  cross_Tx3x3 = ((s_O[:, None] * centred_Ox3).T @ features_OxF @ affine_Fx3T).reshape(3, num_t, 3).transpose(1, 0, 2)
+  if error_TxVx3 is not None:
+    error_TxOx3 = error_TxVx3[:, on_O]
+    sum_y_Tx3 = sum_y_Tx3 - np.einsum("o,toj->tj", s_O, error_TxOx3)
+    cross_Tx3x3 = cross_Tx3x3 - np.matmul((s_O[:, None] * centred_Ox3).T[None], error_TxOx3)
+  return geometry.rigid_from_moments(mu_src_3, sum_y_Tx3 / s2_O.sum(), cross_Tx3x3)
 
 
 def refit_vertices(on_O: np.ndarray, candidates_OxK: np.ndarray, rest_Vx3: np.ndarray, world_rot_TxKx3x3: np.ndarray,
-                   world_trans_TxKx3: np.ndarray, target_TxVx3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                   world_trans_TxKx3: np.ndarray, target_TxVx3: np.ndarray, stop_above: float = np.inf,
+                   order_O: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
   """New weights (O, K) for the vertices `on_O`, over their candidate components only, whose blend follows the
   target trajectories best (non-negative least squares over the clip, rows summing to one), and each vertex's
-  largest distance from its target over the clip (O,)."""
+  largest distance from its target over the clip (O,). The vertices are solved in `order_O` (indices into
+  `on_O`; default their order), and the first one farther than `stop_above` ends it: those left get distance
+  inf (the caller then wants none of the new weights)."""
   num_k = world_rot_TxKx3x3.shape[1]
   out_OxK = np.zeros((len(on_O), num_k))
-  dist_O = np.zeros(len(on_O))
-  for i, v in enumerate(on_O):
+  dist_O = np.full(len(on_O), np.inf)
+  for i in (range(len(on_O)) if order_O is None else order_O):
+    v = on_O[i]
     cand = np.flatnonzero(candidates_OxK[i])
     if cand.size == 0:
       dist_O[i] = np.inf
@@ -290,17 +402,22 @@ def refit_vertices(on_O: np.ndarray, candidates_OxK: np.ndarray, rest_Vx3: np.nd
     u = u / u.sum()
     out_OxK[i, cand] = u
     dist_O[i] = float(np.linalg.norm(np.einsum("tci,c->ti", p_TxCx3, u) - y_Tx3, axis=-1).max())
+    if dist_O[i] > stop_above:
+      break
   return out_OxK, dist_O
 
 
 def drop_components(weights_VxK: np.ndarray, small_K: np.ndarray, rest_Vx3: np.ndarray,
                     world_rot_TxKx3x3: np.ndarray, world_trans_TxKx3: np.ndarray, error_TxVx3: np.ndarray,
-                    near_VxK: np.ndarray, budget: float) -> np.ndarray:
+                    near_VxK: np.ndarray, budget: float, sample_V: np.ndarray | None = None) -> np.ndarray:
   """Step 2 (in place on the weights and the error): each component of `small_K`, lightest first, goes if the
   blend can do without it within `budget`, else stays. Its weights go to the component (not small, or small and
-  kept) whose motion keeps the blend closest to the input's (the smallest `fold_cost` with the error so far); or,
-  when no single one does, the vertices it weights get new weights over the other components they carry or lie
-  near (`refit_vertices`, towards the input's blend). Returns (K,) which components are left."""
+  kept) whose motion keeps the blend closest to the input's (the smallest `fold_cost` with the error so far,
+  found with the costs' maxima over `sample_V` as lower bounds: `_lazy_argmin`); or, when no single one does,
+  the vertices it weights get new weights over the other components they carry or lie near (`refit_vertices`,
+  towards the input's blend, its heaviest vertices first). Returns (K,) which components are left."""
+  if sample_V is None:
+    sample_V = bound_sample(len(rest_Vx3))
   mass_K = weights_VxK.sum(axis=0)
   alive_K = mass_K > 0
   pending_K = np.asarray(small_K, bool) & alive_K
@@ -312,20 +429,23 @@ def drop_components(weights_VxK: np.ndarray, small_K: np.ndarray, rest_Vx3: np.n
     targets = np.flatnonzero(targets_K)
     if targets.size == 0:
       continue
-    costs = [fold_cost(weights_VxK[:, c], rest_Vx3, world_rot_TxKx3x3[:, c], world_trans_TxKx3[:, c],
-                       world_rot_TxKx3x3[:, k], world_trans_TxKx3[:, k], error_TxVx3) for k in targets]
-    best = int(np.argmin(costs))
-    if costs[best] <= budget:
+    def cost(k, sample=None):
+      return fold_cost(weights_VxK[:, c], rest_Vx3, world_rot_TxKx3x3[:, c], world_trans_TxKx3[:, c],
+                       world_rot_TxKx3x3[:, k], world_trans_TxKx3[:, k], error_TxVx3, sample)
+
+    best, best_cost = _lazy_argmin([cost(k, sample_V) for k in targets], lambda i: cost(targets[i]))
+    if best_cost <= budget:
       fold(weights_VxK, error_TxVx3, rest_Vx3, world_rot_TxKx3x3, world_trans_TxKx3, c, int(targets[best]))
       alive_K[c] = False
       continue
     on_O = np.flatnonzero(weights_VxK[:, c] > 0)
     candidates_OxK = targets_K | (pending_K & (weights_VxK[on_O] > 0))
     new_OxK, dist_O = refit_vertices(on_O, candidates_OxK, rest_Vx3, world_rot_TxKx3x3, world_trans_TxKx3,
-                                     exact_TxVx3)
+                                     exact_TxVx3, budget, np.argsort(-weights_VxK[on_O, c], kind="stable"))
     if dist_O.max() <= budget:
       weights_VxK[on_O] = new_OxK
-      error_TxVx3[:, on_O] = blend(new_OxK, rest_Vx3[on_O], world_rot_TxKx3x3, world_trans_TxKx3) - exact_TxVx3[:, on_O]
+      error_TxVx3[:, on_O] = (blend(new_OxK, rest_Vx3[on_O], world_rot_TxKx3x3, world_trans_TxKx3)
+                              - exact_TxVx3[:, on_O])
       alive_K[c] = False
   return alive_K
 
@@ -430,18 +550,24 @@ def parts(weights_VxB: np.ndarray, rest_Vx3: np.ndarray, rot_TxBx3x3: np.ndarray
   """Step 5's parts: (B,) for each bone the heaviest bone of its part. Touching parts join, cheapest first, while
   one motion moves the union's vertices to within `tolerance` of their blend (`merge` with no error so far)."""
   num_b = weights_VxB.shape[1]
-  still_TxVx3 = np.zeros((rot_TxBx3x3.shape[0], len(rest_Vx3), 3))
+  sample_V = bound_sample(len(rest_Vx3))
   groups = {b: [b] for b in range(num_b)}
   touch = np.array(touch_BxB, bool)
 
-  def cost(a, b):
-    return merge(weights_VxB, still_TxVx3, rest_Vx3, rot_TxBx3x3, trans_TxBx3, groups[a] + groups[b])[0]
+  def cost(a, b, sample=sample_V):  # (cost, True), or (a lower bound of it, False)
+    value, motion = merge(weights_VxB, None, rest_Vx3, rot_TxBx3x3, trans_TxBx3, groups[a] + groups[b], sample)
+    return value, motion is not None
 
+  # Lazy greedy: the cheapest pair by the values held, each a cost or a lower bound of one; a bound that comes
+  # first is replaced by its cost (in place, so ties go as they would with every cost known) until a cost does.
   costs = {(a, b): cost(a, b) for a in range(num_b) for b in range(a + 1, num_b) if touch[a, b]}
   while costs:
-    (a, b), best = min(costs.items(), key=lambda item: item[1])
+    (a, b), (best, exact) = min(costs.items(), key=lambda item: item[1][0])
     if best > tolerance:
       break
+    if not exact:
+      costs[(a, b)] = cost(a, b, None)[0], True
+      continue
     groups[a] += groups.pop(b)
     touch[a] |= touch[b]
     touch[:, a] |= touch[:, b]
@@ -570,7 +696,8 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
     return np.where(w >= cfg.min_influence, w, 0.0)
 
   near_VxK = touching(contacts(w), faces, rest, cfg.touch_distance * diag)[1]
-  kept = np.flatnonzero(drop_components(w, small_K, rest, rot, trans, error_TxVx3, near_VxK, budget))
+  kept = np.flatnonzero(drop_components(w, small_K, rest, rot, trans, error_TxVx3, near_VxK, budget,
+                                        bound_sample(num_v)))
   w, rot, trans = w[:, kept], rot[:, kept], trans[:, kept]
   groups = [[int(k)] for k in kept]
 
@@ -578,8 +705,10 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
   touch, near_VxM = touching(contacts(w), faces, rest, cfg.touch_distance * diag)
   cost: dict[tuple[int, int], tuple[float, tuple[np.ndarray, np.ndarray]]] = {}
 
-  def pair_cost(a, b):
-    return merge(w, error_TxVx3, rest, rot, trans, (a, b))
+  sample_V = bound_sample(num_v)
+
+  def pair_cost(a, b, sample=sample_V):  # (cost, motion), or (a lower bound of the cost, None)
+    return merge(w, error_TxVx3, rest, rot, trans, (a, b), sample)
 
   def key_of(c, d):
     return (c, d) if (w[:, c].sum(), -c) >= (w[:, d].sum(), -d) else (d, c)
@@ -589,10 +718,13 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
     for d in alive[i + 1:]:
       if touch[c, d]:
         cost[key_of(c, d)] = pair_cost(*key_of(c, d))
-  while cost:
+  while cost:  # lazy greedy, as in `parts`
     (a, b), (best, motion) = min(cost.items(), key=lambda item: item[1][0])
     if best > budget:
       break
+    if motion is None:
+      cost[(a, b)] = pair_cost(a, b, None)
+      continue
     changed_V = (w[:, b] > 0) | (w[:, a] > 0)
     fold(w, error_TxVx3, rest, rot, trans, b, a, motion)
     groups[a] += groups[b]

@@ -309,3 +309,95 @@ def test_rest_frames_point_y_along_the_bone():
     np.testing.assert_allclose(frames[i, :3, :3] @ frames[i, :3, :3].T, np.eye(3), atol=1e-12)
     assert np.linalg.det(frames[i, :3, :3]) == pytest.approx(1.0)
     np.testing.assert_allclose(frames[i, :3, 3], heads[i])
+
+
+# ----------------------------------------------------------------------------------------------- dense meshes
+
+
+def test_blend_is_each_vertex_sum_of_its_weighted_motions():
+  rng = np.random.default_rng(11)
+  rest = rng.normal(size=(7, 3))
+  weights = rng.random((7, 3))
+  rot = Rotation.random(4 * 3, random_state=3).as_matrix().reshape(4, 3, 3, 3)
+  trans = rng.normal(size=(4, 3, 3))
+  expected = np.array([[sum(weights[v, k] * (rot[t, k] @ rest[v] + trans[t, k]) for k in range(3))
+                        for v in range(7)] for t in range(4)])
+  np.testing.assert_allclose(rig_lib.blend(weights, rest, rot, trans), expected, rtol=0, atol=1e-12)
+
+
+def test_the_lazy_argmin_is_numpys_argmin_of_the_values_and_skips_what_its_bounds_rule_out():
+  bounds = [0.1, 0.5, 0.2, 2.0]
+  values = [1.0, 0.6, 0.6, 2.5]  # the smallest bound's value is not the smallest; 1 and 2 tie
+  evaluated = []
+
+  def evaluate(i):
+    evaluated.append(i)
+    return values[i]
+
+  assert rig_lib._lazy_argmin(bounds, evaluate) == (int(np.argmin(values)), 0.6)
+  assert sorted(evaluated) == [0, 1, 2]
+
+
+def _spiked_bars(rng, num_t=8):
+  """Three bars along x (a still body on [0, 2], a limb on [2, 4] turning up to 30 degrees about z at x = 2, and
+  a tip on [4, 6] that follows the limb and turns 4 degrees more about x = 4), one-hot weights, 6,000 vertices:
+  more than the greedy steps' bound sample holds. Four of the tip's vertices, none of them in that sample, are
+  moved onto a spike reaching y = 8, where the tip's extra turn moves them by more than a part's tolerance."""
+  num_v = 6000
+  rest = np.sort(rng.uniform([0, 0, 0], [6, 0.3, 0.3], size=(num_v, 3)), axis=0)
+  rest[:, 1:] = rng.uniform(0, 0.3, size=(num_v, 2))
+  unsampled_tip = np.flatnonzero(~rig_lib.bound_sample(num_v) & (rest[:, 0] > 5.0))[:4]
+  rest[unsampled_tip] = [[5.5, 2.0, 0.1], [5.5, 4.0, 0.1], [5.5, 6.0, 0.1], [5.5, 8.0, 0.1]]
+  weights = np.eye(3)[np.digitize(rest[:, 0], [2.0, 4.0])]
+  angle = np.deg2rad(30.0) * np.sin(np.linspace(0.0, 2.5, num_t))
+  limb = _about(np.array([2.0, 0.15, 0.15]), Rotation.from_rotvec(angle[:, None] * [0, 0, 1.0]).as_matrix())
+  extra = _about(np.array([4.0, 0.15, 0.15]),
+                 Rotation.from_rotvec(np.deg2rad(4.0) * np.sin(np.linspace(0.0, 3.0, num_t))[:, None]
+                                      * [0, 0, 1.0]).as_matrix())
+  world = np.stack([np.tile(np.eye(4), (num_t, 1, 1)), limb, limb @ extra], axis=1)
+  return rest, weights, world, unsampled_tip
+
+
+def test_a_merge_bound_from_the_sample_stays_below_the_cost_that_every_vertex_gives():
+  rest, weights, world, spike = _spiked_bars(np.random.default_rng(12))
+  rot, trans = world[..., :3, :3], world[..., :3, 3]
+  error = np.random.default_rng(13).normal(size=(rot.shape[0], len(rest), 3)) * 1e-3
+  cost, (m_rot, m_trans) = rig_lib.merge(weights, error, rest, rot, trans, (1, 2))
+  bound, no_motion = rig_lib.merge(weights, error, rest, rot, trans, (1, 2), rig_lib.bound_sample(len(rest)))
+  assert no_motion is None and bound < cost
+
+  # The cost by its definition, on every vertex the pair weights: the cheapest of the members' motions and the
+  # Kabsch fit of where the pair's share of the blend should take each vertex (weights s^2).
+  on = np.flatnonzero(weights[:, 1:].sum(1) > 0)
+  s = weights[on, 1:].sum(1)
+  share = sum(weights[on, k][None, :, None] * rig_lib.moved(rest[on], rot[:, k], trans[:, k]) for k in (1, 2))
+
+  def brute(g_rot, g_trans):
+    return np.linalg.norm(error[:, on] + s[None, :, None] * rig_lib.moved(rest[on], g_rot, g_trans) - share,
+                          axis=-1).max()
+
+  from blarm_jax import geometry
+  kabsch = geometry.rigid_fit(rest[on], (share - error[:, on]) / s[None, :, None], s ** 2)
+  expected = min(brute(rot[:, 1], trans[:, 1]), brute(rot[:, 2], trans[:, 2]), brute(*kabsch))
+  np.testing.assert_allclose(cost, expected, rtol=1e-12)
+  np.testing.assert_allclose(brute(m_rot, m_trans), cost, rtol=1e-12)
+  # Above a part's tolerance (1% of the diagonal) on the spike alone, which the sample misses.
+  tolerance = 0.01 * np.linalg.norm(rest.max(0) - rest.min(0))
+  assert rig_lib.merge(weights, None, rest, rot, trans, (1, 2))[0] > tolerance
+  assert rig_lib.merge(weights, None, rest, rot, trans, (1, 2), rig_lib.bound_sample(len(rest)))[0] < tolerance
+
+
+def test_the_lazy_greedy_builds_the_rig_that_every_exact_cost_builds(monkeypatch):
+  rest, weights, world, _ = _spiked_bars(np.random.default_rng(12))
+  rot, trans = world[..., :3, :3], world[..., :3, 3]
+  lazy = rig_lib.build_rig(rest, np.zeros((0, 3), int), weights, rot, trans)
+  monkeypatch.setattr(rig_lib, "BOUND_SAMPLE", 10 ** 9)
+  exact = rig_lib.build_rig(rest, np.zeros((0, 3), int), weights, rot, trans)
+  # The tip's extra turn moves the spike by more than a part's tolerance (1% of the diagonal): three parts, three
+  # major bones, however few vertices show it.
+  assert exact.num_bones == 3 and not exact.minor.any()
+  assert lazy.parents.tolist() == exact.parents.tolist() and lazy.minor.tolist() == exact.minor.tolist()
+  assert lazy.components == exact.components
+  np.testing.assert_array_equal(lazy.weights, exact.weights)
+  np.testing.assert_array_equal(lazy.world_rot, exact.world_rot)
+  np.testing.assert_array_equal(lazy.heads, exact.heads)
