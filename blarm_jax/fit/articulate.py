@@ -62,7 +62,7 @@ from blarm_jax.geometry import blend_world
 from blarm_jax.io import mesh as mesh_io
 from blarm_jax.ops import fitting
 from blarm_jax.ops import projection as proj
-from blarm_jax.render.face_ids import render_face_ids
+from blarm_jax.render.face_ids import face_id_chunks
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,7 +162,7 @@ def data_terms(verts_TxVx3, data: dict, hyper: dict) -> dict:
   samples = pix(surface(data["sample_face"], data["sample_bary"]))
   r_track = jnp.sum(jnp.square(tracked - data["track_pixels"]), axis=-1)
   track = jnp.sum(track_w * proj.geman_mcclure(r_track, hyper["track_scale"])) * hyper["track_weight"]
-  colours = jax.vmap(proj.bilinear)(data["images"], tracked)
+  colours = jax.vmap(proj.bilinear, (0, 0, None))(data["images"], tracked, data["image_unit"])
   r_colour = jnp.sum(jnp.square(colours - data["track_template"][None]), axis=-1)
   colour = jnp.sum(track_w * proj.geman_mcclure(r_colour, hyper["colour_scale"])) * hyper["colour_weight"]
   inside_d = jax.vmap(lambda f, p: proj.bilinear(f[..., None], p)[:, 0])(data["sdf"], samples)
@@ -186,7 +186,7 @@ def shading_cost(verts_TxVx3, data: dict, hyper: dict, frame_mask=None):
   points = jnp.einsum("nc,tncd->tnd", data["shade_bary"], verts_TxVx3[:, faces])
   normals = fitting.facing_normals(data["view"], verts_TxVx3[:, faces])
   pixels = jax.vmap(lambda p: fitting.pixels_of(data["view"], data["intrinsics"], p))(points)
-  colours = jax.vmap(proj.bilinear)(data["images"], pixels)
+  colours = jax.vmap(proj.bilinear, (0, 0, None))(data["images"], pixels, data["image_unit"])
   residual = jnp.sum(jnp.square(fitting.shading_residuals(colours, normals, data["shade_template"][None],
                                                           data["shade_s0"][None], data["light"])), axis=-1)
   if frame_mask is None:
@@ -263,12 +263,6 @@ def with_contours(data: dict, verts_TxVx3: np.ndarray, settings: ArticulationSet
   """`data` with the coverage term's candidate edges for an animation near `verts` (module docstring): per frame
   its contour edges, then the edges whose faces are nearest edge-on (within `contour_band`), up to `num_contour`;
   and, with the shading term on and `camera` given, which of its points each frame of `verts` sees."""
-  rendered = None
-  if camera is not None and ("shade_face" in data or "edge_distance" in data):
-    rendered = render_face_ids(np.asarray(verts_TxVx3, np.float32), np.asarray(data["faces"]),
-                               camera.render_camera(), camera.width, camera.height)
-  if "shade_face" in data and camera is not None:
-    data = {**data, "shade_visible": shading_visibility(verts_TxVx3, data, camera, rendered) * data["shade_w"][None]}
   cos_TxF = np.asarray(_facing(jnp.asarray(padded_vertices(verts_TxVx3, data)), data["faces"], data["eye"]))
   ef = np.asarray(data["edge_faces"])
   cos_TxEx2 = cos_TxF[:, np.maximum(ef, 0)]
@@ -283,10 +277,25 @@ def with_contours(data: dict, verts_TxVx3: np.ndarray, settings: ArticulationSet
     order = np.pad(order, ((0, 0), (0, pad)))
     valid = np.pad(valid, ((0, 0), (0, pad)))
   out = {**data, "contour_edges": jnp.asarray(order, jnp.int32), "contour_valid": jnp.asarray(valid)}
-  if "edge_distance" in data:
-    seen = np.ones(order.shape, np.float32) if rendered is None else contour_visibility(
-        verts_TxVx3, np.asarray(data["faces"]), np.asarray(data["edges"])[order], camera, rendered,
-        settings.image_edge_depth_tol)
+  # What each frame's face-id render sees, a few frames at a time (`face_id_chunks`: a long video's renders at
+  # once would take gigabytes).
+  shade = "shade_face" in data and camera is not None
+  edge = "edge_distance" in data
+  shade_seen, edge_seen = [], []
+  if camera is not None and (shade or edge):
+    verts = np.asarray(verts_TxVx3, np.float32)
+    ends = np.asarray(data["edges"])[order]
+    for frames, *rendered in face_id_chunks(verts, np.asarray(data["faces"]), camera.render_camera(), camera.width,
+                                            camera.height):
+      if shade:
+        shade_seen.append(shading_visibility(verts[frames], data, camera, tuple(rendered)))
+      if edge:
+        edge_seen.append(contour_visibility(verts_TxVx3[frames], np.asarray(data["faces"]), ends[frames], camera,
+                                            tuple(rendered), settings.image_edge_depth_tol))
+  if shade:
+    out["shade_visible"] = jnp.concatenate(shade_seen) * data["shade_w"][None]
+  if edge:
+    seen = np.concatenate(edge_seen) if edge_seen else np.ones(order.shape, np.float32)
     out["contour_visible"] = jnp.asarray(seen * valid)
   return out
 
@@ -313,8 +322,11 @@ def shading_visibility(verts_TxVx3: np.ndarray, data: dict, camera: FitCamera, r
   shading term."""
   verts = np.asarray(verts_TxVx3, np.float32)
   faces = np.asarray(data["faces"])
-  face_ids, barys = rendered if rendered is not None else render_face_ids(verts, faces, camera.render_camera(),
-                                                                         camera.width, camera.height)
+  if rendered is None:  # a few frames at a time
+    return jnp.concatenate([shading_visibility(verts[frames], data, camera, tuple(chunk))
+                            for frames, *chunk in face_id_chunks(verts, faces, camera.render_camera(), camera.width,
+                                                                 camera.height)])
+  face_ids, barys = rendered
   face, bary = np.asarray(data["shade_face"]), np.asarray(data["shade_bary"])
   return jnp.asarray(np.stack([rigid.visible(face, bary, verts[t], faces, camera, face_ids[t], barys[t])
                                for t in range(len(verts))]), jnp.float32)
@@ -450,7 +462,8 @@ def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: R
       "track_pixels": jnp.asarray(padded_columns(track.track_pixels[:, keep], size_n)),
       "track_w": jnp.asarray(padded_columns(track.track_alive[:, keep], size_n), jnp.float32),
       "track_template": jnp.asarray(xla.pad_rows(track.tracks.template[keep], size_n, 0.0), jnp.float32),
-      "images": jnp.asarray(obs.frames, jnp.float32) / 255.0, "sdf": jnp.asarray(obs.signed_distance),
+      "images": jnp.asarray(obs.frames, jnp.uint8), "image_unit": proj.unit_jax(),
+      "sdf": jnp.asarray(obs.signed_distance),
       "outline": jnp.asarray(np.stack([o[0] for o in outline])),
       "outline_w": jnp.asarray(np.stack([o[1] for o in outline])),
       "view": jnp.asarray(camera.view_4x4, jnp.float32), "intrinsics": jnp.asarray(camera.intrinsics, jnp.float32)}

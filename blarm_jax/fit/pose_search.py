@@ -241,7 +241,7 @@ def _shading_inputs(rest_Vx3, faces_Fx3, weights_VxK, camera: FitCamera, frames_
   weights = np.einsum("nj,njk->nk", found.bary, np.asarray(weights_VxK, np.float64)[tri])
   extra = {"normals": padded(normals), "template": padded(found.template), "shade0": padded(found.shade0, 1.0),
            "on": padded(np.ones(n)), "light": np.asarray(found.light, np.float32),
-           "images": np.asarray(frames_TxHxWx3, np.float32) / 255.0}
+           "images": np.asarray(frames_TxHxWx3, np.uint8), "image_unit": proj.UNIT_NUMPY}
   return padded(points), padded(weights), {k: jnp.asarray(v) for k, v in extra.items()}
 
 
@@ -283,7 +283,7 @@ def _compiled(settings: SearchSettings):
       normal = normals_Nx3 @ to_eye.T
       normal = normal / jnp.maximum(jnp.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
       facing = (jnp.sum(normal * eye_Nx3, axis=-1) < 0).astype(jnp.float32)
-      seen = proj.bilinear(image, jnp.stack([px_N, py_N], axis=-1))
+      seen = proj.bilinear(image, jnp.stack([px_N, py_N], axis=-1), shading["image_unit"])
       r_sq = jnp.sum(jnp.square(fitting.shading_residuals(seen, normal, shading["template"], shading["shade0"],
                                                           shading["light"])), axis=-1)
       s_sq = settings.shading_scale * settings.shading_scale

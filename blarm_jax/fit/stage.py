@@ -37,7 +37,7 @@ from blarm_jax.errors import UserError
 from blarm_jax.fit import articulate, observe, pose_search, rigid, weld, xla
 from blarm_jax.fit.camera import MIN_IOU, FitCamera, estimate_camera, resized, silhouette_iou
 from blarm_jax.geometry import blend_world, unit_box_transform, unnormalize_transforms
-from blarm_jax.render.face_ids import render_face_ids
+from blarm_jax.render.face_ids import face_id_chunks
 
 # The choice's candidates (the last only with `FitSettings.sequential`; with `FitSettings.restarts`, also
 # "fitted_restart1", ...).
@@ -143,9 +143,8 @@ def to_unit_box(rot, trans, center_3, scale):
 
 
 def silhouettes(verts_TxVx3, faces_Fx3, camera: FitCamera) -> np.ndarray:
-  face, _ = render_face_ids(np.asarray(verts_TxVx3, np.float32), faces_Fx3, camera.render_camera(), camera.width,
-                            camera.height)
-  return face >= 0
+  return np.concatenate([face >= 0 for _, face, _ in face_id_chunks(verts_TxVx3, faces_Fx3, camera.render_camera(),
+                                                                     camera.width, camera.height)])
 
 
 def ious(drawn_TxHxW: np.ndarray, masks_TxHxW: np.ndarray) -> np.ndarray:
@@ -219,6 +218,8 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                             progress=None if progress is None else (lambda t, n: progress("tracking", t, n)))
   log(f"fit: tracked the whole object over {num_t} frames ({int(track.track_counts.min())}+ tracks a frame)")
   lap("rigid")
+  # The flow is the tracking's alone, and the largest of the observations (8 bytes a pixel and frame).
+  obs = dataclasses.replace(obs, flow_forward=obs.flow_forward[:0], flow_valid=obs.flow_valid[:0])
 
   # The model in the unit box, its weights shared by copies of a vertex.
   m_rot, m_trans = to_unit_box(np.asarray(model_rotations, np.float64), np.asarray(model_translations, np.float64),

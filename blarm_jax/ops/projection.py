@@ -11,6 +11,7 @@ Every function is pure jnp, differentiable, and broadcasts over leading axes.
 
 from __future__ import annotations
 
+import numpy as np
 import jax
 import jax.numpy as jnp
 
@@ -56,12 +57,28 @@ def project(points_eye_xNx3: jax.Array, intrinsics_4: jax.Array) -> tuple[jax.Ar
   return jnp.stack([x, y], axis=-1), depth
 
 
-def bilinear(image_HxWxC: jax.Array, pixels_Nx2: jax.Array) -> jax.Array:
+# Pixel values k / 255 in float32 as numpy computes them (correctly rounded) and as XLA does (`unit_jax`).
+UNIT_NUMPY = np.arange(256, dtype=np.float32) / np.float32(255.0)
+
+
+def unit_jax() -> jax.Array:
+  """(256,) float32: k / 255 as `jnp.asarray(image, jnp.float32) / 255.0` gives it."""
+  return jnp.asarray(np.arange(256, dtype=np.uint8), jnp.float32) / 255.0
+
+
+def bilinear(image_HxWxC: jax.Array, pixels_Nx2: jax.Array, unit_256: jax.Array | None = None) -> jax.Array:
   """Samples `image` at continuous pixel positions (N, 2) -> (N, C), bilinear, clamped at the border.
 
   The value of pixel (row i, col j) sits at its centre (j + 0.5, i + 0.5); the gradient with respect to the
-  positions is that of the bilinear interpolant (piecewise linear in each axis).
+  positions is that of the bilinear interpolant (piecewise linear in each axis). With `unit_256`, the image
+  holds integers (a video's frames as uint8: a quarter of the memory of float32) and pixel value k reads as
+  `unit_256[k]`: the float32 values of a conversion done first (`unit_256 = UNIT_NUMPY` for numpy's k / 255,
+  `unit_jax()` for XLA's, which rounds differently), so the results are those of the converted image, exactly.
   """
+  if unit_256 is not None:
+    read = lambda v, u: unit_256[image_HxWxC[v, u]]  # noqa: E731
+  else:
+    read = lambda v, u: image_HxWxC[v, u]  # noqa: E731
   height, width = image_HxWxC.shape[0], image_HxWxC.shape[1]
   u = jnp.clip(pixels_Nx2[..., 0] - 0.5, 0.0, width - 1.0)
   v = jnp.clip(pixels_Nx2[..., 1] - 0.5, 0.0, height - 1.0)
@@ -71,8 +88,8 @@ def bilinear(image_HxWxC: jax.Array, pixels_Nx2: jax.Array) -> jax.Array:
   v1 = jnp.minimum(v0 + 1, height - 1)
   fu = (u - u0)[..., None]
   fv = (v - v0)[..., None]
-  top = image_HxWxC[v0, u0] * (1.0 - fu) + image_HxWxC[v0, u1] * fu
-  bottom = image_HxWxC[v1, u0] * (1.0 - fu) + image_HxWxC[v1, u1] * fu
+  top = read(v0, u0) * (1.0 - fu) + read(v0, u1) * fu
+  bottom = read(v1, u0) * (1.0 - fu) + read(v1, u1) * fu
   return top * (1.0 - fv) + bottom * fv
 
 

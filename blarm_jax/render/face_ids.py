@@ -111,3 +111,21 @@ def render_face_ids(verts_TxVx3: np.ndarray, faces_Fx3: np.ndarray, cameras: Cam
       for resource in reversed(resources):
         resource.release()
   return face_id, bary
+
+
+# Frames per `render_face_ids` call in `face_id_chunks`: a frame's render takes 16 bytes a pixel (4 MB at 512 x 512),
+# and a long video's frames at once would take gigabytes.
+CHUNK_FRAMES = 16
+
+
+def face_id_chunks(verts_TxVx3: np.ndarray, faces_Fx3: np.ndarray, cameras: Camera | list[Camera], width: int,
+                   height: int, chunk: int = CHUNK_FRAMES):
+  """`render_face_ids` a few frames at a time: yields `(frames, face_id, bary)` with `frames` a slice of the
+  frames (each frame is rendered on its own, so the renders are those of one call)."""
+  num_t = len(verts_TxVx3)
+  cams = [cameras] * num_t if isinstance(cameras, Camera) else list(cameras)
+  for start in range(0, num_t, chunk):
+    frames = slice(start, min(start + chunk, num_t))
+    yield (frames, *render_face_ids(np.asarray(verts_TxVx3[frames], np.float32), faces_Fx3, cams[frames], width,
+                                    height))
+

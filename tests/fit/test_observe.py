@@ -12,7 +12,7 @@ from blarm_jax.errors import UserError
 from blarm_jax.fit import observe, weld
 from blarm_jax.render import camera as cam
 from blarm_jax.render import render_sequence
-from blarm_jax.render.face_ids import render_face_ids
+from blarm_jax.render.face_ids import face_id_chunks, render_face_ids
 
 
 @pytest.fixture(scope="module")
@@ -32,6 +32,17 @@ def test_face_ids_see_the_surface_point_at_each_pixel_centre(rendered):
   points = np.einsum("nk,nkd->nd", bary[0][rows, cols], seq.vertices[0][seq.faces[face[0][rows, cols]]])
   pixels, _ = camera.project(points, 96, 96)
   np.testing.assert_allclose(pixels, np.stack([cols + 0.5, rows + 0.5], axis=1), atol=2e-3)
+
+
+def test_face_ids_in_chunks_are_each_frames_own_render(rendered):
+  seq, camera, _, coverage = rendered
+  chunks = list(face_id_chunks(seq.vertices, seq.faces, camera, 96, 96, chunk=2))
+  assert [c[0] for c in chunks] == [slice(0, 2), slice(2, 3)]
+  for t in range(3):
+    face, bary = render_face_ids(seq.vertices[t:t + 1], seq.faces, camera, 96, 96)
+    frames, chunk_face, chunk_bary = chunks[t // 2]
+    assert np.array_equal(chunk_face[t - frames.start], face[0]) and np.array_equal(face[0] >= 0, coverage[t])
+    np.testing.assert_array_equal(chunk_bary[t - frames.start], bary[0])
 
 
 def test_background_mask_finds_the_rendered_object(rendered):

@@ -36,6 +36,17 @@ def test_bilinear_matches_opencv_remap():
   np.testing.assert_allclose(got, want, atol=1e-4)
 
 
+def test_bilinear_reads_a_uint8_image_as_the_image_converted_first():
+  rng = np.random.default_rng(2)
+  image = rng.integers(0, 256, (20, 30, 3), dtype=np.uint8)
+  pixels = jnp.asarray(rng.uniform(0.0, 31.0, (200, 2)).astype(np.float32))
+  # numpy's k / 255 (correctly rounded) and XLA's can differ in the last bit (on these CPUs, half of them do).
+  for unit, converted in ((proj.UNIT_NUMPY, image.astype(np.float32) / np.float32(255.0)),
+                          (proj.unit_jax(), jnp.asarray(image, jnp.float32) / 255.0)):
+    want = np.asarray(proj.bilinear(jnp.asarray(converted), pixels))
+    np.testing.assert_array_equal(np.asarray(proj.bilinear(jnp.asarray(image), pixels, unit)), want)
+
+
 def test_pose_from_vector_is_a_rotation_about_the_axis():
   xi = jnp.asarray([0.0, 0.0, np.pi / 2, 1.0, 2.0, 3.0])
   rot, trans = proj.pose_from_vector(xi)
