@@ -52,6 +52,19 @@ def subdivided(verts_TxVx3: np.ndarray, faces_Fx3: np.ndarray, levels: int) -> t
   return np.stack(frames), faces
 
 
+def rendered_clip(asset: str, clip: str, frames: int | None, size: int):
+  """The bundled model, a clip of `asset` (its first `frames`; None: all) at the model's frame rate, and that clip
+  rendered as the demo renders its input (the demo's view, `size` pixels): `(runner, seq, view, video frames, the
+  box diagonal of frame 0)`."""
+  runner = Runner.from_checkpoint(None)
+  seq = load_sequence(asset, clip=clip, fps=runner.fps)
+  seq = seq if frames is None else seq.window(0, frames)
+  view = demo.demo_view(demo.VIEW_SEED, runner.views)
+  video_frames, _ = demo.render_input_video(seq, size, view)
+  first = seq.vertices[0].astype(np.float64)
+  return runner, seq, view, video_frames, float(np.linalg.norm(first.max(axis=0) - first.min(axis=0)))
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser()
   p.add_argument("--levels", default="0,1,2,3")
@@ -66,12 +79,7 @@ def main(argv=None) -> int:
   for item in args.set:
     field, value = item.split("=", 1)
     articulation = dataclasses.replace(articulation, **{field: type(getattr(articulation, field))(value)})
-  runner = Runner.from_checkpoint(None)
-  seq = load_sequence(args.asset, clip=args.clip, fps=runner.fps).window(0, args.frames)
-  view = demo.demo_view(demo.VIEW_SEED, runner.views)
-  frames, _ = demo.render_input_video(seq, demo.VIDEO_SIZE, view)
-  first = seq.vertices[0].astype(np.float64)
-  diagonal = float(np.linalg.norm(first.max(axis=0) - first.min(axis=0)))
+  runner, seq, view, frames, diagonal = rendered_clip(args.asset, args.clip, args.frames, demo.VIDEO_SIZE)
   rows = []
   with tempfile.TemporaryDirectory(prefix="fit_density.") as tmp:
     video_path = os.path.join(tmp, "input.mp4")

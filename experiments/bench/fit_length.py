@@ -26,10 +26,11 @@ import time
 
 import numpy as np
 
-from blarm_jax import demo
-from blarm_jax.data.sequence import load_sequence
-from blarm_jax.io import atomic, export, video as video_io
-from blarm_jax.runner import Runner
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from blarm_jax import demo  # noqa: E402
+from blarm_jax.io import atomic, export, video as video_io  # noqa: E402
+from fit_density import rendered_clip  # noqa: E402
 
 CLIP = "Survey"
 
@@ -47,12 +48,7 @@ def main(argv=None) -> int:
   p.add_argument("--size", type=int, default=512)
   p.add_argument("--out", default="experiments/results/fit_length")
   args = p.parse_args(argv)
-  runner = Runner.from_checkpoint(None)
-  seq = load_sequence(demo.EXAMPLE, clip=CLIP, fps=runner.fps)
-  view = demo.demo_view(demo.VIEW_SEED, runner.views)
-  clip_frames, _ = demo.render_input_video(seq, args.size, view)
-  first = seq.vertices[0].astype(np.float64)
-  diagonal = float(np.linalg.norm(first.max(axis=0) - first.min(axis=0)))
+  runner, seq, view, clip_frames, diagonal = rendered_clip(demo.EXAMPLE, CLIP, None, args.size)
   rows = []
   with tempfile.TemporaryDirectory(prefix="fit_length.") as tmp:
     mesh_path = os.path.join(tmp, "fox.glb")

@@ -32,10 +32,8 @@ import trimesh
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from blarm_jax import demo, geometry, infer, rig as rig_lib  # noqa: E402
-from blarm_jax.data.sequence import load_sequence  # noqa: E402
 from blarm_jax.io import atomic, rig_export, video as video_io  # noqa: E402
-from blarm_jax.runner import Runner  # noqa: E402
-from fit_density import subdivided  # noqa: E402
+from fit_density import rendered_clip, subdivided  # noqa: E402
 
 
 def rig_module_at(revision: str, folder: str):
@@ -59,10 +57,7 @@ def main(argv=None) -> int:
   p.add_argument("--against", default=None, help="a git revision whose rig builder to time beside this one")
   p.add_argument("--out", default="experiments/results/rig_speed")
   args = p.parse_args(argv)
-  runner = Runner.from_checkpoint(None)
-  seq = load_sequence(demo.EXAMPLE, clip=demo.CLIP, fps=runner.fps).window(0, demo.MAX_FRAMES)
-  view = demo.demo_view(demo.VIEW_SEED, runner.views)
-  frames, _ = demo.render_input_video(seq, demo.VIDEO_SIZE, view)
+  runner, seq, _, frames, _ = rendered_clip(demo.EXAMPLE, demo.CLIP, demo.MAX_FRAMES, demo.VIDEO_SIZE)
   rows = []
   with tempfile.TemporaryDirectory(prefix="rig_speed.") as tmp:
     codes = {"this checkout": rig_lib}
