@@ -89,6 +89,9 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
   if runner is None:
     with timings("model_load"):
       runner = Runner.from_checkpoint(checkpoint)
+  if fit:  # a video too long to fit here is refused before anything runs
+    observe.check_fit_memory(len(video_io.resample_indices(video.frames.shape[0], video.fps, runner.fps)),
+                             *video.frames.shape[1:3], source=video_path, fps=runner.fps)
   with timings("video_preprocess"):
     frames = model_frames(video, runner.config.image_size, runner.fps)
   log(f"{len(frames)} frames at {runner.fps:g} fps (video at {video.fps:g} fps), mesh of {len(mesh.verts)} "

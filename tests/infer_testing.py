@@ -96,7 +96,7 @@ def write_obj(path: str, verts: np.ndarray, faces: np.ndarray) -> str:
   return path
 
 
-def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-  env = dict(os.environ, PYTHONPATH=REPO, JAX_PLATFORMS="cpu")
+def run_cli(*args: str, timeout: float = 300, env: dict | None = None) -> subprocess.CompletedProcess:
+  env = dict(os.environ, PYTHONPATH=REPO, JAX_PLATFORMS="cpu", **(env or {}))
   return subprocess.run([sys.executable, "-m", "blarm_jax.infer", *args], capture_output=True, text=True,
                         timeout=timeout, env=env, cwd=REPO)

@@ -94,7 +94,10 @@ FIT_CASES = {
     "camera file": (dict(camera="{bad_camera}"), ("camera.json", "world_to_camera must be a finite 4x4")),
     "no findable object": (dict(video="{noise_video}"), ("noise.mp4", "frame 0: the background is not plain")),
     "mask count": (dict(**{"mask-dir": "{masks}"}), ("masks", "2 masks for 3 video frames")),
+    # A machine of 1 GB (the fit's own process takes more): refused before the model runs.
+    "too little memory": (dict(), ("v.mp4", "fitting 3 frames at 32x32 needs about 1.4 GB, more than the 1.0 GB")),
 }
+ENV = {"too little memory": {"BLARM_JAX_FIT_MEMORY_GB": "1"}}
 
 
 @pytest.mark.parametrize("case", sorted(FIT_CASES))
@@ -102,7 +105,7 @@ def test_bad_fit_input_gives_one_error_line_and_leaves_nothing(inputs, case, tmp
   out = tmp_path / "out"
   overrides, (name, problem) = FIT_CASES[case]
   overrides = {k: v.format(**{n: str(p) for n, p in inputs.items()}) for k, v in overrides.items()}
-  result = it.run_cli(*_args(inputs, str(out), fit=True, **overrides))
+  result = it.run_cli(*_args(inputs, str(out), fit=True, **overrides), env=ENV.get(case))
   assert result.returncode == 2, result.stderr
   lines = result.stderr.strip().splitlines()
   errors = [line for line in lines if line.startswith("error: ")]

@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import cv2
 import numpy as np
@@ -173,13 +174,64 @@ def observe(frames_TxHxWx3: np.ndarray, masks_TxHxW: np.ndarray | None = None,
 MAX_SIDE = 512  # the fit works on frames whose longer side is at most this many pixels
 
 
+# What the fit holds, measured (`experiments/bench/fit_length.py`, docs/FITTING.md "Long videos": 2,669 and 7,279 MiB
+# at its peak over 167 and 747 frames of 512 x 512): 32 bytes a pixel and frame (8.4 MB a frame of 512 x 512) and
+# 1.4 GB more for the process.
+FIT_BYTES_PER_PIXEL = 32.0
+FIT_BASE_BYTES = 1.4e9
+MEMORY_ENV = "BLARM_JAX_FIT_MEMORY_GB"  # the memory the check assumes, instead of the machine's
+
+
+def fit_size(height: int, width: int, max_side: int = MAX_SIDE) -> tuple[int, int]:
+  """(height, width) of the frames the fit works on (`fit_resolution`)."""
+  factor = max_side / max(height, width)
+  if factor >= 1.0:
+    return int(height), int(width)
+  return max(1, round(height * factor)), max(1, round(width * factor))
+
+
+def memory_bytes() -> float:
+  """The memory a process here may use: `BLARM_JAX_FIT_MEMORY_GB` if set, else the machine's physical memory, or
+  its control group's limit where that is lower."""
+  if os.environ.get(MEMORY_ENV):
+    try:
+      return float(os.environ[MEMORY_ENV]) * 1e9
+    except ValueError:
+      raise UserError(f"{MEMORY_ENV} must be a number of gigabytes, got {os.environ[MEMORY_ENV]!r}") from None
+  total = float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+  for limit_file in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+    try:
+      with open(limit_file) as f:
+        text = f.read().strip()
+    except OSError:
+      continue
+    if text.isdigit():
+      total = min(total, float(text))
+  return total
+
+
+def check_fit_memory(num_frames: int, height: int, width: int, source: str, fps: float) -> None:
+  """Refuses, with one line naming `source`, a fit of `num_frames` frames at `fps` (video frames `height` x
+  `width`) that would not fit in memory (`memory_bytes`), before anything runs; the estimate is the measured cost
+  of the fit's frames (`FIT_BYTES_PER_PIXEL`)."""
+  fit_h, fit_w = fit_size(height, width)
+  need = FIT_BASE_BYTES + FIT_BYTES_PER_PIXEL * num_frames * fit_h * fit_w
+  have = memory_bytes()
+  if need > have:
+    most = int((have - FIT_BASE_BYTES) / (FIT_BYTES_PER_PIXEL * fit_h * fit_w))
+    advice = (f"fit a part of at most about {most / fps:.1f} s ({most} frames at {fps:g} fps; --start, --end) or "
+              f"skip the fit (--no-fit)" if most > 0 else "skip the fit (--no-fit)")
+    raise UserError(f"fitting {num_frames} frames at {fit_w}x{fit_h} needs about {need / 1e9:.1f} GB, more than the "
+                    f"{have / 1e9:.1f} GB here: {advice}", source)
+
+
 def fit_resolution(frames_TxHxWx3: np.ndarray, masks_TxHxW: np.ndarray | None, max_side: int = MAX_SIDE):
   """Frames (area-averaged) and masks (nearest) shrunk so that the longer side is at most `max_side`."""
   height, width = frames_TxHxWx3.shape[1:3]
-  factor = max_side / max(height, width)
-  if factor >= 1.0:
+  fit_h, fit_w = fit_size(height, width, max_side)
+  if (fit_h, fit_w) == (height, width):
     return np.asarray(frames_TxHxWx3, np.uint8), masks_TxHxW
-  size = (max(1, round(width * factor)), max(1, round(height * factor)))
+  size = (fit_w, fit_h)
   frames = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames_TxHxWx3])
   if masks_TxHxW is None:
     return frames, None
