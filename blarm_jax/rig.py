@@ -224,11 +224,11 @@ def _shift(weights_OxM: np.ndarray, rest_Ox3: np.ndarray, rot_TxMx3x3: np.ndarra
                                                                                       ).transpose(1, 0, 2)
 
 
-def _largest(error_TxVx3: np.ndarray | None, vertices_O: np.ndarray, shift_TxOx3: np.ndarray) -> float:
-  """max_{t,o} |e_to + shift_to| over the vertices `vertices_O` (no error so far where `error_TxVx3` is None)."""
-  if len(vertices_O) == 0:
+def _largest(error_TxOx3: np.ndarray | None, shift_TxOx3: np.ndarray) -> float:
+  """max_{t,o} |e_to + shift_to| (the error of the same vertices; no error so far where it is None)."""
+  if shift_TxOx3.shape[1] == 0:
     return 0.0
-  moved_TxOx3 = shift_TxOx3 if error_TxVx3 is None else shift_TxOx3 + error_TxVx3[:, vertices_O]
+  moved_TxOx3 = shift_TxOx3 if error_TxOx3 is None else shift_TxOx3 + error_TxOx3
   return float(np.sqrt(np.max(np.einsum("toi,toi->to", moved_TxOx3, moved_TxOx3))))
 
 
@@ -297,7 +297,7 @@ def fold_cost(weights_V: np.ndarray, rest_Vx3: np.ndarray, rot_b_Tx3x3: np.ndarr
   on = np.flatnonzero((weights_V > 0) if sample_V is None else (weights_V > 0) & sample_V)
   shift_TxOx3 = _shift(weights_V[on, None], rest_Vx3[on], rot_b_Tx3x3[:, None], trans_b_Tx3[:, None],
                        (rot_a_Tx3x3, trans_a_Tx3))
-  return _largest(error_TxVx3, on, shift_TxOx3)
+  return _largest(None if error_TxVx3 is None else error_TxVx3[:, on], shift_TxOx3)
 
 
 def fold(weights_VxK: np.ndarray, error_TxVx3: np.ndarray, rest_Vx3: np.ndarray, rot_TxKx3x3: np.ndarray,
@@ -331,13 +331,14 @@ def merge(weights_VxK: np.ndarray, error_TxVx3: np.ndarray | None, rest_Vx3: np.
   w_OxM = weights_VxK[on][:, members]
   rest_Ox3 = np.asarray(rest_Vx3, np.float64)[on]
   rot_m, trans_m = rot_TxKx3x3[:, members], trans_TxKx3[:, members]
+  error_TxOx3 = None if error_TxVx3 is None else error_TxVx3[:, on]  # gathered once for every candidate
   candidates = [(rot_m[:, i], trans_m[:, i]) for i in range(len(members))]
   if len(on) >= 3:
-    candidates.append(_share_fit(w_OxM, rest_Ox3, rot_m, trans_m, error_TxVx3, on))
+    candidates.append(_share_fit(w_OxM, rest_Ox3, rot_m, trans_m, error_TxOx3))
 
   def cost(i, where_O):
-    return _largest(error_TxVx3, on[where_O], _shift(w_OxM[where_O], rest_Ox3[where_O], rot_m, trans_m,
-                                                     candidates[i]))
+    return _largest(None if error_TxOx3 is None else error_TxOx3[:, where_O],
+                    _shift(w_OxM[where_O], rest_Ox3[where_O], rot_m, trans_m, candidates[i]))
 
   sampled_O = np.flatnonzero(bound_sample(len(on)) if sample_V is None else sample_V[on])
   bounds = [cost(i, sampled_O) for i in range(len(candidates))]
@@ -351,7 +352,7 @@ def merge(weights_VxK: np.ndarray, error_TxVx3: np.ndarray | None, rest_Vx3: np.
 
 
 def _share_fit(w_OxM: np.ndarray, rest_Ox3: np.ndarray, rot_TxMx3x3: np.ndarray, trans_TxMx3: np.ndarray,
-               error_TxVx3: np.ndarray | None, on_O: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+               error_TxOx3: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
   """`merge`'s Kabsch candidate: the rigid motion taking each x_o to y_to = (share_to - e_to) / s_o with weights
   s_o^2 (share_to = sum_i w_oi G_i(t) x_o), from its weighted sums; every one of them is a matrix product over
   the vertices, none an array of every vertex in every frame but the error's."""
@@ -366,8 +367,7 @@ def _share_fit(w_OxM: np.ndarray, rest_Ox3: np.ndarray, rot_TxMx3x3: np.ndarray,
   num_t = rot_TxMx3x3.shape[0]
   sum_y_Tx3 = ((s_O @ features_OxF) @ affine_Fx3T).reshape(num_t, 3)
   cross_Tx3x3 = ((s_O[:, None] * centred_Ox3).T @ features_OxF @ affine_Fx3T).reshape(3, num_t, 3).transpose(1, 0, 2)
-  if error_TxVx3 is not None:
-    error_TxOx3 = error_TxVx3[:, on_O]
+  if error_TxOx3 is not None:
     sum_y_Tx3 = sum_y_Tx3 - np.einsum("o,toj->tj", s_O, error_TxOx3)
     cross_Tx3x3 = cross_Tx3x3 - np.matmul((s_O[:, None] * centred_Ox3).T[None], error_TxOx3)
   return geometry.rigid_from_moments(mu_src_3, sum_y_Tx3 / s2_O.sum(), cross_Tx3x3)
@@ -696,16 +696,14 @@ def build_rig(rest_Vx3: np.ndarray, faces_Fx3: np.ndarray, weights_VxK: np.ndarr
     return np.where(w >= cfg.min_influence, w, 0.0)
 
   near_VxK = touching(contacts(w), faces, rest, cfg.touch_distance * diag)[1]
-  kept = np.flatnonzero(drop_components(w, small_K, rest, rot, trans, error_TxVx3, near_VxK, budget,
-                                        bound_sample(num_v)))
+  sample_V = bound_sample(num_v)  # the vertices whose maxima bound the greedy steps' costs
+  kept = np.flatnonzero(drop_components(w, small_K, rest, rot, trans, error_TxVx3, near_VxK, budget, sample_V))
   w, rot, trans = w[:, kept], rot[:, kept], trans[:, kept]
   groups = [[int(k)] for k in kept]
 
   # Step 3: merge the cheapest touching pair while the blend stays within the budget (the heavier survives).
   touch, near_VxM = touching(contacts(w), faces, rest, cfg.touch_distance * diag)
   cost: dict[tuple[int, int], tuple[float, tuple[np.ndarray, np.ndarray]]] = {}
-
-  sample_V = bound_sample(num_v)
 
   def pair_cost(a, b, sample=sample_V):  # (cost, motion), or (a lower bound of the cost, None)
     return merge(w, error_TxVx3, rest, rot, trans, (a, b), sample)
