@@ -3,10 +3,11 @@
   python -m blarm_jax.infer --mesh fox.glb --video fox.mp4 --out results/fox
 
 `run` is the whole command:
-1. Video (`io.inputs`): a video file or a frame folder; frames between `--start` and `--end` (seconds), resampled
-   to the model's frame rate (nearest frame in time), then cropped to a square: around the object where masks are
-   known (RGBA frames or `--mask-dir`; the background becomes white, as in the training renders), else the centered
-   square; resized to the model's `image_size`.
+1. Video (`io.inputs`): a video file or a frame folder, read one frame at a time and kept only between `--start`
+   and `--end` (seconds), at the model's frame rate (nearest frame in time), with the longer side at most
+   `fit.observe.MAX_SIDE` pixels (so a long or large video costs only what is kept); then cropped to a square:
+   around the object where masks are known (RGBA frames or `--mask-dir`; the background becomes white, as in the
+   training renders), else the centered square; resized to the model's `image_size`.
 2. Mesh (`io.inputs`): any format `io.mesh.load_mesh` reads; its vertex order, coordinates and appearance are kept.
 3. The model (`runner.Runner`): overlapping windows of the model's `max_frames`, each in the unit box of its
    canonical mesh, composed into one `Animation` in the input mesh's coordinates.
@@ -38,7 +39,7 @@ from blarm_jax.errors import UserError, run_cli
 from blarm_jax.fit import observe
 from blarm_jax.fit.camera import read_camera
 from blarm_jax.fit.stage import FitSettings, fit_animation
-from blarm_jax.io import atomic, video as video_io
+from blarm_jax.io import atomic
 from blarm_jax.io.animation import FORMATS, Animation, export_all
 from blarm_jax.io.inputs import load_input_mesh, model_frames, read_input_video
 from blarm_jax.render.preview import DEFAULT_PREVIEW_VIEW
@@ -84,25 +85,25 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
     checkpoint_label = "given"
   with timings("mesh_load"):
     mesh = load_input_mesh(mesh_path)
-  with timings("video_decode"):
-    video = read_input_video(video_path, fps=fps, start=start, end=end, mask_dir=mask_dir)
   if runner is None:
     with timings("model_load"):
       runner = Runner.from_checkpoint(checkpoint)
-  if fit:  # a video too long to fit here is refused before anything runs
-    observe.check_fit_memory(len(video_io.resample_indices(video.frames.shape[0], video.fps, runner.fps)),
-                             *video.frames.shape[1:3], source=video_path, fps=runner.fps)
+  on_frames = None
+  if fit:  # a video too long to fit here is refused as soon as its frames pass what would fit
+    on_frames = lambda count, height, width: observe.check_fit_memory(count, height, width, source=video_path,
+                                                                      fps=runner.fps, at_least=True)
+  with timings("video_decode"):
+    video = read_input_video(video_path, fps=fps, start=start, end=end, mask_dir=mask_dir, out_fps=runner.fps,
+                             max_side=observe.MAX_SIDE, on_frames=on_frames)
   with timings("video_preprocess"):
-    frames = model_frames(video, runner.config.image_size, runner.fps)
-  log(f"{len(frames)} frames at {runner.fps:g} fps (video at {video.fps:g} fps), mesh of {len(mesh.verts)} "
+    frames = model_frames(video, runner.config.image_size)
+  log(f"{len(frames)} frames at {runner.fps:g} fps (video at {video.input_fps:g} fps), mesh of {len(mesh.verts)} "
       f"vertices and {len(mesh.faces)} faces")
   anim = runner.predict(frames, mesh.verts, mesh.faces, timings=timings, log=log)
   fitted, shown_frames, export_extra = None, frames, {}
   if fit:
     with timings("fit"):
-      index = video_io.resample_indices(video.frames.shape[0], video.fps, runner.fps)
-      fit_frames, fit_masks = observe.fit_resolution(video.frames[index],
-                                                     None if video.masks is None else video.masks[index])
+      fit_frames, fit_masks = video.frames, video.masks
       settings = FitSettings()
       if fit_steps is not None:
         settings = dataclasses.replace(settings, articulation=dataclasses.replace(settings.articulation,
@@ -131,7 +132,7 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
                          rig=rig, **export_extra)
     report = {
         "mesh": os.path.abspath(mesh_path), "video": os.path.abspath(video_path), "checkpoint": checkpoint_label,
-        "num_frames": anim.num_frames, "fps": anim.fps, "input_fps": video.fps,
+        "num_frames": anim.num_frames, "fps": anim.fps, "input_fps": video.input_fps,
         "num_vertices": int(mesh.verts.shape[0]), "num_faces": int(mesh.faces.shape[0]),
         "num_components": int(anim.rotations.shape[1]), "window_starts": anim.window_starts.tolist(),
         "outputs": written, "fit": None if fitted is None else fitted.report(),

@@ -294,7 +294,7 @@ def test_masked_frames_are_cropped_to_the_object_on_white(tmp_path):
   for i, f in enumerate(frames):
     cv2.imwrite(str(folder / f"f_{i}.png"), cv2.cvtColor(f, cv2.COLOR_RGBA2BGRA))
   video = read_input_video(str(folder))
-  out = model_frames(video, 32, 24.0)
+  out = model_frames(video, 32)
   assert out.shape == (3, 32, 32, 3)
   red = (out[..., 0] > 150) & (out[..., 1] < 100)
   assert np.all(red == red[0])  # one box for all frames

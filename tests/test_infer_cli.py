@@ -95,7 +95,8 @@ FIT_CASES = {
     "no findable object": (dict(video="{noise_video}"), ("noise.mp4", "frame 0: the background is not plain")),
     "mask count": (dict(**{"mask-dir": "{masks}"}), ("masks", "2 masks for 3 video frames")),
     # A machine of 1 GB (the fit's own process takes more): refused before the model runs.
-    "too little memory": (dict(), ("v.mp4", "fitting 3 frames at 32x32 needs about 1.4 GB, more than the 1.0 GB")),
+    "too little memory": (dict(), ("v.mp4", "fitting at least 1 frame at 32x32 needs about 1.4 GB, more than the "
+                                           "1.0 GB")),
 }
 ENV = {"too little memory": {"BLARM_JAX_FIT_MEMORY_GB": "1"}}
 

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from blarm_jax.errors import UserError
+from blarm_jax.io import video as video_io
 
 FB_TOLERANCE_PX = 1.0  # forward-backward disagreement (pixels, per 256 px of image height) beyond which flow is dropped
 BORDER_PX = 2  # width of the frame border the background colour model is built from
@@ -183,11 +184,8 @@ MEMORY_ENV = "BLARM_JAX_FIT_MEMORY_GB"  # the memory the check assumes, instead 
 
 
 def fit_size(height: int, width: int, max_side: int = MAX_SIDE) -> tuple[int, int]:
-  """(height, width) of the frames the fit works on (`fit_resolution`)."""
-  factor = max_side / max(height, width)
-  if factor >= 1.0:
-    return int(height), int(width)
-  return max(1, round(height * factor)), max(1, round(width * factor))
+  """(height, width) of the frames the fit works on: the longer side at most `max_side`."""
+  return video_io.fit_within(height, width, max_side)
 
 
 def memory_bytes() -> float:
@@ -210,10 +208,12 @@ def memory_bytes() -> float:
   return total
 
 
-def check_fit_memory(num_frames: int, height: int, width: int, source: str, fps: float) -> None:
+def check_fit_memory(num_frames: int, height: int, width: int, source: str, fps: float, at_least: bool = False
+                     ) -> None:
   """Refuses, with one line naming `source`, a fit of `num_frames` frames at `fps` (video frames `height` x
   `width`) that would not fit in memory (`memory_bytes`), before anything runs; the estimate is the measured cost
-  of the fit's frames (`FIT_BYTES_PER_PIXEL`)."""
+  of the fit's frames (`FIT_BYTES_PER_PIXEL`). `at_least`: the video has `num_frames` so far and is still being
+  read (the reader checks as it goes, so a long video is refused without reading it all)."""
   fit_h, fit_w = fit_size(height, width)
   need = FIT_BASE_BYTES + FIT_BYTES_PER_PIXEL * num_frames * fit_h * fit_w
   have = memory_bytes()
@@ -221,19 +221,6 @@ def check_fit_memory(num_frames: int, height: int, width: int, source: str, fps:
     most = int((have - FIT_BASE_BYTES) / (FIT_BYTES_PER_PIXEL * fit_h * fit_w))
     advice = (f"fit a part of at most about {most / fps:.1f} s ({most} frames at {fps:g} fps; --start, --end) or "
               f"skip the fit (--no-fit)" if most > 0 else "skip the fit (--no-fit)")
-    raise UserError(f"fitting {num_frames} frames at {fit_w}x{fit_h} needs about {need / 1e9:.1f} GB, more than the "
+    count = f"{'at least ' if at_least else ''}{num_frames} frame{'' if num_frames == 1 else 's'}"
+    raise UserError(f"fitting {count} at {fit_w}x{fit_h} needs about {need / 1e9:.1f} GB, more than the "
                     f"{have / 1e9:.1f} GB here: {advice}", source)
-
-
-def fit_resolution(frames_TxHxWx3: np.ndarray, masks_TxHxW: np.ndarray | None, max_side: int = MAX_SIDE):
-  """Frames (area-averaged) and masks (nearest) shrunk so that the longer side is at most `max_side`."""
-  height, width = frames_TxHxWx3.shape[1:3]
-  fit_h, fit_w = fit_size(height, width, max_side)
-  if (fit_h, fit_w) == (height, width):
-    return np.asarray(frames_TxHxWx3, np.uint8), masks_TxHxW
-  size = (fit_w, fit_h)
-  frames = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames_TxHxWx3])
-  if masks_TxHxW is None:
-    return frames, None
-  masks = np.stack([cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0 for m in masks_TxHxW])
-  return frames, masks

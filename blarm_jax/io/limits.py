@@ -14,8 +14,8 @@ with one line that names the file, the element and the limit:
                                       instances, and each instance's morph targets and per-frame joint matrices
                                       (512 MiB as float64)
   MAX_IMAGE_PIXELS          2**26     pixels of one texture, frame or mask image (8192 x 8192)
-  MAX_VIDEO_BYTES           2**32     decoded RGB bytes of one video or frame folder (4 GiB: about 690 frames
-                                      of 1080p video)
+  MAX_VIDEO_BYTES           2**32     decoded RGB bytes kept from one video or frame folder (4 GiB: about
+                                      690 frames of 1080p video; inference keeps its frames at 512 pixels)
   MAX_MESH_BYTES            2**31     size of an OBJ/PLY/OFF/STL file
   MAX_EXAMPLE_BYTES         2**31     one prepared training example, decoded
   MAX_NPZ_BYTES             2**33     the arrays of one sequence .npz file, decoded (8 GiB)

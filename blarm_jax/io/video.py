@@ -7,16 +7,19 @@ written as H.264 (libx264, yuv420p) mp4 files that browsers play, atomically.
 
 Bounded memory whatever a file declares (`blarm_jax.io.limits`): an image or a video stream of more than
 `MAX_IMAGE_PIXELS` pixels is refused before it is decoded, and reading stops with one error line once a video or a
-frame folder passes `MAX_FRAMES` frames or `MAX_VIDEO_BYTES` decoded bytes (the frame count a container declares is
-never used to size anything).
+frame folder passes `MAX_FRAMES` frames or the frames kept pass `MAX_VIDEO_BYTES` decoded bytes (the frame count a
+container declares is never used to size anything). `FrameReader` reads one frame at a time, so that a caller
+keeps only what it uses (`io.inputs.read_input_video`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import fractions
 import math
 import os
 import re
+from typing import Callable, Iterator
 
 import av
 import cv2
@@ -67,93 +70,131 @@ def _read_image(path: str) -> tuple[np.ndarray, np.ndarray | None]:
   raise UserError(f"unsupported number of channels {image.shape[-1]}", path)
 
 
-def _read_folder(folder: str, files: list[str], max_frames: int | None):
-  if max_frames is not None:
-    files = files[:max_frames]
-  if len(files) > limits.MAX_FRAMES:
-    raise UserError(f"{len(files)} frames, more than the limit of {limits.MAX_FRAMES}", folder)
-  frames, alphas = [], []
-  for file in files:
-    rgb, alpha = _read_image(file)
-    if not frames and rgb.nbytes * len(files) > limits.MAX_VIDEO_BYTES:
-      raise UserError(f"{len(files)} frames of {rgb.shape[1]}x{rgb.shape[0]} are {rgb.nbytes * len(files)} bytes "
-                      f"decoded, more than the limit of {limits.MAX_VIDEO_BYTES}", folder)
-    if frames and rgb.shape != frames[0].shape:
-      raise UserError(f"frame size {rgb.shape[1]}x{rgb.shape[0]} differs from the first frame's "
-                      f"{frames[0].shape[1]}x{frames[0].shape[0]}", file)
-    frames.append(rgb)
-    alphas.append(alpha)
-  if not frames:
-    raise UserError(f"no frames (no {', '.join(IMAGE_EXTENSIONS)} files)", folder)
-  alpha = None
-  if any(a is not None for a in alphas):
-    full = np.full(frames[0].shape[:2], 255, np.uint8)
-    alpha = np.stack([full if a is None else a for a in alphas])
-  return np.stack(frames), alpha
-
-
 def _reason(error: Exception) -> str:
   """The decoder's own words, without the path it repeats."""
   return getattr(error, "strerror", None) or type(error).__name__
 
 
-def _check_video_budget(width: int, height: int, num_frames: int, decoded_bytes: int, path: str) -> None:
-  """Refuses the next decoded frame of a video once it passes the budgets of `limits`."""
-  if width * height > limits.MAX_IMAGE_PIXELS:
-    raise UserError(f"a frame is {width}x{height} pixels, more than the limit of {limits.MAX_IMAGE_PIXELS}", path)
-  if num_frames > limits.MAX_FRAMES:
-    raise UserError(f"the video has more than {limits.MAX_FRAMES} frames (the limit); cut it to the part to use",
-                    path)
-  if decoded_bytes + width * height * 3 > limits.MAX_VIDEO_BYTES:
+def check_decoded_bytes(decoded_bytes: int, num_frames: int, path: str) -> None:
+  """Refuses a video or frame folder once the frames kept from it pass `limits.MAX_VIDEO_BYTES`."""
+  if decoded_bytes > limits.MAX_VIDEO_BYTES:
     raise UserError(f"the video decodes to more than {limits.MAX_VIDEO_BYTES} bytes after {num_frames - 1} frames "
                     "(the limit); cut it to the part to use", path)
 
 
-def _read_video_file(path: str, max_frames: int | None):
-  try:
-    container = av.open(path)
-  except (av.FFmpegError, OSError, UnicodeDecodeError) as e:
-    raise UserError(f"not a readable video ({_reason(e)})", path) from None
-  with container:
-    if not container.streams.video:
+class FrameReader:
+  """A video file, a frame folder or one image, opened to be read one frame at a time.
+
+  Iterating yields one `Frame` per frame, in order, without decoding its pixels: `Frame.read()` converts it to
+  `(rgb HxWx3 uint8, alpha HxW uint8 or None)`. A frame folder's skipped frames are never read; a video's are
+  decoded (a stream decodes in order) but not converted. `fps` is the video's own rate, or `folder_fps` for
+  folders and images. The budgets of `limits` on pixels and frame count are checked as frames come; the
+  decoded-bytes budget is the caller's (`check_decoded_bytes`), on what it keeps. `max_frames` stops it early.
+  """
+
+  def __init__(self, path: str | os.PathLike, *, folder_fps: float = DEFAULT_FOLDER_FPS,
+               max_frames: int | None = None):
+    self.path = path = os.fspath(path)
+    self.max_frames = max_frames
+    self._container = None
+    self.files: list[str] | None = None
+    if not os.path.exists(path):
+      raise UserError("no such file or folder", path)
+    if os.path.isdir(path):
+      try:
+        self.files = list_frame_files(path)
+      except OSError as e:
+        raise UserError(f"cannot list the frame folder ({e.strerror})", path) from None
+      if not self.files:
+        raise UserError(f"no frames (no {', '.join(IMAGE_EXTENSIONS)} files)", path)
+    elif os.path.splitext(path)[1].lower() in IMAGE_EXTENSIONS:
+      self.files = [path]
+    if self.files is not None:
+      self.files = self.files[:max_frames]
+      if len(self.files) > limits.MAX_FRAMES:
+        raise UserError(f"{len(self.files)} frames, more than the limit of {limits.MAX_FRAMES}", path)
+      self.fps = float(folder_fps)
+      return
+    try:
+      self._container = av.open(path)
+    except (av.FFmpegError, OSError, UnicodeDecodeError) as e:
+      raise UserError(f"not a readable video ({_reason(e)})", path) from None
+    if not self._container.streams.video:
+      self.close()
       raise UserError("no frames (the file has no video stream)", path)
-    stream = container.streams.video[0]
+    self._stream = stream = self._container.streams.video[0]
     rate = stream.average_rate or stream.guessed_rate or stream.base_rate
-    fps = float(rate) if rate else DEFAULT_FOLDER_FPS
+    self.fps = float(rate) if rate else DEFAULT_FOLDER_FPS
     width, height = stream.codec_context.width or 0, stream.codec_context.height or 0
     if width * height > limits.MAX_IMAGE_PIXELS:
+      self.close()
       raise UserError(f"the video is {width}x{height} pixels, more than the limit of {limits.MAX_IMAGE_PIXELS}", path)
-    pix_fmt = stream.codec_context.pix_fmt
-    has_alpha = False
-    if pix_fmt:
-      fmt = av.VideoFormat(pix_fmt)
-      has_alpha = len(fmt.components) in (2, 4) and not fmt.has_palette
-    frames, alphas = [], []
-    decoded_bytes = 0
+    fmt = av.VideoFormat(stream.codec_context.pix_fmt) if stream.codec_context.pix_fmt else None
+    self._has_alpha = fmt is not None and len(fmt.components) in (2, 4) and not fmt.has_palette
+
+  def __enter__(self) -> FrameReader:
+    return self
+
+  def __exit__(self, *exc) -> None:
+    self.close()
+
+  def close(self) -> None:
+    if self._container is not None:
+      self._container.close()
+      self._container = None
+
+  def __iter__(self) -> Iterator[Frame]:
+    if self.files is not None:
+      first: list[tuple[int, int]] = []
+      for file in self.files:
+        yield Frame(lambda file=file: self._read_file(file, first))
+      return
+    count = 0
     try:
-      for frame in container.decode(stream):
-        _check_video_budget(frame.width, frame.height, len(frames) + 1, decoded_bytes, path)
-        decoded_bytes += frame.width * frame.height * 3
-        if has_alpha:
-          rgba = frame.to_ndarray(format="rgba")
-          frames.append(np.ascontiguousarray(rgba[..., :3]))
-          alphas.append(np.ascontiguousarray(rgba[..., 3]))
-        else:
-          frames.append(frame.to_ndarray(format="rgb24"))
-        if max_frames is not None and len(frames) >= max_frames:
+      for frame in self._container.decode(self._stream):
+        count += 1
+        if frame.width * frame.height > limits.MAX_IMAGE_PIXELS:
+          raise UserError(f"a frame is {frame.width}x{frame.height} pixels, more than the limit of "
+                          f"{limits.MAX_IMAGE_PIXELS}", self.path)
+        if count > limits.MAX_FRAMES:
+          raise UserError(f"the video has more than {limits.MAX_FRAMES} frames (the limit); cut it to the part to "
+                          "use", self.path)
+        yield Frame(lambda frame=frame: self._convert(frame))
+        if self.max_frames is not None and count >= self.max_frames:
           break
     except av.FFmpegError as e:
-      if not frames:
-        raise UserError(f"not a readable video ({_reason(e)})", path) from None
+      if not count:
+        raise UserError(f"not a readable video ({_reason(e)})", self.path) from None
       # A damaged tail: keep the frames that decoded.
-  if not frames:
-    raise UserError("no frames (the video stream decodes to nothing)", path)
-  return np.stack(frames), (np.stack(alphas) if has_alpha else None), fps
+    if not count:
+      raise UserError("no frames (the video stream decodes to nothing)", self.path)
+
+  def _read_file(self, file: str, first: list[tuple[int, int]]):
+    rgb, alpha = _read_image(file)
+    if not first:
+      first.append(rgb.shape[:2])
+    elif rgb.shape[:2] != first[0]:
+      raise UserError(f"frame size {rgb.shape[1]}x{rgb.shape[0]} differs from the first frame's "
+                      f"{first[0][1]}x{first[0][0]}", file)
+    return rgb, alpha
+
+  def _convert(self, frame):
+    if self._has_alpha:
+      rgba = frame.to_ndarray(format="rgba")
+      return np.ascontiguousarray(rgba[..., :3]), np.ascontiguousarray(rgba[..., 3])
+    return frame.to_ndarray(format="rgb24"), None
+
+
+@dataclasses.dataclass(frozen=True)
+class Frame:
+  """One frame of a `FrameReader`, decoded only when read."""
+
+  read: Callable[[], tuple[np.ndarray, np.ndarray | None]]
 
 
 def read_frames_with_alpha(path: str | os.PathLike, *, max_frames: int | None = None,
                            folder_fps: float = DEFAULT_FOLDER_FPS) -> tuple[np.ndarray, np.ndarray | None, float]:
-  """Reads a video file, a frame folder or one image.
+  """Reads a video file, a frame folder or one image, whole (`FrameReader` reads one frame at a time).
 
   Returns:
     `(frames_TxHxWx3 uint8 RGB, alpha_TxHxW uint8 or None, fps)`. Folders and images have no frame rate of their
@@ -163,19 +204,19 @@ def read_frames_with_alpha(path: str | os.PathLike, *, max_frames: int | None = 
   path = os.fspath(path)
   if max_frames is not None and max_frames < 1:
     raise UserError(f"max_frames must be at least 1, got {max_frames}", path)
-  if not os.path.exists(path):
-    raise UserError("no such file or folder", path)
-  if os.path.isdir(path):
-    try:
-      files = list_frame_files(path)
-    except OSError as e:
-      raise UserError(f"cannot list the frame folder ({e.strerror})", path) from None
-    frames, alpha = _read_folder(path, files, max_frames)
-    return frames, alpha, float(folder_fps)
-  if os.path.splitext(path)[1].lower() in IMAGE_EXTENSIONS:
-    frames, alpha = _read_folder(path, [path], max_frames)
-    return frames, alpha, float(folder_fps)
-  return _read_video_file(path, max_frames)
+  frames, alphas, decoded_bytes = [], [], 0
+  with FrameReader(path, folder_fps=folder_fps, max_frames=max_frames) as reader:
+    for frame in reader:
+      rgb, alpha = frame.read()
+      decoded_bytes += rgb.nbytes
+      check_decoded_bytes(decoded_bytes, len(frames) + 1, path)
+      frames.append(rgb)
+      alphas.append(alpha)
+  alpha = None
+  if any(a is not None for a in alphas):
+    full = np.full(frames[0].shape[:2], 255, np.uint8)
+    alpha = np.stack([full if a is None else a for a in alphas])
+  return np.stack(frames), alpha, reader.fps
 
 
 def read_video(path: str | os.PathLike, *, max_frames: int | None = None,
@@ -197,6 +238,14 @@ def read_masks(path: str | os.PathLike, *, max_frames: int | None = None, thresh
 
 
 # ----------------------------------------------------------------------------------------------- crops
+
+
+def fit_within(height: int, width: int, max_side: int) -> tuple[int, int]:
+  """(height, width) shrunk, if needed, so that the longer side is at most `max_side`, each side rounded."""
+  factor = max_side / max(height, width)
+  if factor >= 1.0:
+    return int(height), int(width)
+  return max(1, round(height * factor)), max(1, round(width * factor))
 
 
 def object_box(masks_TxHxW: np.ndarray, margin: float = 0.1) -> tuple[int, int, int]:

@@ -95,7 +95,7 @@ def test_frame_and_byte_limits(tmp_path, monkeypatch, kind):
   """Reading stops with one line once the frames pass `MAX_FRAMES` or their decoded bytes `MAX_VIDEO_BYTES`."""
   if kind == "frame folder":
     path, height, width = str(_frames_folder(tmp_path / "frames", 5)), 8, 8
-    too_many, too_large = "5 frames, more than the limit of 4", "5 frames of 8x8 are 960 bytes decoded"
+    too_many, too_large = "5 frames, more than the limit of 4", "decodes to more than 576 bytes after 3 frames"
   else:
     path, height, width = str(tmp_path / "v.mp4"), 32, 48
     video_io.write_mp4(path, it.synthetic_frames(5, height, width), 24.0)

@@ -1,0 +1,124 @@
+"""`io.inputs.read_input_video`, which reads a video one frame at a time and keeps only what inference uses, against
+the whole video read first and then cut, resampled and shrunk with OpenCV (the reading it replaced)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+import infer_testing as it
+from blarm_jax.errors import UserError
+from blarm_jax.io import limits
+from blarm_jax.io import video as video_io
+from blarm_jax.io.inputs import read_input_video
+
+
+def _whole(path, fps_in, start, end, fps_out, max_side, masks=None):
+  """The reference: every frame decoded at full size, then the time range, the nearest frames, and the shrink."""
+  frames, alpha, _ = video_io.read_frames_with_alpha(path)
+  if masks is None and alpha is not None:
+    masks = alpha > 127
+  t = np.arange(len(frames)) / fps_in
+  keep = (t >= start - 1e-9) & (t <= end + 1e-9)
+  index = video_io.resample_indices(int(keep.sum()), fps_in, fps_out)
+  frames = frames[keep][index]
+  height, width = frames.shape[1:3]
+  factor = max_side / max(height, width)
+  size = (round(width * factor), round(height * factor))
+  out = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
+  if masks is None:
+    return out, None
+  masks = masks[:len(t)][keep][index]
+  return out, np.stack([cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0 for m in masks])
+
+
+def _write_masks(folder, masks):
+  folder.mkdir()
+  for i, m in enumerate(masks):
+    cv2.imwrite(str(folder / f"m_{i}.png"), m.astype(np.uint8) * 255)
+
+
+@pytest.mark.parametrize("fps_out", [10.0, 24.0, 45.0])  # fewer, about as many, more frames than the video's 30 fps
+def test_streamed_frames_and_masks_match_the_whole_video_cut_and_shrunk(tmp_path, fps_out):
+  frames = it.synthetic_frames(24, 90, 150)
+  path = video_io.write_mp4(str(tmp_path / "v.mp4"), frames, 30.0)
+  masks = frames.min(axis=-1) < 250  # the disc
+  masks[:, :3] = True  # and a band that nearest resizing must keep in place
+  _write_masks(tmp_path / "masks", masks[:22])  # the last two frames lie past --end and need no mask
+  counts = []
+  got = read_input_video(path, start=0.1, end=0.7, mask_dir=str(tmp_path / "masks"), out_fps=fps_out, max_side=64,
+                         on_frames=lambda count, height, width: counts.append(count))
+  want_frames, want_masks = _whole(path, 30.0, 0.1, 0.7, fps_out, 64, masks=masks)
+  # Only the frames used are kept: one each, however many output frames take it.
+  assert counts[-1] == len(np.unique(video_io.resample_indices(19, 30.0, fps_out)))
+  assert got.frames.shape == want_frames.shape and got.frames.shape[1:3] == (38, 64)
+  np.testing.assert_array_equal(got.frames, want_frames)
+  np.testing.assert_array_equal(got.masks, want_masks)
+  assert (got.fps, got.input_fps, got.input_size) == (fps_out, 30.0, (90, 150))
+
+
+def test_rgba_folder_alpha_becomes_the_masks(tmp_path):
+  frames = it.synthetic_frames(7, 40, 30, seed=3)
+  alpha = np.where(frames.min(axis=-1) < 250, 255, 0).astype(np.uint8)
+  folder = tmp_path / "frames"
+  folder.mkdir()
+  for i in range(len(frames)):
+    cv2.imwrite(str(folder / f"f_{i}.png"), cv2.cvtColor(np.dstack([frames[i], alpha[i]]), cv2.COLOR_RGBA2BGRA))
+  got = read_input_video(str(folder), fps=12.0, start=0.0, end=10.0, out_fps=8.0, max_side=20)
+  want_frames, want_masks = _whole(str(folder), 12.0, 0.0, 10.0, 8.0, 20)
+  np.testing.assert_array_equal(got.frames, want_frames)
+  np.testing.assert_array_equal(got.masks, want_masks)
+
+
+def test_frames_outside_the_time_range_are_never_read(tmp_path):
+  """A frame folder whose files before --start and after --end, and between the frames the model's rate takes,
+  are not images: only the frames used are read."""
+  folder = tmp_path / "frames"
+  folder.mkdir()
+  frames = it.synthetic_frames(10, 16, 16)
+  for i in range(10):
+    if 3 <= i <= 6:
+      cv2.imwrite(str(folder / f"f_{i}.png"), cv2.cvtColor(frames[i], cv2.COLOR_RGB2BGR))
+    else:
+      (folder / f"f_{i}.png").write_bytes(b"not a png")
+  got = read_input_video(str(folder), fps=10.0, start=0.3, end=0.6)
+  np.testing.assert_array_equal(got.frames, frames[3:7])
+  (folder / "f_4.png").write_bytes(b"not a png")
+  (folder / "f_6.png").write_bytes(b"not a png")
+  got = read_input_video(str(folder), fps=10.0, start=0.3, end=0.6, out_fps=5.0)
+  np.testing.assert_array_equal(got.frames, frames[[3, 5]])
+  with pytest.raises(UserError, match="not a readable image") as info:
+    read_input_video(str(folder), fps=10.0, start=0.3)
+  assert info.value.path == str(folder / "f_4.png")
+
+
+def test_a_large_video_is_held_at_the_size_kept(tmp_path, monkeypatch):
+  """The decoded-bytes budget counts what is kept: a video over it at full size reads shrunk, and reading stops
+  at the first frame that `on_frames` refuses."""
+  path = video_io.write_mp4(str(tmp_path / "v.mp4"), it.synthetic_frames(12, 96, 128), 24.0)
+  monkeypatch.setattr(limits, "MAX_VIDEO_BYTES", 5 * 96 * 128 * 3)
+  with pytest.raises(UserError, match="decodes to more than"):
+    video_io.read_video(path)
+  assert read_input_video(path, max_side=32).frames.shape == (12, 24, 32, 3)
+  seen = []
+
+  def refuse_the_fourth(count, height, width):
+    seen.append((count, height, width))
+    if count == 4:
+      raise UserError("too many", path)
+
+  with pytest.raises(UserError, match="too many"):
+    read_input_video(path, max_side=32, on_frames=refuse_the_fourth)
+  assert seen == [(1, 24, 32), (2, 24, 32), (3, 24, 32), (4, 24, 32)]
+
+
+def test_too_few_masks_counts_the_frames_in_range(tmp_path):
+  frames = it.synthetic_frames(6, 16, 16)
+  path = video_io.write_mp4(str(tmp_path / "v.mp4"), frames, 10.0)
+  _write_masks(tmp_path / "masks", frames[:3].min(axis=-1) < 250)
+  with pytest.raises(UserError, match="3 masks for 6 video frames"):
+    read_input_video(path, mask_dir=str(tmp_path / "masks"))
+  with pytest.raises(UserError, match="3 masks for 5 video frames"):
+    read_input_video(path, mask_dir=str(tmp_path / "masks"), end=0.4)
+  assert read_input_video(path, mask_dir=str(tmp_path / "masks"), end=0.2).masks.shape == (3, 16, 16)
