@@ -2,8 +2,9 @@
 
 Frames are `(T, H, W, 3) uint8` RGB everywhere. Video files (mp4, mov, avi, webm, mkv, m4v) are decoded with PyAV;
 frame folders hold one image per frame (png, jpg, ...), ordered naturally (`frame_2` before `frame_10`); a single
-image file is a one-frame video. RGBA frames keep their alpha through `read_frames_with_alpha`. Previews are
-written as H.264 (libx264, yuv420p) mp4 files that browsers play, atomically.
+image file is a one-frame video. RGBA frames keep their alpha through `read_frames_with_alpha`. A video's display
+rotation (a phone's portrait video) is applied, so frames come upright. Previews are written as H.264 (libx264,
+yuv420p) mp4 files that browsers play, atomically.
 
 Bounded memory whatever a file declares (`blarm_jax.io.limits`): an image or a video stream of more than
 `MAX_IMAGE_PIXELS` pixels is refused before it is decoded, and reading stops with one error line once a video or a
@@ -179,10 +180,13 @@ class FrameReader:
     return rgb, alpha
 
   def _convert(self, frame):
+    # Upright, as players show it: a phone's portrait video is stored on its side with a display rotation
+    # (counter-clockwise degrees; np.rot90 turns the same way). Its flips, where it has any, are not applied.
+    turns = round(frame.rotation / 90) % 4
     if self._has_alpha:
-      rgba = frame.to_ndarray(format="rgba")
+      rgba = np.rot90(frame.to_ndarray(format="rgba"), turns)
       return np.ascontiguousarray(rgba[..., :3]), np.ascontiguousarray(rgba[..., 3])
-    return frame.to_ndarray(format="rgb24"), None
+    return np.ascontiguousarray(np.rot90(frame.to_ndarray(format="rgb24"), turns)), None
 
 
 @dataclasses.dataclass(frozen=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 
 import av
@@ -77,6 +78,88 @@ def test_read_video_matches_opencv_on_files_opencv_wrote(tmp_path):
   assert np.abs(ours.astype(float) - ref).mean() < 1.5
   first_two, _ = video.read_video(path, max_frames=2)
   np.testing.assert_array_equal(first_two, ours[:2])
+
+
+def _turned_video(path: str, degrees: int) -> str:
+  """Two 96x48 frames with a white block in the top-left corner, stored with a display rotation of `degrees`."""
+  stored = np.zeros((48, 96, 3), np.uint8)
+  stored[:16, :32] = 255
+  with av.open(path, "w") as container:
+    stream = container.add_stream("libx264", rate=24)
+    stream.width, stream.height, stream.pix_fmt = 96, 48, "yuv420p"
+    stream.set_display_rotation(degrees)
+    for _ in range(2):
+      for packet in stream.encode(av.VideoFrame.from_ndarray(stored, format="rgb24")):
+        container.mux(packet)
+    for packet in stream.encode():
+      container.mux(packet)
+  return path
+
+
+def _block(path: str) -> tuple[int, int, float, float, int]:
+  """(width, height, mean row, mean column, count) of the white pixels of the video's first frame as read here."""
+  frames, _ = video.read_video(path)
+  rows, cols = np.nonzero(frames[0].mean(axis=-1) > 127)
+  return frames.shape[2], frames.shape[1], float(rows.mean()), float(cols.mean()), int(rows.size)
+
+
+@pytest.mark.parametrize("degrees, corner", [(90, (1, 0)), (-90, (0, 1)), (180, (1, 1)), (0, (0, 0))])
+def test_a_display_rotation_is_applied(tmp_path, degrees, corner):
+  """A phone's portrait video is stored on its side with a display rotation (counter-clockwise degrees): frames
+  come out as players show them. The stored top-left block lands in the corner that turn takes it to ((row,
+  column): 1 = bottom or right)."""
+  width, height, row, col, count = _block(_turned_video(str(tmp_path / "turned.mp4"), degrees))
+  assert (width, height) == ((48, 96) if degrees % 180 else (96, 48))
+  assert (row > height / 2, col > width / 2) == tuple(bool(c) for c in corner)
+  assert count == pytest.approx(16 * 32, rel=0.05)
+
+
+def test_display_rotation_matches_chromium(tmp_path):
+  """The frames read here against the same videos drawn upright by Chromium's <video> (a player of its own)."""
+  import http.server
+  import functools
+  import threading
+
+  import browser_testing as bt
+
+  executable = bt.find_chromium()
+  if executable is None:
+    pytest.skip("Chromium is not installed (make system-deps installs Debian's chromium)")
+  names = [os.path.basename(_turned_video(str(tmp_path / f"turned_{d}.mp4"), d)) for d in (90, -90, 180)]
+  (tmp_path / "page.html").write_text("""<canvas id=c></canvas><script>
+window.blocks = {};
+(async () => { for (const name of %s) {
+  const v = document.createElement("video"); v.muted = true; v.src = name;
+  await new Promise(r => v.addEventListener("loadeddata", r));
+  const c = document.getElementById("c"); c.width = v.videoWidth; c.height = v.videoHeight;
+  const g = c.getContext("2d"); g.drawImage(v, 0, 0);
+  const d = g.getImageData(0, 0, c.width, c.height).data; let sy = 0, sx = 0, n = 0;
+  for (let y = 0; y < c.height; y++) for (let x = 0; x < c.width; x++)
+    if ((d[4 * (y * c.width + x)] + d[4 * (y * c.width + x) + 1] + d[4 * (y * c.width + x) + 2]) / 3 > 127) {
+      sy += y; sx += x; n++; }
+  window.blocks[name] = [v.videoWidth, v.videoHeight, sy / n, sx / n, n]; } window.done = true; })();
+</script>""" % json.dumps(names))
+  class Quiet(http.server.SimpleHTTPRequestHandler):
+    def log_message(self, *args):
+      pass
+
+  handler = functools.partial(Quiet, directory=str(tmp_path))
+  server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+  threading.Thread(target=server.serve_forever, daemon=True).start()
+  browser = bt.Chromium(executable)
+  try:
+    page = browser.page(200, 200)
+    page.goto(f"http://127.0.0.1:{server.server_address[1]}/page.html")
+    page.wait_for("window.done")
+    shown = page.evaluate("window.blocks")
+  finally:
+    browser.close()
+    server.shutdown()
+  for name in names:
+    width, height, row, col, count = _block(str(tmp_path / name))
+    assert shown[name][:2] == [width, height], name
+    np.testing.assert_allclose(shown[name][2:4], [row, col], atol=0.5, err_msg=name)
+    assert shown[name][4] == pytest.approx(count, rel=0.05)
 
 
 def test_frame_folder_order_is_natural_and_alpha_is_kept(tmp_path):
