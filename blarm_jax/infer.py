@@ -168,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--formats", default=",".join(FORMATS), help="comma-separated outputs among "
                                                               f"{','.join(FORMATS)} (default: all)")
   p.add_argument("--fps", type=float, default=None, help="frame rate of the input: needed for frame folders "
-                                                          "(default 24) and overrides a video file's own rate; "
+                                                          "(default 24) and overrides a video file's own timing; "
                                                           "frames are resampled to the model's rate")
   p.add_argument("--start", type=float, default=None, help="first second of the video to use (default: 0)")
   p.add_argument("--end", type=float, default=None, help="last second of the video to use (default: its end)")

@@ -48,21 +48,6 @@ class VideoInput:
   source: str
 
 
-class _Resampler:
-  """Which frames of a stream, counted from the first one kept, are nearest in time to the output frames j / fps_out
-  (`video.resample_indices`), decided frame by frame: every frame that some output frame could take."""
-
-  def __init__(self, fps_in: float, fps_out: float | None):
-    self.ratio = 1.0 if fps_out is None else fps_in / fps_out
-    self.j = 0
-
-  def wanted(self, r: int) -> bool:
-    index = lambda j: math.floor(j * self.ratio + 0.5 + 1e-9)
-    while index(self.j) < r:
-      self.j += 1
-    return index(self.j) == r
-
-
 def _shrink_mask(mask_HxW: np.ndarray, size: tuple[int, int]) -> np.ndarray:
   return cv2.resize(mask_HxW.astype(np.uint8), size[::-1], interpolation=cv2.INTER_NEAREST) > 0
 
@@ -72,96 +57,132 @@ def _mask_of(rgb: np.ndarray, alpha: np.ndarray | None, threshold: int = 127):
   return (None if alpha is None else alpha > threshold), rgb.max(axis=-1) > threshold
 
 
+class _Kept:
+  """The frames (and masks) read so far, each read, shrunk and stored once however many output frames take it."""
+
+  def __init__(self, path: str, mask_dir: str | None, max_side: int | None, on_frames):
+    self.path, self.mask_dir, self.max_side, self.on_frames = path, mask_dir, max_side, on_frames
+    self.entries: dict[int, tuple] = {}  # key -> (rgb, alpha > 127 or None, mask readings or None)
+    self.size = self.shrunk = None
+    self.decoded_bytes = 0
+    self.alpha_min = self.mask_alpha_min = 255
+
+  def take(self, key: int, frame, mask_frame) -> None:
+    if key in self.entries:
+      return
+    rgb, alpha = frame.read()
+    if self.size is None:
+      self.size = rgb.shape[:2]
+      self.shrunk = self.size if self.max_side is None else video_io.fit_within(*self.size, self.max_side)
+    size, shrunk = self.size, self.shrunk
+    if alpha is not None:
+      self.alpha_min = min(self.alpha_min, int(alpha.min()))
+    readings = None
+    if mask_frame is not None:
+      mask_rgb, mask_alpha = mask_frame.read()
+      if mask_alpha is not None:
+        self.mask_alpha_min = min(self.mask_alpha_min, int(mask_alpha.min()))
+      if mask_rgb.shape[:2] != size:
+        raise UserError(f"masks are {mask_rgb.shape[1]}x{mask_rgb.shape[0]}, the video {size[1]}x{size[0]}",
+                        self.mask_dir)
+      readings = _mask_of(mask_rgb, mask_alpha)
+    if shrunk != size:
+      rgb = cv2.resize(rgb, shrunk[::-1], interpolation=cv2.INTER_AREA)
+      alpha = None if alpha is None else _shrink_mask(alpha > 127, shrunk)
+      if readings is not None:
+        readings = tuple(None if m is None else _shrink_mask(m, shrunk) for m in readings)
+    elif alpha is not None:
+      alpha = alpha > 127
+    self.entries[key] = (rgb, alpha, readings)
+    self.decoded_bytes += rgb.nbytes
+    video_io.check_decoded_bytes(self.decoded_bytes, len(self.entries), self.path)
+    if self.on_frames is not None:
+      self.on_frames(len(self.entries), *shrunk)
+
+
 def read_input_video(path: str, *, fps: float | None = None, start: float | None = None, end: float | None = None,
                      mask_dir: str | None = None, out_fps: float | None = None, max_side: int | None = None,
                      on_frames: Callable[[int, int, int], None] | None = None) -> VideoInput:
   """The frames between `start` and `end` seconds (both included) and their object masks, if any.
 
-  The video is read one frame at a time, and only what is returned is kept: at `out_fps` (each output frame the
-  input frame nearest in time, `video.resample_indices`; the video's own rate if None), shrunk so that the
-  longer side is at most `max_side` (area-averaged; masks nearest). Reading
-  stops after `end`. `on_frames(count, height, width)` is called as each new frame is kept, and may refuse by
-  raising. So a long video costs the memory of the part it keeps, whatever its resolution.
+  The video is read one frame at a time, and only what is returned is kept: at `out_fps` (output frame j, at
+  j / out_fps from the first frame in range, takes the input frame nearest in time, the later one of a tie, as
+  `video.resample_indices` does for a constant rate; every frame in range if None), shrunk so that the longer
+  side is at most `max_side` (area-averaged; masks nearest). A video file's frames are timed by their stamps (a
+  variable frame rate keeps its timing; with `fps`, by their count at that rate, as frame folders are), it seeks
+  to `start` where it is a few seconds in (not with `mask_dir`, whose masks are matched to frames by count), and
+  reading stops after `end`. `on_frames(count, height, width)` is called as each new frame is kept, and may
+  refuse by raising. So a long video costs the memory of the part it keeps, whatever its resolution.
   """
   if fps is not None and not (math.isfinite(fps) and fps > 0):
     raise UserError(f"--fps must be positive, got {fps}")
+  tolerance = video_io.TIME_TOLERANCE
   with contextlib.ExitStack() as stack:
     reader = stack.enter_context(video_io.FrameReader(path, folder_fps=fps or video_io.DEFAULT_FOLDER_FPS))
     fps_in = float(fps) if fps is not None else reader.fps
+    by_count = fps is not None or reader.files is not None
     mask_frames = None
     if mask_dir is not None:
       mask_frames = iter(stack.enter_context(video_io.FrameReader(mask_dir)))
-    resample = _Resampler(fps_in, out_fps)
-    kept: dict[int, tuple] = {}  # counted from the first frame in range: (frame, alpha, mask readings)
-    num_read = num_in_range = num_out = 0
-    size = shrunk = None
-    decoded_bytes = 0
-    alpha_min = mask_alpha_min = 255
-    frame_iter = iter(reader)
+    frame_iter = reader.frames(from_time=start if (mask_dir is None and not by_count) else None)
+    kept = _Kept(path, mask_dir, max_side, on_frames)
+    chosen: list[int] = []  # per output frame, the key of its input frame in `kept`
+    previous = None  # (time from the first frame in range, key, frame, mask frame)
+    first_time = last_time = None
+    num_read = key = j = 0
     for frame in frame_iter:
-      t = num_read / fps_in
-      if end is not None and t > end + 1e-9:
+      t = frame.index / fps_in if by_count else frame.time
+      if end is not None and t > end + tolerance:
         break
       num_read += 1
+      last_time = t
       mask_frame = None
       if mask_frames is not None:
         mask_frame = next(mask_frames, None)
         if mask_frame is None:
-          rest = sum(1 for i, _ in enumerate(frame_iter, num_read) if end is None or i / fps_in <= end + 1e-9)
+          rest = sum(1 for f in frame_iter
+                     if end is None or (f.index / fps_in if by_count else f.time) <= end + tolerance)
           raise UserError(f"{num_read - 1} masks for {num_read + rest} video frames", mask_dir)
-      if start is not None and t < start - 1e-9:
+      if start is not None and t < start - tolerance:
         continue
-      r = num_in_range
-      num_in_range += 1
-      if not resample.wanted(r):
+      if first_time is None:
+        first_time = t
+      current = (t - first_time, key, frame, mask_frame)
+      key += 1
+      if out_fps is None:
+        kept.take(*current[1:])
+        chosen.append(current[1])
         continue
-      rgb, alpha = frame.read()
-      if size is None:
-        size = rgb.shape[:2]
-        shrunk = size if max_side is None else video_io.fit_within(*size, max_side)
-      if alpha is not None:
-        alpha_min = min(alpha_min, int(alpha.min()))
-      readings = None
-      if mask_frame is not None:
-        mask_rgb, mask_alpha = mask_frame.read()
-        if mask_alpha is not None:
-          mask_alpha_min = min(mask_alpha_min, int(mask_alpha.min()))
-        if mask_rgb.shape[:2] != size:
-          raise UserError(f"masks are {mask_rgb.shape[1]}x{mask_rgb.shape[0]}, the video {size[1]}x{size[0]}",
-                          mask_dir)
-        readings = _mask_of(mask_rgb, mask_alpha)
-      if shrunk != size:
-        rgb = cv2.resize(rgb, shrunk[::-1], interpolation=cv2.INTER_AREA)
-        alpha = None if alpha is None else _shrink_mask(alpha > 127, shrunk)
-        if readings is not None:
-          readings = tuple(None if m is None else _shrink_mask(m, shrunk) for m in readings)
-      elif alpha is not None:
-        alpha = alpha > 127
-      kept[r] = (rgb, alpha, readings)
-      decoded_bytes += rgb.nbytes
-      video_io.check_decoded_bytes(decoded_bytes, len(kept), path)
-      num_out += 1
-      if on_frames is not None:
-        on_frames(num_out, *shrunk)
-  if not kept:
-    last = (num_read - 1) / fps_in
+      while j / out_fps <= current[0] + tolerance:  # the output frames up to this one's time
+        tau = j / out_fps
+        near = previous if previous is not None and tau - previous[0] < current[0] - tau - tolerance else current
+        kept.take(*near[1:])
+        chosen.append(near[1])
+        j += 1
+      previous = current
+    if previous is not None:
+      while j / out_fps <= previous[0] + tolerance:  # the output frames after the last one's time but within it
+        kept.take(*previous[1:])
+        chosen.append(previous[1])
+        j += 1
+  if not chosen:
+    last = 0.0 if last_time is None else last_time
     raise UserError(f"no frames between --start {start} and --end {end} (the video lasts {last:.3f} s)", path)
-  index = video_io.resample_indices(num_in_range, fps_in, fps_in if out_fps is None else out_fps)
-  index = [r if r in kept else max(kept) for r in index]  # the last output frame, where rounding ends the span
-  frames = np.stack([kept[r][0] for r in index])
+  entries = kept.entries
+  frames = np.stack([entries[k][0] for k in chosen])
   masks = None
   if mask_dir is not None:
-    with_alpha = [kept[r][2][0] for r in index]
-    if any(m is not None for m in with_alpha) and mask_alpha_min < 255:
+    with_alpha = [entries[k][2][0] for k in chosen]
+    if any(m is not None for m in with_alpha) and kept.mask_alpha_min < 255:
       masks = np.stack([np.ones(frames.shape[1:3], bool) if m is None else m for m in with_alpha])
     else:
-      masks = np.stack([kept[r][2][1] for r in index])
-  elif alpha_min < 255:
-    masks = np.stack([np.ones(frames.shape[1:3], bool) if kept[r][1] is None else kept[r][1] for r in index])
+      masks = np.stack([entries[k][2][1] for k in chosen])
+  elif kept.alpha_min < 255:
+    masks = np.stack([np.ones(frames.shape[1:3], bool) if entries[k][1] is None else entries[k][1] for k in chosen])
   if masks is not None and not masks.any():
     raise UserError("the object masks are empty in every frame", mask_dir or path)
   return VideoInput(frames=frames, masks=masks, fps=fps_in if out_fps is None else float(out_fps), input_fps=fps_in,
-                    input_size=tuple(int(s) for s in size), source=path)
+                    input_size=tuple(int(s) for s in kept.size), source=path)
 
 
 def model_frames(video: VideoInput, size: int) -> np.ndarray:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import fractions
+import itertools
 import math
 import os
 import re
@@ -32,6 +33,8 @@ from blarm_jax.io import atomic, limits
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".webm", ".mkv", ".m4v")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
 DEFAULT_FOLDER_FPS = 24.0
+SEEK_AFTER_S = 2.0  # a video read from a later time seeks to it instead of decoding the frames before it
+TIME_TOLERANCE = 1e-9  # seconds: frame times this close to a bound count as on it
 
 
 def natural_key(name: str) -> list:
@@ -145,11 +148,57 @@ class FrameReader:
       self._container = None
 
   def __iter__(self) -> Iterator[Frame]:
+    return self.frames()
+
+  def frames(self, from_time: float | None = None) -> Iterator[Frame]:
+    """The frames in order; from `from_time` seconds on, where given. A video file then seeks to the key frame
+    before that time instead of decoding what lies before (and `Frame.index` is None: the count is unknown)."""
     if self.files is not None:
       first: list[tuple[int, int]] = []
-      for file in self.files:
-        yield Frame(lambda file=file: self._read_file(file, first))
+      for i, file in enumerate(self.files):
+        if from_time is None or i / self.fps >= from_time - TIME_TOLERANCE:
+          yield Frame(lambda file=file: self._read_file(file, first), i / self.fps, i)
       return
+    decoded = self._decoded()
+    first_frame = next(decoded)
+    # Times from the frames' own stamps, so that a variable frame rate keeps its timing (from the count where a
+    # stream has none), counted from the first frame's.
+    stamped = first_frame.pts is not None and first_frame.time is not None
+    origin = first_frame.time if stamped else 0.0
+    counted = True
+    if stamped and from_time is not None and from_time > SEEK_AFTER_S:
+      seeked = self._seek(origin + from_time)
+      landed = next(seeked, None) if seeked is not None else None
+      if landed is not None and landed.time is not None and landed.time - origin <= from_time + TIME_TOLERANCE:
+        decoded, counted = itertools.chain([landed], seeked), False
+      else:  # the seek missed (past the time, or no stamps after it): decode from the start instead
+        self.close()
+        self._container = av.open(self.path)
+        self._stream = self._container.streams.video[0]
+        decoded = self._decoded()
+    else:
+      decoded = itertools.chain([first_frame], decoded)
+    time = -1.0 / self.fps
+    for count, frame in enumerate(decoded):
+      stamp = frame.time if (stamped and frame.pts is not None) else None
+      time = float(stamp - origin) if stamp is not None else time + 1.0 / self.fps
+      if from_time is not None and time < from_time - TIME_TOLERANCE:
+        continue
+      yield Frame(lambda frame=frame: self._convert(frame), time, count if counted else None)
+      if self.max_frames is not None and count + 1 >= self.max_frames:
+        break
+
+  def _seek(self, seconds: float):
+    """The decoded frames from the key frame at or before `seconds` of the stream's stamps, or None where the
+    container cannot seek."""
+    try:
+      self._container.seek(int(seconds / self._stream.time_base), backward=True, stream=self._stream)
+    except av.FFmpegError:
+      return None
+    return self._decoded(after_seek=True)
+
+  def _decoded(self, after_seek: bool = False):
+    """The stream's frames as PyAV decodes them, within the budgets; a damaged tail ends it."""
     count = 0
     try:
       for frame in self._container.decode(self._stream):
@@ -160,14 +209,12 @@ class FrameReader:
         if count > limits.MAX_FRAMES:
           raise UserError(f"the video has more than {limits.MAX_FRAMES} frames (the limit); cut it to the part to "
                           "use", self.path)
-        yield Frame(lambda frame=frame: self._convert(frame))
-        if self.max_frames is not None and count >= self.max_frames:
-          break
+        yield frame
     except av.FFmpegError as e:
-      if not count:
+      if not count and not after_seek:
         raise UserError(f"not a readable video ({_reason(e)})", self.path) from None
       # A damaged tail: keep the frames that decoded.
-    if not count:
+    if not count and not after_seek:
       raise UserError("no frames (the video stream decodes to nothing)", self.path)
 
   def _read_file(self, file: str, first: list[tuple[int, int]]):
@@ -194,6 +241,8 @@ class Frame:
   """One frame of a `FrameReader`, decoded only when read."""
 
   read: Callable[[], tuple[np.ndarray, np.ndarray | None]]
+  time: float  # seconds from the video's start (a frame folder's: index / fps)
+  index: int | None  # the count from the first frame (None after a seek)
 
 
 def read_frames_with_alpha(path: str | os.PathLike, *, max_frames: int | None = None,

@@ -3,6 +3,9 @@ the whole video read first and then cut, resampled and shrunk with OpenCV (the r
 
 from __future__ import annotations
 
+import fractions
+
+import av
 import cv2
 import numpy as np
 import pytest
@@ -122,3 +125,59 @@ def test_too_few_masks_counts_the_frames_in_range(tmp_path):
   with pytest.raises(UserError, match="3 masks for 5 video frames"):
     read_input_video(path, mask_dir=str(tmp_path / "masks"), end=0.4)
   assert read_input_video(path, mask_dir=str(tmp_path / "masks"), end=0.2).masks.shape == (3, 16, 16)
+
+
+def _write_stamped(path: str, times_ms, gop: int = 12) -> str:
+  """Flat grey frames, frame i at level 8 i (mod 248), shown at `times_ms` (a variable frame rate where the steps
+  vary)."""
+  with av.open(path, "w") as container:
+    stream = container.add_stream("libx264", rate=30, options={"g": str(gop)})
+    stream.width, stream.height, stream.pix_fmt = 32, 32, "yuv420p"
+    stream.codec_context.time_base = fractions.Fraction(1, 1000)
+    for i, ms in enumerate(times_ms):
+      frame = av.VideoFrame.from_ndarray(np.full((32, 32, 3), 8 * i % 248, np.uint8), format="rgb24")
+      frame.pts, frame.time_base = int(ms), fractions.Fraction(1, 1000)
+      for packet in stream.encode(frame):
+        container.mux(packet)
+    for packet in stream.encode():
+      container.mux(packet)
+  return path
+
+
+def _levels(frames) -> list[int]:
+  return [int(round(f.mean() / 8)) for f in frames]
+
+
+def test_a_variable_frame_rate_keeps_its_timing(tmp_path):
+  """Frames 33 ms apart, then 50, then 33: each output frame takes the frame nearest its time by the stamps (brute
+  force over the known times, ties to the later), not by the count at the average rate."""
+  times_ms = np.cumsum([0] + [33] * 10 + [50] * 10 + [33] * 10)
+  path = _write_stamped(str(tmp_path / "vfr.mp4"), times_ms)
+  got = read_input_video(path, start=0.2, end=0.95, out_fps=24.0)
+  times = times_ms / 1000.0
+  in_range = np.flatnonzero((times >= 0.2 - 1e-9) & (times <= 0.95 + 1e-9))
+  span = times[in_range] - times[in_range[0]]
+  want = []
+  for j in range(int(np.floor(span[-1] * 24.0 + 1e-6)) + 1):
+    distance = np.abs(span - j / 24.0)
+    want.append(int(in_range[np.flatnonzero(distance <= distance.min() + 1e-9)[-1]]))
+  assert _levels(got.frames) == want
+  # Timed by the count at the average rate instead (`fps` given), other frames would be taken.
+  average = (len(times) - 1) / times[-1]
+  assert _levels(read_input_video(path, fps=average, start=0.2, end=0.95, out_fps=24.0).frames) != want
+
+
+def test_a_late_start_seeks_and_gives_the_frames_decoding_from_the_start_gives(tmp_path, monkeypatch):
+  path = _write_stamped(str(tmp_path / "long.mp4"), np.arange(300) * 1000 / 30, gop=30)
+  with video_io.FrameReader(path) as reader:
+    frames = list(reader.frames(from_time=7.3))
+    assert frames[0].index is None and frames[0].time == pytest.approx(7.3 + 1 / 60, abs=1 / 60)  # it seeked
+  got = read_input_video(path, start=7.3, end=8.0, out_fps=10.0)
+  whole, _, _ = video_io.read_frames_with_alpha(path)
+  t = np.arange(len(whole)) / 30.0
+  in_range = np.flatnonzero((t >= 7.3 - 1e-9) & (t <= 8.0 + 1e-9))
+  np.testing.assert_array_equal(got.frames, whole[in_range][video_io.resample_indices(len(in_range), 30.0, 10.0)])
+  # A seek that lands past the time (a container that seeks badly) is caught: the frames are decoded from the start.
+  seek = video_io.FrameReader._seek
+  monkeypatch.setattr(video_io.FrameReader, "_seek", lambda self, seconds: seek(self, seconds + 1.0))
+  np.testing.assert_array_equal(read_input_video(path, start=7.3, end=8.0, out_fps=10.0).frames, got.frames)

@@ -114,6 +114,7 @@ def test_a_display_rotation_is_applied(tmp_path, degrees, corner):
   assert count == pytest.approx(16 * 32, rel=0.05)
 
 
+@pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # Chromium is started by fork and exec
 def test_display_rotation_matches_chromium(tmp_path):
   """The frames read here against the same videos drawn upright by Chromium's <video> (a player of its own)."""
   import http.server
