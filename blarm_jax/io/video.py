@@ -3,7 +3,7 @@
 Frames are `(T, H, W, 3) uint8` RGB everywhere. Video files (mp4, mov, avi, webm, mkv, m4v) are decoded with PyAV;
 frame folders hold one image per frame (png, jpg, ...), ordered naturally (`frame_2` before `frame_10`); a single
 image file is a one-frame video. RGBA frames keep their alpha through `read_frames_with_alpha`. A video's display
-rotation (a phone's portrait video) is applied, so frames come upright. Previews are written as H.264 (libx264,
+rotation (a phone's portrait video) and an image's EXIF orientation are applied, so frames come upright. Previews are written as H.264 (libx264,
 yuv420p) mp4 files that browsers play, atomically.
 
 Bounded memory whatever a file declares (`blarm_jax.io.limits`): an image or a video stream of more than
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import fractions
+import io
 import itertools
 import math
 import os
@@ -26,6 +27,7 @@ from typing import Callable, Iterator
 import av
 import cv2
 import numpy as np
+import PIL.Image
 
 from blarm_jax.errors import UserError
 from blarm_jax.io import atomic, limits
@@ -65,6 +67,7 @@ def _read_image(path: str) -> tuple[np.ndarray, np.ndarray | None]:
     image = (image >> 8).astype(np.uint8)
   elif image.dtype != np.uint8:
     raise UserError(f"unsupported image sample type {image.dtype}", path)
+  image = _upright(image, data)
   if image.ndim == 2:
     return np.repeat(image[..., None], 3, axis=-1), None
   if image.shape[-1] == 4:
@@ -72,6 +75,31 @@ def _read_image(path: str) -> tuple[np.ndarray, np.ndarray | None]:
   if image.shape[-1] == 3:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB), None
   raise UserError(f"unsupported number of channels {image.shape[-1]}", path)
+
+
+# EXIF orientation (a camera's photos are stored as the sensor saw them, with the turn for viewers to apply) ->
+# what turns them upright: np.rot90 turns (counter-clockwise), after a transpose where the tag mirrors.
+_ORIENTATION = {2: (False, 0, True), 3: (False, 2, False), 4: (False, 2, True), 5: (True, 0, False),
+                6: (False, 3, False), 7: (True, 2, False), 8: (False, 1, False)}
+
+
+def _upright(image: np.ndarray, data: np.ndarray) -> np.ndarray:
+  """The image as viewers show it: turned by its EXIF orientation tag, where it has one (OpenCV reads images
+  unchanged, so that alpha and 16-bit samples survive, which also leaves the tag unapplied)."""
+  try:
+    with PIL.Image.open(io.BytesIO(data.tobytes())) as header:
+      orientation = header.getexif().get(0x0112, 1)
+  except (OSError, ValueError, SyntaxError, PIL.UnidentifiedImageError):
+    return image
+  if orientation not in _ORIENTATION:
+    return image
+  transpose, turns, flip = _ORIENTATION[orientation]
+  if transpose:
+    image = np.swapaxes(image, 0, 1)
+  image = np.rot90(image, turns)
+  if flip:
+    image = image[:, ::-1]
+  return np.ascontiguousarray(image)
 
 
 def _reason(error: Exception) -> str:

@@ -163,6 +163,29 @@ window.blocks = {};
     assert shown[name][4] == pytest.approx(count, rel=0.05)
 
 
+@pytest.mark.parametrize("suffix", [".png", ".jpg"])
+def test_exif_orientation_is_applied_as_pillow_applies_it(tmp_path, suffix):
+  """A camera's image stored as the sensor saw it, with an EXIF orientation tag: read upright, against Pillow's
+  `ImageOps.exif_transpose` of the same file, for all eight tags."""
+  import PIL.Image
+  import PIL.ImageOps
+
+  rng = np.random.default_rng(0)
+  stored = cv2.resize(rng.integers(0, 255, (6, 10, 3), np.uint8), (40, 24), interpolation=cv2.INTER_NEAREST)
+  for orientation in range(1, 9):
+    path = str(tmp_path / f"o{orientation}{suffix}")
+    image = PIL.Image.fromarray(stored)
+    exif = image.getexif()
+    exif[0x0112] = orientation
+    image.save(path, exif=exif.tobytes(), **({"quality": 95} if suffix == ".jpg" else {}))
+    with PIL.Image.open(path) as opened:
+      want = np.asarray(PIL.ImageOps.exif_transpose(opened).convert("RGB")).astype(int)
+    got, _ = video.read_video(path)
+    assert got.shape[1:] == want.shape, orientation
+    tolerance = 0 if suffix == ".png" else 8  # two JPEG decoders
+    assert np.abs(got[0].astype(int) - want).max() <= tolerance, orientation
+
+
 def test_frame_folder_order_is_natural_and_alpha_is_kept(tmp_path):
   folder = tmp_path / "frames"
   folder.mkdir()
