@@ -3,8 +3,8 @@
 Frames are `(T, H, W, 3) uint8` RGB everywhere. Video files (mp4, mov, avi, webm, mkv, m4v) are decoded with PyAV;
 frame folders hold one image per frame (png, jpg, ...), ordered naturally (`frame_2` before `frame_10`); a single
 image file is a one-frame video. RGBA frames keep their alpha through `read_frames_with_alpha`. A video's display
-rotation (a phone's portrait video) and an image's EXIF orientation are applied, so frames come upright. Previews are written as H.264 (libx264,
-yuv420p) mp4 files that browsers play, atomically.
+rotation (a phone's portrait video) and an image's EXIF orientation are applied, so frames come upright. Previews
+are written as H.264 (libx264, yuv420p) mp4 files that browsers play, atomically.
 
 Bounded memory whatever a file declares (`blarm_jax.io.limits`): an image or a video stream of more than
 `MAX_IMAGE_PIXELS` pixels is refused before it is decoded, and reading stops with one error line once a video or a
