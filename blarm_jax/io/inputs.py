@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from blarm_jax.errors import UserError
-from blarm_jax.io import mesh as mesh_io, video as video_io
+from blarm_jax.io import limits, mesh as mesh_io, video as video_io
 
 
 @dataclasses.dataclass
@@ -63,8 +63,8 @@ class _Kept:
   def __init__(self, path: str, mask_dir: str | None, max_side: int | None, on_frames):
     self.path, self.mask_dir, self.max_side, self.on_frames = path, mask_dir, max_side, on_frames
     self.entries: dict[int, tuple] = {}  # key -> (rgb, alpha > 127 or None, mask readings or None)
+    self.chosen: list[int] = []  # per output frame, the key of its input frame
     self.size = self.shrunk = None
-    self.decoded_bytes = 0
     self.alpha_min = self.mask_alpha_min = 255
 
   def take(self, key: int, frame, mask_frame) -> None:
@@ -94,10 +94,19 @@ class _Kept:
     elif alpha is not None:
       alpha = alpha > 127
     self.entries[key] = (rgb, alpha, readings)
-    self.decoded_bytes += rgb.nbytes
-    video_io.check_decoded_bytes(self.decoded_bytes, len(self.entries), self.path)
+
+  def choose(self, key: int, frame, mask_frame) -> None:
+    """Output frame `len(self.chosen)` takes this input frame; the budgets count output frames, which is what
+    the returned array holds."""
+    self.take(key, frame, mask_frame)
+    self.chosen.append(key)
+    count = len(self.chosen)
+    if count > limits.MAX_FRAMES:
+      raise UserError(f"more than {limits.MAX_FRAMES} frames at the model's rate (the limit; the video's time stamps "
+                      "may be broken); cut it to the part to use", self.path)
+    video_io.check_decoded_bytes(count * self.entries[key][0].nbytes, count, self.path)
     if self.on_frames is not None:
-      self.on_frames(len(self.entries), *shrunk)
+      self.on_frames(count, *self.shrunk)
 
 
 def read_input_video(path: str, *, fps: float | None = None, start: float | None = None, end: float | None = None,
@@ -107,7 +116,7 @@ def read_input_video(path: str, *, fps: float | None = None, start: float | None
 
   The video is read one frame at a time, and only what is returned is kept: at `out_fps` (output frame j, at
   j / out_fps from the first frame in range, takes the input frame nearest in time, the later one of a tie, as
-  `video.resample_indices` does for a constant rate; every frame in range if None), shrunk so that the longer
+  every frame in range if None), shrunk so that the longer
   side is at most `max_side` (area-averaged; masks nearest). A video file's frames are timed by their stamps (a
   variable frame rate keeps its timing; with `fps`, by their count at that rate, as frame folders are), it seeks
   to `start` where it is a few seconds in (not with `mask_dir`, whose masks are matched to frames by count), and
@@ -116,6 +125,8 @@ def read_input_video(path: str, *, fps: float | None = None, start: float | None
   """
   if fps is not None and not (math.isfinite(fps) and fps > 0):
     raise UserError(f"--fps must be positive, got {fps}")
+  if out_fps is not None and not (math.isfinite(out_fps) and out_fps > 0):
+    raise UserError(f"the output frame rate must be positive, got {out_fps}")
   tolerance = video_io.TIME_TOLERANCE
   with contextlib.ExitStack() as stack:
     reader = stack.enter_context(video_io.FrameReader(path, folder_fps=fps or video_io.DEFAULT_FOLDER_FPS))
@@ -126,7 +137,6 @@ def read_input_video(path: str, *, fps: float | None = None, start: float | None
       mask_frames = iter(stack.enter_context(video_io.FrameReader(mask_dir)))
     frame_iter = reader.frames(from_time=start if (mask_dir is None and not by_count) else None)
     kept = _Kept(path, mask_dir, max_side, on_frames)
-    chosen: list[int] = []  # per output frame, the key of its input frame in `kept`
     previous = None  # (time from the first frame in range, key, frame, mask frame)
     first_time = last_time = None
     num_read = key = j = 0
@@ -150,21 +160,19 @@ def read_input_video(path: str, *, fps: float | None = None, start: float | None
       current = (t - first_time, key, frame, mask_frame)
       key += 1
       if out_fps is None:
-        kept.take(*current[1:])
-        chosen.append(current[1])
+        kept.choose(*current[1:])
         continue
       while j / out_fps <= current[0] + tolerance:  # the output frames up to this one's time
         tau = j / out_fps
         near = previous if previous is not None and tau - previous[0] < current[0] - tau - tolerance else current
-        kept.take(*near[1:])
-        chosen.append(near[1])
+        kept.choose(*near[1:])
         j += 1
       previous = current
     if previous is not None:
       while j / out_fps <= previous[0] + tolerance:  # the output frames after the last one's time but within it
-        kept.take(*previous[1:])
-        chosen.append(previous[1])
+        kept.choose(*previous[1:])
         j += 1
+  chosen = kept.chosen
   if not chosen:
     last = 0.0 if last_time is None else last_time
     raise UserError(f"no frames between --start {start} and --end {end} (the video lasts {last:.3f} s)", path)

@@ -209,7 +209,9 @@ class FrameReader:
     time = -1.0 / self.fps
     for count, frame in enumerate(decoded):
       stamp = frame.time if (stamped and frame.pts is not None) else None
-      time = float(stamp - origin) if stamp is not None else time + 1.0 / self.fps
+      # A stamp missing, repeated or going back is the last time plus one frame at the average rate.
+      step = time + 1.0 / self.fps
+      time = float(stamp - origin) if stamp is not None and stamp - origin > time else step
       if from_time is not None and time < from_time - TIME_TOLERANCE:
         continue
       yield Frame(lambda frame=frame: self._convert(frame), time, count if counted else None)
@@ -399,27 +401,6 @@ def center_square_crop(frames_TxHxWx3: np.ndarray, size: int) -> np.ndarray:
   height, width = frames_TxHxWx3.shape[1:3]
   side = min(height, width)
   return crop_square(frames_TxHxWx3, ((height - side) // 2, (width - side) // 2, side), size)
-
-
-# ----------------------------------------------------------------------------------------------- frame rate
-
-
-def resample_indices(num_frames: int, fps_in: float, fps_out: float) -> np.ndarray:
-  """Indices of the input frames nearest in time to output frames j / fps_out that lie within the input's span
-  [0, (num_frames - 1) / fps_in] (ties go to the later frame)."""
-  if not (fps_in > 0 and fps_out > 0):
-    raise UserError(f"frame rates must be positive, got {fps_in} and {fps_out}")
-  if num_frames < 1:
-    return np.zeros((0,), np.int64)
-  num_out = int(math.floor((num_frames - 1) * fps_out / fps_in + 1e-9)) + 1
-  idx = np.floor(np.arange(num_out) * (fps_in / fps_out) + 0.5 + 1e-9).astype(np.int64)
-  return np.clip(idx, 0, num_frames - 1)
-
-
-def resample_frames(frames: np.ndarray, fps_in: float, fps_out: float) -> np.ndarray:
-  """Frames at `fps_out`, each the input frame nearest in time (see `resample_indices`)."""
-  frames = np.asarray(frames)
-  return frames[resample_indices(frames.shape[0], fps_in, fps_out)]
 
 
 # ----------------------------------------------------------------------------------------------- writing

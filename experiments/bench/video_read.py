@@ -35,7 +35,8 @@ import json, sys, cv2, numpy as np
 from blarm_jax.errors import UserError
 from blarm_jax.io import video as video_io
 from blarm_jax.io.inputs import read_input_video
-way, path, start, end, fps_out, max_side, out = sys.argv[1], sys.argv[2], *map(float, sys.argv[3:6]), int(sys.argv[6]), sys.argv[7]
+way, path, out = sys.argv[1], sys.argv[2], sys.argv[7]
+start, end, fps_out, max_side = float(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5]), int(sys.argv[6])
 try:
   if way == "streamed":
     frames = read_input_video(path, start=start, end=end, out_fps=fps_out, max_side=max_side).frames
@@ -45,7 +46,10 @@ try:
     frames, _, fps_in = video_io.read_frames_with_alpha(path)
     t = np.arange(len(frames)) / fps_in
     keep = (t >= start - 1e-9) & (t <= end + 1e-9)
-    frames = frames[keep][video_io.resample_indices(int(keep.sum()), fps_in, fps_out)]
+    span = t[keep] - t[keep][0]  # each output frame takes the nearest frame in time, the later one of a tie
+    index = [int(np.flatnonzero(np.abs(span - j / fps_out) <= np.abs(span - j / fps_out).min() + 1e-9)[-1])
+             for j in range(int(np.floor(span[-1] * fps_out + 1e-9)) + 1)]
+    frames = frames[keep][index]
     size = video_io.fit_within(*frames.shape[1:3], max_side)[::-1]
     frames = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
 except UserError as e:
@@ -87,7 +91,8 @@ def main(argv=None) -> int:
       path = os.path.join(tmp, f"video_{seconds:g}s.mp4")
       if not os.path.exists(path):
         write_video(path, seconds)
-      row = {"video_seconds": seconds, "start": start, "video": f"{WIDTH}x{HEIGHT} at {FPS} fps, {int(seconds * FPS)} frames",
+      row = {"video_seconds": seconds, "start": start,
+             "video": f"{WIDTH}x{HEIGHT} at {FPS} fps, {int(seconds * FPS)} frames",
              "file_mb": os.path.getsize(path) / 2 ** 20}
       for way in ("streamed", "streamed_no_seek", "whole"):
         out = os.path.join(tmp, f"{way}.npy")
@@ -108,7 +113,8 @@ def main(argv=None) -> int:
       print(f"{row['video']}, {start:g}-{start + PART_SECONDS:g} s at {MODEL_FPS:g} fps: streamed "
             f"{row['streamed']['seconds']:.1f} s, peak {row['streamed']['peak_rss_mb']:.0f} MB, "
             f"{row['streamed'].get('shape', row['streamed'].get('error'))}; without seeking "
-            f"{row['streamed_no_seek']['seconds']:.1f} s, peak {row['streamed_no_seek']['peak_rss_mb']:.0f} MB; whole "
+            f"{row['streamed_no_seek']['seconds']:.1f} s, peak {row['streamed_no_seek']['peak_rss_mb']:.0f} MB; "
+            "whole "
             + (f"refused ({whole['error']})" if "error" in whole else
                f"{whole['seconds']:.1f} s, peak {whole['peak_rss_mb']:.0f} MB")
             + "; frames equal: " + ", ".join(f"{k[6:]} {v}" for k, v in row.items() if k.startswith("equal_")),

@@ -17,6 +17,17 @@ from blarm_jax.io import video as video_io
 from blarm_jax.io.inputs import read_input_video
 
 
+def _nearest(times, fps_out: float) -> np.ndarray:
+  """Brute force: for output frame j at j / fps_out from the first time, the index of the nearest time (ties: the
+  later), while j / fps_out lies within the times' span."""
+  span = np.asarray(times, np.float64) - times[0]
+  out = []
+  while len(out) / fps_out <= span[-1] + 1e-9:
+    distance = np.abs(span - len(out) / fps_out)
+    out.append(int(np.flatnonzero(distance <= distance.min() + 1e-9)[-1]))
+  return np.asarray(out, np.int64)
+
+
 def _whole(path, fps_in, start, end, fps_out, max_side, masks=None):
   """The reference: every frame decoded at full size, then the time range, the nearest frames, and the shrink."""
   frames, alpha, _ = video_io.read_frames_with_alpha(path)
@@ -24,7 +35,7 @@ def _whole(path, fps_in, start, end, fps_out, max_side, masks=None):
     masks = alpha > 127
   t = np.arange(len(frames)) / fps_in
   keep = (t >= start - 1e-9) & (t <= end + 1e-9)
-  index = video_io.resample_indices(int(keep.sum()), fps_in, fps_out)
+  index = _nearest(t[keep], fps_out)
   frames = frames[keep][index]
   height, width = frames.shape[1:3]
   factor = max_side / max(height, width)
@@ -53,8 +64,7 @@ def test_streamed_frames_and_masks_match_the_whole_video_cut_and_shrunk(tmp_path
   got = read_input_video(path, start=0.1, end=0.7, mask_dir=str(tmp_path / "masks"), out_fps=fps_out, max_side=64,
                          on_frames=lambda count, height, width: counts.append(count))
   want_frames, want_masks = _whole(path, 30.0, 0.1, 0.7, fps_out, 64, masks=masks)
-  # Only the frames used are kept: one each, however many output frames take it.
-  assert counts[-1] == len(np.unique(video_io.resample_indices(19, 30.0, fps_out)))
+  assert counts == list(range(1, len(want_frames) + 1))  # called as each output frame is kept
   assert got.frames.shape == want_frames.shape and got.frames.shape[1:3] == (38, 64)
   np.testing.assert_array_equal(got.frames, want_frames)
   np.testing.assert_array_equal(got.masks, want_masks)
@@ -156,11 +166,7 @@ def test_a_variable_frame_rate_keeps_its_timing(tmp_path):
   got = read_input_video(path, start=0.2, end=0.95, out_fps=24.0)
   times = times_ms / 1000.0
   in_range = np.flatnonzero((times >= 0.2 - 1e-9) & (times <= 0.95 + 1e-9))
-  span = times[in_range] - times[in_range[0]]
-  want = []
-  for j in range(int(np.floor(span[-1] * 24.0 + 1e-6)) + 1):
-    distance = np.abs(span - j / 24.0)
-    want.append(int(in_range[np.flatnonzero(distance <= distance.min() + 1e-9)[-1]]))
+  want = in_range[_nearest(times[in_range], 24.0)].tolist()
   assert _levels(got.frames) == want
   # Timed by the count at the average rate instead (`fps` given), other frames would be taken.
   average = (len(times) - 1) / times[-1]
@@ -176,8 +182,46 @@ def test_a_late_start_seeks_and_gives_the_frames_decoding_from_the_start_gives(t
   whole, _, _ = video_io.read_frames_with_alpha(path)
   t = np.arange(len(whole)) / 30.0
   in_range = np.flatnonzero((t >= 7.3 - 1e-9) & (t <= 8.0 + 1e-9))
-  np.testing.assert_array_equal(got.frames, whole[in_range][video_io.resample_indices(len(in_range), 30.0, 10.0)])
+  np.testing.assert_array_equal(got.frames, whole[in_range][_nearest(t[in_range], 10.0)])
   # A seek that lands past the time (a container that seeks badly) is caught: the frames are decoded from the start.
   seek = video_io.FrameReader._seek
   monkeypatch.setattr(video_io.FrameReader, "_seek", lambda self, seconds: seek(self, seconds + 1.0))
   np.testing.assert_array_equal(read_input_video(path, start=7.3, end=8.0, out_fps=10.0).frames, got.frames)
+
+
+@pytest.mark.parametrize("fps_in,fps_out,num",
+                         [(30, 10, 31), (24, 10, 50), (10, 24, 7), (25, 25, 9), (29.97, 12, 40)])
+def test_nearest_frame_in_time_brute_force(tmp_path, fps_in, fps_out, num):
+  """A frame folder at `fps_in` read at `fps_out`: frame i holds the level i, so the levels are the choice."""
+  folder = tmp_path / "frames"
+  folder.mkdir()
+  for i in range(num):
+    cv2.imwrite(str(folder / f"f_{i}.png"), np.full((4, 4, 3), i, np.uint8))
+  got = read_input_video(str(folder), fps=fps_in, out_fps=fps_out)
+  np.testing.assert_array_equal(got.frames[:, 0, 0, 0], _nearest(np.arange(num) / fps_in, fps_out))
+
+
+class _StampedFrame:
+  """What the reader uses of a decoded PyAV frame: its stamp, and its pixels (level `value`)."""
+
+  def __init__(self, time, value):
+    self.pts, self.time, self.rotation, self.value = (None if time is None else 1), time, 0, value
+
+  def to_ndarray(self, format):
+    return np.full((4, 4, 3), self.value, np.uint8)
+
+
+def test_broken_time_stamps(tmp_path, monkeypatch):
+  """A stamp repeated, going back or missing counts as one frame at the average rate after the last; stamps that
+  leap ahead cannot make the returned frames grow past the frame limit."""
+  path = video_io.write_mp4(str(tmp_path / "v.mp4"), it.synthetic_frames(2, 16, 16), 10.0)
+  stamps = [0.0, 0.1, 0.1, 0.05, None, 0.6, 0.7]
+  fake = lambda self, after_seek=False: iter([_StampedFrame(t, 10 * i) for i, t in enumerate(stamps)])
+  monkeypatch.setattr(video_io.FrameReader, "_decoded", fake)
+  with video_io.FrameReader(path) as reader:
+    assert [round(f.time, 9) for f in reader] == [0.0, 0.1, 0.2, 0.3, 0.4, 0.6, 0.7]
+  got = read_input_video(path, out_fps=10.0)
+  assert got.frames[:, 0, 0, 0].tolist() == [0, 10, 20, 30, 40, 50, 50, 60]  # 0.5 s ties 0.4 and 0.6: the later
+  monkeypatch.setattr(limits, "MAX_FRAMES", 5)
+  with pytest.raises(UserError, match="more than 5 frames at the model's rate"):
+    read_input_video(path, out_fps=10.0)

@@ -267,20 +267,6 @@ def test_center_square_crop():
   np.testing.assert_array_equal(video.center_square_crop(tall, 40), tall[:, 10:50])
 
 
-@pytest.mark.parametrize("fps_in,fps_out,num", [(30, 10, 31), (24, 10, 50), (10, 24, 7), (25, 25, 9), (29.97, 12, 40)])
-def test_resample_nearest_in_time_brute_force(fps_in, fps_out, num):
-  frames = np.arange(num)
-  got = video.resample_frames(frames, fps_in, fps_out)
-  t_in = np.arange(num) / fps_in
-  expected = []
-  j = 0
-  while j / fps_out <= t_in[-1] + 1e-12:
-    dist = np.abs(t_in - j / fps_out)
-    expected.append(int(np.flatnonzero(dist <= dist.min() + 1e-12)[-1]))  # ties: the later frame
-    j += 1
-  np.testing.assert_array_equal(got, expected)
-
-
 # ----------------------------------------------------------------------------------------------- errors
 
 
