@@ -34,6 +34,17 @@ DEFAULT_FOV_DEG = 40.0
 MIN_IOU = 0.6
 
 
+def default_fov_y_deg(height: int, width: int) -> float:
+  """The vertical field of view assumed for an unknown camera: `DEFAULT_FOV_DEG` across the frame's shorter side.
+
+  So a portrait video (a phone held upright) gets the field of view of the same camera held level, whose shorter
+  side is the vertical one; square frames, the model's training renders among them, get 40 degrees.
+  """
+  if height <= width:
+    return DEFAULT_FOV_DEG
+  return math.degrees(2.0 * math.atan(math.tan(math.radians(DEFAULT_FOV_DEG) / 2.0) * height / width))
+
+
 def focal_px(height: int, fov_y_deg: float) -> float:
   """The focal length in pixels of a pinhole camera `height` pixels tall with that vertical field of view."""
   return height / (2.0 * math.tan(math.radians(fov_y_deg) / 2.0))
@@ -182,14 +193,17 @@ def _placed(rot: np.ndarray, verts_Vx3: np.ndarray, mask_HxW: np.ndarray, fov_y_
 
 
 def estimate_camera(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, mask_HxW: np.ndarray, *,
-                    fov_y_deg: float = DEFAULT_FOV_DEG, azimuth_band=(0.0, 360.0), elevation_band=(-30.0, 60.0),
+                    fov_y_deg: float | None = None, azimuth_band=(0.0, 360.0), elevation_band=(-30.0, 60.0),
                     num_azimuths: int = 24, num_elevations: int = 5, refine_rounds: int = 4,
                     search_size: int = 128) -> tuple[FitCamera, float]:
-  """The camera that best explains frame 0's silhouette (module docstring): `(camera, IoU)`."""
+  """The camera that best explains frame 0's silhouette (module docstring): `(camera, IoU)`. Its vertical field of
+  view is `fov_y_deg`, or `default_fov_y_deg` of the frame."""
   mask = np.asarray(mask_HxW, bool)
   if not mask.any():
     raise UserError("frame 0: the object mask is empty")
   height, width = mask.shape
+  if fov_y_deg is None:
+    fov_y_deg = default_fov_y_deg(height, width)
   scale = search_size / max(height, width)
   small_hw = (max(8, round(height * scale)), max(8, round(width * scale)))
 

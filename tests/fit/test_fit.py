@@ -192,6 +192,24 @@ def test_the_camera_search_recovers_a_rendered_camera(turning):
   assert fit_camera.silhouette_iou(rest, seq.faces, refined, masks[0]) > 0.9
 
 
+def test_a_portrait_frame_is_searched_with_the_field_of_view_across_its_width(turning):
+  """A camera of 40 degrees across the shorter side held upright: a square render of the turning object at the
+  vertical field of view that gives, cropped to its middle two thirds of columns. The search assumes that field of
+  view (closed form) and recovers the camera's turn."""
+  seq, rest, _, _, _, _, _ = turning
+  fov_y = float(np.degrees(2.0 * np.arctan(np.tan(np.radians(FOV / 2.0)) * 1.5)))
+  view = cam.orbit(25.0, 15.0, 2.0, fov_deg=fov_y)
+  _, coverage = render_sequence(rest[None].astype(np.float32), seq.faces, view, width=96)
+  mask = np.asarray(coverage[0])[:, 16:80] > 0.5
+  assert mask.shape == (96, 64) and mask.any() and not (mask[:, 0].any() or mask[:, -1].any())
+  assert fit_camera.default_fov_y_deg(96, 64) == pytest.approx(fov_y)
+  assert fit_camera.default_fov_y_deg(64, 96) == FOV
+  estimate, iou = fit_camera.estimate_camera(rest, seq.faces, mask, azimuth_band=(-45.0, 90.0),
+                                             elevation_band=(0.0, 30.0))
+  assert estimate.fov_y_deg == pytest.approx(fov_y) and (estimate.width, estimate.height) == (64, 96)
+  assert _angle_deg(estimate.view_4x4[:3, :3], view.view_4x4[:3, :3]) < 5.0 and iou > 0.85
+
+
 def test_camera_file_round_trip_and_coordinates(tmp_path):
   view = cam.orbit(30.0, 10.0, 3.0, fov_deg=35.0).view_4x4
   path = tmp_path / "camera.json"
