@@ -138,14 +138,16 @@ def read_input_video(path: str, *, fps: float | None = None, start: float | None
     frame_iter = reader.frames(from_time=start if (mask_dir is None and not by_count) else None)
     kept = _Kept(path, mask_dir, max_side, on_frames)
     previous = None  # (time from the first frame in range, key, frame, mask frame)
-    first_time = last_time = None
+    first_time = last_seen = None
+    past_end = False
     num_read = key = j = 0
     for frame in frame_iter:
       t = frame.index / fps_in if by_count else frame.time
       if end is not None and t > end + tolerance:
+        past_end = True
         break
+      last_seen = t
       num_read += 1
-      last_time = t
       mask_frame = None
       if mask_frames is not None:
         mask_frame = next(mask_frames, None)
@@ -174,7 +176,9 @@ def read_input_video(path: str, *, fps: float | None = None, start: float | None
         j += 1
   chosen = kept.chosen
   if not chosen:
-    last = 0.0 if last_time is None else last_time
+    if past_end:
+      raise UserError(f"no frame lies between --start {start} and --end {end}", path)
+    last = last_seen if last_seen is not None else (reader.last_time or 0.0)  # before a seek's start: the reader's
     raise UserError(f"no frames between --start {start} and --end {end} (the video lasts {last:.3f} s)", path)
   entries = kept.entries
   frames = np.stack([entries[k][0] for k in chosen])

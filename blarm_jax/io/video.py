@@ -128,6 +128,7 @@ class FrameReader:
                max_frames: int | None = None):
     self.path = path = os.fspath(path)
     self.max_frames = max_frames
+    self.last_time: float | None = None  # the time of the last frame reached, yielded or not
     self._container = None
     self.files: list[str] | None = None
     if not os.path.exists(path):
@@ -184,6 +185,7 @@ class FrameReader:
     if self.files is not None:
       first: list[tuple[int, int]] = []
       for i, file in enumerate(self.files):
+        self.last_time = i / self.fps
         if from_time is None or i / self.fps >= from_time - TIME_TOLERANCE:
           yield Frame(lambda file=file: self._read_file(file, first), i / self.fps, i)
       return
@@ -212,6 +214,7 @@ class FrameReader:
       # A stamp missing, repeated or going back is the last time plus one frame at the average rate.
       step = time + 1.0 / self.fps
       time = float(stamp - origin) if stamp is not None and stamp - origin > time else step
+      self.last_time = time
       if from_time is not None and time < from_time - TIME_TOLERANCE:
         continue
       yield Frame(lambda frame=frame: self._convert(frame), time, count if counted else None)

@@ -225,3 +225,20 @@ def test_broken_time_stamps(tmp_path, monkeypatch):
   monkeypatch.setattr(limits, "MAX_FRAMES", 5)
   with pytest.raises(UserError, match="more than 5 frames at the model's rate"):
     read_input_video(path, out_fps=10.0)
+
+
+def test_a_range_with_no_frames_says_how_long_the_video_is(tmp_path):
+  path = _write_stamped(str(tmp_path / "long.mp4"), np.arange(300) * 1000 / 30, gop=30)  # the last at 9966 ms
+  # Seeking (the stamps' 9.966 s), and timed by the count at 30 fps (299 / 30 s).
+  cases = ((dict(start=20.0), "9.966"), (dict(start=9.99), "9.966"), (dict(start=9.99, fps=30.0), "9.967"))
+  for kwargs, lasts in cases:
+    with pytest.raises(UserError, match=rf"--start \S+ and --end None \(the video lasts {lasts} s\)"):
+      read_input_video(path, **kwargs)
+  folder = tmp_path / "frames"
+  folder.mkdir()
+  for i in range(5):
+    cv2.imwrite(str(folder / f"f_{i}.png"), np.full((4, 4, 3), i, np.uint8))
+  with pytest.raises(UserError, match=r"the video lasts 0.400 s"):
+    read_input_video(str(folder), fps=10.0, start=1.0)
+  with pytest.raises(UserError, match="no frame lies between --start 0.31 and --end 0.39"):
+    read_input_video(str(folder), fps=10.0, start=0.31, end=0.39)
