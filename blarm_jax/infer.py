@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import sys
 import time
@@ -60,7 +61,8 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
         formats: Sequence[str] = FORMATS, fps: float | None = None, start: float | None = None, end: float | None = None,
         overwrite: bool = False, mask_dir: str | None = None, max_influences: int = 4, preview_size: int = 256,
         preview_view: tuple[float, float] = DEFAULT_PREVIEW_VIEW, runner: Runner | None = None,
-        fit: bool = True, fit_steps: int | None = None, camera_path: str | None = None, rig: str = "tree",
+        fit: bool = True, fit_steps: int | None = None, camera_path: str | None = None, fov: float | None = None,
+        rig: str = "tree",
         log: Callable[[str], None] = print, progress: Callable[[str, int, int], None] | None = None
         ) -> dict[str, Any]:
   """The whole command: returns the report it also writes as `report.json`."""
@@ -77,6 +79,10 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
     raise UserError(f"--end {end} lies before --start {start}")
   if fit_steps is not None and not 0 <= fit_steps <= 100_000:
     raise UserError(f"--fit-steps must lie in [0, 100000], got {fit_steps}")
+  if fov is not None and not (math.isfinite(fov) and 1.0 <= fov <= 170.0):
+    raise UserError(f"--fov must lie in [1, 170] degrees, got {fov}")
+  if fov is not None and camera_path is not None:
+    raise UserError("--fov and --camera both given: the camera file holds the field of view", camera_path)
   atomic.check_output_folder(os.path.abspath(out_dir), overwrite)
   camera = read_camera(camera_path) if (fit and camera_path is not None) else None
   if runner is None:
@@ -110,7 +116,7 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
                                                                                   steps=fit_steps))
       fitted = fit_animation(mesh.verts, mesh.faces, fit_frames, fit_masks, anim.rotations, anim.translations,
                              anim.weights, camera=camera, views=runner.views, settings=settings,
-                             source=mask_dir or video_path, log=log, progress=progress)
+                             source=mask_dir or video_path, log=log, progress=progress, fov_deg=fov)
     model_anim = anim
     anim = Animation(vertices=fitted.vertices, rotations=fitted.rotations, translations=fitted.translations,
                      weights=fitted.weights, window_starts=np.zeros(1, np.int64), window_weights=fitted.weights[None],
@@ -184,6 +190,8 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--camera", default=None, help="camera file (JSON: fov_y_deg or fy, width, height, "
                                                 "world_to_camera in the mesh's coordinates; see docs/FITTING.md); "
                                                 "default: estimated from the first frame")
+  p.add_argument("--fov", type=float, default=None, help="field of view of the video's camera across the frame's "
+                 "shorter side, in degrees, for the camera estimated from the first frame (default 40)")
   p.add_argument("--influences", type=int, default=4, choices=(4, 8), help="bone influences per vertex in the "
                                                                            "skinned GLB (default 4)")
   p.add_argument("--rig", default="tree", choices=("tree", "flat"), help="bones of the skinned GLB: tree (default: "
@@ -212,7 +220,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   run(args.mesh, args.video, args.out, checkpoint=args.checkpoint, formats=parse_formats(args.formats),
       fps=args.fps, start=args.start, end=args.end, overwrite=args.overwrite, mask_dir=args.mask_dir,
       max_influences=args.influences, preview_size=args.preview_size, preview_view=tuple(args.preview_view),
-      fit=not args.no_fit, fit_steps=args.fit_steps, camera_path=args.camera, rig=args.rig,
+      fit=not args.no_fit, fit_steps=args.fit_steps, camera_path=args.camera, fov=args.fov, rig=args.rig,
       log=lambda line: print(line, file=sys.stderr), progress=progress_bar if sys.stderr.isatty() else None)
   return 0
 

@@ -94,6 +94,8 @@ FIT_CASES = {
     "camera file": (dict(camera="{bad_camera}"), ("camera.json", "world_to_camera must be a finite 4x4")),
     "no findable object": (dict(video="{noise_video}"), ("noise.mp4", "frame 0: the background is not plain")),
     "mask count": (dict(**{"mask-dir": "{masks}"}), ("masks", "2 masks for 3 video frames")),
+    "field of view": (dict(fov="200"), ("--fov", "must lie in [1, 170] degrees, got 200.0")),
+    "field of view and camera": (dict(fov="50", camera="{bad_camera}"), ("camera.json", "--fov and --camera both")),
     # A machine of 1 GB (the fit's own process takes more): refused before the model runs.
     "too little memory": (dict(), ("v.mp4", "fitting at least 1 frame at 32x32 needs about 1.4 GB, more than the "
                                            "1.0 GB")),
@@ -137,7 +139,7 @@ def test_help_explains_every_option():
   result = it.run_cli("--help")
   assert result.returncode == 0
   for option in ("--mesh", "--video", "--out", "--checkpoint", "--formats", "--fps", "--start", "--end",
-                 "--overwrite", "--mask-dir", "--no-fit", "--fit-steps", "--camera", "--rig"):
+                 "--overwrite", "--mask-dir", "--no-fit", "--fit-steps", "--camera", "--fov", "--rig"):
     assert option in result.stdout
   for fmt in ("skinned", "morph", "frames", "npz", "preview"):
     assert fmt in result.stdout

@@ -34,15 +34,16 @@ DEFAULT_FOV_DEG = 40.0
 MIN_IOU = 0.6
 
 
-def default_fov_y_deg(height: int, width: int) -> float:
-  """The vertical field of view assumed for an unknown camera: `DEFAULT_FOV_DEG` across the frame's shorter side.
+def default_fov_y_deg(height: int, width: int, fov_deg: float = DEFAULT_FOV_DEG) -> float:
+  """The vertical field of view of an unknown camera whose field of view across the frame's shorter side is
+  `fov_deg` (by default `DEFAULT_FOV_DEG`: what the fit assumes, `--fov` in `python -m blarm_jax.infer`).
 
   So a portrait video (a phone held upright) gets the field of view of the same camera held level, whose shorter
   side is the vertical one; square frames, the model's training renders among them, get 40 degrees.
   """
   if height <= width:
-    return DEFAULT_FOV_DEG
-  return math.degrees(2.0 * math.atan(math.tan(math.radians(DEFAULT_FOV_DEG) / 2.0) * height / width))
+    return float(fov_deg)
+  return math.degrees(2.0 * math.atan(math.tan(math.radians(fov_deg) / 2.0) * height / width))
 
 
 def focal_px(height: int, fov_y_deg: float) -> float:

@@ -35,7 +35,8 @@ import numpy as np
 
 from blarm_jax.errors import UserError
 from blarm_jax.fit import articulate, observe, pose_search, rigid, weld, xla
-from blarm_jax.fit.camera import MIN_IOU, FitCamera, estimate_camera, resized, silhouette_iou
+from blarm_jax.fit.camera import (DEFAULT_FOV_DEG, MIN_IOU, FitCamera, default_fov_y_deg, estimate_camera, resized,
+                                  silhouette_iou)
 from blarm_jax.geometry import blend_world, unit_box_transform, unnormalize_transforms
 from blarm_jax.render.face_ids import face_id_chunks
 
@@ -159,8 +160,11 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                   settings: FitSettings = FitSettings(), source: str | None = None,
                   log: Callable[[str], None] | None = None,
                   progress: Callable[[str, int, int], None] | None = None,
-                  keep_candidates: bool = False) -> FitResult:
+                  keep_candidates: bool = False, fov_deg: float | None = None) -> FitResult:
   """The fitted animation (module docstring). Transforms in and out are root-relative, in mesh coordinates.
+
+  `fov_deg`: where `camera` is None, the field of view across the frame's shorter side that the estimated camera
+  has (`camera.default_fov_y_deg`; None: 40 degrees).
 
   `keep_candidates`: the result also holds every candidate of the choice (`FitResult.candidates`).
 
@@ -203,7 +207,8 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
     cam_source = "given"
   else:
     band = views or {}
-    cam_box, _ = estimate_camera(rest, fit_faces, obs.masks[0],
+    fov_y = default_fov_y_deg(height, width, DEFAULT_FOV_DEG if fov_deg is None else fov_deg)
+    cam_box, _ = estimate_camera(rest, fit_faces, obs.masks[0], fov_y_deg=fov_y,
                                        azimuth_band=tuple(band.get("azimuth_deg", (0.0, 360.0))),
                                        elevation_band=tuple(band.get("elevation_deg", (-30.0, 60.0))))
     cam_box = rigid.refine_camera(rest, fit_faces, cam_box, obs.masks[0], obs.signed_distance[0],

@@ -210,6 +210,30 @@ def test_a_portrait_frame_is_searched_with_the_field_of_view_across_its_width(tu
   assert _angle_deg(estimate.view_4x4[:3, :3], view.view_4x4[:3, :3]) < 5.0 and iou > 0.85
 
 
+def test_the_fit_estimates_its_camera_with_the_field_of_view_given(turning, monkeypatch):
+  """`fit_animation(..., fov_deg=)` (`--fov`): the camera search gets the vertical field of view of that many
+  degrees across the shorter side of the frames (closed form), 40 when none is given."""
+  seq, rest, _, _, _, frames, masks = turning
+  seen = []
+
+  class Reached(Exception):
+    pass
+
+  def search(*args, fov_y_deg=None, **kwargs):
+    seen.append(fov_y_deg)
+    raise Reached
+
+  monkeypatch.setattr(stage, "estimate_camera", search)
+  tall, tall_masks = frames[:2, :, 64:192], masks[:2, :, 64:192]  # 256 rows, 128 columns
+  identity = np.broadcast_to(np.eye(3), (2, 3, 3, 3))
+  for fov in (None, 60.0):
+    with pytest.raises(Reached):
+      stage.fit_animation(rest, seq.faces, tall, tall_masks, identity, np.zeros((2, 3, 3)),
+                          np.full((len(rest), 2), 0.5, np.float32), fov_deg=fov)
+  half = np.radians(np.array([FOV, 60.0]) / 2)
+  np.testing.assert_allclose(seen, np.degrees(2 * np.arctan(np.tan(half) * 2.0)))
+
+
 def test_camera_file_round_trip_and_coordinates(tmp_path):
   view = cam.orbit(30.0, 10.0, 3.0, fov_deg=35.0).view_4x4
   path = tmp_path / "camera.json"
