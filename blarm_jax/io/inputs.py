@@ -125,6 +125,9 @@ def read_input_video(path: str, *, fps: float | None = None, start: float | None
   """
   if fps is not None and not (math.isfinite(fps) and fps > 0):
     raise UserError(f"--fps must be positive, got {fps}")
+  for name, value in (("--start", start), ("--end", end)):
+    if value is not None and not math.isfinite(value):
+      raise UserError(f"{name} must be a finite number of seconds, got {value}")
   if out_fps is not None and not (math.isfinite(out_fps) and out_fps > 0):
     raise UserError(f"the output frame rate must be positive, got {out_fps}")
   tolerance = video_io.TIME_TOLERANCE

@@ -242,3 +242,10 @@ def test_a_range_with_no_frames_says_how_long_the_video_is(tmp_path):
     read_input_video(str(folder), fps=10.0, start=1.0)
   with pytest.raises(UserError, match="no frame lies between --start 0.31 and --end 0.39"):
     read_input_video(str(folder), fps=10.0, start=0.31, end=0.39)
+
+
+@pytest.mark.parametrize("bound", ["start", "end"])
+def test_a_bound_that_is_not_a_number_is_refused(tmp_path, bound):
+  path = video_io.write_mp4(str(tmp_path / "v.mp4"), it.synthetic_frames(3, 16, 16), 10.0)
+  with pytest.raises(UserError, match=f"--{bound} must be a finite number of seconds, got nan"):
+    read_input_video(path, **{bound: float("nan")})
