@@ -115,9 +115,9 @@ def read_input_video(path: str, *, fps: float | None = None, start: float | None
   """The frames between `start` and `end` seconds (both included) and their object masks, if any.
 
   The video is read one frame at a time, and only what is returned is kept: at `out_fps` (output frame j, at
-  j / out_fps from the first frame in range, takes the input frame nearest in time, the later one of a tie, as
-  every frame in range if None), shrunk so that the longer
-  side is at most `max_side` (area-averaged; masks nearest). A video file's frames are timed by their stamps (a
+  j / out_fps from the first frame in range, takes the input frame nearest in time, the later one of a tie;
+  every frame in range if None), shrunk so that the longer side is at most `max_side` (area-averaged; masks
+  nearest). A video file's frames are timed by their stamps (a
   variable frame rate keeps its timing; with `fps`, by their count at that rate, as frame folders are), it seeks
   to `start` where it is a few seconds in (not with `mask_dir`, whose masks are matched to frames by count), and
   reading stops after `end`. `on_frames(count, height, width)` is called as each new frame is kept, and may
