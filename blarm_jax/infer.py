@@ -103,7 +103,8 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
                              max_side=observe.MAX_SIDE, on_frames=on_frames)
   with timings("video_preprocess"):
     frames = model_frames(video, runner.config.image_size)
-  log(f"{len(frames)} frames at {runner.fps:g} fps (video at {video.input_fps:g} fps), mesh of {len(mesh.verts)} "
+  log(f"{len(frames)} frames at {runner.fps:g} fps (the video {video.input_size[1]}x{video.input_size[0]} at "
+      f"{video.input_fps:.4g} fps), mesh of {len(mesh.verts)} "
       f"vertices and {len(mesh.faces)} faces")
   anim = runner.predict(frames, mesh.verts, mesh.faces, timings=timings, log=log)
   fitted, shown_frames, export_extra = None, frames, {}
@@ -139,6 +140,7 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
     report = {
         "mesh": os.path.abspath(mesh_path), "video": os.path.abspath(video_path), "checkpoint": checkpoint_label,
         "num_frames": anim.num_frames, "fps": anim.fps, "input_fps": video.input_fps,
+        "input_size": [int(video.input_size[1]), int(video.input_size[0])],
         "num_vertices": int(mesh.verts.shape[0]), "num_faces": int(mesh.faces.shape[0]),
         "num_components": int(anim.rotations.shape[1]), "window_starts": anim.window_starts.tolist(),
         "outputs": written, "fit": None if fitted is None else fitted.report(),
