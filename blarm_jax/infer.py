@@ -38,7 +38,7 @@ import numpy as np
 from blarm_jax import compile_cache
 from blarm_jax.errors import UserError, run_cli
 from blarm_jax.fit import observe
-from blarm_jax.fit.camera import read_camera
+from blarm_jax.fit.camera import FOV_RANGE_DEG, read_camera
 from blarm_jax.fit.stage import FitSettings, fit_animation
 from blarm_jax.io import atomic
 from blarm_jax.io.animation import FORMATS, Animation, export_all
@@ -79,8 +79,9 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
     raise UserError(f"--end {end} lies before --start {start}")
   if fit_steps is not None and not 0 <= fit_steps <= 100_000:
     raise UserError(f"--fit-steps must lie in [0, 100000], got {fit_steps}")
-  if fov is not None and not (math.isfinite(fov) and 1.0 <= fov <= 170.0):
-    raise UserError(f"--fov must lie in [1, 170] degrees, got {fov}")
+  low, high = FOV_RANGE_DEG
+  if fov is not None and not (math.isfinite(fov) and low <= fov <= high):
+    raise UserError(f"--fov must lie in [{low:g}, {high:g}] degrees, got {fov}")
   if fov is not None and camera_path is not None:
     raise UserError("--fov and --camera both given: the camera file holds the field of view", camera_path)
   atomic.check_output_folder(os.path.abspath(out_dir), overwrite)
@@ -94,10 +95,8 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
   if runner is None:
     with timings("model_load"):
       runner = Runner.from_checkpoint(checkpoint)
-  on_frames = None
-  if fit:  # a video too long to fit here is refused as soon as its frames pass what would fit
-    on_frames = lambda count, height, width: observe.check_fit_memory(count, height, width, source=video_path,
-                                                                      fps=runner.fps, at_least=True)
+  # A video too long to fit here is refused as soon as its frames pass what would fit.
+  on_frames = observe.fit_memory_check(video_path, runner.fps) if fit else None
   with timings("video_decode"):
     video = read_input_video(video_path, fps=fps, start=start, end=end, mask_dir=mask_dir, out_fps=runner.fps,
                              max_side=observe.MAX_SIDE, on_frames=on_frames)
@@ -110,19 +109,18 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
   fitted, shown_frames, export_extra = None, frames, {}
   if fit:
     with timings("fit"):
-      fit_frames, fit_masks = video.frames, video.masks
       settings = FitSettings()
       if fit_steps is not None:
         settings = dataclasses.replace(settings, articulation=dataclasses.replace(settings.articulation,
                                                                                   steps=fit_steps))
-      fitted = fit_animation(mesh.verts, mesh.faces, fit_frames, fit_masks, anim.rotations, anim.translations,
+      fitted = fit_animation(mesh.verts, mesh.faces, video.frames, video.masks, anim.rotations, anim.translations,
                              anim.weights, camera=camera, views=runner.views, settings=settings,
                              source=mask_dir or video_path, log=log, progress=progress, fov_deg=fov)
     model_anim = anim
     anim = Animation(vertices=fitted.vertices, rotations=fitted.rotations, translations=fitted.translations,
                      weights=fitted.weights, window_starts=np.zeros(1, np.int64), window_weights=fitted.weights[None],
                      fps=anim.fps)
-    shown_frames = fit_frames
+    shown_frames = video.frames
     export_extra = dict(
         npz_extra={"camera_world_to_camera": fitted.camera.view_4x4.astype(np.float32),
                    "camera_fov_y_deg": np.float64(fitted.camera.fov_y_deg),

@@ -28,7 +28,9 @@ import numpy as np
 
 from blarm_jax import demo, infer
 from blarm_jax.io import atomic, export, video as video_io
-from blarm_jax.runner import Runner
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "bench"))
+from fit_density import error_columns, rendered_clip  # noqa: E402
 
 
 def write_phone_video(path: str, frames: np.ndarray, fps: float, seed: int = 0) -> None:
@@ -56,13 +58,8 @@ def main(argv=None) -> int:
   p = argparse.ArgumentParser()
   p.add_argument("--out", default="experiments/results/phone_video")
   args = p.parse_args(argv)
-  runner = Runner.from_checkpoint(None)
-  seq = demo.load_sequence(demo.EXAMPLE, clip=demo.CLIP, fps=runner.fps).window(0, demo.MAX_FRAMES)
-  view = demo.demo_view(demo.VIEW_SEED, runner.views)
-  frames, _ = demo.render_input_video(seq, demo.VIDEO_SIZE, view)
+  runner, seq, view, frames, diagonal = rendered_clip(demo.EXAMPLE, demo.CLIP, demo.MAX_FRAMES, demo.VIDEO_SIZE)
   frames = np.asarray(frames)
-  truth = seq.vertices
-  diagonal = float(np.linalg.norm(truth[0].max(axis=0) - truth[0].min(axis=0)))
   rows = []
   with tempfile.TemporaryDirectory(prefix="phone_video.") as tmp:
     mesh_path = os.path.join(tmp, "fox.glb")
@@ -80,10 +77,7 @@ def main(argv=None) -> int:
       row = {"video": name, "frames": report["num_frames"],
              "fit_size": [fit["camera"]["width"], fit["camera"]["height"]], "fov_y_deg": fit["camera"]["fov_y_deg"],
              "camera_iou": fit["camera_iou"], "choice": fit["choice"],
-             "fitted_error_percent": demo.mean_error_percent(fitted, truth, diagonal),
-             "model_error_percent": demo.mean_error_percent(model, truth, diagonal),
-             "static_error_percent": demo.mean_error_percent(np.broadcast_to(truth[:1], truth.shape), truth,
-                                                             diagonal),
+             **error_columns(fitted, model, seq.vertices, diagonal),
              "video_decode_seconds": report["seconds"]["video_decode"], "seconds": report["seconds"]["total"]}
       rows.append(row)
       print(f"{name}: {row['frames']} frames, fit at {row['fit_size'][0]}x{row['fit_size'][1]} "

@@ -31,16 +31,18 @@ from blarm_jax.render import camera as cam
 from blarm_jax.render.face_ids import render_face_ids
 
 DEFAULT_FOV_DEG = 40.0
+FOV_RANGE_DEG = (1.0, 170.0)  # the fields of view a camera file or `--fov` may give
 MIN_IOU = 0.6
 
 
-def default_fov_y_deg(height: int, width: int, fov_deg: float = DEFAULT_FOV_DEG) -> float:
+def default_fov_y_deg(height: int, width: int, fov_deg: float | None = None) -> float:
   """The vertical field of view of an unknown camera whose field of view across the frame's shorter side is
-  `fov_deg` (by default `DEFAULT_FOV_DEG`: what the fit assumes, `--fov` in `python -m blarm_jax.infer`).
+  `fov_deg` (`--fov` in `python -m blarm_jax.infer`; None: `DEFAULT_FOV_DEG`, what the fit assumes).
 
   So a portrait video (a phone held upright) gets the field of view of the same camera held level, whose shorter
   side is the vertical one; square frames, the model's training renders among them, get 40 degrees.
   """
+  fov_deg = DEFAULT_FOV_DEG if fov_deg is None else fov_deg
   if height <= width:
     return float(fov_deg)
   return math.degrees(2.0 * math.atan(math.tan(math.radians(fov_deg) / 2.0) * height / width))
@@ -119,8 +121,9 @@ def read_camera(path: str) -> FitCamera:
     fov = math.degrees(2.0 * math.atan(height / (2.0 * fy)))
   else:
     raise UserError("camera file: needs fov_y_deg or fy", path)
-  if not 1.0 <= fov <= 170.0:
-    raise UserError(f"camera file: field of view {fov:.3g} degrees lies outside [1, 170]", path)
+  if not FOV_RANGE_DEG[0] <= fov <= FOV_RANGE_DEG[1]:
+    raise UserError(f"camera file: field of view {fov:.3g} degrees lies outside [{FOV_RANGE_DEG[0]:g}, "
+                    f"{FOV_RANGE_DEG[1]:g}]", path)
   view = data.get("world_to_camera")
   try:
     view = np.asarray(view, np.float64)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -208,19 +209,20 @@ def memory_bytes() -> float:
   return total
 
 
-def check_fit_memory(num_frames: int, height: int, width: int, source: str, fps: float, at_least: bool = False
-                     ) -> None:
-  """Refuses, with one line naming `source`, a fit of `num_frames` frames at `fps` (video frames `height` x
-  `width`) that would not fit in memory (`memory_bytes`), before anything runs; the estimate is the measured cost
-  of the fit's frames (`FIT_BYTES_PER_PIXEL`). `at_least`: the video has `num_frames` so far and is still being
-  read (the reader checks as it goes, so a long video is refused without reading it all)."""
-  fit_h, fit_w = fit_size(height, width)
-  need = FIT_BASE_BYTES + FIT_BYTES_PER_PIXEL * num_frames * fit_h * fit_w
+def fit_memory_check(source: str, fps: float) -> Callable[[int, int, int], None]:
+  """What refuses, with one line naming `source`, a video whose fit would not fit in memory (`memory_bytes`, read
+  once here), as its frames are read: called with the frames at `fps` kept so far and their size (`height`,
+  `width`), it raises once they pass what would fit, so a long video is refused without reading it all. The
+  estimate is the measured cost of the fit's frames (`FIT_BYTES_PER_PIXEL`)."""
   have = memory_bytes()
-  if need > have:
-    most = int((have - FIT_BASE_BYTES) / (FIT_BYTES_PER_PIXEL * fit_h * fit_w))
-    advice = (f"fit a part of at most about {most / fps:.1f} s ({most} frames at {fps:g} fps; --start, --end) or "
-              f"skip the fit (--no-fit)" if most > 0 else "skip the fit (--no-fit)")
-    count = f"{'at least ' if at_least else ''}{num_frames} frame{'' if num_frames == 1 else 's'}"
-    raise UserError(f"fitting {count} at {fit_w}x{fit_h} needs about {need / 1e9:.1f} GB, more than the "
-                    f"{have / 1e9:.1f} GB here: {advice}", source)
+
+  def check(num_frames: int, height: int, width: int) -> None:
+    fit_h, fit_w = fit_size(height, width)
+    need = FIT_BASE_BYTES + FIT_BYTES_PER_PIXEL * num_frames * fit_h * fit_w
+    if need > have:
+      most = int((have - FIT_BASE_BYTES) / (FIT_BYTES_PER_PIXEL * fit_h * fit_w))
+      advice = (f"fit a part of at most about {most / fps:.1f} s ({most} frames at {fps:g} fps; --start, --end) "
+                f"or skip the fit (--no-fit)" if most > 0 else "skip the fit (--no-fit)")
+      raise UserError(f"fitting at least {num_frames} frame{'' if num_frames == 1 else 's'} at {fit_w}x{fit_h} "
+                      f"needs about {need / 1e9:.1f} GB, more than the {have / 1e9:.1f} GB here: {advice}", source)
+  return check

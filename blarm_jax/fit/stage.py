@@ -35,7 +35,7 @@ import numpy as np
 
 from blarm_jax.errors import UserError
 from blarm_jax.fit import articulate, observe, pose_search, rigid, weld, xla
-from blarm_jax.fit.camera import (DEFAULT_FOV_DEG, MIN_IOU, FitCamera, default_fov_y_deg, estimate_camera, resized,
+from blarm_jax.fit.camera import (MIN_IOU, FitCamera, default_fov_y_deg, estimate_camera, resized,
                                   silhouette_iou)
 from blarm_jax.geometry import blend_world, unit_box_transform, unnormalize_transforms
 from blarm_jax.render.face_ids import face_id_chunks
@@ -207,8 +207,7 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
     cam_source = "given"
   else:
     band = views or {}
-    fov_y = default_fov_y_deg(height, width, DEFAULT_FOV_DEG if fov_deg is None else fov_deg)
-    cam_box, _ = estimate_camera(rest, fit_faces, obs.masks[0], fov_y_deg=fov_y,
+    cam_box, _ = estimate_camera(rest, fit_faces, obs.masks[0], fov_y_deg=default_fov_y_deg(height, width, fov_deg),
                                        azimuth_band=tuple(band.get("azimuth_deg", (0.0, 360.0))),
                                        elevation_band=tuple(band.get("elevation_deg", (-30.0, 60.0))))
     cam_box = rigid.refine_camera(rest, fit_faces, cam_box, obs.masks[0], obs.signed_distance[0],

@@ -65,6 +65,15 @@ def rendered_clip(asset: str, clip: str, frames: int | None, size: int):
   return runner, seq, view, video_frames, float(np.linalg.norm(first.max(axis=0) - first.min(axis=0)))
 
 
+def error_columns(fitted_TxVx3, model_TxVx3, truth_TxVx3, diagonal: float) -> dict[str, float]:
+  """The three errors the demo prints, in % of the box diagonal: the model alone, the fitted result, the static
+  mesh (the truth's frame 0 held)."""
+  static = np.broadcast_to(truth_TxVx3[:1], truth_TxVx3.shape)
+  return {"model_error_percent": demo.mean_error_percent(model_TxVx3, truth_TxVx3, diagonal),
+          "fitted_error_percent": demo.mean_error_percent(fitted_TxVx3, truth_TxVx3, diagonal),
+          "static_error_percent": demo.mean_error_percent(static, truth_TxVx3, diagonal)}
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser()
   p.add_argument("--levels", default="0,1,2,3")
@@ -98,13 +107,10 @@ def main(argv=None) -> int:
       seconds = time.perf_counter() - clock
       with np.load(os.path.join(out_dir, "animation.npz")) as z:
         fitted, model, iou = z["vertices"], z["model_vertices"], z["fit_iou"]
-      static = np.broadcast_to(truth[:1], truth.shape)
       row = {"level": level, "max_vertices": cap, "proxy_vertices": proxy_size, "vertices": int(truth.shape[1]),
              "faces": int(len(faces)),
              "welded_vertices": int(len(np.unique(np.round(truth[0] / (1e-6 * diagonal)), axis=0))),
-             "model_error_percent": demo.mean_error_percent(model, truth, diagonal),
-             "fitted_error_percent": demo.mean_error_percent(fitted, truth, diagonal),
-             "static_error_percent": demo.mean_error_percent(static, truth, diagonal),
+             **error_columns(fitted, model, truth, diagonal),
              "choice": report["fit"]["choice"], "camera_iou": report["fit"]["camera_iou"],
              "mean_fit_iou": float(np.mean(iou)), "fit_seconds": report["fit"]["seconds"],
              "command_seconds": seconds, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}

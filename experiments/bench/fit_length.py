@@ -6,9 +6,9 @@ background, `--size` pixels) and played over and over to each of `--frames`; eac
 `python -m blarm_jax.infer`'s code (`infer.run`, the bundled model, the fit on, the `npz` output only) in a process
 of its own, so its peak resident memory is its own. Printed and saved per length: seconds (the whole command and the
 fit), peak memory (beside the estimate by which `python -m blarm_jax.infer` refuses a video too long for the
-machine, `fit.observe.check_fit_memory`), the fitted silhouette IoU (mean, and per quarter of the video: a drift shows as a fall), and the
-mean vertex error of the model alone, the fitted result and the static mesh (% of the bounding-box diagonal, as the
-demo prints them; the truth is the clip played the same way).
+machine, `fit.observe.fit_memory_check`), the fitted silhouette IoU (mean, and per quarter of the video: a drift
+shows as a fall), and the mean vertex error of the model alone, the fitted result and the static mesh (% of the
+bounding-box diagonal, as the demo prints them; the truth is the clip played the same way).
 
   .venv/bin/python experiments/bench/fit_length.py [--frames 167,747] [--size 512]
       [--out experiments/results/fit_length]
@@ -32,7 +32,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from blarm_jax import demo  # noqa: E402
 from blarm_jax.fit import observe  # noqa: E402
 from blarm_jax.io import atomic, export, video as video_io  # noqa: E402
-from fit_density import rendered_clip  # noqa: E402
+from fit_density import error_columns, rendered_clip  # noqa: E402
 
 CLIP = "Survey"
 
@@ -74,7 +74,6 @@ def main(argv=None) -> int:
       with np.load(os.path.join(out_dir, "animation.npz")) as z:
         fitted, model, iou = z["vertices"], z["model_vertices"], z["fit_iou"]
       truth = seq.vertices[played]
-      static = np.broadcast_to(truth[:1], truth.shape)
       quarters = [float(q.mean()) for q in np.array_split(iou, 4)]
       row = {"frames": length, "seconds": seconds, "fit_seconds": result["fit_seconds"],
              "peak_rss_mb": usage.ru_maxrss / 1024,
@@ -82,9 +81,7 @@ def main(argv=None) -> int:
                               * np.prod(observe.fit_size(*clip_frames.shape[1:3]))) / 2 ** 20,
              "choice": result["choice"], "mean_fit_iou": float(iou.mean()),
              "fit_iou_quarters": quarters,
-             "model_error_percent": demo.mean_error_percent(model, truth, diagonal),
-             "fitted_error_percent": demo.mean_error_percent(fitted, truth, diagonal),
-             "static_error_percent": demo.mean_error_percent(static, truth, diagonal)}
+             **error_columns(fitted, model, truth, diagonal)}
       rows.append(row)
       print(f"{length} frames ({length / runner.fps:.1f} s of video, {args.size} px): {seconds:.0f} s "
             f"(fit {row['fit_seconds']:.0f} s), peak {row['peak_rss_mb']:.0f} MB (the command's check estimates "

@@ -133,11 +133,18 @@ window.blocks = {};
   const v = document.createElement("video"); v.muted = true; v.src = name;
   await new Promise(r => v.addEventListener("loadeddata", r));
   const c = document.getElementById("c"); c.width = v.videoWidth; c.height = v.videoHeight;
-  const g = c.getContext("2d"); g.drawImage(v, 0, 0);
-  const d = g.getImageData(0, 0, c.width, c.height).data; let sy = 0, sx = 0, n = 0;
-  for (let y = 0; y < c.height; y++) for (let x = 0; x < c.width; x++)
-    if ((d[4 * (y * c.width + x)] + d[4 * (y * c.width + x) + 1] + d[4 * (y * c.width + x) + 2]) / 3 > 127) {
-      sy += y; sx += x; n++; }
+  const g = c.getContext("2d");
+  let sy = 0, sx = 0, n = 0;
+  // On a loaded machine the first frame can be drawn before it is painted (all black): draw again until the
+  // block shows, for up to 10 s.
+  for (let attempt = 0; attempt < 100 && n == 0; attempt++) {
+    if (attempt) await new Promise(r => setTimeout(r, 100));
+    g.drawImage(v, 0, 0);
+    const d = g.getImageData(0, 0, c.width, c.height).data;
+    for (let y = 0; y < c.height; y++) for (let x = 0; x < c.width; x++)
+      if ((d[4 * (y * c.width + x)] + d[4 * (y * c.width + x) + 1] + d[4 * (y * c.width + x) + 2]) / 3 > 127) {
+        sy += y; sx += x; n++; }
+  }
   window.blocks[name] = [v.videoWidth, v.videoHeight, sy / n, sx / n, n]; } window.done = true; })();
 </script>""" % json.dumps(names))
   class Quiet(http.server.SimpleHTTPRequestHandler):
