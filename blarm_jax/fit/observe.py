@@ -2,8 +2,11 @@
 
 - Masks come from the user (RGBA frames, `--mask-dir`) or, where the background is plain, from a colour model of
   the frame's border: pixels far from every border colour are the object, cleaned by OpenCV morphology, the
-  largest connected parts kept and their holes filled. A frame whose border is not plain (no colour holds most
-  of it) has no usable model: the stage stops with one line naming the frame.
+  largest connected parts kept and their holes filled; that outline is then refined by OpenCV's GrabCut (Rother
+  et al. 2004: colour mixtures of object and background, cut along the image's edges) within `GRABCUT_REACH` of
+  it, which takes in the object's parts of nearly the background's colour and puts the outline where the
+  anti-aliased edge is half covered. A frame whose border is not plain (no colour holds most of it) has no
+  usable model: the stage stops with one line naming the frame.
 - Dense flow is OpenCV's DIS (Kroeger et al. 2016) between consecutive frames, forward and backward; a pixel's
   flow counts only where the backward flow brings it back within `FB_TOLERANCE_PX` (forward-backward check).
 - `signed_distance` turns a mask into the distance to its outline (positive outside, negative inside), the field
@@ -12,6 +15,7 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import os
 from typing import Callable
@@ -25,6 +29,16 @@ from blarm_jax.io import video as video_io
 FB_TOLERANCE_PX = 1.0  # forward-backward disagreement (pixels, per 256 px of image height) beyond which flow is dropped
 BORDER_PX = 2  # width of the frame border the background colour model is built from
 PLAIN_FRACTION = 0.9  # share of border pixels the background colours must explain for a background to be "plain"
+# The colour model's outline is refined by GrabCut within this fraction of the frame's longer side of it (0: not
+# refined), in this many iterations. Measured (`experiments/masks.py`, docs/FITTING.md "Masks"): the demo's fox
+# over five plain backgrounds, through an mp4, IoU with the render's mask 0.90-0.96 before, 0.95-0.99 refined;
+# the demo over a room, its camera's IoU 0.885 before and 0.970 refined.
+GRABCUT_REACH = 0.04
+GRABCUT_ITERATIONS = 2
+# Pixels this far inside the colour model's outline are the object for certain (`experiments/masks.py --sure-px
+# 0,1,2,3`, docs/FITTING.md "Masks": with 1 the masks gained most IoU on average and lost at most 0.001; with 2
+# and 3, GrabCut took thin dark legs for a near-black background).
+SURE_PX = 1
 
 
 @dataclasses.dataclass
@@ -49,13 +63,18 @@ def _colour_distance(frame_HxWx3: np.ndarray, colours_Kx3: np.ndarray) -> np.nda
 
 
 def background_mask(frame_HxWx3: np.ndarray, index: int, source: str | None = None,
-                    threshold: float = 30.0) -> np.ndarray:
+                    threshold: float = 30.0, reach: float | None = None,
+                    iterations: int = GRABCUT_ITERATIONS) -> np.ndarray:
   """The object in one frame of plain background: `(H, W) bool`.
 
   The background colours are the k-means centres (k = 3) of the border pixels; the background is plain when
   `PLAIN_FRACTION` of the border lies within `threshold` (RGB units) of them. Raises `UserError` otherwise or
-  when nothing stands out from the background.
+  when nothing stands out from the background. The pixels farther than `threshold` from every background colour,
+  cleaned, are refined by `refine_mask` within `reach` (None: `GRABCUT_REACH`; 0: not refined).
   """
+  reach = GRABCUT_REACH if reach is None else reach
+  # k-means and GrabCut draw from OpenCV's random generator, one per thread: seeded, a frame's mask is its own.
+  cv2.setRNGSeed(index)
   frame = np.asarray(frame_HxWx3, np.uint8)
   border = np.concatenate([frame[:BORDER_PX].reshape(-1, 3), frame[-BORDER_PX:].reshape(-1, 3),
                            frame[:, :BORDER_PX].reshape(-1, 3), frame[:, -BORDER_PX:].reshape(-1, 3)])
@@ -72,17 +91,56 @@ def background_mask(frame_HxWx3: np.ndarray, index: int, source: str | None = No
   kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
   mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, kernel)
   mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel)
-  count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-  if count <= 1:
+  mask = _largest_parts(mask)
+  if mask is None:
     raise UserError(f"frame {index}: no object stands out from the plain background; pass --mask-dir with object "
                     "masks, or --no-fit", source)
+  if reach > 0:
+    refined = _largest_parts(refine_mask(frame, mask, reach, iterations))
+    if refined is not None:
+      mask = refined
+  return mask
+
+
+def _largest_parts(mask_HxW: np.ndarray) -> np.ndarray | None:
+  """The connected parts of at least 5% of the largest one's area, their holes (background regions not connected
+  to the image border) filled: `(H, W) bool`, or None where the mask is empty."""
+  count, labels, stats, _ = cv2.connectedComponentsWithStats(np.asarray(mask_HxW, np.uint8), connectivity=8)
+  if count <= 1:
+    return None
   areas = stats[1:, cv2.CC_STAT_AREA]
   keep = 1 + np.nonzero(areas >= 0.05 * areas.max())[0]
   mask = np.isin(labels, keep).astype(np.uint8)
-  # Holes: background regions not connected to the image border.
   flood = np.pad(1 - mask, 1, constant_values=1)
   cv2.floodFill(flood, None, (0, 0), 2)
   return (mask > 0) | (flood[1:-1, 1:-1] == 1)
+
+
+def refine_mask(frame_HxWx3: np.ndarray, rough_HxW: np.ndarray, reach: float = GRABCUT_REACH,
+                iterations: int = GRABCUT_ITERATIONS) -> np.ndarray:
+  """The object's mask refined by GrabCut (`cv2.grabCut`): pixels within `reach` (a fraction of the frame's
+  longer side, at least 3 pixels) of `rough` may be the object, those `SURE_PX` inside its outline are, the rest is
+  background; GrabCut decides, on the frame cropped to that region's bounding box and as much again around it
+  (its background's colours are those near the object). `(H, W) bool`."""
+  frame = np.asarray(frame_HxWx3, np.uint8)
+  height, width = frame.shape[:2]
+  px = max(3, int(round(reach * max(height, width))))
+  disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+  near = cv2.dilate(np.asarray(rough_HxW, np.uint8), disc) > 0
+  rows, cols = np.nonzero(near)
+  top, bottom = max(rows.min() - px, 0), min(rows.max() + 1 + px, height)
+  left, right = max(cols.min() - px, 0), min(cols.max() + 1 + px, width)
+  rough = np.asarray(rough_HxW, bool)
+  labels = np.select([rough, near], [cv2.GC_PR_FGD, cv2.GC_PR_BGD], cv2.GC_BGD)[top:bottom, left:right]
+  labels = labels.astype(np.uint8)
+  core = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * SURE_PX + 1, 2 * SURE_PX + 1))
+  labels[cv2.erode(np.asarray(rough_HxW, np.uint8), core)[top:bottom, left:right] > 0] = cv2.GC_FGD
+  background_model, object_model = np.zeros((1, 65)), np.zeros((1, 65))
+  cv2.grabCut(np.ascontiguousarray(frame[top:bottom, left:right]), labels, None, background_model, object_model,
+              iterations, cv2.GC_INIT_WITH_MASK)
+  out = np.zeros((height, width), bool)
+  out[top:bottom, left:right] = (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
+  return out
 
 
 def eroded(mask_HxW: np.ndarray) -> np.ndarray:
@@ -158,7 +216,9 @@ def observe(frames_TxHxWx3: np.ndarray, masks_TxHxW: np.ndarray | None = None,
   """Masks (given, or from the plain background), signed distances and flow of every frame."""
   frames = np.asarray(frames_TxHxWx3, np.uint8)
   if masks_TxHxW is None:
-    masks = np.stack([background_mask(f, t, source) for t, f in enumerate(frames)])
+    # GrabCut holds the GIL only between OpenCV calls: the frames are found on every core.
+    with concurrent.futures.ThreadPoolExecutor(min(4, os.cpu_count() or 1)) as pool:
+      masks = np.stack(list(pool.map(lambda t: background_mask(frames[t], t, source), range(len(frames)))))
   else:
     masks = np.asarray(masks_TxHxW, bool)
     if masks.shape != frames.shape[:3]:

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from blarm_jax import demo
 from blarm_jax.data import synthetic
+from blarm_jax.data.sequence import load_sequence
 from blarm_jax.errors import UserError
 from blarm_jax.fit import observe, weld
 from blarm_jax.render import camera as cam
@@ -50,6 +52,20 @@ def test_background_mask_finds_the_rendered_object(rendered):
   for frame, truth in zip(frames, coverage):
     mask = observe.background_mask(frame, 0)
     assert (mask & truth).sum() / (mask | truth).sum() > 0.95
+
+
+def test_grabcut_refinement_puts_the_outline_where_the_edge_is_half_covered():
+  # The demo's fox, anti-aliased, on mid grey: the colour model's threshold keeps edge pixels a quarter covered and
+  # loses the fox's grey parts; GrabCut's outline follows the render's half-covered edge.
+  seq = load_sequence(demo.EXAMPLE, clip=demo.CLIP, fps=24.0).window(0, 3).normalized()
+  distance = cam.framing_distance(seq.vertices.reshape(-1, 3), 12.0, 8.0, 40.0)
+  camera = cam.orbit(12.0, 8.0, distance, fov_deg=40.0)
+  frames, coverage = render_sequence(seq.vertices, seq.faces, camera, width=192, vertex_colors=seq.vertex_colors,
+                                     uv=seq.uv, texture=seq.texture, background=(0.5, 0.5, 0.5))
+  for t, (frame, truth) in enumerate(zip(np.asarray(frames), np.asarray(coverage) > 0.5)):
+    iou = [(m & truth).sum() / (m | truth).sum() for m in (observe.background_mask(frame, t, reach=reach)
+                                                           for reach in (0.0, 0.04))]
+    assert iou[1] > 0.965 and iou[1] > iou[0] + 0.005, (t, iou)
 
 
 def test_background_mask_refuses_a_busy_background():
