@@ -14,10 +14,10 @@ the frames, and seconds a frame; or the one-line refusal where the border is not
 masks with each of these margins inside the colour model's outline that GrabCut must keep (`fit.observe.SURE_PX`).
 
 Part 2, what the masks change downstream: the demo itself (`demo.run_demo`: the camera estimated from frame 0's
-mask, the fit; the model alone never sees found masks) from the views its seeds draw, over each of `--backgrounds` (its input composited
-as in part 1), with the refinement off and on, in one process with one model: the three errors the demo prints
-(model alone, fitted, static mesh; % of the box diagonal), the camera's frame-0 IoU and the fitted silhouette's mean
-IoU with the masks that run found (`--seeds ""`: part 1 alone).
+mask, the fit; the model alone never sees found masks) from the views its seeds draw, over each of `--backgrounds`
+(its input composited as in part 1), with the refinement off and on, in one process with one model: the three errors
+the demo prints (model alone, fitted, static mesh; % of the box diagonal), the camera's frame-0 IoU and the fitted
+silhouette's mean IoU with the masks that run found (`--seeds ""`: part 1 alone).
 """
 
 from __future__ import annotations
