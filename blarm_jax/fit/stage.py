@@ -89,9 +89,9 @@ class FitSettings:
   second_start: str = "turned_static"
   # A welded mesh with more vertices than `max_vertices` is fitted through a proxy of at most `proxy_vertices`
   # (`weld.proxy`; max_vertices 0: never). Measured (`experiments/bench/fit_density.py`, docs/FITTING.md, "Mesh
-  # resolution"): the demo's fox split into 18,434 positions scored 4.60% whole, 4.64% through a proxy of 2,500
-  # and 3.88% through one of 1,200 (3.78% as it is, 290); the benchmark's meshes (up to 2,338) are left as they
-  # are: through a proxy of 1,200 they went both ways.
+  # resolution"): the demo's fox split into 18,434 positions scored 4.00% whole and 3.84% through a proxy of 1,200
+  # (3.88% as it is, 290; in an earlier run, one of 2,500 did no better than the whole mesh); the benchmark's meshes
+  # (up to 2,338) are left as they are: through a proxy of 1,200 they went both ways.
   max_vertices: int = 2500
   proxy_vertices: int = 1200
   seed: int = 0

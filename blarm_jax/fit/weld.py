@@ -6,8 +6,8 @@ stage works on the welded mesh and scatters its weights back, so copies share we
 
 A fine mesh is fitted through a coarse proxy (`proxy`): the welded mesh simplified by quadric edge collapse
 (`fast_simplification`) to at most a given number of vertices. The fit's cost grows with the mesh, and the same
-shape cut finer was fitted worse (the demo's fox split into 18,434 positions: 4.60% error whole, 3.88% through a
-proxy of 1,200, 3.78% as it is; `experiments/bench/fit_density.py`, docs/FITTING.md). Weights go to the proxy
+shape cut finer was fitted worse (the demo's fox split into 18,434 positions: 4.00% error whole, 3.84% through a
+proxy of 1,200, 3.88% as it is; `experiments/bench/fit_density.py`, docs/FITTING.md). Weights go to the proxy
 from the nearest fine vertex, and back by the barycentrics of each fine vertex's closest point on the proxy, a
 function of position: copies of a position still share their weights.
 """
