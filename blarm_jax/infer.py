@@ -7,7 +7,9 @@
    and `--end` (seconds), at the model's frame rate (nearest frame in time), with the longer side at most
    `fit.observe.MAX_SIDE` pixels (so a long or large video costs only what is kept); then cropped to a square:
    around the object where masks are known (RGBA frames or `--mask-dir`; the background becomes white, as in the
-   training renders), else the centered square; resized to the model's `image_size`.
+   training renders), else the centered square, unless the fit runs and the object it finds against a plain
+   background (`fit.observe.find_masks`) is not framed by that square as the training renders frame it
+   (`io.video.center_square_frames`): then around that object; resized to the model's `image_size`.
 2. Mesh (`io.inputs`): any format `io.mesh.load_mesh` reads; its vertex order, coordinates and appearance are kept.
 3. The model (`runner.Runner`): overlapping windows of the model's `max_frames`, each in the unit box of its
    canonical mesh, composed into one `Animation` in the input mesh's coordinates.
@@ -40,7 +42,7 @@ from blarm_jax.errors import UserError, run_cli
 from blarm_jax.fit import observe
 from blarm_jax.fit.camera import FOV_RANGE_DEG, read_camera
 from blarm_jax.fit.stage import FitSettings, fit_animation
-from blarm_jax.io import atomic
+from blarm_jax.io import atomic, video as video_io
 from blarm_jax.io.animation import FORMATS, Animation, export_all
 from blarm_jax.io.inputs import load_input_mesh, model_frames, read_input_video
 from blarm_jax.render.preview import DEFAULT_PREVIEW_VIEW
@@ -101,7 +103,18 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
     video = read_input_video(video_path, fps=fps, start=start, end=end, mask_dir=mask_dir, out_fps=runner.fps,
                              max_side=observe.MAX_SIDE, on_frames=on_frames)
   with timings("video_preprocess"):
-    frames = model_frames(video, runner.config.image_size)
+    # The fit finds the object against a plain background where no masks are given (`fit.observe.find_masks`,
+    # here, so a background that is not plain stops the command before the model runs). Where the frame's centered
+    # square does not frame that object as the training renders do (it cuts it, or the object is small in it), the
+    # model's crop is centered on the object as with given masks (`experiments/model_crop.py`). Without the fit,
+    # the model sees the frame's centered square.
+    masks = video.masks
+    if masks is None and fit:
+      masks = observe.find_masks(video.frames, video_path)
+      framing = video if video_io.center_square_frames(masks) else dataclasses.replace(video, masks=masks)
+    else:
+      framing = video
+    frames = model_frames(framing, runner.config.image_size)
   log(f"{len(frames)} frames at {runner.fps:g} fps (the video {video.input_size[1]}x{video.input_size[0]} at "
       f"{video.input_fps:.4g} fps), mesh of {len(mesh.verts)} "
       f"vertices and {len(mesh.faces)} faces")
@@ -113,7 +126,7 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
       if fit_steps is not None:
         settings = dataclasses.replace(settings, articulation=dataclasses.replace(settings.articulation,
                                                                                   steps=fit_steps))
-      fitted = fit_animation(mesh.verts, mesh.faces, video.frames, video.masks, anim.rotations, anim.translations,
+      fitted = fit_animation(mesh.verts, mesh.faces, video.frames, masks, anim.rotations, anim.translations,
                              anim.weights, camera=camera, views=runner.views, settings=settings,
                              source=mask_dir or video_path, log=log, progress=progress, fov_deg=fov)
     model_anim = anim

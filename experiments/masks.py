@@ -64,18 +64,31 @@ def backgrounds(size: int, seed: int = 0) -> dict[str, np.ndarray]:
   return {k: np.clip(v, 0, 255) for k, v in out.items()}
 
 
-def rendered(runner: Runner, size: int, frames: int | None):
-  """The demo's input at `size` px: the sequence, its frames over white and the render's coverage."""
-  seq = load_sequence(demo.EXAMPLE, clip=demo.CLIP, fps=runner.fps)
-  seq = seq.window(0, min(seq.num_frames, frames or demo.MAX_FRAMES))
-  view = demo.demo_view(demo.VIEW_SEED, runner.views)
+def composite(rgb_TxHxWx3: np.ndarray, coverage_TxHxW: np.ndarray, background_HxWx3: np.ndarray) -> np.ndarray:
+  """A render over white put over `background` by its coverage (the object's colour is what lies above the white
+  it covers): uint8 frames."""
+  alpha = np.asarray(coverage_TxHxW, np.float32)[..., None]
+  frames = np.asarray(rgb_TxHxWx3, np.float32) - (1 - alpha) * 255.0 + (1 - alpha) * background_HxWx3
+  return np.clip(frames, 0, 255).astype(np.uint8)
+
+
+def render_with_coverage(seq, size: int, view: tuple[float, float]):
+  """`demo.render_input_video`'s render, with its coverage: `(frames over white, coverage, camera distance)`."""
   normalized = seq.normalized()
   distance = cam.framing_distance(normalized.vertices.reshape(-1, 3), *view, demo.FOV_DEG)
   camera = cam.orbit(*view, distance, target=(0.0, 0.0, 0.0), fov_deg=demo.FOV_DEG)
   rgb, coverage = Renderer(size, size).render_sequence(normalized.vertices, normalized.faces, camera,
                                                        vertex_colors=normalized.vertex_colors, uv=normalized.uv,
                                                        texture=normalized.texture)
-  return np.asarray(rgb, np.float32), np.asarray(coverage, np.float32)
+  return np.asarray(rgb, np.float32), np.asarray(coverage, np.float32), distance
+
+
+def rendered(runner: Runner, size: int, frames: int | None):
+  """The demo's input at `size` px from the demo's view: its frames over white and the render's coverage."""
+  seq = load_sequence(demo.EXAMPLE, clip=demo.CLIP, fps=runner.fps)
+  seq = seq.window(0, min(seq.num_frames, frames or demo.MAX_FRAMES))
+  rgb, coverage, _ = render_with_coverage(seq, size, demo.demo_view(demo.VIEW_SEED, runner.views))
+  return rgb, coverage
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -85,16 +98,14 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
 def mask_rows(runner: Runner, size: int, frames: int, sure_px: list[int]) -> dict:
   rgb, coverage = rendered(runner, size, frames)
   truth = coverage > 0.5
-  alpha = coverage[..., None]
   rows = {}
   for name, background in backgrounds(size).items():
-    # The render is over white: its object colour is what lies above the white it covers.
-    composite = np.clip(rgb - (1 - alpha) * 255.0 + (1 - alpha) * background, 0, 255).astype(np.uint8)
+    composite_frames = composite(rgb, coverage, background)
     with tempfile.TemporaryDirectory(prefix="masks.") as tmp:
-      path = video_io.write_mp4(os.path.join(tmp, "input.mp4"), composite, runner.fps)
+      path = video_io.write_mp4(os.path.join(tmp, "input.mp4"), composite_frames, runner.fps)
       stored = read_input_video(path, out_fps=runner.fps, max_side=size).frames
     row = {}
-    for kind, frames in (("rendered", composite), ("mp4", stored)):
+    for kind, frames in (("rendered", composite_frames), ("mp4", stored)):
       settings = [("colour model", 0.0, observe.SURE_PX)] + [
           ("refined" if px == observe.SURE_PX else f"refined, sure_px {px}", None, px) for px in sure_px]
       for label, reach, px in settings:
@@ -122,16 +133,8 @@ def mask_rows(runner: Runner, size: int, frames: int, sure_px: list[int]) -> dic
 def over(background_name: str):
   """`demo.render_input_video` with its frames composited over one of `backgrounds` by the render's coverage."""
   def render_input_video(seq, size, view):
-    normalized = seq.normalized()
-    distance = cam.framing_distance(normalized.vertices.reshape(-1, 3), *view, demo.FOV_DEG)
-    camera = cam.orbit(*view, distance, target=(0.0, 0.0, 0.0), fov_deg=demo.FOV_DEG)
-    rgb, coverage = Renderer(size, size).render_sequence(normalized.vertices, normalized.faces, camera,
-                                                         vertex_colors=normalized.vertex_colors, uv=normalized.uv,
-                                                         texture=normalized.texture)
-    alpha = np.asarray(coverage, np.float32)[..., None]
-    background = backgrounds(size)[background_name]
-    frames = np.asarray(rgb, np.float32) - (1 - alpha) * 255.0 + (1 - alpha) * background
-    return np.clip(frames, 0, 255).astype(np.uint8), distance
+    rgb, coverage, distance = render_with_coverage(seq, size, view)
+    return composite(rgb, coverage, backgrounds(size)[background_name]), distance
   return render_input_video
 
 

@@ -308,6 +308,61 @@ def test_masked_frames_are_cropped_to_the_object_on_white(tmp_path):
   assert np.all(out[:, 0] == 255) and np.all(out[:, -1] == 255)
 
 
+class _ModelInput(Exception):
+  """Raised by `_StopAtTheModel` with the frames the model was given."""
+
+
+class _StopAtTheModel:
+  """The runner, stopped where the command hands it the video."""
+
+  def __init__(self, runner):
+    self.runner = runner
+
+  def __getattr__(self, name):
+    return getattr(self.runner, name)
+
+  def predict(self, frames, *args, **kwargs):
+    raise _ModelInput(frames)
+
+
+@pytest.mark.parametrize("framed, fit", [(False, True), (False, False), (True, True)])
+def test_with_the_fit_an_object_the_centered_square_does_not_frame_is_cropped_around(model, tmp_path, framed, fit):
+  """A video with no masks. With the fit, an object small in the frame's centered square is cropped around from
+  the masks the fit finds (as given masks are: the object's box plus 10% a side, the background white); one that
+  square frames as the training renders do (holding it, at least half its side) and a video without the fit give
+  the model the centered square."""
+  frames = np.full((3, 60, 90, 3), 60, np.uint8)  # a plain dark background
+  if framed:
+    frames[:, 10:50, 25:65] = (200, 40, 40)  # 40 px, inside the centered square (columns 15-74)
+  else:
+    frames[:, 20:40, 55:75] = (200, 40, 40)  # 20 px, off center
+  video = tmp_path / "frames"  # lossless: an mp4's chroma would widen the object by a pixel
+  video.mkdir()
+  for i, f in enumerate(frames):
+    cv2.imwrite(str(video / f"f_{i}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+  verts, faces = it.box_mesh()
+  mesh = str(tmp_path / "box.obj")
+  it.write_obj(mesh, verts, faces)
+  with pytest.raises(_ModelInput) as seen:
+    infer.run(mesh, str(video), str(tmp_path / "out"), runner=_StopAtTheModel(model["runner"]), fit=fit,
+              log=lambda _: None)
+  out = np.asarray(seen.value.args[0])
+  assert out.shape == (3, 32, 32, 3)
+  red = (out[..., 0] > 150) & (out[..., 1] < 100)
+  rows, cols = np.flatnonzero(red[0].any(axis=1)), np.flatnonzero(red[0].any(axis=0))
+  if fit and not framed:
+    # 20 px object + 10% margin each side = 24 px square: the object spans 20/24 of the crop, centered.
+    assert abs(rows.mean() - 15.5) <= 1 and abs(cols.mean() - 15.5) <= 1 and 25 <= len(rows) <= 28
+    assert np.all(out[:, 0] == 255) and np.all(out[:, -1] == 255)  # the dark background became white
+  else:
+    # The centered 60 px square (columns 15-74), the background as it was: the object centred on column 64.5
+    # (framed: 44.5) spans 20/60 (40/60) of its side.
+    centre, span = (44.5, 40) if framed else (64.5, 20)
+    assert abs(cols.mean() - ((centre - 15 + 0.5) * 32 / 60 - 0.5)) <= 1
+    assert abs(len(rows) - span * 32 / 60) <= 1.5
+    assert np.all(out[:, 0].max(axis=-1) < 100)
+
+
 def test_replacing_an_output_folder_happens_only_after_success(model, tmp_path, monkeypatch):
   verts, faces = it.box_mesh()
   mesh_path = it.write_obj(str(tmp_path / "m.obj"), verts, faces)

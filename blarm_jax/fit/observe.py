@@ -211,14 +211,21 @@ def dense_flow(grey_TxHxW: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   return forward, valid
 
 
+def find_masks(frames_TxHxWx3: np.ndarray, source: str | None = None) -> np.ndarray:
+  """`background_mask` of every frame: `(T, H, W) bool`; raises `UserError` for the first frame (in order) whose
+  background is not plain or shows nothing."""
+  frames = np.asarray(frames_TxHxWx3, np.uint8)
+  # GrabCut holds the GIL only between OpenCV calls: the frames are found on every core.
+  with concurrent.futures.ThreadPoolExecutor(min(4, os.cpu_count() or 1)) as pool:
+    return np.stack(list(pool.map(lambda t: background_mask(frames[t], t, source), range(len(frames)))))
+
+
 def observe(frames_TxHxWx3: np.ndarray, masks_TxHxW: np.ndarray | None = None,
             source: str | None = None) -> Observations:
   """Masks (given, or from the plain background), signed distances and flow of every frame."""
   frames = np.asarray(frames_TxHxWx3, np.uint8)
   if masks_TxHxW is None:
-    # GrabCut holds the GIL only between OpenCV calls: the frames are found on every core.
-    with concurrent.futures.ThreadPoolExecutor(min(4, os.cpu_count() or 1)) as pool:
-      masks = np.stack(list(pool.map(lambda t: background_mask(frames[t], t, source), range(len(frames)))))
+    masks = find_masks(frames, source)
   else:
     masks = np.asarray(masks_TxHxW, bool)
     if masks.shape != frames.shape[:3]:

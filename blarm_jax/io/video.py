@@ -406,6 +406,22 @@ def center_square_crop(frames_TxHxWx3: np.ndarray, size: int) -> np.ndarray:
   return crop_square(frames_TxHxWx3, ((height - side) // 2, (width - side) // 2, side), size)
 
 
+def center_square_frames(masks_TxHxW: np.ndarray, min_fill: float = 0.5) -> bool:
+  """Whether the frames' centered square (`center_square_crop`) frames the object as the training renders do: it
+  holds the union over time of the masks' bounding boxes, whose longer side is at least `min_fill` of its side (the
+  demo's renders, framed as the training data is, fill 0.70-0.78 of it)."""
+  masks_TxHxW = np.asarray(masks_TxHxW, bool)
+  height, width = masks_TxHxW.shape[1:3]
+  side = min(height, width)
+  top, left = (height - side) // 2, (width - side) // 2
+  union_HxW = masks_TxHxW.any(axis=0)
+  rows, cols = np.flatnonzero(union_HxW.any(axis=1)), np.flatnonzero(union_HxW.any(axis=0))
+  if rows.size == 0:
+    return False
+  inside = top <= rows[0] and rows[-1] < top + side and left <= cols[0] and cols[-1] < left + side
+  return bool(inside and max(rows[-1] + 1 - rows[0], cols[-1] + 1 - cols[0]) >= min_fill * side)
+
+
 # ----------------------------------------------------------------------------------------------- writing
 
 
