@@ -4,9 +4,9 @@
   the frame's border: pixels far from every border colour are the object, cleaned by OpenCV morphology, the
   largest connected parts kept and their holes filled; that outline is then refined by OpenCV's GrabCut (Rother
   et al. 2004: colour mixtures of object and background, cut along the image's edges) within `GRABCUT_REACH` of
-  it, which takes in the object's parts of nearly the background's colour and puts the outline where the
-  anti-aliased edge is half covered. A frame whose border is not plain (no colour holds most of it) has no
-  usable model: the stage stops with one line naming the frame.
+  it, which moves it to where an anti-aliased edge is about half covered and drops the blobs of a textured or
+  compressed background that the colour model keeps along the object. A frame whose border is not plain (no
+  colour holds most of it) has no usable model: the stage stops with one line naming the frame.
 - Dense flow is OpenCV's DIS (Kroeger et al. 2016) between consecutive frames, forward and backward; a pixel's
   flow counts only where the backward flow brings it back within `FB_TOLERANCE_PX` (forward-backward check).
 - `signed_distance` turns a mask into the distance to its outline (positive outside, negative inside), the field
@@ -31,7 +31,7 @@ BORDER_PX = 2  # width of the frame border the background colour model is built 
 PLAIN_FRACTION = 0.9  # share of border pixels the background colours must explain for a background to be "plain"
 # The colour model's outline is refined by GrabCut within this fraction of the frame's longer side of it (0: not
 # refined), in this many iterations. Measured (`experiments/masks.py`, docs/FITTING.md "Masks"): the demo's fox
-# over five plain backgrounds, through an mp4, IoU with the render's mask 0.90-0.96 before, 0.95-0.99 refined;
+# over five plain backgrounds, through an mp4, IoU with the render's mask 0.90-0.96 before, 0.96-0.99 refined;
 # the demo over a room, its camera's IoU 0.885 before and 0.970 refined.
 GRABCUT_REACH = 0.04
 GRABCUT_ITERATIONS = 2
@@ -126,15 +126,15 @@ def refine_mask(frame_HxWx3: np.ndarray, rough_HxW: np.ndarray, reach: float = G
   height, width = frame.shape[:2]
   px = max(3, int(round(reach * max(height, width))))
   disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
-  near = cv2.dilate(np.asarray(rough_HxW, np.uint8), disc) > 0
+  rough = np.asarray(rough_HxW, np.uint8)
+  near = cv2.dilate(rough, disc) > 0
   rows, cols = np.nonzero(near)
   top, bottom = max(rows.min() - px, 0), min(rows.max() + 1 + px, height)
   left, right = max(cols.min() - px, 0), min(cols.max() + 1 + px, width)
-  rough = np.asarray(rough_HxW, bool)
-  labels = np.select([rough, near], [cv2.GC_PR_FGD, cv2.GC_PR_BGD], cv2.GC_BGD)[top:bottom, left:right]
+  labels = np.select([rough > 0, near], [cv2.GC_PR_FGD, cv2.GC_PR_BGD], cv2.GC_BGD)[top:bottom, left:right]
   labels = labels.astype(np.uint8)
   core = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * SURE_PX + 1, 2 * SURE_PX + 1))
-  labels[cv2.erode(np.asarray(rough_HxW, np.uint8), core)[top:bottom, left:right] > 0] = cv2.GC_FGD
+  labels[cv2.erode(rough, core)[top:bottom, left:right] > 0] = cv2.GC_FGD
   background_model, object_model = np.zeros((1, 65)), np.zeros((1, 65))
   cv2.grabCut(np.ascontiguousarray(frame[top:bottom, left:right]), labels, None, background_model, object_model,
               iterations, cv2.GC_INIT_WITH_MASK)
