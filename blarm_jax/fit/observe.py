@@ -63,8 +63,7 @@ def _colour_distance(frame_HxWx3: np.ndarray, colours_Kx3: np.ndarray) -> np.nda
 
 
 def background_mask(frame_HxWx3: np.ndarray, index: int, source: str | None = None,
-                    threshold: float = 30.0, reach: float | None = None,
-                    iterations: int = GRABCUT_ITERATIONS) -> np.ndarray:
+                    threshold: float = 30.0, reach: float | None = None) -> np.ndarray:
   """The object in one frame of plain background: `(H, W) bool`.
 
   The background colours are the k-means centres (k = 3) of the border pixels; the background is plain when
@@ -96,7 +95,7 @@ def background_mask(frame_HxWx3: np.ndarray, index: int, source: str | None = No
     raise UserError(f"frame {index}: no object stands out from the plain background; pass --mask-dir with object "
                     "masks, or --no-fit", source)
   if reach > 0:
-    refined = _largest_parts(refine_mask(frame, mask, reach, iterations))
+    refined = _largest_parts(refine_mask(frame, mask, reach))
     if refined is not None:
       mask = refined
   return mask

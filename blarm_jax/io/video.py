@@ -334,6 +334,15 @@ def fit_within(height: int, width: int, max_side: int) -> tuple[int, int]:
   return max(1, round(height * factor)), max(1, round(width * factor))
 
 
+def union_box(masks_TxHxW: np.ndarray) -> tuple[int, int, int, int] | None:
+  """`(top, bottom, left, right)` (ends exclusive) of the union over time of the masks, or None where it is empty."""
+  union_HxW = np.asarray(masks_TxHxW).astype(bool).any(axis=0)
+  rows, cols = np.flatnonzero(union_HxW.any(axis=1)), np.flatnonzero(union_HxW.any(axis=0))
+  if rows.size == 0:
+    return None
+  return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+
 def object_box(masks_TxHxW: np.ndarray, margin: float = 0.1) -> tuple[int, int, int]:
   """A square `(top, left, side)` around the union over time of the masks' bounding boxes.
 
@@ -343,11 +352,10 @@ def object_box(masks_TxHxW: np.ndarray, margin: float = 0.1) -> tuple[int, int, 
   masks_TxHxW = np.asarray(masks_TxHxW)
   if masks_TxHxW.ndim != 3:
     raise UserError(f"masks must have shape (T, H, W), got {masks_TxHxW.shape}")
-  union_HxW = masks_TxHxW.astype(bool).any(axis=0)
-  rows, cols = np.flatnonzero(union_HxW.any(axis=1)), np.flatnonzero(union_HxW.any(axis=0))
-  if rows.size == 0:
+  box = union_box(masks_TxHxW)
+  if box is None:
     raise UserError("the object masks are empty in every frame")
-  y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+  y0, y1, x0, x1 = box
   side = max(1, int(math.ceil(max(y1 - y0, x1 - x0) * (1.0 + 2.0 * margin))))
   top = int(math.floor((y0 + y1) / 2.0 - side / 2.0))
   left = int(math.floor((x0 + x1) / 2.0 - side / 2.0))
@@ -410,16 +418,15 @@ def center_square_frames(masks_TxHxW: np.ndarray, min_fill: float = 0.5) -> bool
   """Whether the frames' centered square (`center_square_crop`) frames the object as the training renders do: it
   holds the union over time of the masks' bounding boxes, whose longer side is at least `min_fill` of its side (the
   demo's renders, framed as the training data is, fill 0.70-0.78 of it)."""
-  masks_TxHxW = np.asarray(masks_TxHxW, bool)
-  height, width = masks_TxHxW.shape[1:3]
+  height, width = np.shape(masks_TxHxW)[1:3]
   side = min(height, width)
   top, left = (height - side) // 2, (width - side) // 2
-  union_HxW = masks_TxHxW.any(axis=0)
-  rows, cols = np.flatnonzero(union_HxW.any(axis=1)), np.flatnonzero(union_HxW.any(axis=0))
-  if rows.size == 0:
+  box = union_box(masks_TxHxW)
+  if box is None:
     return False
-  inside = top <= rows[0] and rows[-1] < top + side and left <= cols[0] and cols[-1] < left + side
-  return bool(inside and max(rows[-1] + 1 - rows[0], cols[-1] + 1 - cols[0]) >= min_fill * side)
+  y0, y1, x0, x1 = box
+  inside = top <= y0 and y1 <= top + side and left <= x0 and x1 <= left + side
+  return inside and max(y1 - y0, x1 - x0) >= min_fill * side
 
 
 # ----------------------------------------------------------------------------------------------- writing
