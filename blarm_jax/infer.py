@@ -6,8 +6,9 @@
 1. Video (`io.inputs`): a video file or a frame folder, read one frame at a time and kept only between `--start`
    and `--end` (seconds), at the model's frame rate (nearest frame in time), with the longer side at most
    `fit.observe.MAX_SIDE` pixels (so a long or large video costs only what is kept); then cropped to a square:
-   around the object where masks are known (RGBA frames or `--mask-dir`; the background becomes white, as in the
-   training renders), else the centered square, unless the fit runs and the object it finds against a plain
+   around the object where masks are known (RGBA frames, `--mask-dir`, or found where the frames differ from
+   `--background`, a clean plate: `fit.observe.plate_mask`; the background becomes white, as in the training
+   renders), else the centered square, unless the fit runs and the object it finds against a plain
    background (`fit.observe.find_masks`) is not framed by that square as the training renders frame it
    (`io.video.center_square_frames`): then around that object; resized to the model's `image_size`.
 2. Mesh (`io.inputs`): any format `io.mesh.load_mesh` reads; its vertex order, coordinates and appearance are kept.
@@ -44,7 +45,7 @@ from blarm_jax.fit.camera import FOV_RANGE_DEG, read_camera
 from blarm_jax.fit.stage import FitSettings, fit_animation
 from blarm_jax.io import atomic, video as video_io
 from blarm_jax.io.animation import FORMATS, Animation, export_all
-from blarm_jax.io.inputs import load_input_mesh, model_frames, read_input_video
+from blarm_jax.io.inputs import background_for, load_input_mesh, model_frames, read_background, read_input_video
 from blarm_jax.render.preview import DEFAULT_PREVIEW_VIEW
 from blarm_jax.runner import Runner
 from blarm_jax.timings import Timings
@@ -61,7 +62,8 @@ def parse_formats(text: str) -> tuple[str, ...]:
 
 def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None = None,
         formats: Sequence[str] = FORMATS, fps: float | None = None, start: float | None = None, end: float | None = None,
-        overwrite: bool = False, mask_dir: str | None = None, max_influences: int = 4, preview_size: int = 256,
+        overwrite: bool = False, mask_dir: str | None = None, background: str | None = None,
+        max_influences: int = 4, preview_size: int = 256,
         preview_view: tuple[float, float] = DEFAULT_PREVIEW_VIEW, runner: Runner | None = None,
         fit: bool = True, fit_steps: int | None = None, camera_path: str | None = None, fov: float | None = None,
         rig: str = "tree",
@@ -86,8 +88,11 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
     raise UserError(f"--fov must lie in [{low:g}, {high:g}] degrees, got {fov}")
   if fov is not None and camera_path is not None:
     raise UserError("--fov and --camera both given: the camera file holds the field of view", camera_path)
+  if background is not None and mask_dir is not None:
+    raise UserError("--background and --mask-dir both given: each says where the object is; pass one", background)
   atomic.check_output_folder(os.path.abspath(out_dir), overwrite)
   camera = read_camera(camera_path) if (fit and camera_path is not None) else None
+  plate = None if background is None else read_background(background)
   if runner is None:
     checkpoint_label = os.path.abspath(checkpoint) if checkpoint else "bundled"
   else:
@@ -108,6 +113,13 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
     # square does not frame that object as the training renders do (it cuts it, or the object is small in it), the
     # model's crop is centered on the object as with given masks (`experiments/model_crop.py`). Without the fit,
     # the model sees the frame's centered square.
+    if plate is not None:
+      # A clean plate finds the object over any background; its masks then serve as given ones.
+      if video.masks is not None:
+        raise UserError("the frames' alpha channel already gives the object; --background is not needed",
+                        video_path)
+      video = dataclasses.replace(video, masks=observe.find_masks(video.frames, video_path,
+                                                                  background_for(plate, video, background)))
     masks = video.masks
     if masks is None and fit:
       masks = observe.find_masks(video.frames, video_path)
@@ -196,6 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--mask-dir", default=None, help="folder of object masks, one image per video frame (white or "
                                                   "opaque = object): frames are cropped to the object and the "
                                                   "background is made white")
+  p.add_argument("--background", default=None, help="an image of the scene without the object, from the video's "
+                 "still camera at its frames' size (a clean plate): the object is found where the frames differ "
+                 "from it, over any background; then as with --mask-dir")
   p.add_argument("--no-fit", action="store_true", help="skip the fitting stage: write the model's prediction "
                                                        "as it is")
   p.add_argument("--fit-steps", type=int, default=None, help="optimizer steps of each articulation of all frames "
@@ -232,6 +247,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     raise UserError(f"--preview-size must be at least 16, got {args.preview_size}")
   run(args.mesh, args.video, args.out, checkpoint=args.checkpoint, formats=parse_formats(args.formats),
       fps=args.fps, start=args.start, end=args.end, overwrite=args.overwrite, mask_dir=args.mask_dir,
+      background=args.background,
       max_influences=args.influences, preview_size=args.preview_size, preview_view=tuple(args.preview_view),
       fit=not args.no_fit, fit_steps=args.fit_steps, camera_path=args.camera, fov=args.fov, rig=args.rig,
       log=lambda line: print(line, file=sys.stderr), progress=progress_bar if sys.stderr.isatty() else None)

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from blarm_jax import geometry, infer, model_io
+from blarm_jax.errors import UserError
 from blarm_jax.io import animation, gltf, mesh as mesh_io, video as video_io
 from blarm_jax.io.inputs import model_frames, read_input_video
 from blarm_jax.render.preview import component_palette
@@ -361,6 +362,38 @@ def test_with_the_fit_an_object_the_centered_square_does_not_frame_is_cropped_ar
     assert abs(cols.mean() - ((centre - 15 + 0.5) * 32 / 60 - 0.5)) <= 1
     assert abs(len(rows) - span * 32 / 60) <= 1.5
     assert np.all(out[:, 0].max(axis=-1) < 100)
+
+
+def test_a_clean_plate_finds_the_object_over_clutter_for_the_model(model, tmp_path):
+  """`--background`: over rectangles that no border colour model describes, the object found where the frames
+  differ from the plate frames the model's input as given masks do (its box plus 10% a side, on white), with the
+  fit or without."""
+  rng = np.random.default_rng(2)
+  plate = np.full((60, 90, 3), 90, np.uint8)
+  for _ in range(40):  # no red in them
+    top, left = rng.integers(-10, 60), rng.integers(-10, 90)
+    plate[max(top, 0):top + rng.integers(8, 30), max(left, 0):left + rng.integers(8, 30)] = (
+        rng.integers(0, 90), *rng.integers(100, 256, 2))
+  frames = np.repeat(plate[None], 3, axis=0)
+  frames[:, 20:40, 55:75] = (200, 40, 40)  # 20 px, off center
+  video = tmp_path / "frames"
+  video.mkdir()
+  for i, f in enumerate(frames):
+    cv2.imwrite(str(video / f"f_{i}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+  cv2.imwrite(str(tmp_path / "plate.png"), cv2.cvtColor(plate, cv2.COLOR_RGB2BGR))
+  verts, faces = it.box_mesh()
+  mesh = it.write_obj(str(tmp_path / "box.obj"), verts, faces)
+  with pytest.raises(UserError, match="not plain enough"):  # without the plate
+    infer.run(mesh, str(video), str(tmp_path / "out"), runner=_StopAtTheModel(model["runner"]), log=lambda _: None)
+  with pytest.raises(_ModelInput) as seen:
+    infer.run(mesh, str(video), str(tmp_path / "out"), runner=_StopAtTheModel(model["runner"]), fit=False,
+              background=str(tmp_path / "plate.png"), log=lambda _: None)
+  out = np.asarray(seen.value.args[0])
+  red = (out[..., 0] > 150) & (out[..., 1] < 100)
+  rows, cols = np.flatnonzero(red[0].any(axis=1)), np.flatnonzero(red[0].any(axis=0))
+  assert abs(rows.mean() - 15.5) <= 1 and abs(cols.mean() - 15.5) <= 1 and 25 <= len(rows) <= 28
+  near = np.stack([cv2.dilate(r.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0 for r in red])
+  assert np.all(out[~near] == 255)  # the clutter became white (the object's resized edge aside)
 
 
 def test_replacing_an_output_folder_happens_only_after_success(model, tmp_path, monkeypatch):

@@ -37,7 +37,8 @@ def inputs(tmp_path_factory):
   with open(files["no_faces"], "w") as f:
     f.write("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
             "end_header\n0 0 0\n1 0 0\n0 1 0\n")
-  # The fit's inputs: a noise video (no plain background), masks of the wrong count, a malformed camera file.
+  # The fit's inputs: a noise video (no plain background), masks of the wrong count, clean plates (one of the
+  # wrong size), a malformed camera file.
   rng = np.random.default_rng(0)
   files["noise_video"] = str(root / "noise.mp4")
   video_io.write_mp4(files["noise_video"], rng.integers(0, 256, (3, 32, 32, 3), dtype=np.uint8), 24.0)
@@ -45,6 +46,9 @@ def inputs(tmp_path_factory):
   os.makedirs(files["masks"])
   for k in range(2):
     cv2.imwrite(os.path.join(files["masks"], f"m{k}.png"), np.full((32, 32), 255, np.uint8))
+  files["plate"], files["small_plate"] = str(root / "plate.png"), str(root / "plate16.png")
+  cv2.imwrite(files["plate"], np.full((32, 32, 3), 128, np.uint8))
+  cv2.imwrite(files["small_plate"], np.full((16, 16, 3), 128, np.uint8))
   files["bad_camera"] = str(root / "camera.json")
   with open(files["bad_camera"], "w") as f:
     json.dump({"fov_y_deg": 40, "width": 32, "height": 32, "world_to_camera": [[1, 0, 0], [0, 1, 0]]}, f)
@@ -94,6 +98,12 @@ FIT_CASES = {
     "camera file": (dict(camera="{bad_camera}"), ("camera.json", "world_to_camera must be a finite 4x4")),
     "no findable object": (dict(video="{noise_video}"), ("noise.mp4", "frame 0: the background is not plain")),
     "mask count": (dict(**{"mask-dir": "{masks}"}), ("masks", "2 masks for 3 video frames")),
+    "background size": (dict(background="{small_plate}"), ("plate16.png", "the background image is 16x16, the "
+                                                                          "video's frames 32x32")),
+    "background of another scene": (dict(video="{noise_video}", background="{plate}"),
+                                    ("noise.mp4", "of its border matches the background image")),
+    "background and masks": (dict(background="{plate}", **{"mask-dir": "{masks}"}),
+                             ("plate.png", "--background and --mask-dir both given")),
     "field of view": (dict(fov="200"), ("--fov", "must lie in [1, 170] degrees, got 200.0")),
     "field of view and camera": (dict(fov="50", camera="{bad_camera}"), ("camera.json", "--fov and --camera both")),
     # A machine of 1 GB (the fit's own process takes more): refused before the model runs.

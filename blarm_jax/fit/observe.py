@@ -7,6 +7,9 @@
   it, which moves it to where an anti-aliased edge is about half covered and drops the blobs of a textured or
   compressed background that the colour model keeps along the object. A frame whose border is not plain (no
   colour holds most of it) has no usable model: the stage stops with one line naming the frame.
+- Over a busy background, from a still camera, an image of the scene without the object (`--background`, a clean
+  plate) takes the place of the colour model: the object is the pixels far from the plate's colour at the same
+  place, once the plate is brought to the frame's exposure (a gain per channel), cleaned and refined the same way.
 - Dense flow is OpenCV's DIS (Kroeger et al. 2016) between consecutive frames, forward and backward; a pixel's
   flow counts only where the backward flow brings it back within `FB_TOLERANCE_PX` (forward-backward check).
 - `signed_distance` turns a mask into the distance to its outline (positive outside, negative inside), the field
@@ -39,6 +42,9 @@ GRABCUT_ITERATIONS = 2
 # 0,1,2,3`, docs/FITTING.md "Masks": with 1 the masks gained most IoU on average and lost at most 0.001; with 2
 # and 3, GrabCut took thin dark legs for a near-black background).
 SURE_PX = 1
+# A frame whose border matches the clean plate (`plate_mask`) on less than this share is not of the plate's scene
+# (the camera moved, or the plate is of another view); the object may touch the border, not hold most of it.
+PLATE_BORDER_FRACTION = 0.5
 
 
 @dataclasses.dataclass
@@ -75,8 +81,7 @@ def background_mask(frame_HxWx3: np.ndarray, index: int, source: str | None = No
   # k-means and GrabCut draw from OpenCV's random generator, one per thread: seeded, a frame's mask is its own.
   cv2.setRNGSeed(index)
   frame = np.asarray(frame_HxWx3, np.uint8)
-  border = np.concatenate([frame[:BORDER_PX].reshape(-1, 3), frame[-BORDER_PX:].reshape(-1, 3),
-                           frame[:, :BORDER_PX].reshape(-1, 3), frame[:, -BORDER_PX:].reshape(-1, 3)])
+  border = _border(frame)
   samples = border.astype(np.float32)
   k = min(3, len(np.unique(border, axis=0)))
   criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.5)
@@ -84,21 +89,74 @@ def background_mask(frame_HxWx3: np.ndarray, index: int, source: str | None = No
   explained = _colour_distance(border[None], centres)[0] <= threshold
   if explained.mean() < PLAIN_FRACTION:
     raise UserError(f"frame {index}: the background is not plain enough to find the object ("
-                    f"{100 * explained.mean():.0f}% of the border matches its colours); pass --mask-dir with "
-                    "object masks, or --no-fit", source)
-  mask = _colour_distance(frame, centres) > threshold
-  kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
-  mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, kernel)
-  mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel)
-  mask = _largest_parts(mask)
+                    f"{100 * explained.mean():.0f}% of the border matches its colours); pass --background with an image "
+                    "of the scene without the object, --mask-dir with object masks, or --no-fit", source)
+  mask = _cleaned(_colour_distance(frame, centres) > threshold)
   if mask is None:
     raise UserError(f"frame {index}: no object stands out from the plain background; pass --mask-dir with object "
                     "masks, or --no-fit", source)
-  if reach > 0:
-    refined = _largest_parts(refine_mask(frame, mask, reach))
-    if refined is not None:
-      mask = refined
-  return mask
+  return _refined(frame, mask, reach)
+
+
+def _border(image_HxW: np.ndarray) -> np.ndarray:
+  """The pixels within `BORDER_PX` of the image's edge (corners twice): `(N, ...)`."""
+  image = np.asarray(image_HxW)
+  rest = image.shape[2:]
+  return np.concatenate([image[:BORDER_PX].reshape(-1, *rest), image[-BORDER_PX:].reshape(-1, *rest),
+                         image[:, :BORDER_PX].reshape(-1, *rest), image[:, -BORDER_PX:].reshape(-1, *rest)])
+
+
+def _cleaned(mask_HxW: np.ndarray) -> np.ndarray | None:
+  """Opened and closed by a 3x3 disc, then `_largest_parts`."""
+  kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+  mask = cv2.morphologyEx(np.asarray(mask_HxW, np.uint8), cv2.MORPH_OPEN, kernel)
+  return _largest_parts(cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel))
+
+
+def _refined(frame_HxWx3: np.ndarray, mask_HxW: np.ndarray, reach: float) -> np.ndarray:
+  """`refine_mask` within `reach` (0: not refined), kept where it leaves anything."""
+  if reach <= 0 or mask_HxW.all():
+    return mask_HxW
+  refined = _largest_parts(refine_mask(frame_HxWx3, mask_HxW, reach))
+  return mask_HxW if refined is None else refined
+
+
+def exposure_gain(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray) -> np.ndarray:
+  """What brings the plate to the frame's exposure: `(3,)` float32, per channel the median of frame / plate over
+  the frame's border (mostly the background: the object, where it holds less than half of it, does not move the
+  median), where both say something (the plate not near black, the frame not clipped); 1 where too few pixels
+  say."""
+  frame, plate = _border(np.asarray(frame_HxWx3, np.float32)), _border(np.asarray(plate_HxWx3, np.float32))
+  gains = np.ones(3, np.float32)
+  for c in range(3):
+    usable = (plate[:, c] > 16) & (frame[:, c] < 250)
+    if usable.sum() >= 32:
+      gains[c] = np.median(frame[usable, c] / plate[usable, c])
+  return gains
+
+
+def plate_mask(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray, index: int, source: str | None = None,
+               threshold: float = 30.0, reach: float | None = None) -> np.ndarray:
+  """The object in one frame of a still camera, from a clean plate (the scene without the object, the frame's
+  size): `(H, W) bool`.
+
+  The plate is brought to the frame's exposure (`exposure_gain`); the pixels farther than `threshold` (RGB units)
+  from it, cleaned, are refined by `refine_mask` within `reach` (None: `GRABCUT_REACH`; 0: not refined). Raises
+  `UserError` where less than `PLATE_BORDER_FRACTION` of the frame's border matches the plate, or nothing differs.
+  """
+  reach = GRABCUT_REACH if reach is None else reach
+  cv2.setRNGSeed(index)
+  frame = np.asarray(frame_HxWx3, np.uint8)
+  plate = np.clip(np.asarray(plate_HxWx3, np.float32) * exposure_gain(frame, plate_HxWx3), 0, 255)
+  far = np.sqrt(np.square(frame.astype(np.float32) - plate).sum(-1)) > threshold
+  border = _border(far)
+  if 1 - border.mean() < PLATE_BORDER_FRACTION:
+    raise UserError(f"frame {index}: only {100 * (1 - border.mean()):.0f}% of its border matches the background "
+                    "image; it must be of the same still camera's view without the object", source)
+  mask = _cleaned(far)
+  if mask is None:
+    raise UserError(f"frame {index}: nothing in it differs from the background image", source)
+  return _refined(frame, mask, reach)
 
 
 def _largest_parts(mask_HxW: np.ndarray) -> np.ndarray | None:
@@ -210,13 +268,18 @@ def dense_flow(grey_TxHxW: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   return forward, valid
 
 
-def find_masks(frames_TxHxWx3: np.ndarray, source: str | None = None) -> np.ndarray:
-  """`background_mask` of every frame: `(T, H, W) bool`; raises `UserError` for the first frame (in order) whose
-  background is not plain or shows nothing."""
+def find_masks(frames_TxHxWx3: np.ndarray, source: str | None = None,
+               plate_HxWx3: np.ndarray | None = None) -> np.ndarray:
+  """`background_mask` of every frame, or `plate_mask` against a clean plate: `(T, H, W) bool`; raises
+  `UserError` for the first frame (in order) where the object cannot be found."""
   frames = np.asarray(frames_TxHxWx3, np.uint8)
+  if plate_HxWx3 is None:
+    one = lambda t: background_mask(frames[t], t, source)  # noqa: E731
+  else:
+    one = lambda t: plate_mask(frames[t], plate_HxWx3, t, source)  # noqa: E731
   # GrabCut holds the GIL only between OpenCV calls: the frames are found on every core.
   with concurrent.futures.ThreadPoolExecutor(min(4, os.cpu_count() or 1)) as pool:
-    return np.stack(list(pool.map(lambda t: background_mask(frames[t], t, source), range(len(frames)))))
+    return np.stack(list(pool.map(one, range(len(frames)))))
 
 
 def observe(frames_TxHxWx3: np.ndarray, masks_TxHxW: np.ndarray | None = None,

@@ -109,6 +109,24 @@ class _Kept:
       self.on_frames(count, *self.shrunk)
 
 
+def read_background(path: str) -> np.ndarray:
+  """A clean plate: an image of the scene without the object, from the video's still camera. `(H, W, 3)` uint8."""
+  return video_io.read_image(path)[0]
+
+
+def background_for(plate_HxWx3: np.ndarray, video: VideoInput, path: str) -> np.ndarray:
+  """The plate at the size of `video.frames`: it must be the size of the video's decoded frames, and is shrunk as
+  they were."""
+  height, width = video.input_size
+  if plate_HxWx3.shape[:2] != (height, width):
+    raise UserError(f"the background image is {plate_HxWx3.shape[1]}x{plate_HxWx3.shape[0]}, the video's frames "
+                    f"{width}x{height}", path)
+  shrunk = video.frames.shape[1:3]
+  if plate_HxWx3.shape[:2] != shrunk:
+    return cv2.resize(plate_HxWx3, shrunk[::-1], interpolation=cv2.INTER_AREA)
+  return plate_HxWx3
+
+
 def read_input_video(path: str, *, fps: float | None = None, start: float | None = None, end: float | None = None,
                      mask_dir: str | None = None, out_fps: float | None = None, max_side: int | None = None,
                      on_frames: Callable[[int, int, int], None] | None = None) -> VideoInput:

@@ -53,12 +53,12 @@ def list_frame_files(folder: str | os.PathLike) -> list[str]:
   return [os.path.join(folder, n) for n in sorted(names, key=natural_key)]
 
 
-def _read_image(path: str) -> tuple[np.ndarray, np.ndarray | None]:
+def read_image(path: str) -> tuple[np.ndarray, np.ndarray | None]:
   """One image as (H, W, 3) uint8 RGB and its (H, W) uint8 alpha (None without an alpha channel)."""
   try:
     data = np.fromfile(path, dtype=np.uint8)
   except OSError as e:
-    raise UserError(f"cannot read frame ({e.strerror})", path) from None
+    raise UserError(f"cannot read the image ({e.strerror})", path) from None
   limits.check_image_size(data.tobytes(), "the image", path)
   image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
   if image is None:
@@ -251,7 +251,7 @@ class FrameReader:
       raise UserError("no frames (the video stream decodes to nothing)", self.path)
 
   def _read_file(self, file: str, first: list[tuple[int, int]]):
-    rgb, alpha = _read_image(file)
+    rgb, alpha = read_image(file)
     if not first:
       first.append(rgb.shape[:2])
     elif rgb.shape[:2] != first[0]:

@@ -77,6 +77,47 @@ def test_background_mask_refuses_a_busy_background():
     observe.background_mask(np.full((64, 64, 3), 255, np.uint8), 0)
 
 
+def _clutter(size: int, seed: int) -> np.ndarray:
+  rng = np.random.default_rng(seed)
+  image = np.full((size, size, 3), 150, np.uint8)
+  for _ in range(30):
+    top, left = rng.integers(0, size, 2)
+    height, width = rng.integers(size // 10, size // 3, 2)
+    image[top:top + height, left:left + width] = rng.integers(0, 256, 3)
+  return image
+
+
+def test_a_clean_plate_finds_the_object_over_clutter_at_another_exposure(rendered, monkeypatch):
+  # The rendered object over coloured rectangles, the whole frame 15% darker than the plate (a camera's automatic
+  # exposure): the border's colours do not describe the background; the plate, brought to the frame's exposure,
+  # does, and a plate of another scene (noise) is refused.
+  _, _, frames, coverage = rendered
+  plate = _clutter(96, 0)
+  composites = [np.clip(np.where(truth[..., None], frame, plate) * 0.85, 0, 255).astype(np.uint8)
+                for frame, truth in zip(frames, coverage)]
+  for t, (frame, truth) in enumerate(zip(composites, coverage)):
+    mask = observe.plate_mask(frame, plate, t)
+    assert (mask & truth).sum() / (mask | truth).sum() > 0.95, t
+  with pytest.raises(UserError, match="the background is not plain"):
+    observe.background_mask(composites[0], 0)
+  with pytest.raises(UserError, match="frame 1: only .* of its border matches the background image"):
+    observe.plate_mask(composites[1], np.random.default_rng(1).integers(0, 256, (96, 96, 3), np.uint8), 1)
+  monkeypatch.setattr(observe, "exposure_gain", lambda frame, plate: np.ones(3, np.float32))
+  with pytest.raises(UserError, match="border matches the background image"):
+    observe.plate_mask(composites[0], plate, 0)
+
+
+def test_exposure_gain_is_the_gain_per_channel_where_the_object_covers_a_third_of_the_border():
+  rng = np.random.default_rng(5)
+  plate = rng.integers(30, 200, (40, 60, 3)).astype(np.uint8)
+  gain = np.array([0.8, 1.0, 1.2], np.float32)
+  frame = np.clip(plate * gain, 0, 255).astype(np.uint8)
+  frame[:, :20] = rng.integers(0, 256, (40, 20, 3))  # the object: the left third, touching three sides
+  np.testing.assert_allclose(observe.exposure_gain(frame, plate), gain, rtol=0.01)
+  white = np.full((40, 60, 3), 255, np.uint8)  # a clipped plate says nothing of a brighter frame: no change
+  np.testing.assert_allclose(observe.exposure_gain(white, white), 1.0)
+
+
 def test_signed_distance_against_brute_force():
   mask = np.zeros((20, 20), bool)
   mask[5:12, 4:15] = True

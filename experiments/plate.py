@@ -1,0 +1,180 @@
+"""The object found against a clean plate (`--background`): an image of the scene without it, from the still camera.
+
+  python experiments/plate.py [--sizes 256,512] [--frames 8] [--gains 0.85,1,1.15] [--seeds 0-3]
+      [--backgrounds white,room,clutter] [--out experiments/results/plate]
+
+Part 1, the masks: the demo's input (the bundled Fox's "Walk" from the demo's view, rendered as the demo renders
+it) over the six backgrounds of `experiments/masks.py` (white, mid grey, near black, a room, blurred colour noise,
+clutter), its exposure changed by each of `--gains` (the background's colours times the gain, as a camera's
+automatic exposure moves it; the plate keeps gain 1), stored as an mp4 and read back as the command reads it. The
+plate is the background alone through an mp4 of its own (8 frames, the last one kept), as a frame of the video
+without the object would be. For each: `fit.observe.plate_mask` (the plate brought to the frame's exposure by
+`fit.observe.exposure_gain`, refined by GrabCut as the colour model's masks are), the same without the gain and
+without the refinement, and `fit.observe.background_mask` (no plate); the IoU with the render's mask (coverage
+above one half), mean and worst over the frames, or the one-line refusal.
+
+Part 2, downstream: the demo's input from the views of `--seeds`, over each of `--backgrounds`, through the whole
+command (`infer.run`, the camera estimated, one process, one model) with `--background` the plate and, over white,
+without it as `make demo` runs (the colour model of the border). Printed and saved: the demo's three errors (model
+alone, fitted, static mesh; mean vertex L2 in % of the frame-0 box diagonal), the camera's frame-0 IoU and the
+fitted silhouette's mean IoU. Beside them, the model alone given the frame's centered square as it is (its
+background kept: what it would see if the plate's masks did not crop and whiten its input).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+
+import cv2
+import numpy as np
+
+from blarm_jax import demo, infer
+from blarm_jax.data.sequence import load_sequence
+from blarm_jax.errors import UserError
+from blarm_jax.fit import observe
+from blarm_jax.io import atomic, export, video as video_io
+from blarm_jax.io.inputs import model_frames, read_input_video
+from blarm_jax.runner import Runner
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import masks as masks_experiment  # noqa: E402  (the backgrounds, the composite, the render with its coverage)
+
+
+def stored(frames: np.ndarray, fps: float, size: int, tmp: str, name: str) -> np.ndarray:
+  """`frames` through an mp4, read back as the command reads them."""
+  path = video_io.write_mp4(os.path.join(tmp, name + ".mp4"), frames, fps)
+  return read_input_video(path, out_fps=fps, max_side=size).frames
+
+
+def plate_of(background: np.ndarray, fps: float, size: int, tmp: str) -> np.ndarray:
+  """The background alone through an mp4 of 8 frames: its last frame."""
+  still = np.repeat(np.clip(background, 0, 255).astype(np.uint8)[None], 8, axis=0)
+  return stored(still, fps, size, tmp, "plate")[-1]
+
+
+def scored(find, frames: np.ndarray, truth: np.ndarray) -> dict:
+  clock = time.perf_counter()
+  try:
+    found = [find(t, f) for t, f in enumerate(frames)]
+  except UserError as err:
+    return {"refused": str(err)}
+  scores = [masks_experiment.iou(m, t) for m, t in zip(found, truth)]
+  return {"iou_mean": float(np.mean(scores)), "iou_worst": float(np.min(scores)),
+          "seconds_per_frame": (time.perf_counter() - clock) / len(frames)}
+
+
+def mask_rows(runner: Runner, size: int, frames: int, gains: list[float]) -> dict:
+  rgb, coverage = masks_experiment.rendered(runner, size, frames)
+  truth = coverage > 0.5
+  rows = {}
+  ones = np.ones(3, np.float32)
+  for name, background in masks_experiment.backgrounds(size).items():
+    with tempfile.TemporaryDirectory(prefix="plate.") as tmp:
+      plate = plate_of(background, runner.fps, size, tmp)
+      for gain in gains:
+        video = stored(masks_experiment.composite(rgb, coverage, np.clip(background * gain, 0, 255)), runner.fps,
+                       size, tmp, "input")
+        gain_default = observe.exposure_gain
+        row = {
+            "plate": scored(lambda t, f: observe.plate_mask(f, plate, t), video, truth),
+            "plate, not refined": scored(lambda t, f: observe.plate_mask(f, plate, t, reach=0.0), video, truth),
+        }
+        observe.exposure_gain = lambda frame, plate_: ones
+        try:
+          row["plate, no gain"] = scored(lambda t, f: observe.plate_mask(f, plate, t), video, truth)
+        finally:
+          observe.exposure_gain = gain_default
+        row["no plate (border colours)"] = scored(lambda t, f: observe.background_mask(f, t), video, truth)
+        rows[f"{name}, gain {gain:g}"] = row
+        print(f"{size} px, {name}, gain {gain:g}: " + "; ".join(
+            f"{label} " + (v["refused"] if "refused" in v else
+                           f"IoU {v['iou_mean']:.4f} (worst {v['iou_worst']:.4f}), "
+                           f"{v['seconds_per_frame']:.3f} s a frame")
+            for label, v in row.items()), flush=True)
+  return rows
+
+
+def demo_rows(runner: Runner, seeds: list[int], background_names: list[str]) -> dict:
+  seq = load_sequence(demo.EXAMPLE, clip=demo.CLIP, fps=runner.fps).window(0, demo.MAX_FRAMES)
+  truth = seq.vertices
+  first = truth[0].astype(np.float64)
+  diagonal = float(np.linalg.norm(first.max(axis=0) - first.min(axis=0)))
+  error = lambda verts: demo.mean_error_percent(verts, truth, diagonal)  # noqa: E731
+  rows = {}
+  with tempfile.TemporaryDirectory(prefix="plate.") as tmp:
+    mesh_path = os.path.join(tmp, "input_mesh.glb")
+    export.write_morph_glb(mesh_path, seq.vertices[:1], seq.faces, runner.fps, vertex_colors=seq.vertex_colors,
+                           uv=seq.uv, texture=seq.texture, name="fox")
+    for seed in seeds:
+      view = demo.demo_view(seed, runner.views)
+      rgb, coverage, _ = masks_experiment.render_with_coverage(seq, demo.VIDEO_SIZE, view)
+      for name in background_names:
+        background = masks_experiment.backgrounds(demo.VIDEO_SIZE)[name]
+        frames = masks_experiment.composite(rgb, coverage, background)
+        video_path = video_io.write_mp4(os.path.join(tmp, "input.mp4"), frames, runner.fps)
+        plate_path = os.path.join(tmp, "plate.png")
+        plate = plate_of(background, runner.fps, demo.VIDEO_SIZE, tmp)
+        cv2.imwrite(plate_path, cv2.cvtColor(plate, cv2.COLOR_RGB2BGR))
+        video = read_input_video(video_path, out_fps=runner.fps, max_side=observe.MAX_SIDE)
+        centered = runner.predict(model_frames(video, runner.config.image_size), seq.vertices[0], seq.faces,
+                                  log=lambda _: None)
+        for label, plate_arg in (("plate", plate_path), ("no plate", None)):
+          if plate_arg is None and name != "white":
+            continue
+          out = os.path.join(tmp, "out")
+          infer.run(mesh_path, video_path, out, runner=runner, overwrite=True, formats=("npz",),
+                    background=plate_arg, log=lambda _: None)
+          with open(os.path.join(out, "report.json")) as f:
+            fit = json.load(f)["fit"]
+          with np.load(os.path.join(out, "animation.npz")) as z:
+            row = {"model_error_percent": error(z["model_vertices"]), "fitted_error_percent": error(z["vertices"]),
+                   "static_error_percent": error(np.broadcast_to(truth[:1], truth.shape)),
+                   "model_centered_square_error_percent": error(centered.vertices),
+                   "camera_iou": fit["camera_iou"], "fit_iou": float(z["fit_iou"].mean()), "choice": fit["choice"]}
+          rows.setdefault(f"seed {seed}", {})[f"{name}, {label}"] = row
+          print(f"seed {seed}, {name}, {label}: model {row['model_error_percent']:.2f}% (centered square as it is "
+                f"{row['model_centered_square_error_percent']:.2f}%), fitted {row['fitted_error_percent']:.2f}%, "
+                f"static {row['static_error_percent']:.2f}%, camera IoU {row['camera_iou']:.3f}, fitted IoU "
+                f"{row['fit_iou']:.3f} ('{row['choice']}')", flush=True)
+  return rows
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser()
+  p.add_argument("--sizes", default="256,512")
+  p.add_argument("--frames", type=int, default=8)
+  p.add_argument("--gains", default="0.85,1,1.15")
+  p.add_argument("--seeds", default="0-3")
+  p.add_argument("--backgrounds", default="white,room,clutter", help="part 2's backgrounds (of part 1's)")
+  p.add_argument("--out", default="experiments/results/plate")
+  args = p.parse_args(argv)
+  runner = Runner.from_checkpoint(None)
+  gains = [float(g) for g in args.gains.split(",") if g]
+  result = {"command": "python experiments/plate.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "threshold": 30.0, "plate_border_fraction": observe.PLATE_BORDER_FRACTION,
+            "grabcut_reach": observe.GRABCUT_REACH,
+            "masks": {f"{size} px": mask_rows(runner, size, args.frames, gains)
+                      for size in (int(s) for s in args.sizes.split(",") if s)}}
+  seeds = masks_experiment.seed_list(args.seeds)
+  if seeds:
+    rows = demo_rows(runner, seeds, [b for b in args.backgrounds.split(",") if b])
+    result["demo"] = rows
+    labels = sorted({label for r in rows.values() for label in r})
+    result["demo_mean"] = {label: {k: float(np.mean([r[label][k] for r in rows.values()]))
+                                   for k in ("model_error_percent", "model_centered_square_error_percent",
+                                             "fitted_error_percent", "static_error_percent", "camera_iou",
+                                             "fit_iou")}
+                           for label in labels}
+    for label, mean in result["demo_mean"].items():
+      print(f"{label}, mean over views:", json.dumps(mean), flush=True)
+  atomic.write_text(args.out + ".json", json.dumps(result, indent=1))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
