@@ -1,7 +1,7 @@
 """The object found against a clean plate (`--background`): an image of the scene without it, from the still camera.
 
-  python experiments/plate.py [--sizes 256,512] [--frames 8] [--gains 0.85,1,1.15] [--seeds 0-3]
-      [--backgrounds white,room,clutter] [--out experiments/results/plate]
+  python experiments/plate.py [--sizes 256,512] [--frames 8] [--gains 0.85,1,1.15] [--shadows 0.4,0.6]
+      [--seeds 0-3] [--backgrounds white,room,clutter] [--out experiments/results/plate]
 
 Part 1, the masks: the demo's input (the bundled Fox's "Walk" from the demo's view, rendered as the demo renders
 it) over the six backgrounds of `experiments/masks.py` (white, mid grey, near black, a room, blurred colour noise,
@@ -12,6 +12,13 @@ without the object would be. For each: `fit.observe.plate_mask` (the plate broug
 `fit.observe.exposure_gain`, refined by GrabCut as the colour model's masks are), the same without the gain and
 without the refinement, and `fit.observe.background_mask` (no plate); the IoU with the render's mask (coverage
 above one half), mean and worst over the frames, or the one-line refusal.
+
+Shadows (`--shadows`, at 256 px, gain 1): the fox's silhouette in each frame cast onto the background below its
+lowest point (sheared aside, flattened, blurred), darkening it by each of these fractions, as a light in front of
+and above it would; the plate has no shadow. Beside the plate's masks, two shadow tests as background subtractors
+make them (a pixel darker than the plate by a ratio of 0.3-0.9 with nearly its colour, the angle between the two
+RGB vectors under 2.6 degrees, is the plate in shadow), measured and not kept: the shadow's pixels taken out of
+the object, and left to GrabCut (probably background, the rest of the object probably the object).
 
 Part 2, downstream: the demo's input from the views of `--seeds`, over each of `--backgrounds`, through the whole
 command (`infer.run`, the camera estimated, one process, one model) with `--background` the plate and, over white,
@@ -66,6 +73,81 @@ def scored(find, frames: np.ndarray, truth: np.ndarray) -> dict:
   scores = [masks_experiment.iou(m, t) for m, t in zip(found, truth)]
   return {"iou_mean": float(np.mean(scores)), "iou_worst": float(np.min(scores)),
           "seconds_per_frame": (time.perf_counter() - clock) / len(frames)}
+
+
+def cast_shadow(coverage_TxHxW: np.ndarray, strength: float) -> np.ndarray:
+  """Each frame's silhouette mirrored below its lowest row, flattened to 35%, sheared by 0.8 and blurred by 2
+  pixels: the darkening of the background, `(T, H, W)` in [0, strength]."""
+  out = []
+  for cover in np.asarray(coverage_TxHxW, np.float32):
+    height, width = cover.shape
+    bottom = float(np.nonzero(cover.max(axis=1) > 0.5)[0].max())
+    # (x, y) -> (x - 0.8 (y - bottom), bottom - 0.35 (y - bottom))
+    affine = np.float32([[1, -0.8, 0.8 * bottom], [0, -0.35, 1.35 * bottom]])
+    out.append(cv2.GaussianBlur(cv2.warpAffine(cover, affine, (width, height)), (0, 0), 2.0) * strength)
+  return np.stack(out)
+
+
+def shadow_of(frame: np.ndarray, plate: np.ndarray) -> np.ndarray:
+  """The pixels that look like the plate in shadow: darker by a ratio of 0.3-0.9, nearly its colour."""
+  f = frame.astype(np.float32)
+  p = np.asarray(plate, np.float32) * observe.exposure_gain(frame, plate)
+  norm_f, norm_p = np.linalg.norm(f, axis=-1), np.linalg.norm(p, axis=-1) + 1e-6
+  ratio, cos = norm_f / norm_p, (f * p).sum(-1) / (norm_f * norm_p + 1e-6)
+  return (ratio >= 0.3) & (ratio <= 0.9) & (cos >= 0.999)
+
+
+def shadow_tested_mask(frame: np.ndarray, plate: np.ndarray, index: int, to_grabcut: bool) -> np.ndarray:
+  """`fit.observe.plate_mask` with the shadow test: its pixels out of the object, or left to GrabCut."""
+  cv2.setRNGSeed(index)
+  p = np.clip(np.asarray(plate, np.float32) * observe.exposure_gain(frame, plate), 0, 255)
+  far = np.sqrt(np.square(frame.astype(np.float32) - p).sum(-1)) > 30.0
+  shadow = shadow_of(frame, plate) & far
+  lit = observe._cleaned(far & ~shadow)
+  if not to_grabcut:
+    return observe._refined(frame, lit, observe.GRABCUT_REACH)
+  rough = observe._cleaned(far)
+  lit = rough if lit is None else lit
+  height, width = frame.shape[:2]
+  px = max(3, int(round(observe.GRABCUT_REACH * max(height, width))))
+  near = cv2.dilate(rough.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1,) * 2)) > 0
+  rows, cols = np.nonzero(near)
+  top, bottom = max(rows.min() - px, 0), min(rows.max() + 1 + px, height)
+  left, right = max(cols.min() - px, 0), min(cols.max() + 1 + px, width)
+  labels = np.select([lit, near], [cv2.GC_PR_FGD, cv2.GC_PR_BGD], cv2.GC_BGD)[top:bottom, left:right]
+  labels = labels.astype(np.uint8)
+  labels[cv2.erode(lit.astype(np.uint8), np.ones((3, 3), np.uint8))[top:bottom, left:right] > 0] = cv2.GC_FGD
+  cv2.grabCut(np.ascontiguousarray(frame[top:bottom, left:right]), labels, None, np.zeros((1, 65)),
+              np.zeros((1, 65)), observe.GRABCUT_ITERATIONS, cv2.GC_INIT_WITH_MASK)
+  out = np.zeros((height, width), bool)
+  out[top:bottom, left:right] = (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
+  found = observe._largest_parts(out)
+  return rough if found is None else found
+
+
+def shadow_rows(runner: Runner, frames: int, strengths: list[float]) -> dict:
+  size = 256
+  rgb, coverage = masks_experiment.rendered(runner, size, frames)
+  truth = coverage > 0.5
+  rows = {}
+  for strength in [0.0] + strengths:
+    darkening = cast_shadow(coverage, strength)[..., None]
+    for name, background in masks_experiment.backgrounds(size).items():
+      with tempfile.TemporaryDirectory(prefix="plate.") as tmp:
+        plate = plate_of(background, runner.fps, size, tmp)
+        video = stored(masks_experiment.composite(rgb, coverage, background[None] * (1 - darkening)), runner.fps,
+                       size, tmp, "input")
+      row = {"plate": scored(lambda t, f: observe.plate_mask(f, plate, t), video, truth),
+             "shadow test, out of the object": scored(lambda t, f: shadow_tested_mask(f, plate, t, False), video,
+                                                      truth),
+             "shadow test, left to GrabCut": scored(lambda t, f: shadow_tested_mask(f, plate, t, True), video,
+                                                    truth),
+             "no plate (border colours)": scored(lambda t, f: observe.background_mask(f, t), video, truth)}
+      rows[f"{name}, shadow {strength:g}"] = row
+      print(f"{size} px, {name}, shadow {strength:g}: " + "; ".join(
+          f"{label} " + (v["refused"] if "refused" in v else f"IoU {v['iou_mean']:.4f} (worst {v['iou_worst']:.4f})")
+          for label, v in row.items()), flush=True)
+  return rows
 
 
 def mask_rows(runner: Runner, size: int, frames: int, gains: list[float]) -> dict:
@@ -149,6 +231,7 @@ def main(argv=None) -> int:
   p.add_argument("--sizes", default="256,512")
   p.add_argument("--frames", type=int, default=8)
   p.add_argument("--gains", default="0.85,1,1.15")
+  p.add_argument("--shadows", default="0.4,0.6", help="darkenings of the cast shadows' part (empty: none)")
   p.add_argument("--seeds", default="0-3")
   p.add_argument("--backgrounds", default="white,room,clutter", help="part 2's backgrounds (of part 1's)")
   p.add_argument("--out", default="experiments/results/plate")
@@ -160,6 +243,9 @@ def main(argv=None) -> int:
             "grabcut_reach": observe.GRABCUT_REACH,
             "masks": {f"{size} px": mask_rows(runner, size, args.frames, gains)
                       for size in (int(s) for s in args.sizes.split(",") if s)}}
+  strengths = [float(v) for v in args.shadows.split(",") if v]
+  if strengths:
+    result["shadows"] = shadow_rows(runner, args.frames, strengths)
   seeds = masks_experiment.seed_list(args.seeds)
   if seeds:
     rows = demo_rows(runner, seeds, [b for b in args.backgrounds.split(",") if b])

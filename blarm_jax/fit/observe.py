@@ -124,12 +124,13 @@ def _refined(frame_HxWx3: np.ndarray, mask_HxW: np.ndarray, reach: float) -> np.
 def exposure_gain(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray) -> np.ndarray:
   """What brings the plate to the frame's exposure: `(3,)` float32, per channel the median of frame / plate over
   the frame's border (mostly the background: the object, where it holds less than half of it, does not move the
-  median), where both say something (the plate not near black, the frame not clipped); 1 where too few pixels
-  say."""
+  median), where it says something: the plate not near black, and the frame not clipped unless the plate is too
+  (clipped in both, a pixel counts as no change: left out, a clipped white plate's gain would be read off the
+  object's or a shadow's pixels alone); 1 where too few pixels say."""
   frame, plate = _border(np.asarray(frame_HxWx3, np.float32)), _border(np.asarray(plate_HxWx3, np.float32))
   gains = np.ones(3, np.float32)
   for c in range(3):
-    usable = (plate[:, c] > 16) & (frame[:, c] < 250)
+    usable = (plate[:, c] > 16) & ((frame[:, c] < 250) | (plate[:, c] >= 250))
     if usable.sum() >= 32:
       gains[c] = np.median(frame[usable, c] / plate[usable, c])
   return gains

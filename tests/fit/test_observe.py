@@ -114,8 +114,13 @@ def test_exposure_gain_is_the_gain_per_channel_where_the_object_covers_a_third_o
   frame = np.clip(plate * gain, 0, 255).astype(np.uint8)
   frame[:, :20] = rng.integers(0, 256, (40, 20, 3))  # the object: the left third, touching three sides
   np.testing.assert_allclose(observe.exposure_gain(frame, plate), gain, rtol=0.01)
-  white = np.full((40, 60, 3), 255, np.uint8)  # a clipped plate says nothing of a brighter frame: no change
-  np.testing.assert_allclose(observe.exposure_gain(white, white), 1.0)
+  # A clipped white plate: where the frame is clipped too, no change (a brighter frame clips as well), where it is
+  # darker, that gain; an object or shadow along a third of the border does not move it.
+  white = np.full((40, 60, 3), 255, np.uint8)
+  shaded = white.copy()
+  shaded[:, :20] = 120
+  np.testing.assert_allclose(observe.exposure_gain(shaded, white), 1.0)
+  np.testing.assert_allclose(observe.exposure_gain(np.full_like(white, 217), white), 217 / 255, rtol=1e-6)
 
 
 def test_signed_distance_against_brute_force():
