@@ -92,7 +92,7 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
     raise UserError("--background and --mask-dir both given: each says where the object is; pass one", background)
   atomic.check_output_folder(os.path.abspath(out_dir), overwrite)
   camera = read_camera(camera_path) if (fit and camera_path is not None) else None
-  plate = None if background is None else read_background(background)
+  plate = None if background is None else read_background(background, observe.MAX_SIDE)
   if runner is None:
     checkpoint_label = os.path.abspath(checkpoint) if checkpoint else "bundled"
   else:
@@ -113,6 +113,10 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
     # square does not frame that object as the training renders do (it cuts it, or the object is small in it), the
     # model's crop is centered on the object as with given masks (`experiments/model_crop.py`). Without the fit,
     # the model sees the frame's centered square.
+    # Where the object's masks come from, for the report.
+    mask_source = ("mask_dir" if mask_dir is not None else "alpha" if video.masks is not None
+                   else "background" if plate is not None
+                   else "border colours" if fit else None)
     if plate is not None:
       # A clean plate finds the object over any background; its masks then serve as given ones.
       if video.masks is not None:
@@ -166,7 +170,7 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
         "input_size": [int(video.input_size[1]), int(video.input_size[0])],
         "num_vertices": int(mesh.verts.shape[0]), "num_faces": int(mesh.faces.shape[0]),
         "num_components": int(anim.rotations.shape[1]), "window_starts": anim.window_starts.tolist(),
-        "outputs": written, "fit": None if fitted is None else fitted.report(),
+        "outputs": written, "masks": mask_source, "fit": None if fitted is None else fitted.report(),
         "seconds": {k: round(v, 4) for k, v in timings.wall.items()},
         "cpu_seconds": {k: round(v, 4) for k, v in timings.cpu.items()},
     }
@@ -209,8 +213,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                   "opaque = object): frames are cropped to the object and the "
                                                   "background is made white")
   p.add_argument("--background", default=None, help="an image of the scene without the object, from the video's "
-                 "still camera at its frames' size (a clean plate): the object is found where the frames differ "
-                 "from it, over any background; then as with --mask-dir")
+                 "still camera at its frames' size (a clean plate), or a clip of it (the median of its first "
+                 "frames): the object is found where the frames differ from it, over any background; then as "
+                 "with --mask-dir")
   p.add_argument("--no-fit", action="store_true", help="skip the fitting stage: write the model's prediction "
                                                        "as it is")
   p.add_argument("--fit-steps", type=int, default=None, help="optimizer steps of each articulation of all frames "

@@ -1,7 +1,7 @@
 """The object found against a clean plate (`--background`): an image of the scene without it, from the still camera.
 
   python experiments/plate.py [--sizes 256,512] [--frames 8] [--gains 0.85,1,1.15] [--shadows 0.4,0.6]
-      [--seeds 0-3] [--backgrounds white,room,clutter] [--out experiments/results/plate]
+      [--camera-noise 4,8] [--seeds 0-3] [--backgrounds white,room,clutter] [--out experiments/results/plate]
 
 Part 1, the masks: the demo's input (the bundled Fox's "Walk" from the demo's view, rendered as the demo renders
 it) over the six backgrounds of `experiments/masks.py` (white, mid grey, near black, a room, blurred colour noise,
@@ -19,6 +19,11 @@ and above it would; the plate has no shadow. Beside the plate's masks, two shado
 make them (a pixel darker than the plate by a ratio of 0.3-0.9 with nearly its colour, the angle between the two
 RGB vectors under 2.6 degrees, is the plate in shadow), measured and not kept: the shadow's pixels taken out of
 the object, and left to GrabCut (probably background, the rest of the object probably the object).
+
+A camera's noise (`--camera-noise`, at 256 px, gain 1): independent Gaussian noise of each of these deviations (RGB
+units) on every frame of the video and of a 24-frame clip of the empty scene, each stored as an mp4; the plate as
+one frame of the clip (its last) and as the command reads the clip (`io.inputs.read_background`: the median of its
+frames).
 
 Part 2, downstream: the demo's input from the views of `--seeds`, over each of `--backgrounds`, through the whole
 command (`infer.run`, the camera estimated, one process, one model) with `--background` the plate and, over white,
@@ -45,7 +50,7 @@ from blarm_jax.data.sequence import load_sequence
 from blarm_jax.errors import UserError
 from blarm_jax.fit import observe
 from blarm_jax.io import atomic, export, video as video_io
-from blarm_jax.io.inputs import model_frames, read_input_video
+from blarm_jax.io.inputs import model_frames, read_background, read_input_video
 from blarm_jax.runner import Runner
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -150,6 +155,33 @@ def shadow_rows(runner: Runner, frames: int, strengths: list[float]) -> dict:
   return rows
 
 
+def noise_rows(runner: Runner, frames: int, deviations: list[float]) -> dict:
+  size = 256
+  rgb, coverage = masks_experiment.rendered(runner, size, frames)
+  truth = coverage > 0.5
+  rng = np.random.default_rng(0)
+  rows = {}
+  for deviation in deviations:
+    for name, background in masks_experiment.backgrounds(size).items():
+      clean = masks_experiment.composite(rgb, coverage, background).astype(np.float32)
+      noisy = lambda a: np.clip(a + rng.normal(0, deviation, a.shape), 0, 255).astype(np.uint8)  # noqa: E731
+      with tempfile.TemporaryDirectory(prefix="plate.") as tmp:
+        video = stored(noisy(clean), runner.fps, size, tmp, "input")
+        clip = video_io.write_mp4(os.path.join(tmp, "empty.mp4"), noisy(np.repeat(background[None], 24, axis=0)),
+                                  runner.fps)
+        median = read_background(clip, size)
+        last = read_input_video(clip, max_side=size).frames[-1]
+      row = {"plate, one frame": scored(lambda t, f: observe.plate_mask(f, last, t), video, truth),
+             f"plate, median of {median.num_frames} frames": scored(
+                 lambda t, f: observe.plate_mask(f, median.image, t), video, truth),
+             "no plate (border colours)": scored(lambda t, f: observe.background_mask(f, t), video, truth)}
+      rows[f"{name}, noise {deviation:g}"] = row
+      print(f"{size} px, {name}, noise {deviation:g}: " + "; ".join(
+          f"{label} " + (v["refused"] if "refused" in v else f"IoU {v['iou_mean']:.4f} (worst {v['iou_worst']:.4f})")
+          for label, v in row.items()), flush=True)
+  return rows
+
+
 def mask_rows(runner: Runner, size: int, frames: int, gains: list[float]) -> dict:
   rgb, coverage = masks_experiment.rendered(runner, size, frames)
   truth = coverage > 0.5
@@ -232,6 +264,7 @@ def main(argv=None) -> int:
   p.add_argument("--frames", type=int, default=8)
   p.add_argument("--gains", default="0.85,1,1.15")
   p.add_argument("--shadows", default="0.4,0.6", help="darkenings of the cast shadows' part (empty: none)")
+  p.add_argument("--camera-noise", default="4,8", help="deviations of the camera noise's part (empty: none)")
   p.add_argument("--seeds", default="0-3")
   p.add_argument("--backgrounds", default="white,room,clutter", help="part 2's backgrounds (of part 1's)")
   p.add_argument("--out", default="experiments/results/plate")
@@ -246,6 +279,9 @@ def main(argv=None) -> int:
   strengths = [float(v) for v in args.shadows.split(",") if v]
   if strengths:
     result["shadows"] = shadow_rows(runner, args.frames, strengths)
+  deviations = [float(v) for v in args.camera_noise.split(",") if v]
+  if deviations:
+    result["camera_noise"] = noise_rows(runner, args.frames, deviations)
   seeds = masks_experiment.seed_list(args.seeds)
   if seeds:
     rows = demo_rows(runner, seeds, [b for b in args.backgrounds.split(",") if b])

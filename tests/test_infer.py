@@ -96,6 +96,7 @@ def test_forty_frames_follow_the_windows_of_the_model(model, run40, fox):
   assert npz["window_starts"].tolist() == [0, 7, 14, 21, 28, 35]
   assert run40["report"]["outputs"]["frames"]["count"] == 40
   assert run40["report"]["input_size"] == [64, 48] and run40["report"]["input_fps"] == pytest.approx(24.0)
+  assert run40["report"]["masks"] is None  # no masks given, none found without the fit
   assert sorted(f for f in os.listdir(run40["out"]) if f.startswith("mesh_")) == [f"mesh_{i:02d}.glb"
                                                                                   for i in range(40)]
   frames = _model_input(run40["video"], model["cfg"].image_size)

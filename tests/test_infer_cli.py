@@ -98,7 +98,7 @@ FIT_CASES = {
     "camera file": (dict(camera="{bad_camera}"), ("camera.json", "world_to_camera must be a finite 4x4")),
     "no findable object": (dict(video="{noise_video}"), ("noise.mp4", "frame 0: the background is not plain")),
     "mask count": (dict(**{"mask-dir": "{masks}"}), ("masks", "2 masks for 3 video frames")),
-    "background size": (dict(background="{small_plate}"), ("plate16.png", "the background image is 16x16, the "
+    "background size": (dict(background="{small_plate}"), ("plate16.png", "the background is 16x16, the "
                                                                           "video's frames 32x32")),
     "background of another scene": (dict(video="{noise_video}", background="{plate}"),
                                     ("noise.mp4", "of its border matches the background image")),

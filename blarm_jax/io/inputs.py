@@ -109,22 +109,48 @@ class _Kept:
       self.on_frames(count, *self.shrunk)
 
 
-def read_background(path: str) -> np.ndarray:
-  """A clean plate: an image of the scene without the object, from the video's still camera. `(H, W, 3)` uint8."""
-  return video_io.read_image(path)[0]
+PLATE_FRAMES = 48  # a clip of the empty scene gives its first this many frames' median as the clean plate
 
 
-def background_for(plate_HxWx3: np.ndarray, video: VideoInput, path: str) -> np.ndarray:
-  """The plate at the size of `video.frames`: it must be the size of the video's decoded frames, and is shrunk as
-  they were."""
+@dataclasses.dataclass
+class Background:
+  """A clean plate (`read_background`)."""
+
+  image: np.ndarray  # (H', W', 3) uint8, shrunk as the video's frames are
+  size: tuple[int, int]  # (height, width) as decoded, which must be the video's
+  num_frames: int  # the frames whose median it is (1: an image)
+
+
+def read_background(path: str, max_side: int | None = None) -> Background:
+  """A clean plate: an image of the scene without the object, from the video's still camera, or a clip of it (a
+  video file or a frame folder: the per-pixel median of its first `PLATE_FRAMES` frames, which takes out the
+  camera's noise). Shrunk as `read_input_video` shrinks frames to `max_side`."""
+  frames, size = [], None
+  with video_io.FrameReader(path, max_frames=PLATE_FRAMES) as reader:
+    for frame in reader:
+      rgb, _ = frame.read()
+      if size is None:
+        size = rgb.shape[:2]
+        shrunk = size if max_side is None else video_io.fit_within(*size, max_side)
+      if rgb.shape[:2] != size:
+        raise UserError(f"frame size {rgb.shape[1]}x{rgb.shape[0]} differs from the first frame's "
+                        f"{size[1]}x{size[0]}", path)
+      frames.append(rgb if shrunk == size else cv2.resize(rgb, shrunk[::-1], interpolation=cv2.INTER_AREA))
+  if not frames:
+    raise UserError("no frames", path)
+  image = frames[0] if len(frames) == 1 else np.round(np.median(np.stack(frames), axis=0)).astype(np.uint8)
+  return Background(image=image, size=tuple(int(v) for v in size), num_frames=len(frames))
+
+
+def background_for(plate: Background, video: VideoInput, path: str) -> np.ndarray:
+  """The plate at the size of `video.frames`: it must be of the size of the video's decoded frames."""
   height, width = video.input_size
-  if plate_HxWx3.shape[:2] != (height, width):
-    raise UserError(f"the background image is {plate_HxWx3.shape[1]}x{plate_HxWx3.shape[0]}, the video's frames "
-                    f"{width}x{height}", path)
+  if plate.size != (height, width):
+    raise UserError(f"the background is {plate.size[1]}x{plate.size[0]}, the video's frames {width}x{height}", path)
   shrunk = video.frames.shape[1:3]
-  if plate_HxWx3.shape[:2] != shrunk:
-    return cv2.resize(plate_HxWx3, shrunk[::-1], interpolation=cv2.INTER_AREA)
-  return plate_HxWx3
+  if plate.image.shape[:2] != shrunk:
+    return cv2.resize(plate.image, shrunk[::-1], interpolation=cv2.INTER_AREA)
+  return plate.image
 
 
 def read_input_video(path: str, *, fps: float | None = None, start: float | None = None, end: float | None = None,

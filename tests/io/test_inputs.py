@@ -14,7 +14,7 @@ import infer_testing as it
 from blarm_jax.errors import UserError
 from blarm_jax.io import limits
 from blarm_jax.io import video as video_io
-from blarm_jax.io.inputs import read_input_video
+from blarm_jax.io.inputs import read_background, read_input_video
 
 
 def _nearest(times, fps_out: float) -> np.ndarray:
@@ -249,3 +249,27 @@ def test_a_bound_that_is_not_a_number_is_refused(tmp_path, bound):
   path = video_io.write_mp4(str(tmp_path / "v.mp4"), it.synthetic_frames(3, 16, 16), 10.0)
   with pytest.raises(UserError, match=f"--{bound} must be a finite number of seconds, got nan"):
     read_input_video(path, **{bound: float("nan")})
+
+
+def test_a_clip_of_the_empty_scene_gives_its_median_and_an_image_itself(tmp_path):
+  """`read_background`: a frame folder's first `PLATE_FRAMES` frames reduce to their per-pixel median (the camera's
+  noise taken out: nearer the scene than any one frame), shrunk as the video's frames are (area-averaged); an image
+  is the plate as it is."""
+  rng = np.random.default_rng(4)
+  scene = rng.integers(40, 216, (60, 80, 3)).astype(np.float32)
+  folder = tmp_path / "empty"
+  folder.mkdir()
+  noisy = [np.clip(scene + rng.normal(0, 8, scene.shape), 0, 255).astype(np.uint8) for _ in range(9)]
+  for i, frame in enumerate(noisy):
+    cv2.imwrite(str(folder / f"f_{i}.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+  plate = read_background(str(folder))
+  assert plate.size == (60, 80) and plate.num_frames == 9
+  np.testing.assert_array_equal(plate.image, np.round(np.median(np.stack(noisy), axis=0)).astype(np.uint8))
+  assert np.abs(plate.image - scene).mean() < 0.6 * np.abs(noisy[0] - scene).mean()
+  shrunk = read_background(str(folder), max_side=40)
+  assert shrunk.size == (60, 80) and shrunk.image.shape == (30, 40, 3)
+  expected = np.median(np.stack([cv2.resize(f, (40, 30), interpolation=cv2.INTER_AREA) for f in noisy]), axis=0)
+  np.testing.assert_array_equal(shrunk.image, np.round(expected).astype(np.uint8))
+  one = read_background(str(folder / "f_3.png"))
+  assert one.num_frames == 1
+  np.testing.assert_array_equal(one.image, noisy[3])
