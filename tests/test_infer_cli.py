@@ -101,7 +101,7 @@ FIT_CASES = {
     "background size": (dict(background="{small_plate}"), ("plate16.png", "the background is 16x16, the "
                                                                           "video's frames 32x32")),
     "background of another scene": (dict(video="{noise_video}", background="{plate}"),
-                                    ("noise.mp4", "of its border matches the background image")),
+                                    ("noise.mp4", "of its border matches --background")),
     "background and masks": (dict(background="{plate}", **{"mask-dir": "{masks}"}),
                              ("plate.png", "--background and --mask-dir both given")),
     "field of view": (dict(fov="200"), ("--fov", "must lie in [1, 170] degrees, got 200.0")),

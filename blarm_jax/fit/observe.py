@@ -152,11 +152,11 @@ def plate_mask(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray, index: int, sou
   far = np.sqrt(np.square(frame.astype(np.float32) - plate).sum(-1)) > threshold
   border = _border(far)
   if 1 - border.mean() < PLATE_BORDER_FRACTION:
-    raise UserError(f"frame {index}: only {100 * (1 - border.mean()):.0f}% of its border matches the background "
-                    "image; it must be of the same still camera's view without the object", source)
+    raise UserError(f"frame {index}: only {100 * (1 - border.mean()):.0f}% of its border matches --background; it "
+                    "must be the same still camera's view without the object", source)
   mask = _cleaned(far)
   if mask is None:
-    raise UserError(f"frame {index}: nothing in it differs from the background image", source)
+    raise UserError(f"frame {index}: nothing in it differs from --background", source)
   return _refined(frame, mask, reach)
 
 

@@ -100,10 +100,10 @@ def test_a_clean_plate_finds_the_object_over_clutter_at_another_exposure(rendere
     assert (mask & truth).sum() / (mask | truth).sum() > 0.95, t
   with pytest.raises(UserError, match="the background is not plain"):
     observe.background_mask(composites[0], 0)
-  with pytest.raises(UserError, match="frame 1: only .* of its border matches the background image"):
+  with pytest.raises(UserError, match="frame 1: only .* of its border matches --background"):
     observe.plate_mask(composites[1], np.random.default_rng(1).integers(0, 256, (96, 96, 3), np.uint8), 1)
   monkeypatch.setattr(observe, "exposure_gain", lambda frame, plate: np.ones(3, np.float32))
-  with pytest.raises(UserError, match="border matches the background image"):
+  with pytest.raises(UserError, match="border matches --background"):
     observe.plate_mask(composites[0], plate, 0)
 
 
