@@ -90,6 +90,10 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
     raise UserError("--fov and --camera both given: the camera file holds the field of view", camera_path)
   if background is not None and mask_dir is not None:
     raise UserError("--background and --mask-dir both given: each says where the object is; pass one", background)
+  if background is not None and os.path.exists(background) and os.path.exists(video_path) and os.path.samefile(
+      background, video_path):
+    raise UserError("--background is the video itself; it must show the scene without the object (a frame or a "
+                    "clip of it)", background)
   atomic.check_output_folder(os.path.abspath(out_dir), overwrite)
   camera = read_camera(camera_path) if (fit and camera_path is not None) else None
   plate = None if background is None else read_background(background, observe.MAX_SIDE)

@@ -104,6 +104,7 @@ FIT_CASES = {
                                     ("noise.mp4", "of its border matches --background")),
     "background and masks": (dict(background="{plate}", **{"mask-dir": "{masks}"}),
                              ("plate.png", "--background and --mask-dir both given")),
+    "background is the video": (dict(background="{video}"), ("v.mp4", "--background is the video itself")),
     "field of view": (dict(fov="200"), ("--fov", "must lie in [1, 170] degrees, got 200.0")),
     "field of view and camera": (dict(fov="50", camera="{bad_camera}"), ("camera.json", "--fov and --camera both")),
     # A machine of 1 GB (the fit's own process takes more): refused before the model runs.
