@@ -122,12 +122,16 @@ def mask_rows(runner: Runner, size: int, frames: int, sure_px: list[int]) -> dic
         row[f"{kind}, {label}"] = {"iou_mean": float(np.mean(scores)), "iou_worst": float(np.min(scores)),
                                    "seconds_per_frame": (time.perf_counter() - clock) / len(frames)}
     rows[name] = row
-    print(f"{size} px, {name}: " + "; ".join(
-        f"{label} " + (v["refused"] if "refused" in v else
-                       f"IoU {v['iou_mean']:.4f} (worst {v['iou_worst']:.4f}), "
-                       f"{v['seconds_per_frame']:.3f} s a frame")
-        for label, v in row.items()), flush=True)
+    print(row_line(f"{size} px, {name}", row), flush=True)
   return rows
+
+
+def row_line(prefix: str, row: dict, seconds: bool = True) -> str:
+  """One printed line of a row of mask scores: each one's IoU, mean and worst, and seconds a frame, or refusal."""
+  return f"{prefix}: " + "; ".join(
+      f"{label} " + (v["refused"] if "refused" in v else f"IoU {v['iou_mean']:.4f} (worst {v['iou_worst']:.4f})"
+                     + (f", {v['seconds_per_frame']:.3f} s a frame" if seconds else ""))
+      for label, v in row.items())
 
 
 def over(background_name: str):

@@ -149,9 +149,7 @@ def shadow_rows(runner: Runner, frames: int, strengths: list[float]) -> dict:
                                                     truth),
              "no plate (border colours)": scored(lambda t, f: observe.background_mask(f, t), video, truth)}
       rows[f"{name}, shadow {strength:g}"] = row
-      print(f"{size} px, {name}, shadow {strength:g}: " + "; ".join(
-          f"{label} " + (v["refused"] if "refused" in v else f"IoU {v['iou_mean']:.4f} (worst {v['iou_worst']:.4f})")
-          for label, v in row.items()), flush=True)
+      print(masks_experiment.row_line(f"{size} px, {name}, shadow {strength:g}", row, seconds=False), flush=True)
   return rows
 
 
@@ -176,9 +174,7 @@ def noise_rows(runner: Runner, frames: int, deviations: list[float]) -> dict:
                  lambda t, f: observe.plate_mask(f, median.image, t), video, truth),
              "no plate (border colours)": scored(lambda t, f: observe.background_mask(f, t), video, truth)}
       rows[f"{name}, noise {deviation:g}"] = row
-      print(f"{size} px, {name}, noise {deviation:g}: " + "; ".join(
-          f"{label} " + (v["refused"] if "refused" in v else f"IoU {v['iou_mean']:.4f} (worst {v['iou_worst']:.4f})")
-          for label, v in row.items()), flush=True)
+      print(masks_experiment.row_line(f"{size} px, {name}, noise {deviation:g}", row, seconds=False), flush=True)
   return rows
 
 
@@ -205,11 +201,7 @@ def mask_rows(runner: Runner, size: int, frames: int, gains: list[float]) -> dic
           observe.exposure_gain = gain_default
         row["no plate (border colours)"] = scored(lambda t, f: observe.background_mask(f, t), video, truth)
         rows[f"{name}, gain {gain:g}"] = row
-        print(f"{size} px, {name}, gain {gain:g}: " + "; ".join(
-            f"{label} " + (v["refused"] if "refused" in v else
-                           f"IoU {v['iou_mean']:.4f} (worst {v['iou_worst']:.4f}), "
-                           f"{v['seconds_per_frame']:.3f} s a frame")
-            for label, v in row.items()), flush=True)
+        print(masks_experiment.row_line(f"{size} px, {name}, gain {gain:g}", row), flush=True)
   return rows
 
 
