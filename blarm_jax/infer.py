@@ -217,9 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                   "opaque = object): frames are cropped to the object and the "
                                                   "background is made white")
   p.add_argument("--background", default=None, help="an image of the scene without the object, from the video's "
-                 "still camera at its frames' size (a clean plate), or a clip of it (the median of its first "
-                 "frames): the object is found where the frames differ from it, over any background; then as "
-                 "with --mask-dir")
+                 "camera (still, or held by hand) at its frames' size (a clean plate), or a clip of it (the median "
+                 "of its first frames): the object is found where the frames differ from it, over any background; "
+                 "then as with --mask-dir")
   p.add_argument("--no-fit", action="store_true", help="skip the fitting stage: write the model's prediction "
                                                        "as it is")
   p.add_argument("--fit-steps", type=int, default=None, help="optimizer steps of each articulation of all frames "

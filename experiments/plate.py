@@ -1,7 +1,8 @@
 """The object found against a clean plate (`--background`): an image of the scene without it, from the still camera.
 
   python experiments/plate.py [--sizes 256,512] [--frames 8] [--gains 0.85,1,1.15] [--shadows 0.4,0.6]
-      [--camera-noise 4,8] [--seeds 0-3] [--backgrounds white,room,clutter] [--out experiments/results/plate]
+      [--camera-noise 4,8] [--shake 2:0.5,6:1.5,12:3] [--seeds 0-3] [--backgrounds white,room,clutter]
+      [--out experiments/results/plate]
 
 Part 1, the masks: the demo's input (the bundled Fox's "Walk" from the demo's view, rendered as the demo renders
 it) over the six backgrounds of `experiments/masks.py` (white, mid grey, near black, a room, blurred colour noise,
@@ -24,6 +25,10 @@ A camera's noise (`--camera-noise`, at 256 px, gain 1): independent Gaussian noi
 units) on every frame of the video and of a 24-frame clip of the empty scene, each stored as an mp4; the plate as
 one frame of the clip (its last) and as the command reads the clip (`io.inputs.read_background`: the median of its
 frames).
+
+A hand-held camera (`--shake`, at 256 px, gain 1): every frame of the video (the object with it) moved by a random
+rotation about the frame's centre and translation, up to each PIXELS:DEGREES (the truth's mask moved alike), the
+plate still; the plate's masks aligned to each frame (`fit.observe.aligned_plate`, the default) and not.
 
 Part 2, downstream: the demo's input from the views of `--seeds`, over each of `--backgrounds`, through the whole
 command (`infer.run`, the camera estimated, one process, one model) with `--background` the plate and, over white,
@@ -178,6 +183,40 @@ def noise_rows(runner: Runner, frames: int, deviations: list[float]) -> dict:
   return rows
 
 
+def shaken(images_TxHxWxC: np.ndarray, px: float, deg: float, rng: np.random.Generator, fill: str) -> np.ndarray:
+  """Each image turned about its centre by up to `deg` degrees and moved by up to `px` pixels (drawn per frame),
+  the pixels it uncovers taken from the image mirrored (`fill` "reflect") or 0 ("constant")."""
+  out = []
+  border = cv2.BORDER_REFLECT if fill == "reflect" else cv2.BORDER_CONSTANT
+  for image, angle, shift in zip(images_TxHxWxC, rng.uniform(-deg, deg, len(images_TxHxWxC)),
+                                 rng.uniform(-px, px, (len(images_TxHxWxC), 2))):
+    height, width = image.shape[:2]
+    motion = cv2.getRotationMatrix2D((width / 2, height / 2), angle, 1.0)
+    motion[:, 2] += shift
+    out.append(cv2.warpAffine(image, motion, (width, height), flags=cv2.INTER_LINEAR, borderMode=border))
+  return np.stack(out)
+
+
+def shake_rows(runner: Runner, frames: int, shakes: list[tuple[float, float]]) -> dict:
+  size = 256
+  rgb, coverage = masks_experiment.rendered(runner, size, frames)
+  rows = {}
+  for px, deg in shakes:
+    for name, background in masks_experiment.backgrounds(size).items():
+      video = shaken(masks_experiment.composite(rgb, coverage, background), px, deg, np.random.default_rng(1),
+                     "reflect")
+      truth = shaken(np.asarray(coverage, np.float32), px, deg, np.random.default_rng(1), "constant") > 0.5
+      with tempfile.TemporaryDirectory(prefix="plate.") as tmp:
+        plate = plate_of(background, runner.fps, size, tmp)
+        video = stored(video, runner.fps, size, tmp, "input")
+      row = {"plate, aligned": scored(lambda t, f: observe.plate_mask(f, plate, t), video, truth),
+             "plate, not aligned": scored(lambda t, f: observe.plate_mask(f, plate, t, align=False), video, truth),
+             "no plate (border colours)": scored(lambda t, f: observe.background_mask(f, t), video, truth)}
+      rows[f"{name}, shake {px:g} px {deg:g} degrees"] = row
+      print(masks_experiment.row_line(f"{size} px, {name}, shake {px:g} px {deg:g} degrees", row), flush=True)
+  return rows
+
+
 def mask_rows(runner: Runner, size: int, frames: int, gains: list[float]) -> dict:
   rgb, coverage = masks_experiment.rendered(runner, size, frames)
   truth = coverage > 0.5
@@ -257,6 +296,8 @@ def main(argv=None) -> int:
   p.add_argument("--gains", default="0.85,1,1.15")
   p.add_argument("--shadows", default="0.4,0.6", help="darkenings of the cast shadows' part (empty: none)")
   p.add_argument("--camera-noise", default="4,8", help="deviations of the camera noise's part (empty: none)")
+  p.add_argument("--shake", default="2:0.5,6:1.5,12:3", help="PIXELS:DEGREES of the hand-held camera's part "
+                 "(empty: none)")
   p.add_argument("--seeds", default="0-3")
   p.add_argument("--backgrounds", default="white,room,clutter", help="part 2's backgrounds (of part 1's)")
   p.add_argument("--out", default="experiments/results/plate")
@@ -265,7 +306,7 @@ def main(argv=None) -> int:
   gains = [float(g) for g in args.gains.split(",") if g]
   result = {"command": "python experiments/plate.py " + " ".join(argv if argv is not None else sys.argv[1:]),
             "threshold": 30.0, "plate_border_fraction": observe.PLATE_BORDER_FRACTION,
-            "grabcut_reach": observe.GRABCUT_REACH,
+            "grabcut_reach": observe.GRABCUT_REACH, "plate_align_margin": observe.PLATE_ALIGN_MARGIN,
             "masks": {f"{size} px": mask_rows(runner, size, args.frames, gains)
                       for size in (int(s) for s in args.sizes.split(",") if s)}}
   strengths = [float(v) for v in args.shadows.split(",") if v]
@@ -274,6 +315,9 @@ def main(argv=None) -> int:
   deviations = [float(v) for v in args.camera_noise.split(",") if v]
   if deviations:
     result["camera_noise"] = noise_rows(runner, args.frames, deviations)
+  shakes = [tuple(float(x) for x in v.split(":")) for v in args.shake.split(",") if v]
+  if shakes:
+    result["shake"] = shake_rows(runner, args.frames, shakes)
   seeds = masks_experiment.seed_list(args.seeds)
   if seeds:
     rows = demo_rows(runner, seeds, [b for b in args.backgrounds.split(",") if b])

@@ -45,6 +45,13 @@ SURE_PX = 1
 # A frame whose border matches the clean plate (`plate_mask`) on less than this share is not of the plate's scene
 # (the camera moved, or the plate is of another view); the object may touch the border, not hold most of it.
 PLATE_BORDER_FRACTION = 0.5
+# A camera held by hand is not quite still: the plate is aligned to each frame (`aligned_plate`) by the affine
+# motion that best matches their grey levels (ECC), outside the pixels that differ from it grown by this fraction
+# of the frame's longer side (the object and its edge); an alignment that moves a corner of the frame farther than
+# `PLATE_MAX_SHIFT` of that side is not a shake. Measured (`experiments/plate.py --shake`, docs/FITTING.md "A clean
+# plate"): shaken by up to 6 px and 1.5 degrees at 256 px, the clutter's masks from 0.41 to 0.91 IoU aligned.
+PLATE_ALIGN_MARGIN = 0.03
+PLATE_MAX_SHIFT = 0.1
 
 
 @dataclasses.dataclass
@@ -136,20 +143,65 @@ def exposure_gain(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray) -> np.ndarra
   return gains
 
 
+def aligned_plate(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray,
+                  differs: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+  """The plate warped onto the frame by the affine motion that maximizes the correlation of their grey levels
+  (ECC, Evangelidis and Psarakis 2008: `cv2.findTransformECC`; invariant to the frame's gain and offset), for a
+  camera that is not quite still. `differs(plate)` gives the pixels that differ from a plate (`(H, W) bool`).
+  ECC starts from no motion twice: outside the largest parts of what differs (the object, grown by
+  `PLATE_ALIGN_MARGIN`; a shaken plate also differs along the scene's edges, which ECC needs), and over the whole
+  frame; each is refined outside all that differs from the plate so aligned. Of the plate as it is and the two
+  aligned (a motion that moves a corner of the frame by more than `PLATE_MAX_SHIFT` of its longer side is no
+  shake), the one that differs from the frame in the fewest pixels is kept. `(H, W, 3)` float32."""
+  plate = np.asarray(plate_HxWx3, np.float32)
+  height, width = plate.shape[:2]
+  side = max(height, width)
+  grow = np.ones((2 * max(1, int(round(PLATE_ALIGN_MARGIN * side))) + 1,) * 2, np.uint8)
+  outside = lambda skip: (cv2.dilate(np.asarray(skip, np.uint8), grow) == 0).astype(np.uint8)  # noqa: E731
+  grey_plate, grey_frame = (cv2.cvtColor(np.asarray(image, np.float32), cv2.COLOR_RGB2GRAY)
+                            for image in (plate, frame_HxWx3))
+  criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-5)
+  corners = np.array([[0, 0], [width, 0], [0, height], [width, height]], np.float32)
+  far = differs(plate)
+  best, best_count = plate, int(far.sum())
+  objects = _largest_parts(far)
+  for first in ([] if objects is None else [outside(objects)]) + [None]:
+    try:
+      _, warp = cv2.findTransformECC(grey_plate, grey_frame, np.eye(2, 3, dtype=np.float32), cv2.MOTION_AFFINE,
+                                     criteria, first, 5)
+      moved = cv2.warpAffine(plate, warp, (width, height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+      _, warp = cv2.findTransformECC(grey_plate, grey_frame, warp, cv2.MOTION_AFFINE, criteria,
+                                     outside(differs(moved)), 5)
+    except cv2.error:  # no texture to align (a plain plate), or no convergence
+      continue
+    if np.abs(corners @ warp[:, :2].T + warp[:, 2] - corners).max() > PLATE_MAX_SHIFT * side:
+      continue
+    moved = cv2.warpAffine(plate, warp, (width, height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    count = int(differs(moved).sum())
+    if count < best_count:
+      best, best_count = moved, count
+  return best
+
+
 def plate_mask(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray, index: int, source: str | None = None,
-               threshold: float = 30.0, reach: float | None = None) -> np.ndarray:
+               threshold: float = 30.0, reach: float | None = None, align: bool = True) -> np.ndarray:
   """The object in one frame of a still camera, from a clean plate (the scene without the object, the frame's
   size): `(H, W) bool`.
 
-  The plate is brought to the frame's exposure (`exposure_gain`); the pixels farther than `threshold` (RGB units)
-  from it, cleaned, are refined by `refine_mask` within `reach` (None: `GRABCUT_REACH`; 0: not refined). Raises
-  `UserError` where less than `PLATE_BORDER_FRACTION` of the frame's border matches the plate, or nothing differs.
+  The plate is brought to the frame's exposure (`exposure_gain`) and, with `align`, aligned to it
+  (`aligned_plate`: a hand-held camera's shake); the pixels farther than `threshold` (RGB units) from it, cleaned,
+  are refined by `refine_mask` within `reach` (None: `GRABCUT_REACH`; 0: not refined). Raises `UserError` where
+  less than `PLATE_BORDER_FRACTION` of the frame's border matches the plate, or nothing differs.
   """
   reach = GRABCUT_REACH if reach is None else reach
   cv2.setRNGSeed(index)
   frame = np.asarray(frame_HxWx3, np.uint8)
-  plate = np.clip(np.asarray(plate_HxWx3, np.float32) * exposure_gain(frame, plate_HxWx3), 0, 255)
-  far = np.sqrt(np.square(frame.astype(np.float32) - plate).sum(-1)) > threshold
+
+  def differs(plate_HxWx3):
+    plate = np.clip(np.asarray(plate_HxWx3, np.float32) * exposure_gain(frame, plate_HxWx3), 0, 255)
+    return np.sqrt(np.square(frame.astype(np.float32) - plate).sum(-1)) > threshold
+
+  far = differs(aligned_plate(frame, plate_HxWx3, differs) if align else plate_HxWx3)
   border = _border(far)
   if 1 - border.mean() < PLATE_BORDER_FRACTION:
     raise UserError(f"frame {index}: only {100 * (1 - border.mean()):.0f}% of its border matches --background; it "

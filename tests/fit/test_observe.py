@@ -107,6 +107,26 @@ def test_a_clean_plate_finds_the_object_over_clutter_at_another_exposure(rendere
     observe.plate_mask(composites[0], plate, 0)
 
 
+def test_a_shaken_camera_s_frames_are_found_against_the_plate_aligned(rendered):
+  # The camera moved between the plate and the frame (the object with the scene): 3 px and 1 degree. Unaligned,
+  # every edge of the clutter differs; the plate aligned by ECC finds the object as a still camera's would. (A
+  # camera's image is blurred a little and textured at every scale: ECC needs that.)
+  _, _, frames, coverage = rendered
+  texture = cv2.GaussianBlur(np.random.default_rng(3).normal(0, 25, (96, 96, 3)).astype(np.float32), (0, 0), 1.0)
+  plate = np.clip(cv2.GaussianBlur(_clutter(96, 0).astype(np.float32), (0, 0), 1.0) + texture, 0, 255)
+  plate = plate.astype(np.uint8)
+  motion = cv2.getRotationMatrix2D((48, 48), 1.0, 1.0)
+  motion[:, 2] += (3.0, -2.0)
+  move = lambda image: cv2.warpAffine(image, motion, (96, 96), flags=cv2.INTER_LINEAR,  # noqa: E731
+                                      borderMode=cv2.BORDER_REFLECT)
+  for t, (frame, truth) in enumerate(zip(frames, coverage)):
+    moved = move(np.where(truth[..., None], frame, plate).astype(np.uint8))
+    moved_truth = cv2.warpAffine(truth.astype(np.float32), motion, (96, 96)) > 0.5
+    iou = [(m & moved_truth).sum() / (m | moved_truth).sum()
+           for m in (observe.plate_mask(moved, plate, t, align=a) for a in (True, False))]
+    assert iou[0] > 0.95 and iou[1] < 0.5, (t, iou)
+
+
 def test_exposure_gain_is_the_gain_per_channel_where_the_object_covers_a_third_of_the_border():
   rng = np.random.default_rng(5)
   plate = rng.integers(30, 200, (40, 60, 3)).astype(np.uint8)
