@@ -7,9 +7,10 @@
   it, which moves it to where an anti-aliased edge is about half covered and drops the blobs of a textured or
   compressed background that the colour model keeps along the object. A frame whose border is not plain (no
   colour holds most of it) has no usable model: the stage stops with one line naming the frame.
-- Over a busy background, from a still camera, an image of the scene without the object (`--background`, a clean
-  plate) takes the place of the colour model: the object is the pixels far from the plate's colour at the same
-  place, once the plate is brought to the frame's exposure (a gain per channel), cleaned and refined the same way.
+- Over a busy background, from a camera on a tripod or held by hand, an image of the scene without the object
+  (`--background`, a clean plate) takes the place of the colour model: the object is the pixels far from the
+  plate's colour at the same place, once the plate is brought to the frame's exposure (a gain per channel) and
+  aligned to it (an affine motion, for a hand's shake), cleaned and refined the same way.
 - Dense flow is OpenCV's DIS (Kroeger et al. 2016) between consecutive frames, forward and backward; a pixel's
   flow counts only where the backward flow brings it back within `FB_TOLERANCE_PX` (forward-backward check).
 - `signed_distance` turns a mask into the distance to its outline (positive outside, negative inside), the field
@@ -185,7 +186,7 @@ def aligned_plate(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray,
 
 def plate_mask(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray, index: int, source: str | None = None,
                threshold: float = 30.0, reach: float | None = None, align: bool = True) -> np.ndarray:
-  """The object in one frame of a still camera, from a clean plate (the scene without the object, the frame's
+  """The object in one frame, from a clean plate (the scene without the object from the same camera, the frame's
   size): `(H, W) bool`.
 
   The plate is brought to the frame's exposure (`exposure_gain`) and, with `align`, aligned to it
