@@ -53,6 +53,11 @@ PLATE_BORDER_FRACTION = 0.5
 # plate"): shaken by up to 6 px and 1.5 degrees at 256 px, the clutter's masks from 0.41 to 0.91 IoU aligned.
 PLATE_ALIGN_MARGIN = 0.03
 PLATE_MAX_SHIFT = 0.1
+# An aligned plate is kept only where it differs from the frame in at least this share fewer pixels than the plate
+# as it is: a still camera's plate stays exactly as it is (ECC finds it a motion of a small fraction of a pixel,
+# which moved the masks by under 0.001 IoU and the fit's result, which follows its masks' every pixel, by up to
+# 0.46% of the box diagonal on one view of `experiments/plate.py`).
+PLATE_ALIGN_GAIN = 0.02
 
 
 @dataclasses.dataclass
@@ -151,9 +156,10 @@ def aligned_plate(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray,
   camera that is not quite still. `differs(plate)` gives the pixels that differ from a plate (`(H, W) bool`).
   ECC starts from no motion twice: outside the largest parts of what differs (the object, grown by
   `PLATE_ALIGN_MARGIN`; a shaken plate also differs along the scene's edges, which ECC needs), and over the whole
-  frame; each is refined outside all that differs from the plate so aligned. Of the plate as it is and the two
-  aligned (a motion that moves a corner of the frame by more than `PLATE_MAX_SHIFT` of its longer side is no
-  shake), the one that differs from the frame in the fewest pixels is kept. `(H, W, 3)` float32."""
+  frame; each is refined outside all that differs from the plate so aligned. Of the two aligned (a motion that
+  moves a corner of the frame by more than `PLATE_MAX_SHIFT` of its longer side is no shake), the one that differs
+  from the frame in the fewest pixels is kept, where that is `PLATE_ALIGN_GAIN` fewer than the plate as it is;
+  otherwise the plate as it is. `(H, W, 3)` float32."""
   plate = np.asarray(plate_HxWx3, np.float32)
   height, width = plate.shape[:2]
   side = max(height, width)
@@ -164,7 +170,7 @@ def aligned_plate(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray,
   criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-5)
   corners = np.array([[0, 0], [width, 0], [0, height], [width, height]], np.float32)
   far = differs(plate)
-  best, best_count = plate, int(far.sum())
+  best, best_count = plate, (1.0 - PLATE_ALIGN_GAIN) * float(far.sum())
   objects = _largest_parts(far)
   for first in ([] if objects is None else [outside(objects)]) + [None]:
     try:
