@@ -121,13 +121,16 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
     mask_source = ("mask_dir" if mask_dir is not None else "alpha" if video.masks is not None
                    else "background" if plate is not None
                    else "border colours" if fit else None)
+    shake_px = None  # with a clean plate: the largest motion of a frame's corner taken out
     if plate is not None:
-      # A clean plate finds the object over any background; its masks then serve as given ones.
+      # A clean plate finds the object over any background; its masks then serve as given ones, and the frames
+      # and masks are seen from the plate's view (a hand's shake taken out).
       if video.masks is not None:
         raise UserError("the frames' alpha channel already gives the object; --background is not needed",
                         video_path)
-      video = dataclasses.replace(video, masks=observe.find_masks(video.frames, video_path,
-                                                                  background_for(plate, video, background)))
+      frames_still, masks_still, shake_px = observe.stabilized_plate_masks(
+          video.frames, background_for(plate, video, background), video_path)
+      video = dataclasses.replace(video, frames=frames_still, masks=masks_still)
     masks = video.masks
     if masks is None and fit:
       masks = observe.find_masks(video.frames, video_path)
@@ -174,7 +177,9 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
         "input_size": [int(video.input_size[1]), int(video.input_size[0])],
         "num_vertices": int(mesh.verts.shape[0]), "num_faces": int(mesh.faces.shape[0]),
         "num_components": int(anim.rotations.shape[1]), "window_starts": anim.window_starts.tolist(),
-        "outputs": written, "masks": mask_source, "fit": None if fitted is None else fitted.report(),
+        "outputs": written, "masks": mask_source,
+        "background_shake_px": None if shake_px is None else round(shake_px, 3),
+        "fit": None if fitted is None else fitted.report(),
         "seconds": {k: round(v, 4) for k, v in timings.wall.items()},
         "cpu_seconds": {k: round(v, 4) for k, v in timings.cpu.items()},
     }

@@ -259,8 +259,11 @@ def demo_rows(runner: Runner, seeds: list[int], background_names: list[str]) -> 
       view = demo.demo_view(seed, runner.views)
       rgb, coverage, _ = masks_experiment.render_with_coverage(seq, demo.VIDEO_SIZE, view)
       for name in background_names:
-        background = masks_experiment.backgrounds(demo.VIDEO_SIZE)[name]
+        base, shake = name.split("+shake")[0], name.endswith("+shake")
+        background = masks_experiment.backgrounds(demo.VIDEO_SIZE)[base]
         frames = masks_experiment.composite(rgb, coverage, background)
+        if shake:  # a hand-held camera: up to 6 px and 1.5 degrees a frame
+          frames = shaken(frames, 6.0, 1.5, np.random.default_rng(seed), "reflect")
         video_path = video_io.write_mp4(os.path.join(tmp, "input.mp4"), frames, runner.fps)
         plate_path = os.path.join(tmp, "plate.png")
         plate = plate_of(background, runner.fps, demo.VIDEO_SIZE, tmp)
@@ -268,12 +271,18 @@ def demo_rows(runner: Runner, seeds: list[int], background_names: list[str]) -> 
         video = read_input_video(video_path, out_fps=runner.fps, max_side=observe.MAX_SIDE)
         centered = runner.predict(model_frames(video, runner.config.image_size), seq.vertices[0], seq.faces,
                                   log=lambda _: None)
-        for label, plate_arg in (("plate", plate_path), ("no plate", None)):
-          if plate_arg is None and name != "white":
-            continue
+        variants = [("plate", plate_path)] + [("plate, not stabilized", plate_path)] * shake + [
+            ("no plate", None)] * (name == "white")
+        for label, plate_arg in variants:
           out = os.path.join(tmp, "out")
-          infer.run(mesh_path, video_path, out, runner=runner, overwrite=True, formats=("npz",),
-                    background=plate_arg, log=lambda _: None)
+          stabilized = observe.stabilized_plate_masks
+          if label == "plate, not stabilized":
+            observe.stabilized_plate_masks = unstabilized
+          try:
+            infer.run(mesh_path, video_path, out, runner=runner, overwrite=True, formats=("npz",),
+                      background=plate_arg, log=lambda _: None)
+          finally:
+            observe.stabilized_plate_masks = stabilized
           with open(os.path.join(out, "report.json")) as f:
             fit = json.load(f)["fit"]
           with np.load(os.path.join(out, "animation.npz")) as z:
@@ -289,6 +298,12 @@ def demo_rows(runner: Runner, seeds: list[int], background_names: list[str]) -> 
   return rows
 
 
+def unstabilized(frames_TxHxWx3: np.ndarray, plate_HxWx3: np.ndarray, source: str | None = None):
+  """`fit.observe.stabilized_plate_masks` with the frames and masks left where they are."""
+  found = [observe.plate_mask_and_motion(f, plate_HxWx3, t, source) for t, f in enumerate(frames_TxHxWx3)]
+  return np.asarray(frames_TxHxWx3), np.stack([mask for mask, _ in found]), 0.0
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser()
   p.add_argument("--sizes", default="256,512")
@@ -299,7 +314,8 @@ def main(argv=None) -> int:
   p.add_argument("--shake", default="2:0.5,6:1.5,12:3", help="PIXELS:DEGREES of the hand-held camera's part "
                  "(empty: none)")
   p.add_argument("--seeds", default="0-3")
-  p.add_argument("--backgrounds", default="white,room,clutter", help="part 2's backgrounds (of part 1's)")
+  p.add_argument("--backgrounds", default="white,room,clutter", help="part 2's backgrounds (of part 1's; NAME+shake: "
+                 "shaken by a hand-held camera, up to 6 px and 1.5 degrees, and also run without the stabilization)")
   p.add_argument("--out", default="experiments/results/plate")
   args = p.parse_args(argv)
   runner = Runner.from_checkpoint(None)

@@ -159,7 +159,8 @@ def aligned_plate(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray,
   frame; each is refined outside all that differs from the plate so aligned. Of the two aligned (a motion that
   moves a corner of the frame by more than `PLATE_MAX_SHIFT` of its longer side is no shake), the one that differs
   from the frame in the fewest pixels is kept, where that is `PLATE_ALIGN_GAIN` fewer than the plate as it is;
-  otherwise the plate as it is. `(H, W, 3)` float32."""
+  otherwise the plate as it is. Returns it, `(H, W, 3)` float32, and its motion `(2, 3)` (the identity where it is
+  not moved): the frame at `motion @ (x, y, 1)` shows the plate's pixel (x, y)."""
   plate = np.asarray(plate_HxWx3, np.float32)
   height, width = plate.shape[:2]
   side = max(height, width)
@@ -170,7 +171,7 @@ def aligned_plate(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray,
   criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-5)
   corners = np.array([[0, 0], [width, 0], [0, height], [width, height]], np.float32)
   far = differs(plate)
-  best, best_count = plate, (1.0 - PLATE_ALIGN_GAIN) * float(far.sum())
+  best, best_count, best_warp = plate, (1.0 - PLATE_ALIGN_GAIN) * float(far.sum()), np.eye(2, 3, dtype=np.float32)
   objects = _largest_parts(far)
   for first in ([] if objects is None else [outside(objects)]) + [None]:
     try:
@@ -186,14 +187,21 @@ def aligned_plate(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray,
     moved = cv2.warpAffine(plate, warp, (width, height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     count = int(differs(moved).sum())
     if count < best_count:
-      best, best_count = moved, count
-  return best
+      best, best_count, best_warp = moved, count, warp
+  return best, best_warp
 
 
 def plate_mask(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray, index: int, source: str | None = None,
                threshold: float = 30.0, reach: float | None = None, align: bool = True) -> np.ndarray:
+  """`plate_mask_and_motion`'s mask."""
+  return plate_mask_and_motion(frame_HxWx3, plate_HxWx3, index, source, threshold, reach, align)[0]
+
+
+def plate_mask_and_motion(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray, index: int, source: str | None = None,
+                          threshold: float = 30.0, reach: float | None = None,
+                          align: bool = True) -> tuple[np.ndarray, np.ndarray]:
   """The object in one frame, from a clean plate (the scene without the object from the same camera, the frame's
-  size): `(H, W) bool`.
+  size): `(H, W) bool`, and the plate's motion onto the frame (`aligned_plate`; the identity without `align`).
 
   The plate is brought to the frame's exposure (`exposure_gain`) and, with `align`, aligned to it
   (`aligned_plate`: a hand-held camera's shake); the pixels farther than `threshold` (RGB units) from it, cleaned,
@@ -208,7 +216,10 @@ def plate_mask(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray, index: int, sou
     plate = np.clip(np.asarray(plate_HxWx3, np.float32) * exposure_gain(frame, plate_HxWx3), 0, 255)
     return np.sqrt(np.square(frame.astype(np.float32) - plate).sum(-1)) > threshold
 
-  far = differs(aligned_plate(frame, plate_HxWx3, differs) if align else plate_HxWx3)
+  motion = np.eye(2, 3, dtype=np.float32)
+  if align:
+    plate_HxWx3, motion = aligned_plate(frame, plate_HxWx3, differs)
+  far = differs(plate_HxWx3)
   border = _border(far)
   if 1 - border.mean() < PLATE_BORDER_FRACTION:
     raise UserError(f"frame {index}: only {100 * (1 - border.mean()):.0f}% of its border matches --background; it "
@@ -216,7 +227,7 @@ def plate_mask(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray, index: int, sou
   mask = _cleaned(far)
   if mask is None:
     raise UserError(f"frame {index}: nothing in it differs from --background", source)
-  return _refined(frame, mask, reach)
+  return _refined(frame, mask, reach), motion
 
 
 def _largest_parts(mask_HxW: np.ndarray) -> np.ndarray | None:
@@ -328,18 +339,43 @@ def dense_flow(grey_TxHxW: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   return forward, valid
 
 
-def find_masks(frames_TxHxWx3: np.ndarray, source: str | None = None,
-               plate_HxWx3: np.ndarray | None = None) -> np.ndarray:
-  """`background_mask` of every frame, or `plate_mask` against a clean plate: `(T, H, W) bool`; raises
-  `UserError` for the first frame (in order) where the object cannot be found."""
-  frames = np.asarray(frames_TxHxWx3, np.uint8)
-  if plate_HxWx3 is None:
-    one = lambda t: background_mask(frames[t], t, source)  # noqa: E731
-  else:
-    one = lambda t: plate_mask(frames[t], plate_HxWx3, t, source)  # noqa: E731
-  # GrabCut holds the GIL only between OpenCV calls: the frames are found on every core.
+def _every_frame(one: Callable[[int], object], count: int) -> list:
+  # GrabCut and ECC hold the GIL only between OpenCV calls: the frames are found on every core.
   with concurrent.futures.ThreadPoolExecutor(min(4, os.cpu_count() or 1)) as pool:
-    return np.stack(list(pool.map(one, range(len(frames)))))
+    return list(pool.map(one, range(count)))
+
+
+def find_masks(frames_TxHxWx3: np.ndarray, source: str | None = None) -> np.ndarray:
+  """`background_mask` of every frame: `(T, H, W) bool`; raises `UserError` for the first frame (in order) where
+  the object cannot be found."""
+  frames = np.asarray(frames_TxHxWx3, np.uint8)
+  return np.stack(_every_frame(lambda t: background_mask(frames[t], t, source), len(frames)))
+
+
+def stabilized_plate_masks(frames_TxHxWx3: np.ndarray, plate_HxWx3: np.ndarray, source: str | None = None
+                           ) -> tuple[np.ndarray, np.ndarray, float]:
+  """The frames and their masks against a clean plate (`plate_mask_and_motion`), each frame and mask moved back
+  by the plate's motion onto it, so that they are seen from the plate's still view: a hand's shake is taken out
+  before the model and the fit, which take the camera for still (the pixels a frame does not cover repeat its
+  edge; its mask is 0 there). Returns `(frames (T, H, W, 3) uint8, masks (T, H, W) bool, the largest motion of a
+  frame's corner in pixels)`; raises `UserError` for the first frame (in order) where the object cannot be found."""
+  frames = np.asarray(frames_TxHxWx3, np.uint8)
+  found = _every_frame(lambda t: plate_mask_and_motion(frames[t], plate_HxWx3, t, source), len(frames))
+  height, width = frames.shape[1:3]
+  corners = np.array([[0, 0], [width, 0], [0, height], [width, height]], np.float32)
+  out_frames, out_masks, shift = [], [], 0.0
+  for frame, (mask, motion) in zip(frames, found):
+    if np.array_equal(motion, np.eye(2, 3, dtype=np.float32)):
+      out_frames.append(frame)
+      out_masks.append(mask)
+      continue
+    shift = max(shift, float(np.abs(corners @ motion[:, :2].T + motion[:, 2] - corners).max()))
+    back = cv2.WARP_INVERSE_MAP
+    out_frames.append(cv2.warpAffine(frame, motion, (width, height), flags=cv2.INTER_LINEAR | back,
+                                     borderMode=cv2.BORDER_REPLICATE))
+    out_masks.append(cv2.warpAffine(mask.astype(np.uint8), motion, (width, height), flags=cv2.INTER_NEAREST | back,
+                                    borderMode=cv2.BORDER_CONSTANT) > 0)
+  return np.stack(out_frames), np.stack(out_masks), shift
 
 
 def observe(frames_TxHxWx3: np.ndarray, masks_TxHxW: np.ndarray | None = None,

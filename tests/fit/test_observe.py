@@ -127,6 +127,31 @@ def test_a_shaken_camera_s_frames_are_found_against_the_plate_aligned(rendered):
     assert iou[0] > 0.95 and iou[1] < 0.5, (t, iou)
 
 
+def test_a_shaken_camera_s_frames_and_masks_are_moved_back_onto_the_plate_s_view(rendered):
+  # The shaken frames of the test above, stabilized: each frame and mask moved back by the plate's motion are the
+  # still camera's (away from the edge the shake uncovered); still frames come back as they are.
+  _, _, frames, coverage = rendered
+  texture = cv2.GaussianBlur(np.random.default_rng(3).normal(0, 25, (96, 96, 3)).astype(np.float32), (0, 0), 1.0)
+  plate = np.clip(cv2.GaussianBlur(_clutter(96, 0).astype(np.float32), (0, 0), 1.0) + texture, 0, 255)
+  plate = plate.astype(np.uint8)
+  motion = cv2.getRotationMatrix2D((48, 48), 1.0, 1.0)
+  motion[:, 2] += (3.0, -2.0)
+  still = np.stack([np.where(truth[..., None], frame, plate).astype(np.uint8) for frame, truth in
+                    zip(frames, coverage)])
+  moved = np.stack([cv2.warpAffine(f, motion, (96, 96), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+                    for f in still])
+  back, masks, shift = observe.stabilized_plate_masks(moved, plate)
+  assert 3.0 < shift < 6.0  # the largest corner displacement: a 3.6 px shift and 1 degree 68 px from the centre
+  inner = (slice(8, -8), slice(8, -8))
+  for t in range(len(still)):
+    assert np.abs(back[t][inner].astype(float) - still[t][inner]).mean() < 4.0, t
+    iou = (masks[t] & coverage[t]).sum() / (masks[t] | coverage[t]).sum()
+    assert iou > 0.93, (t, iou)
+  same, same_masks, none = observe.stabilized_plate_masks(still, plate)
+  np.testing.assert_array_equal(same, still)
+  assert none == 0.0 and all((m & c).sum() / (m | c).sum() > 0.93 for m, c in zip(same_masks, coverage))
+
+
 def test_exposure_gain_is_the_gain_per_channel_where_the_object_covers_a_third_of_the_border():
   rng = np.random.default_rng(5)
   plate = rng.integers(30, 200, (40, 60, 3)).astype(np.uint8)
