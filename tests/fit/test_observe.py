@@ -107,29 +107,11 @@ def test_a_clean_plate_finds_the_object_over_clutter_at_another_exposure(rendere
     observe.plate_mask(composites[0], plate, 0)
 
 
-def test_a_shaken_camera_s_frames_are_found_against_the_plate_aligned(rendered):
-  # The camera moved between the plate and the frame (the object with the scene): 3 px and 1 degree. Unaligned,
-  # every edge of the clutter differs; the plate aligned by ECC finds the object as a still camera's would. (A
-  # camera's image is blurred a little and textured at every scale: ECC needs that.)
-  _, _, frames, coverage = rendered
-  texture = cv2.GaussianBlur(np.random.default_rng(3).normal(0, 25, (96, 96, 3)).astype(np.float32), (0, 0), 1.0)
-  plate = np.clip(cv2.GaussianBlur(_clutter(96, 0).astype(np.float32), (0, 0), 1.0) + texture, 0, 255)
-  plate = plate.astype(np.uint8)
-  motion = cv2.getRotationMatrix2D((48, 48), 1.0, 1.0)
-  motion[:, 2] += (3.0, -2.0)
-  move = lambda image: cv2.warpAffine(image, motion, (96, 96), flags=cv2.INTER_LINEAR,  # noqa: E731
-                                      borderMode=cv2.BORDER_REFLECT)
-  for t, (frame, truth) in enumerate(zip(frames, coverage)):
-    moved = move(np.where(truth[..., None], frame, plate).astype(np.uint8))
-    moved_truth = cv2.warpAffine(truth.astype(np.float32), motion, (96, 96)) > 0.5
-    iou = [(m & moved_truth).sum() / (m | moved_truth).sum()
-           for m in (observe.plate_mask(moved, plate, t, align=a) for a in (True, False))]
-    assert iou[0] > 0.95 and iou[1] < 0.5, (t, iou)
-
-
-def test_a_shaken_camera_s_frames_and_masks_are_moved_back_onto_the_plate_s_view(rendered):
-  # The shaken frames of the test above, stabilized: each frame and mask moved back by the plate's motion are the
-  # still camera's (away from the edge the shake uncovered); still frames come back as they are.
+@pytest.fixture(scope="module")
+def shaken(rendered):
+  """The rendered object over clutter, still and with the camera moved between the plate and the frames (the
+  object with the scene): 3 px and 1 degree. A camera's image is blurred a little and textured at every scale
+  (ECC needs that). `(plate, still frames, moved frames, the motion)`."""
   _, _, frames, coverage = rendered
   texture = cv2.GaussianBlur(np.random.default_rng(3).normal(0, 25, (96, 96, 3)).astype(np.float32), (0, 0), 1.0)
   plate = np.clip(cv2.GaussianBlur(_clutter(96, 0).astype(np.float32), (0, 0), 1.0) + texture, 0, 255)
@@ -140,6 +122,26 @@ def test_a_shaken_camera_s_frames_and_masks_are_moved_back_onto_the_plate_s_view
                     zip(frames, coverage)])
   moved = np.stack([cv2.warpAffine(f, motion, (96, 96), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
                     for f in still])
+  return plate, still, moved, motion
+
+
+def test_a_shaken_camera_s_frames_are_found_against_the_plate_aligned(rendered, shaken):
+  # Unaligned, every edge of the clutter differs; the plate aligned by ECC finds the object as a still camera's
+  # would.
+  coverage = rendered[3]
+  plate, _, moved, motion = shaken
+  for t, truth in enumerate(coverage):
+    moved_truth = cv2.warpAffine(truth.astype(np.float32), motion, (96, 96)) > 0.5
+    iou = [(m & moved_truth).sum() / (m | moved_truth).sum()
+           for m in (observe.plate_mask(moved[t], plate, t, align=a) for a in (True, False))]
+    assert iou[0] > 0.95 and iou[1] < 0.5, (t, iou)
+
+
+def test_a_shaken_camera_s_frames_and_masks_are_moved_back_onto_the_plate_s_view(rendered, shaken):
+  # Stabilized, each frame and mask moved back by the plate's motion are the still camera's (away from the edge
+  # the shake uncovered); still frames come back as they are.
+  coverage = rendered[3]
+  plate, still, moved, _ = shaken
   back, masks, shift = observe.stabilized_plate_masks(moved, plate)
   assert 3.0 < shift < 6.0  # the largest corner displacement: a 3.6 px shift and 1 degree 68 px from the centre
   inner = (slice(8, -8), slice(8, -8))
