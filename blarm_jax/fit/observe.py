@@ -102,8 +102,8 @@ def background_mask(frame_HxWx3: np.ndarray, index: int, source: str | None = No
   explained = _colour_distance(border[None], centres)[0] <= threshold
   if explained.mean() < PLAIN_FRACTION:
     raise UserError(f"frame {index}: the background is not plain enough to find the object ("
-                    f"{100 * explained.mean():.0f}% of the border matches its colours); pass --background with an image "
-                    "of the scene without the object, --mask-dir with object masks, or --no-fit", source)
+                    f"{100 * explained.mean():.0f}% of the border matches its colours); pass --background with an "
+                    "image of the scene without the object, --mask-dir with object masks, or --no-fit", source)
   mask = _cleaned(_colour_distance(frame, centres) > threshold)
   if mask is None:
     raise UserError(f"frame {index}: no object stands out from the plain background; pass --mask-dir with object "
@@ -149,8 +149,14 @@ def exposure_gain(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray) -> np.ndarra
   return gains
 
 
+def corner_shift(motion_2x3: np.ndarray, height: int, width: int) -> float:
+  """How far an affine image motion moves the farthest-moved corner of a `height` x `width` frame, in pixels."""
+  corners = np.array([[0, 0], [width, 0], [0, height], [width, height]], np.float32)
+  return float(np.abs(corners @ motion_2x3[:, :2].T + motion_2x3[:, 2] - corners).max())
+
+
 def aligned_plate(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray,
-                  differs: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+                  differs: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
   """The plate warped onto the frame by the affine motion that maximizes the correlation of their grey levels
   (ECC, Evangelidis and Psarakis 2008: `cv2.findTransformECC`; invariant to the frame's gain and offset), for a
   camera that is not quite still. `differs(plate)` gives the pixels that differ from a plate (`(H, W) bool`).
@@ -169,7 +175,8 @@ def aligned_plate(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray,
   grey_plate, grey_frame = (cv2.cvtColor(np.asarray(image, np.float32), cv2.COLOR_RGB2GRAY)
                             for image in (plate, frame_HxWx3))
   criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-5)
-  corners = np.array([[0, 0], [width, 0], [0, height], [width, height]], np.float32)
+  moved_by = lambda warp: cv2.warpAffine(plate, warp, (width, height), flags=cv2.INTER_LINEAR,  # noqa: E731
+                                         borderMode=cv2.BORDER_REPLICATE)
   far = differs(plate)
   best, best_count, best_warp = plate, (1.0 - PLATE_ALIGN_GAIN) * float(far.sum()), np.eye(2, 3, dtype=np.float32)
   objects = _largest_parts(far)
@@ -177,14 +184,13 @@ def aligned_plate(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray,
     try:
       _, warp = cv2.findTransformECC(grey_plate, grey_frame, np.eye(2, 3, dtype=np.float32), cv2.MOTION_AFFINE,
                                      criteria, first, 5)
-      moved = cv2.warpAffine(plate, warp, (width, height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
       _, warp = cv2.findTransformECC(grey_plate, grey_frame, warp, cv2.MOTION_AFFINE, criteria,
-                                     outside(differs(moved)), 5)
+                                     outside(differs(moved_by(warp))), 5)
     except cv2.error:  # no texture to align (a plain plate), or no convergence
       continue
-    if np.abs(corners @ warp[:, :2].T + warp[:, 2] - corners).max() > PLATE_MAX_SHIFT * side:
+    if corner_shift(warp, height, width) > PLATE_MAX_SHIFT * side:
       continue
-    moved = cv2.warpAffine(plate, warp, (width, height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    moved = moved_by(warp)
     count = int(differs(moved).sum())
     if count < best_count:
       best, best_count, best_warp = moved, count, warp
@@ -362,15 +368,14 @@ def stabilized_plate_masks(frames_TxHxWx3: np.ndarray, plate_HxWx3: np.ndarray, 
   frames = np.asarray(frames_TxHxWx3, np.uint8)
   found = _every_frame(lambda t: plate_mask_and_motion(frames[t], plate_HxWx3, t, source), len(frames))
   height, width = frames.shape[1:3]
-  corners = np.array([[0, 0], [width, 0], [0, height], [width, height]], np.float32)
   out_frames, out_masks, shift = [], [], 0.0
   for frame, (mask, motion) in zip(frames, found):
     if np.array_equal(motion, np.eye(2, 3, dtype=np.float32)):
       out_frames.append(frame)
       out_masks.append(mask)
       continue
-    shift = max(shift, float(np.abs(corners @ motion[:, :2].T + motion[:, 2] - corners).max()))
-    back = cv2.WARP_INVERSE_MAP
+    shift = max(shift, corner_shift(motion, height, width))
+    back = cv2.WARP_INVERSE_MAP  # the frame's pixel at `motion @ (x, y, 1)` to (x, y)
     out_frames.append(cv2.warpAffine(frame, motion, (width, height), flags=cv2.INTER_LINEAR | back,
                                      borderMode=cv2.BORDER_REPLICATE))
     out_masks.append(cv2.warpAffine(mask.astype(np.uint8), motion, (width, height), flags=cv2.INTER_NEAREST | back,

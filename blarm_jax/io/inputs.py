@@ -122,7 +122,7 @@ class Background:
 
 
 def read_background(path: str, max_side: int | None = None) -> Background:
-  """A clean plate: an image of the scene without the object, from the video's still camera, or a clip of it (a
+  """A clean plate: an image of the scene without the object, from the video's camera, or a clip of it (a
   video file or a frame folder: the per-pixel median of its first `PLATE_FRAMES` frames, which takes out the
   camera's noise). Shrunk as `read_input_video` shrinks frames to `max_side`."""
   frames, size = [], None
