@@ -109,6 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--fit-proxy", default=None, metavar="MAX:SIZE",
                  help="with --fit: a welded mesh of more than MAX vertices is fitted through a simplified proxy of "
                  "at most SIZE (0:0: never; default: the stage's, docs/FITTING.md)")
+  r.add_argument("--fit-shading-crease", type=float, default=None, metavar="DEG",
+                 help="with --fit: the articulation's shading term uses only surface points whose 3x3 pixels in "
+                 "frame 0 show faces within DEG degrees of their own (0: all; default: the stage's, docs/FITTING.md)")
   r.add_argument("--name", default="benchmark", help="results file name (without extension)")
   r.add_argument("--results-dir", default=os.path.join("experiments", "results"))
   r.add_argument("--export", default=None, metavar="DIR", help="also write gt/, inputs/ (mesh + video) and one "
@@ -150,6 +153,9 @@ def main(argv: Sequence[str] | None = None) -> int:
       fit_proxy = ()
     if len(fit_proxy) != 2 or min(fit_proxy) < 0:
       raise UserError(f"--fit-proxy must be MAX:SIZE, two counts >= 0, got {args.fit_proxy!r}")
+  if args.fit_shading_crease is not None and not (args.fit and 0 <= args.fit_shading_crease < 90):
+    raise UserError("--fit-shading-crease needs --fit" if not args.fit else
+                    f"--fit-shading-crease must be in [0, 90) degrees, got {args.fit_shading_crease}")
   if args.fit_turns_margin is not None and not args.fit:
     raise UserError("--fit-turns-margin needs --fit")
   if args.fit_turns_margin is not None and not args.fit_turns_margin >= 0:
@@ -176,7 +182,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       protocol=protocol, view_seed=args.view_seed, views=views, name=args.name,
       results_dir=args.results_dir, export_dir=args.export, fit=args.fit, fit_sequential=args.fit_sequential,
       fit_turns_margin=args.fit_turns_margin, fit_restarts=args.fit_restarts,
-      fit_second_start=args.fit_second_start, fit_proxy=fit_proxy,
+      fit_second_start=args.fit_second_start, fit_proxy=fit_proxy, fit_shading_crease=args.fit_shading_crease,
       command="python -m blarm_jax.eval " + shlex.join(argv))
   if args.no_model and args.checkpoint:
     raise UserError("--no-model and --checkpoint contradict each other")

@@ -370,6 +370,8 @@ class RunSettings:
   fit_second_start: str | None = None  # the articulation's second start (None: the stage's default)
   # (max, size): a welded mesh of more than max vertices is fitted through a proxy of size (None: the stage's)
   fit_proxy: tuple | None = None
+  # the shading term's crease angle (`fit.articulate.ArticulationSettings.shading_crease_deg`; None: the stage's)
+  fit_shading_crease: float | None = None
   command: str = ""
 
 
@@ -455,7 +457,7 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
   seconds: dict[str, float] = {m: 0.0 for m in method_names}
   fit_seconds: dict[str, list[float]] = {}
   fit_cfg = fit_methods.fit_settings(settings.fit_sequential, settings.fit_turns_margin, settings.fit_restarts,
-                                     settings.fit_second_start, settings.fit_proxy)
+                                     settings.fit_second_start, settings.fit_proxy, settings.fit_shading_crease)
   inputs = []
   for i, win in enumerate(windows):
     seq = win.sequence

@@ -97,6 +97,9 @@ class ArticulationSettings:
   shading_weight: float = 2000.0
   shading_scale: float = 0.1  # Geman-McClure scale of the squared RGB residual in [0, 1] units
   num_shading: int = 1024  # surface points of the shading term
+  # They lie where frame 0's 3x3 pixels about them show only faces within this angle of theirs
+  # (`rigid.smooth_pixels`: away from the outline and the mesh's creases); 0: anywhere.
+  shading_crease_deg: float = 0.0
   # The weights of `scheduled_terms` in each round of `contour_every` steps are their settings times this (rounds
   # past its end: the last factor; empty: 1): strong first, then weaker (started at the truth, the full smoothness
   # and edge terms pull a fast object or a skinned character away from it). Off: (1, 0.3, 0.1) moved the
@@ -490,7 +493,7 @@ def shading_points(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, s
   """The shading term's arrays (`rigid.shading_points` of frame 0), every point taken as seen in every frame until
   `with_contours` decides again."""
   points = rigid.shading_points(verts_Vx3, faces_Fx3, camera, obs.frames[0], obs.masks[0], settings.num_shading,
-                                seed)
+                                seed, crease_deg=settings.shading_crease_deg)
   size = xla.bucket(len(points.face), settings.num_shading)  # padded by points of face 0 never seen
   on = xla.pad_rows(np.ones(len(points.face), np.float32), size, fill=0.0)
   return {"shade_face": jnp.asarray(xla.pad_rows(points.face, size, 0), jnp.int32),

@@ -118,15 +118,18 @@ def _sample(image_HxWxC: np.ndarray, pixels_Nx2: np.ndarray) -> np.ndarray:
 
 def seed_tracks(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, frame_HxWx3: np.ndarray,
                 mask_HxW: np.ndarray, stride_px: float, limit: int, rng: np.random.Generator,
-                grey_HxW: np.ndarray | None = None, min_texture: float = 0.0) -> Tracks:
+                grey_HxW: np.ndarray | None = None, min_texture: float = 0.0, crease_deg: float = 0.0) -> Tracks:
   """Tracks at the visible surface points on a pixel grid where the render and the observed mask agree and the
-  frame (its grey image, `Observations.grey`) has texture (`RigidSettings.min_texture`)."""
+  frame (its grey image, `Observations.grey`) has texture (`RigidSettings.min_texture`); with `crease_deg`, only
+  where the render's 3x3 pixels about the point show faces within that angle of its own (`smooth_pixels`)."""
   face, bary = render_face_ids(verts_Vx3[None], faces_Fx3, camera.render_camera(), camera.width, camera.height)
   face, bary = face[0], bary[0]
   step = max(1, int(round(stride_px)))
   grid = np.zeros_like(mask_HxW)
   grid[step // 2::step, step // 2::step] = True
   interior = eroded(face >= 0) & eroded(mask_HxW)
+  if crease_deg > 0:
+    interior &= smooth_pixels(face, verts_Vx3, faces_Fx3, crease_deg)
   if min_texture > 0:
     interior &= cv2.cornerMinEigenVal(grey_HxW.astype(np.float32), 5, ksize=3) >= min_texture
   rows, cols = np.nonzero(grid & interior)
@@ -137,6 +140,32 @@ def seed_tracks(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   template = frame_HxWx3[rows, cols].astype(np.float32) / 255.0
   return Tracks(face=face[rows, cols], bary=bary[rows, cols], pixels=pixels, template=template,
                 alive=np.ones(len(rows), bool))
+
+
+def smooth_pixels(face_HxW: np.ndarray, verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, crease_deg: float
+                  ) -> np.ndarray:
+  """(H, W) bool: the pixels of a face-id render (-1: nothing) whose 3x3 neighbourhood, all in the image, shows
+  only faces whose planes lie within `crease_deg` of the pixel's own face's: away from the outline and from the
+  mesh's creases, where a pixel's colour mixes faces that shade differently (a coarse mesh's facets, or the
+  object and the background)."""
+  corners = np.asarray(verts_Vx3, np.float64)[np.asarray(faces_Fx3)]
+  normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+  normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+  seen = face_HxW >= 0
+  n_HxWx3 = np.where(seen[..., None], normals[np.maximum(face_HxW, 0)], 0.0)
+  height, width = face_HxW.shape
+  padded_seen = np.pad(seen, 1)
+  padded_n = np.pad(n_HxWx3, ((1, 1), (1, 1), (0, 0)))
+  out = seen.copy()
+  out[0], out[-1], out[:, 0], out[:, -1] = False, False, False, False
+  least = np.cos(np.deg2rad(crease_deg))
+  for dy in (0, 1, 2):
+    for dx in (0, 1, 2):
+      if (dy, dx) != (1, 1):
+        other_n = padded_n[dy:dy + height, dx:dx + width]
+        # Unsigned: a flipped winding is no crease.
+        out &= padded_seen[dy:dy + height, dx:dx + width] & (np.abs(np.sum(other_n * n_HxWx3, -1)) >= least)
+  return out
 
 
 def advect(tracks: Tracks, flow_HxWx2: np.ndarray, valid_HxW: np.ndarray, grey_from: np.ndarray | None = None,
@@ -223,13 +252,14 @@ class ShadingPoints:
 
 
 def shading_points(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, frame_HxWx3: np.ndarray,
-                   mask_HxW: np.ndarray, limit: int, seed: int = 0) -> ShadingPoints:
+                   mask_HxW: np.ndarray, limit: int, seed: int = 0, crease_deg: float = 0.0) -> ShadingPoints:
   """About `limit` surface points on a pixel grid of the mask where frame 0 (posed as `verts`) sees the mesh,
   their colours, and the light that best explains their grey levels from their faces' normals."""
   verts = np.asarray(verts_Vx3, np.float32)
   faces = np.asarray(faces_Fx3, np.int64)
   stride = max(1.0, float(np.floor(np.sqrt(max(1, int(mask_HxW.sum())) / max(1, limit)))))
-  points = seed_tracks(verts, faces, camera, frame_HxWx3, mask_HxW, stride, limit, np.random.default_rng(seed + 1))
+  points = seed_tracks(verts, faces, camera, frame_HxWx3, mask_HxW, stride, limit, np.random.default_rng(seed + 1),
+                       crease_deg=crease_deg)
   normals = np.asarray(fitting.facing_normals(jnp.asarray(camera.view_4x4, jnp.float32),
                                               jnp.asarray(verts[faces[points.face]])))
   light = fitting.estimate_light(normals, points.template.mean(axis=-1))

@@ -160,13 +160,18 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                   settings: FitSettings = FitSettings(), source: str | None = None,
                   log: Callable[[str], None] | None = None,
                   progress: Callable[[str, int, int], None] | None = None,
-                  keep_candidates: bool = False, fov_deg: float | None = None) -> FitResult:
+                  keep_candidates: bool = False, fov_deg: float | None = None,
+                  judged: dict[str, np.ndarray] | None = None) -> FitResult:
   """The fitted animation (module docstring). Transforms in and out are root-relative, in mesh coordinates.
 
   `fov_deg`: where `camera` is None, the field of view across the frame's shorter side that the estimated camera
   has (`camera.default_fov_y_deg`; None: 40 degrees).
 
   `keep_candidates`: the result also holds every candidate of the choice (`FitResult.candidates`).
+
+  `judged`: animations of the input's vertices (name -> (T, V, 3), mesh coordinates), e.g. a known truth, whose
+  image terms go into `FitResult.costs` beside the candidates' and which are never chosen (on a proxy, each proxy
+  vertex takes its nearest vertex's motion).
 
   `progress(stage, done, total)` is called as the tracking goes through the frames and after each articulation."""
   log = log or (lambda _: None)
@@ -303,6 +308,13 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
     costs[name] = {k: float(v) for k, v in terms.items()}
     costs[name]["total"] = float(sum(terms.values()))
   choice = choose({name: c["total"] for name, c in costs.items()}, settings.turns_margin)
+  for name, verts_TxVx3 in (judged or {}).items():
+    box = np.stack([welded.average((np.asarray(v, np.float64) - center) * scale) for v in verts_TxVx3])
+    box = box if proxy is None else np.stack([proxy.to_proxy(v) for v in box])
+    terms = terms_of(jnp.asarray(articulate.padded_vertices(box, data)),
+                     articulate.with_contours(data, box, settings.articulation, cam_box), hyper)
+    costs[name] = {k: float(v) for k, v in terms.items()}
+    costs[name]["total"] = float(sum(terms.values()))
   log("fit: image terms " + ", ".join(f"{n} {costs[n]['total']:.4g}" for n in costs) + f": keeping '{choice}'")
   lap("choose")
 

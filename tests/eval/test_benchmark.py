@@ -293,5 +293,9 @@ def test_run_errors_are_one_line(tmp_path, capsys):
   assert "--fit-proxy needs --fit" in _cli_error(["run", "--synthetic", "1", "--fit-proxy", "2500:1200"], capsys)
   assert "--fit-proxy must be MAX:SIZE" in _cli_error(["run", "--synthetic", "1", "--fit", "--fit-proxy", "12"],
                                                       capsys)
+  assert "--fit-shading-crease needs --fit" in _cli_error(
+      ["run", "--synthetic", "1", "--fit-shading-crease", "10"], capsys)
+  assert "--fit-shading-crease must be in [0, 90)" in _cli_error(
+      ["run", "--synthetic", "1", "--fit", "--fit-shading-crease", "90"], capsys)
   assert "--fit-turns-margin must be >= 0" in _cli_error(
       ["run", "--synthetic", "1", "--fit", "--fit-turns-margin", "-1"], capsys)

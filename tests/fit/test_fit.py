@@ -86,6 +86,52 @@ def test_the_rigid_shading_residuals_prefer_the_true_pose_and_have_their_gradien
                 rtol=1e-6, eps=1e-8)
 
 
+def test_smooth_pixels_are_those_whose_neighbours_show_faces_within_the_angle():
+  """A hand-made face-id image: face 0 in the plane z = 0, face 1 turned from it by 20 degrees, face 2 by 60, and
+  the background. A pixel is kept where its 3x3 neighbourhood, all in the image, holds only faces within the angle
+  of its own."""
+  def face_at(angle_deg, offset):
+    a = np.radians(angle_deg)
+    return [[offset, 0.0, 0.0], [offset + 1.0, 0.0, 0.0], [offset, np.cos(a), np.sin(a)]]
+  verts = np.array(face_at(0, 0.0) + face_at(20, 2.0) + face_at(60, 4.0))
+  faces = np.arange(9).reshape(3, 3)
+  ids = np.full((6, 9), -1)
+  ids[1:5, 1:4], ids[1:5, 4:6], ids[1:5, 6:8] = 0, 1, 2
+  for angle, kept in ((10.0, {(2, 2), (3, 2)}),
+                      (30.0, {(2, 2), (3, 2), (2, 3), (3, 3), (2, 4), (3, 4)})):
+    got = rigid.smooth_pixels(ids, verts, faces, angle)
+    assert set(zip(*np.nonzero(got))) == kept, (angle, np.argwhere(got))
+
+
+def test_shading_points_away_from_creases_follow_a_faceted_mesh_s_shading():
+  """A coarse icosphere rendered flat turns by 8 degrees: at the true pose, the shading model's residuals
+  (`ops.fitting.shading_residuals`) at points whose neighbourhood lies on their own facet are a fraction of those
+  at all points, where pixels that mix two facets' shades count (0.44 against 1.12 grey levels)."""
+  import trimesh
+  sphere = trimesh.creation.icosphere(subdivisions=1, radius=0.4)
+  rest, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+  turn = Rotation.from_euler("y", 8.0, degrees=True).as_matrix()
+  verts = np.stack([rest, rest @ turn.T])
+  view = cam.orbit(20.0, 15.0, 2.0, fov_deg=FOV)
+  frames, coverage = render_sequence(verts.astype(np.float32), faces, view, width=SIZE, shading="flat")
+  camera = fit_camera.FitCamera(view.view_4x4, FOV, SIZE, SIZE)
+  mean_residual = {}
+  for crease in (0.0, 5.0):
+    points = rigid.shading_points(rest, faces, camera, np.asarray(frames[0]), np.asarray(coverage[0]) > 0.5, 400,
+                                  crease_deg=crease)
+    eye_rot = jnp.asarray(view.view_4x4[:3, :3] @ turn, jnp.float32)
+    res = rigid.shading_residuals(eye_rot, jnp.asarray(view.view_4x4[:3, 3], jnp.float32),
+                                  jnp.asarray(rest[faces[points.face]], jnp.float32),
+                                  jnp.asarray(rigid.surface_points(rest, faces, points.face, points.bary), jnp.float32),
+                                  jnp.asarray(frames[1], jnp.float32) / 255.0, jnp.asarray(camera.intrinsics, jnp.float32),
+                                  jnp.asarray(points.template), jnp.asarray(points.shade0),
+                                  jnp.asarray(points.light, jnp.float32), jnp.ones(len(points.face)))
+    mean_residual[crease] = float(jnp.mean(jnp.abs(res))) * 255.0
+    if crease:
+      assert len(points.face) > 50
+  assert mean_residual[5.0] < 0.5 and mean_residual[5.0] < 0.5 * mean_residual[0.0], mean_residual
+
+
 def test_an_untextured_object_turning_fast_is_tracked_by_its_silhouette():
   """Grey, smooth-shaded (as the benchmark renders): the flow follows the shading, which slides over the turning
   surface; tracks seeded on it drift (7 degrees after 6 frames here), the silhouette does not. The tracker's wider
