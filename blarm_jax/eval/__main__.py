@@ -112,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--fit-shading-crease", type=float, default=None, metavar="DEG",
                  help="with --fit: the articulation's shading term uses only surface points whose 3x3 pixels in "
                  "frame 0 show faces within DEG degrees of their own (0: all; default: the stage's, docs/FITTING.md)")
+  r.add_argument("--fit-steps", type=int, default=None, metavar="N",
+                 help="with --fit: optimizer steps of each articulation of all frames (default: the stage's)")
   r.add_argument("--name", default="benchmark", help="results file name (without extension)")
   r.add_argument("--results-dir", default=os.path.join("experiments", "results"))
   r.add_argument("--export", default=None, metavar="DIR", help="also write gt/, inputs/ (mesh + video) and one "
@@ -156,6 +158,9 @@ def main(argv: Sequence[str] | None = None) -> int:
   if args.fit_shading_crease is not None and not (args.fit and 0 <= args.fit_shading_crease < 90):
     raise UserError("--fit-shading-crease needs --fit" if not args.fit else
                     f"--fit-shading-crease must be in [0, 90) degrees, got {args.fit_shading_crease}")
+  if args.fit_steps is not None and not (args.fit and 0 <= args.fit_steps <= 100_000):
+    raise UserError("--fit-steps needs --fit" if not args.fit else
+                    f"--fit-steps must lie in [0, 100000], got {args.fit_steps}")
   if args.fit_turns_margin is not None and not args.fit:
     raise UserError("--fit-turns-margin needs --fit")
   if args.fit_turns_margin is not None and not args.fit_turns_margin >= 0:
@@ -183,6 +188,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       results_dir=args.results_dir, export_dir=args.export, fit=args.fit, fit_sequential=args.fit_sequential,
       fit_turns_margin=args.fit_turns_margin, fit_restarts=args.fit_restarts,
       fit_second_start=args.fit_second_start, fit_proxy=fit_proxy, fit_shading_crease=args.fit_shading_crease,
+      fit_steps=args.fit_steps,
       command="python -m blarm_jax.eval " + shlex.join(argv))
   if args.no_model and args.checkpoint:
     raise UserError("--no-model and --checkpoint contradict each other")

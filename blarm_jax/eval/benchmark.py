@@ -372,6 +372,7 @@ class RunSettings:
   fit_proxy: tuple | None = None
   # the shading term's crease angle (`fit.articulate.ArticulationSettings.shading_crease_deg`; None: the stage's)
   fit_shading_crease: float | None = None
+  fit_steps: int | None = None  # the articulation's steps (`ArticulationSettings.steps`; None: the stage's)
   command: str = ""
 
 
@@ -457,7 +458,8 @@ def run_benchmark(settings: RunSettings, log: Callable[[str], None] = _log) -> d
   seconds: dict[str, float] = {m: 0.0 for m in method_names}
   fit_seconds: dict[str, list[float]] = {}
   fit_cfg = fit_methods.fit_settings(settings.fit_sequential, settings.fit_turns_margin, settings.fit_restarts,
-                                     settings.fit_second_start, settings.fit_proxy, settings.fit_shading_crease)
+                                     settings.fit_second_start, settings.fit_proxy, settings.fit_shading_crease,
+                                     settings.fit_steps)
   inputs = []
   for i, win in enumerate(windows):
     seq = win.sequence

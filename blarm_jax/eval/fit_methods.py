@@ -64,12 +64,12 @@ def kmeans_weights(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, num_parts: int,
 
 def fit_settings(sequential: bool = False, turns_margin: float | None = None, restarts: int = 0,
                  second_start: str | None = None, proxy: tuple | None = None,
-                 shading_crease_deg: float | None = None) -> FitSettings:
+                 shading_crease_deg: float | None = None, steps: int | None = None) -> FitSettings:
   """The fit's settings: the stage's defaults, with the articulation frame by frame among the candidates where
   `sequential`, the choice's margin for the turned start `turns_margin` where given, `restarts` more
   articulations from the turns with other seeds, the articulation's second start `second_start` where given
-  (`FitSettings.second_start`), `proxy` = (max_vertices, proxy_vertices) where given, and the shading term's
-  crease angle (`ArticulationSettings.shading_crease_deg`) where given."""
+  (`FitSettings.second_start`), `proxy` = (max_vertices, proxy_vertices) where given, the shading term's
+  crease angle (`ArticulationSettings.shading_crease_deg`) and the articulation's steps where given."""
   settings = FitSettings(sequential=articulate.SequentialSettings()) if sequential else FitSettings()
   settings = dataclasses.replace(settings, restarts=restarts)
   if second_start is not None:
@@ -79,6 +79,8 @@ def fit_settings(sequential: bool = False, turns_margin: float | None = None, re
   if shading_crease_deg is not None:
     settings = dataclasses.replace(settings, articulation=dataclasses.replace(
         settings.articulation, shading_crease_deg=float(shading_crease_deg)))
+  if steps is not None:
+    settings = dataclasses.replace(settings, articulation=dataclasses.replace(settings.articulation, steps=int(steps)))
   return settings if turns_margin is None else dataclasses.replace(settings, turns_margin=turns_margin)
 
 

@@ -297,5 +297,8 @@ def test_run_errors_are_one_line(tmp_path, capsys):
       ["run", "--synthetic", "1", "--fit-shading-crease", "10"], capsys)
   assert "--fit-shading-crease must be in [0, 90)" in _cli_error(
       ["run", "--synthetic", "1", "--fit", "--fit-shading-crease", "90"], capsys)
+  assert "--fit-steps needs --fit" in _cli_error(["run", "--synthetic", "1", "--fit-steps", "600"], capsys)
+  assert "--fit-steps must lie in [0, 100000]" in _cli_error(
+      ["run", "--synthetic", "1", "--fit", "--fit-steps", "-1"], capsys)
   assert "--fit-turns-margin must be >= 0" in _cli_error(
       ["run", "--synthetic", "1", "--fit", "--fit-turns-margin", "-1"], capsys)
