@@ -471,8 +471,9 @@ def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: R
       "outline_w": jnp.asarray(np.stack([o[1] for o in outline])),
       "view": jnp.asarray(camera.view_4x4, jnp.float32), "intrinsics": jnp.asarray(camera.intrinsics, jnp.float32)}
   extra = {}
-  if settings.shading_weight > 0:
-    data.update(shading_points(verts_Vx3, faces_Fx3, camera, obs, settings, seed))
+  shading = None if settings.shading_weight <= 0 else shading_points(verts_Vx3, faces_Fx3, camera, obs, settings, seed)
+  if shading is not None:  # (None where frame 0 does not tell the light: the term left out)
+    data.update(shading)
     extra = {"shading_weight": settings.shading_weight, "shading_scale": settings.shading_scale}
   if settings.image_edge_weight > 0:
     data["edge_distance"] = jnp.asarray(np.stack([observe.edge_distance(g) for g in obs.grey]))
@@ -489,11 +490,13 @@ def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: R
 
 
 def shading_points(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, settings: ArticulationSettings,
-                   seed: int = 0) -> dict:
+                   seed: int = 0) -> dict | None:
   """The shading term's arrays (`rigid.shading_points` of frame 0), every point taken as seen in every frame until
-  `with_contours` decides again."""
+  `with_contours` decides again; None where frame 0's normals do not tell the light (`ShadingPoints.light_known`)."""
   points = rigid.shading_points(verts_Vx3, faces_Fx3, camera, obs.frames[0], obs.masks[0], settings.num_shading,
                                 seed, crease_deg=settings.shading_crease_deg)
+  if not points.light_known:
+    return None
   size = xla.bucket(len(points.face), settings.num_shading)  # padded by points of face 0 never seen
   on = xla.pad_rows(np.ones(len(points.face), np.float32), size, fill=0.0)
   return {"shade_face": jnp.asarray(xla.pad_rows(points.face, size, 0), jnp.int32),

@@ -240,7 +240,8 @@ def _shading_inputs(rest_Vx3, faces_Fx3, weights_VxK, camera: FitCamera, frames_
     return out
   weights = np.einsum("nj,njk->nk", found.bary, np.asarray(weights_VxK, np.float64)[tri])
   extra = {"normals": padded(normals), "template": padded(found.template), "shade0": padded(found.shade0, 1.0),
-           "on": padded(np.ones(n)), "light": np.asarray(found.light, np.float32),
+           # (no point counts where frame 0 does not tell the light: `rigid.ShadingPoints.light_known`)
+           "on": padded(np.full(n, float(found.light_known))), "light": np.asarray(found.light, np.float32),
            "images": np.asarray(frames_TxHxWx3, np.uint8), "image_unit": proj.UNIT_NUMPY}
   return padded(points), padded(weights), {k: jnp.asarray(v) for k, v in extra.items()}
 

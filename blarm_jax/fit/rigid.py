@@ -249,6 +249,15 @@ class ShadingPoints:
   template: np.ndarray  # (N, 3) colour in [0, 1] in frame 0
   light: np.ndarray  # (4,) the `ops.fitting.lambert` light estimated from frame 0
   shade0: np.ndarray  # (N,) each point's shading in frame 0 (floored at 5% of the light's strength)
+  # Whether frame 0's normals tell the light at all (`MIN_NORMAL_SPREAD`): where they lie on one plane (a box
+  # shows at most three face directions) an ambient and a directional light explain the grey levels alike, and
+  # the estimate is arbitrary (on a box seen from above a corner: an ambient of -178).
+  light_known: bool = True
+
+
+# The least variance of frame 0's normals (the smallest eigenvalue of their covariance) for the light to be told:
+# 0 where they lie on a plane; 0.007-0.05 on the benchmark's 20 windows, 0.03 on a coarse icosphere.
+MIN_NORMAL_SPREAD = 1e-3
 
 
 def shading_points(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, frame_HxWx3: np.ndarray,
@@ -265,8 +274,10 @@ def shading_points(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCame
   light = fitting.estimate_light(normals, points.template.mean(axis=-1))
   shade0 = np.asarray(fitting.lambert(jnp.asarray(normals), jnp.asarray(light, jnp.float32)))
   floor = 0.05 * (abs(light[0]) + np.linalg.norm(light[1:]))
+  spread = float(np.linalg.eigvalsh(np.cov(normals.T))[0]) if len(normals) > 3 else 0.0
   return ShadingPoints(face=points.face, bary=points.bary, template=points.template, light=light,
-                       shade0=np.maximum(shade0, floor).astype(np.float32))
+                       shade0=np.maximum(shade0, floor).astype(np.float32),
+                       light_known=bool(spread >= MIN_NORMAL_SPREAD and np.all(np.isfinite(light))))
 
 
 def shading_residuals(eye_rot, eye_trans, corners_Nx3x3, points_Nx3, image_HxWx3, intrinsics, template_Nx3,
@@ -390,6 +401,9 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   if settings.shading_weight > 0:
     shading = shading_points(posed(rot, trans, verts), faces, camera, obs.frames[0], obs.masks[0],
                              settings.num_shading, seed)
+  if shading is not None and not shading.light_known:  # frame 0 does not tell the light: no shading term
+    shading = None
+  if shading is not None:
     shade_corners = jnp.asarray(verts[faces[shading.face]])
     shade_points = surface_points(verts, faces, shading.face, shading.bary)
     shade_fixed = (jnp.asarray(shading.template), jnp.asarray(shading.shade0))

@@ -269,6 +269,9 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   if settings.search is not None:
     lap("search")
   prepared = prepare(settings.seed)
+  if settings.articulation.shading_weight > 0 and "shade_face" not in prepared[0]:
+    log("fit: frame 0's normals lie near one plane (a mesh of few face directions), so they do not tell the light; "
+        "the shading term is off")
   fits = {}
   num_fits = 2 + settings.restarts + (settings.sequential is not None)
   for name, start in (("fitted", turned_start), ("fitted_from_static", static_start)):

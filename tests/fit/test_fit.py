@@ -132,6 +132,29 @@ def test_shading_points_away_from_creases_follow_a_faceted_mesh_s_shading():
   assert mean_residual[5.0] < 0.5 and mean_residual[5.0] < 0.5 * mean_residual[0.0], mean_residual
 
 
+def test_the_light_is_left_unknown_where_frame_0_s_normals_lie_on_a_plane():
+  """A box seen from above a corner shows three face directions: an ambient and a directional light explain their
+  grey levels alike, and the estimate is arbitrary. So its shading points say the light is unknown, and the
+  articulation leaves the shading term out; a coarse icosphere's normals tell the render's light (0.245, 0, 0,
+  0.455)."""
+  import trimesh
+  view = cam.orbit(30.0, 25.0, 2.5, fov_deg=FOV)
+  camera = fit_camera.FitCamera(view.view_4x4, FOV, SIZE, SIZE)
+  for mesh, known in ((trimesh.creation.box((0.6, 0.5, 0.8)).subdivide().subdivide(), False),
+                      (trimesh.creation.icosphere(subdivisions=1, radius=0.4), True)):
+    verts, faces = np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces)
+    frames, coverage = render_sequence(verts[None], faces, view, width=SIZE, shading="flat")
+    frames, masks = np.asarray(frames), np.asarray(coverage) > 0.5
+    points = rigid.shading_points(verts, faces, camera, frames[0], masks[0], 512)
+    assert points.light_known == known
+    if known:
+      np.testing.assert_allclose(points.light, [0.245, 0.0, 0.0, 0.455], atol=0.01)
+    obs = observe.observe(np.repeat(frames, 2, axis=0), np.repeat(masks, 2, axis=0))
+    track = rigid.track_rigid(verts, faces, camera, obs)
+    data, hyper = articulate.prepare(verts, faces, camera, obs, track, articulate.ArticulationSettings())
+    assert ("shade_face" in data) == known and ("shading_weight" in hyper) == known
+
+
 def test_an_untextured_object_turning_fast_is_tracked_by_its_silhouette():
   """Grey, smooth-shaded (as the benchmark renders): the flow follows the shading, which slides over the turning
   surface; tracks seeded on it drift (7 degrees after 6 frames here), the silhouette does not. The tracker's wider
