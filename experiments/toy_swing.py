@@ -3,8 +3,8 @@
 A four-legged block (a body on four legs, built from voxels and rounded by Taubin smoothing, 874 vertices, so the
 fit runs on the mesh itself, without a proxy) trots: each leg turns about its hip, about the axis across the body,
 by `amplitude * sin(2 pi t / period + 0.7)`, diagonal pairs in phase, so that seen head-on the legs swing along the
-line of sight. The input mesh is frame 0's pose (legs already swung, `--start swung`) or a pose with straight legs
-(`--start straight`: the swing measured from frame 0, so frame 0 tells nothing of which way each leg goes). It is
+line of sight. The input mesh is frame 0's pose (legs already swung) or, in the case "straight start", a pose with
+straight legs (the swing measured from frame 0, so frame 0 tells nothing of which way each leg goes). It is
 rendered by the project's renderer (the headlight, smooth shading, grey) at 256 px, and the stage fits it with the
 true camera from no motion (`stage.fit_animation`, every candidate kept), under one of three weight sets:
 - `parts`: the true parts (body and legs, blended over the hips as the motion is);
@@ -18,18 +18,17 @@ fraction of frames where it moves the right way (of the frames where the truth m
 its vertices' error; and the image terms of every candidate and of the truth, as the stage's choice computes them
 (`stage.fit_animation`'s `judged`), so whether the objective prefers the truth; and which components dominate
 each part's vertices under the weights. `--sequential` adds the stage's frame-by-frame articulation to the
-candidates. Results in `experiments/results/
-toy_swing.json`.
+candidates. Results in `experiments/results/toy_swing.json`.
 
-  python experiments/toy_swing.py                      # the grid of cases below
-  python experiments/toy_swing.py --cases base,network  # some of them
+  python experiments/toy_swing.py                                # the cases of CASES, below
+  python experiments/toy_swing.py --cases "base,network weights"  # some of them
+  python experiments/toy_swing.py --set steps=600                # a field of the articulation's settings
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -212,6 +211,9 @@ def main(argv=None) -> int:
                  help="the stage's frame-by-frame articulation among the candidates (`FitSettings.sequential`)")
   p.add_argument("--out", default="experiments/results/toy_swing")
   args = p.parse_args(argv)
+  unknown = [name for name in args.cases.split(",") if name not in CASES]
+  if unknown:
+    p.error(f"unknown case(s) {', '.join(map(repr, unknown))}; the cases are {', '.join(map(repr, CASES))}")
   rows, cache = {}, {}
   for name in args.cases.split(","):
     rows[name] = run_case({**BASE, **CASES[name]}, args.set, cache, args.sequential)
