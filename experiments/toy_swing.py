@@ -192,7 +192,7 @@ def run_case(options: dict, fit_set: list, runner_cache: dict, sequential: bool 
   assert abs(fit.costs["static, judged"]["total"] - fit.costs["static"]["total"]) <= 1e-3 * fit.costs["static"]["total"]
   rows = {"static": scored(np.repeat(mesh[None], num_t, axis=0))}
   for name in fit.candidates:
-    if name not in ("static", "model", "static, judged"):
+    if name not in ("static", "model"):
       rows[name] = scored(fit.candidate_vertices(name))
       rows[name]["image terms"] = {k: round(v, 1) for k, v in fit.costs[name].items()}
   rows["static"]["image terms"] = {k: round(v, 1) for k, v in fit.costs["static"].items()}

@@ -76,11 +76,10 @@ def fit_settings(sequential: bool = False, turns_margin: float | None = None, re
     settings = dataclasses.replace(settings, second_start=second_start)
   if proxy is not None:
     settings = dataclasses.replace(settings, max_vertices=int(proxy[0]), proxy_vertices=int(proxy[1]))
-  if shading_crease_deg is not None:
-    settings = dataclasses.replace(settings, articulation=dataclasses.replace(
-        settings.articulation, shading_crease_deg=float(shading_crease_deg)))
-  if steps is not None:
-    settings = dataclasses.replace(settings, articulation=dataclasses.replace(settings.articulation, steps=int(steps)))
+  articulation = {**({} if shading_crease_deg is None else {"shading_crease_deg": float(shading_crease_deg)}),
+                  **({} if steps is None else {"steps": int(steps)})}
+  if articulation:
+    settings = dataclasses.replace(settings, articulation=dataclasses.replace(settings.articulation, **articulation))
   return settings if turns_margin is None else dataclasses.replace(settings, turns_margin=turns_margin)
 
 

@@ -401,8 +401,8 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
   if settings.shading_weight > 0:
     shading = shading_points(posed(rot, trans, verts), faces, camera, obs.frames[0], obs.masks[0],
                              settings.num_shading, seed)
-  if shading is not None and not shading.light_known:  # frame 0 does not tell the light: no shading term
-    shading = None
+    if not shading.light_known:  # frame 0 does not tell the light: no shading term
+      shading = None
   if shading is not None:
     shade_corners = jnp.asarray(verts[faces[shading.face]])
     shade_points = surface_points(verts, faces, shading.face, shading.bary)

@@ -303,21 +303,17 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
   }
   data, hyper = prepared
   terms_of = xla.jit(articulate.data_terms)
-  costs, welded_verts = {}, {}
-  for name, (rot, trans, w) in candidates.items():
-    welded_verts[name] = blend_world(rot, trans, w, rest)
-    terms = terms_of(jnp.asarray(articulate.padded_vertices(welded_verts[name], data)),
-                     articulate.with_contours(data, welded_verts[name], settings.articulation, cam_box), hyper)
-    costs[name] = {k: float(v) for k, v in terms.items()}
-    costs[name]["total"] = float(sum(terms.values()))
+
+  def image_terms(verts_TxWx3) -> dict:  # the choice's costs of an animation of the fit's vertices
+    terms = terms_of(jnp.asarray(articulate.padded_vertices(verts_TxWx3, data)),
+                     articulate.with_contours(data, verts_TxWx3, settings.articulation, cam_box), hyper)
+    return {**{k: float(v) for k, v in terms.items()}, "total": float(sum(terms.values()))}
+  welded_verts = {name: blend_world(rot, trans, w, rest) for name, (rot, trans, w) in candidates.items()}
+  costs = {name: image_terms(verts) for name, verts in welded_verts.items()}
   choice = choose({name: c["total"] for name, c in costs.items()}, settings.turns_margin)
   for name, verts_TxVx3 in (judged or {}).items():
     box = np.stack([welded.average((np.asarray(v, np.float64) - center) * scale) for v in verts_TxVx3])
-    box = box if proxy is None else np.stack([proxy.to_proxy(v) for v in box])
-    terms = terms_of(jnp.asarray(articulate.padded_vertices(box, data)),
-                     articulate.with_contours(data, box, settings.articulation, cam_box), hyper)
-    costs[name] = {k: float(v) for k, v in terms.items()}
-    costs[name]["total"] = float(sum(terms.values()))
+    costs[name] = image_terms(box if proxy is None else np.stack([proxy.to_proxy(v) for v in box]))
   log("fit: image terms " + ", ".join(f"{n} {costs[n]['total']:.4g}" for n in costs) + f": keeping '{choice}'")
   lap("choose")
 
