@@ -167,7 +167,8 @@ def main(argv=None) -> int:
       rel_trans = np.asarray(win.prediction.translations, np.float64)[:, 1:]
       model_rot = np.einsum("tij,tkjl->tkil", track.rotations, rel_rot)
       model_trans = np.einsum("tij,tkj->tki", track.rotations, rel_trans) + track.translations[:, None]
-      prepared = articulate.prepare(rest.astype(np.float32), welded.faces, camera, obs, track, art_settings)
+      prepared = articulate.prepare(rest.astype(np.float32), welded.faces, camera, obs, track, art_settings,
+                                    normal_groups_Fx3=weld.normal_groups(win.faces))
 
       def l2(verts_TxVx3):
         return float(np.linalg.norm(np.asarray(verts_TxVx3, np.float64) - truth, axis=-1).mean())

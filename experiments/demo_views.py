@@ -100,7 +100,8 @@ def fit_scene(seq, frames_TxHxWx3: np.ndarray, view: dict) -> dict:
   obs = observe.observe(frames_TxHxWx3, None)
   track = rigid.track_rigid(welded.verts, welded.faces, camera, obs)
   settings = articulate.ArticulationSettings()
-  prepared = articulate.prepare(welded.verts.astype(np.float32), welded.faces, camera, obs, track, settings)
+  prepared = articulate.prepare(welded.verts.astype(np.float32), welded.faces, camera, obs, track, settings,
+                              normal_groups_Fx3=weld.normal_groups(seq.faces))
   return {"center": center, "scale": scale, "welded": welded, "camera": camera, "obs": obs, "track": track,
           "settings": settings, "prepared": prepared}
 

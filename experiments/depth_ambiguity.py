@@ -78,7 +78,8 @@ def main(argv=None):
     obs = observe.observe(frames, masks)
     track = rigid.track_rigid(welded.verts, welded.faces, camera, obs)
     pose = np.einsum("tij,vj->tvi", track.rotations, rest) + track.translations[:, None]
-    data, hyper = articulate.prepare(welded.verts, welded.faces, camera, obs, track, settings)
+    data, hyper = articulate.prepare(welded.verts, welded.faces, camera, obs, track, settings,
+                                     normal_groups_Fx3=weld.normal_groups(seq.faces))
     candidates = {"truth": truth, "truth mirrored in depth": mirrored_in_depth(truth, pose, camera.view_4x4),
                   "tracked rigid pose": pose, "static": np.broadcast_to(rest, truth.shape)}
     row = {"window": name}

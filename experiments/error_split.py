@@ -169,7 +169,8 @@ def main(argv=None) -> int:
                                                            track.rotations, track.translations,
                                                            search_settings, tracks=track,
                                                            frames_TxHxWx3=obs.frames)
-    prepared = articulate.prepare(rest.astype(np.float32), welded.faces, camera, obs, track, art_settings)
+    prepared = articulate.prepare(rest.astype(np.float32), welded.faces, camera, obs, track, art_settings,
+                                  normal_groups_Fx3=weld.normal_groups(win.faces))
     if args.fill_after_turns:  # a new component starts where the one it took its part from was turned
       weights, turned_rot, turned_trans = sets["network, filled"], turned_rot[:, source], turned_trans[:, source]
     fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, turned_rot, turned_trans,

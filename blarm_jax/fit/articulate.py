@@ -19,7 +19,8 @@ All frames are optimized together with Adam, the objective the sum of:
 - shading (`shading_weight`; 0 turns it off): surface points seen in frame 0 (on a pixel grid, textured or not)
   must show, where they are seen in frame t, their frame-0 colour times the ratio of their Lambert shading at t
   and at 0 (`ops.fitting.lambert`, one directional light plus ambient estimated from frame 0, whose pose is
-  exact; normals of their faces, turned towards the camera). Silhouettes and tracks cannot tell a part turned
+  exact; the normals a renderer draws there from the input's own vertices, `ops.fitting.smooth_normals`, given
+  `prepare`'s `normal_groups`, else their faces', turned towards the camera). Silhouettes and tracks cannot tell a part turned
   towards the camera from its mirror turned away; the shading can. Which points frame t sees is decided from a
   face-id render of the current animation whenever the contour candidates are chosen;
 - image edges (`image_edge_weight`; 0, the default: measured and not kept): the visible points of the mesh's occluding
@@ -187,7 +188,11 @@ def shading_cost(verts_TxVx3, data: dict, hyper: dict, frame_mask=None):
   (`frame_mask`: each frame's weight; None: 0 for frame 0, 1 for the others)."""
   faces = data["faces"][data["shade_face"]]
   points = jnp.einsum("nc,tncd->tnd", data["shade_bary"], verts_TxVx3[:, faces])
-  normals = fitting.facing_normals(data["view"], verts_TxVx3[:, faces])
+  if "normal_groups" in data:
+    normals = fitting.smooth_normals(data["view"], verts_TxVx3, data["faces"], data["normal_groups"],
+                                     data["shade_face"], data["shade_bary"])
+  else:
+    normals = fitting.facing_normals(data["view"], verts_TxVx3[:, faces])
   pixels = jax.vmap(lambda p: fitting.pixels_of(data["view"], data["intrinsics"], p))(points)
   colours = jax.vmap(proj.bilinear, (0, 0, None))(data["images"], pixels, data["image_unit"])
   residual = jnp.sum(jnp.square(fitting.shading_residuals(colours, normals, data["shade_template"][None],
@@ -434,8 +439,13 @@ def _optimize(params, state, logits0_VxK, start_rot, start_trans, verts, data, h
 
 
 def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: RigidTrack,
-            settings: ArticulationSettings, seed: int = 0) -> tuple[dict, dict]:
-  """The observation arrays and the weights of the terms, as the jitted functions take them."""
+            settings: ArticulationSettings, seed: int = 0, normal_groups_Fx3: np.ndarray | None = None
+            ) -> tuple[dict, dict]:
+  """The observation arrays and the weights of the terms, as the jitted functions take them.
+
+  `normal_groups`: each face corner's vertex in the mesh as the input gives it (`weld.normal_groups`), so that the
+  shading term draws the smooth normals a renderer draws from it (`ops.fitting.smooth_normals`); None: each
+  point's face's normal."""
   rng = np.random.default_rng(seed)
   px = camera.height / 256.0
   _, _, sample_face, sample_bary = mesh_io.sample_surface(verts_Vx3, faces_Fx3, settings.num_samples, seed=seed)
@@ -471,9 +481,13 @@ def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: R
       "outline_w": jnp.asarray(np.stack([o[1] for o in outline])),
       "view": jnp.asarray(camera.view_4x4, jnp.float32), "intrinsics": jnp.asarray(camera.intrinsics, jnp.float32)}
   extra = {}
-  shading = None if settings.shading_weight <= 0 else shading_points(verts_Vx3, faces_Fx3, camera, obs, settings, seed)
+  shading = None if settings.shading_weight <= 0 else shading_points(verts_Vx3, faces_Fx3, camera, obs, settings, seed,
+                                                                     normal_groups_Fx3)
   if shading is not None:  # (None where frame 0 does not tell the light: the term left out)
     data.update(shading)
+    if normal_groups_Fx3 is not None:  # padded as the faces are: degenerate faces add nothing to group 0
+      data["normal_groups"] = jnp.asarray(xla.pad_rows(np.asarray(normal_groups_Fx3), data["faces"].shape[0], fill=0),
+                                          jnp.int32)
     extra = {"shading_weight": settings.shading_weight, "shading_scale": settings.shading_scale}
   if settings.image_edge_weight > 0:
     data["edge_distance"] = jnp.asarray(np.stack([observe.edge_distance(g) for g in obs.grey]))
@@ -490,11 +504,11 @@ def prepare(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, track: R
 
 
 def shading_points(verts_Vx3, faces_Fx3, camera: FitCamera, obs: Observations, settings: ArticulationSettings,
-                   seed: int = 0) -> dict | None:
+                   seed: int = 0, normal_groups_Fx3: np.ndarray | None = None) -> dict | None:
   """The shading term's arrays (`rigid.shading_points` of frame 0), every point taken as seen in every frame until
   `with_contours` decides again; None where frame 0's normals do not tell the light (`ShadingPoints.light_known`)."""
   points = rigid.shading_points(verts_Vx3, faces_Fx3, camera, obs.frames[0], obs.masks[0], settings.num_shading,
-                                seed, crease_deg=settings.shading_crease_deg)
+                                seed, crease_deg=settings.shading_crease_deg, normal_groups_Fx3=normal_groups_Fx3)
   if not points.light_known:
     return None
   size = xla.bucket(len(points.face), settings.num_shading)  # padded by points of face 0 never seen

@@ -261,20 +261,27 @@ MIN_NORMAL_SPREAD = 1e-3
 
 
 def shading_points(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera, frame_HxWx3: np.ndarray,
-                   mask_HxW: np.ndarray, limit: int, seed: int = 0, crease_deg: float = 0.0) -> ShadingPoints:
+                   mask_HxW: np.ndarray, limit: int, seed: int = 0, crease_deg: float = 0.0,
+                   normal_groups_Fx3: np.ndarray | None = None) -> ShadingPoints:
   """About `limit` surface points on a pixel grid of the mask where frame 0 (posed as `verts`) sees the mesh,
-  their colours, and the light that best explains their grey levels from their faces' normals."""
+  their colours, and the light that best explains their grey levels from their normals: their faces' or, with
+  `normal_groups` (each face corner's vertex in the mesh as the input gives it), the smooth ones a renderer
+  draws (`ops.fitting.smooth_normals`). Whether the light is told (`light_known`) is judged on the faces'
+  normals either way."""
   verts = np.asarray(verts_Vx3, np.float32)
   faces = np.asarray(faces_Fx3, np.int64)
   stride = max(1.0, float(np.floor(np.sqrt(max(1, int(mask_HxW.sum())) / max(1, limit)))))
   points = seed_tracks(verts, faces, camera, frame_HxWx3, mask_HxW, stride, limit, np.random.default_rng(seed + 1),
                        crease_deg=crease_deg)
-  normals = np.asarray(fitting.facing_normals(jnp.asarray(camera.view_4x4, jnp.float32),
-                                              jnp.asarray(verts[faces[points.face]])))
+  view = jnp.asarray(camera.view_4x4, jnp.float32)
+  face_normals = np.asarray(fitting.facing_normals(view, jnp.asarray(verts[faces[points.face]])))
+  normals = face_normals if normal_groups_Fx3 is None else np.asarray(fitting.smooth_normals(
+      view, jnp.asarray(verts)[None], jnp.asarray(faces, jnp.int32), jnp.asarray(normal_groups_Fx3, jnp.int32),
+      jnp.asarray(points.face, jnp.int32), jnp.asarray(points.bary, jnp.float32)))[0]
   light = fitting.estimate_light(normals, points.template.mean(axis=-1))
   shade0 = np.asarray(fitting.lambert(jnp.asarray(normals), jnp.asarray(light, jnp.float32)))
   floor = 0.05 * (abs(light[0]) + np.linalg.norm(light[1:]))
-  spread = float(np.linalg.eigvalsh(np.cov(normals.T))[0]) if len(normals) > 3 else 0.0
+  spread = float(np.linalg.eigvalsh(np.cov(face_normals.T))[0]) if len(normals) > 3 else 0.0
   return ShadingPoints(face=points.face, bary=points.bary, template=points.template, light=light,
                        shade0=np.maximum(shade0, floor).astype(np.float32),
                        light_known=bool(spread >= MIN_NORMAL_SPREAD and np.all(np.isfinite(light))))

@@ -199,7 +199,11 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
       log(f"fit: {err}; fitting the whole mesh")
   rest = (welded.verts if proxy is None else proxy.verts).astype(np.float64)
   # Faces of no area (a collapsed edge, or one welded away) have no pixel; left out of the fit.
-  fit_faces = welded.faces[weld.with_area(welded.verts, welded.faces)] if proxy is None else proxy.faces
+  with_area = weld.with_area(welded.verts, welded.faces)
+  fit_faces = welded.faces[with_area] if proxy is None else proxy.faces
+  # The shading term's normals as a renderer draws them from the input's own vertices (split ones shade apart);
+  # a proxy's faces are none of the input's, so there they are the proxy's smooth normals.
+  shading_groups = weld.normal_groups(np.asarray(faces_Fx3)[with_area] if proxy is None else proxy.faces)
   if proxy is not None:
     log(f"fit: on a proxy of {len(rest)} vertices for the mesh's {len(welded.verts)} positions")
   num_t = frames_TxHxWx3.shape[0]
@@ -256,7 +260,8 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
     return rot, trans
 
   def prepare(seed: int):
-    return articulate.prepare(rest32, fit_faces, cam_box, obs, track, settings.articulation, seed=seed)
+    return articulate.prepare(rest32, fit_faces, cam_box, obs, track, settings.articulation, seed=seed,
+                              normal_groups_Fx3=shading_groups)
 
   def articulated(start: tuple, seed: int, prepared_seed: tuple) -> articulate.Articulation:
     return articulate.articulate(rest32, fit_faces, cam_box, obs, track, *start, weights32,

@@ -52,6 +52,15 @@ def weld(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, tolerance: float = 1e-6) 
               inverse=inverse)
 
 
+def normal_groups(faces_Fx3: np.ndarray) -> np.ndarray:
+  """(F, 3): each face corner's vertex in the mesh as given, numbered 0.. over the vertices the faces use. The
+  welded faces move the positions; these say which corners a renderer's smooth normals are shared by: copies of a
+  position split in the input (a hard edge, a UV seam, a triangle soup's every corner) keep one normal each
+  (`ops.fitting.smooth_normals`)."""
+  _, inverse = np.unique(np.asarray(faces_Fx3, np.int64), return_inverse=True)
+  return inverse.reshape(-1, 3)
+
+
 def with_area(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, relative: float = 0.0) -> np.ndarray:
   """(F,) bool: the faces with three distinct vertices and an area (in float32, as the fit computes it) above
   `relative` times the squared bounding-box diagonal. A face of no area has no normal and no pixel, and its

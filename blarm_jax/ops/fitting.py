@@ -18,9 +18,10 @@ residual vector, so that Gauss-Newton (rigid stage) and gradient descent (articu
   against webs and tears), with a tolerance.
 - `constant_velocity_cost`: how far each component's motion departs from a constant screw motion, measured on the
   vertices it moves (the articulation's temporal smoothness).
-- `facing_normals`, `lambert`, `estimate_light`: the shading of a surface point under one directional light plus
-  ambient, as the renderer draws it (`render.renderer`: two-sided, so a normal is turned towards the camera), and
-  that light estimated from one frame whose pose is known.
+- `facing_normals`, `smooth_normals`, `lambert`, `estimate_light`: the shading of a surface point under one
+  directional light plus ambient, as the renderer draws it (`render.renderer`: two-sided, so a normal is turned
+  towards the camera; its face's normal, or the smooth normal that the mesh's own vertices give), and that light
+  estimated from one frame whose pose is known.
 - `shading_residuals`: a point's colour in a later frame minus its frame-0 colour times the ratio of its shading
   then and there (the shading terms of the global tracking and of the articulation).
 """
@@ -185,6 +186,31 @@ def facing_normals(view_4x4: jax.Array, corners_Nx3x3: jax.Array) -> jax.Array:
   return (normal * jnp.where(towards == 0, 1.0, towards)[:, None]).reshape(corners_Nx3x3.shape[:-2] + (3,))
 
 
+def smooth_normals(view_4x4: jax.Array, verts_TxVx3: jax.Array, faces_Fx3: jax.Array, groups_Fx3: jax.Array,
+                   face_N: jax.Array, bary_Nx3: jax.Array) -> jax.Array:
+  """(T, N, 3): the normals a smooth-shading renderer draws at surface points (`face`, `bary`), in eye space, each
+  turned towards the camera as its face is (`facing_normals`; the sign without gradient).
+
+  As `render.renderer` shades (and three.js's `computeVertexNormals`, Blender's smooth shading): each corner's
+  normal is the sum of the cross products (area-weighted normals) of the faces that share its vertex, summed over
+  the mesh as the input gives it: `groups` names each face corner's vertex there (`faces` index the welded mesh
+  the fit moves; one position split in the input, as along a hard edge or a triangle soup's every corner, keeps
+  one normal per copy, so a soup shades flat), and the point's normal is its corners' interpolated by `bary`,
+  normalized. Faces of no area (padding) add nothing."""
+  corners = verts_TxVx3[:, faces_Fx3]  # (T, F, 3, 3)
+  cross = jnp.cross(corners[:, :, 1] - corners[:, :, 0], corners[:, :, 2] - corners[:, :, 0])  # (T, F, 3)
+  per_corner = jnp.broadcast_to(cross[:, :, None], corners.shape).reshape(cross.shape[0], -1, 3)
+  sums = jax.ops.segment_sum(jnp.moveaxis(per_corner, 1, 0), groups_Fx3.reshape(-1),
+                             num_segments=groups_Fx3.size)  # (3F, T, 3): at most one group per corner
+  at_points = jnp.moveaxis(sums[groups_Fx3[face_N]], 2, 0)  # (T, N, 3 corners, 3)
+  normal = jnp.einsum("ij,tnj->tni", view_4x4[:3, :3], jnp.einsum("nc,tncd->tnd", bary_Nx3, at_points))
+  normal = normal / jnp.maximum(jnp.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+  face_normal = jnp.einsum("ij,tnj->tni", view_4x4[:3, :3], cross[:, face_N])
+  centroid = jnp.einsum("ij,tnj->tni", view_4x4[:3, :3], corners[:, face_N].mean(axis=2)) + view_4x4[None, None, :3, 3]
+  towards = jax.lax.stop_gradient(jnp.sign(jnp.sum(face_normal * -centroid, axis=-1)))
+  return normal * jnp.where(towards == 0, 1.0, towards)[..., None]
+
+
 def lambert(normals_xNx3: jax.Array, light_4: jax.Array) -> jax.Array:
   """`a + max(n . b, 0)` for `light_4 = (a, b)`: ambient a, and b the light's eye-space direction (towards the
   light) times its diffuse strength."""
@@ -194,7 +220,8 @@ def lambert(normals_xNx3: jax.Array, light_4: jax.Array) -> jax.Array:
 def shading_residuals(colours_xNxC: jax.Array, normals_xNx3: jax.Array, template_NxC: jax.Array,
                       shade0_N: jax.Array, light_4: jax.Array) -> jax.Array:
   """(..., N, C): the colour a frame shows at each surface point minus the point's frame-0 colour times the ratio
-  of its `lambert` shading now (`normals`: its face's, `facing_normals`) to its shading in frame 0."""
+  of its `lambert` shading now (`normals`: its face's, `facing_normals`, or the smooth ones, `smooth_normals`) to
+  its shading in frame 0."""
   ratio = lambert(normals_xNx3, light_4) / shade0_N
   return colours_xNxC - template_NxC * ratio[..., None]
 

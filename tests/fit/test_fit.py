@@ -15,6 +15,8 @@ from scipy.spatial.transform import Rotation
 from blarm_jax import geometry
 from blarm_jax.data import synthetic
 from blarm_jax.fit import articulate, camera as fit_camera, observe, rigid, stage, weld, xla
+from blarm_jax.ops import fitting
+from blarm_jax.ops import projection as proj
 from blarm_jax.render import camera as cam
 from blarm_jax.render import render_sequence
 from blarm_jax.render.face_ids import render_face_ids
@@ -130,6 +132,54 @@ def test_shading_points_away_from_creases_follow_a_faceted_mesh_s_shading():
     if crease:
       assert len(points.face) > 50
   assert mean_residual[5.0] < 0.5 and mean_residual[5.0] < 0.5 * mean_residual[0.0], mean_residual
+
+
+def test_smooth_normals_give_the_render_s_light_and_its_shading_at_the_true_pose():
+  """A coarse icosphere rendered smooth under a light from the upper left turns by 8 degrees. With the normals a
+  renderer interpolates from the mesh's own vertices (`normal_groups`), the light estimated from frame 0 is the
+  render's (ambient 0.35 and diffuse 0.65 of the grey 0.7, its direction in the camera's frame) and the shading
+  model's residuals at frame 1's true pose are a fraction of those with the faces' normals (0.59 against 1.75 grey
+  levels); the same mesh as a triangle soup shades flat, and there too the light is the render's."""
+  import trimesh
+  sphere = trimesh.creation.icosphere(subdivisions=1, radius=0.4)
+  rest, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+  turn = Rotation.from_euler("y", 8.0, degrees=True).as_matrix()
+  verts = np.stack([rest, rest @ turn.T])
+  view = cam.orbit(20.0, 15.0, 2.0, fov_deg=FOV)
+  light_eye = np.array([-0.6, 0.5, 0.62]) / np.linalg.norm([-0.6, 0.5, 0.62])
+  frames, coverage = render_sequence(verts.astype(np.float32), faces, view, width=SIZE,
+                                     light_dir=view.view_4x4[:3, :3].T @ light_eye)
+  camera = fit_camera.FitCamera(view.view_4x4, FOV, SIZE, SIZE)
+  eye_rot = jnp.asarray(view.view_4x4[:3, :3] @ turn, jnp.float32)
+  mask = np.asarray(coverage[0]) > 0.5
+  residual, lights = {}, {}
+  for name, groups in (("faces", None), ("smooth", weld.normal_groups(faces))):
+    points = rigid.shading_points(rest, faces, camera, np.asarray(frames[0]), mask, 400, normal_groups_Fx3=groups)
+    lights[name] = points.light
+    if groups is None:
+      normals = fitting.facing_normals(jnp.asarray(view.view_4x4, jnp.float32),
+                                       jnp.asarray(verts[1][faces[points.face]], jnp.float32))
+    else:
+      normals = fitting.smooth_normals(jnp.asarray(view.view_4x4, jnp.float32), jnp.asarray(verts[1:], jnp.float32),
+                                       jnp.asarray(faces), jnp.asarray(groups), jnp.asarray(points.face),
+                                       jnp.asarray(points.bary, jnp.float32))[0]
+    eye = rigid.surface_points(rest, faces, points.face, points.bary) @ np.asarray(eye_rot).T + view.view_4x4[:3, 3]
+    pixels = proj.project(jnp.asarray(eye, jnp.float32), jnp.asarray(camera.intrinsics, jnp.float32))[0]
+    colours = proj.bilinear(jnp.asarray(frames[1], jnp.float32) / 255.0, pixels)
+    res = fitting.shading_residuals(colours, normals, jnp.asarray(points.template), jnp.asarray(points.shade0),
+                                    jnp.asarray(points.light, jnp.float32))
+    residual[name] = float(jnp.mean(jnp.abs(res))) * 255.0
+  np.testing.assert_allclose(lights["smooth"], [0.245, *(0.455 * light_eye)], atol=0.01)
+  assert residual["smooth"] < 0.5 * residual["faces"], residual
+  soup_faces = np.arange(3 * len(faces)).reshape(-1, 3)
+  soup = rest[faces].reshape(-1, 3)
+  flat, flat_coverage = render_sequence(soup[None].astype(np.float32), soup_faces, view, width=SIZE,
+                                        light_dir=view.view_4x4[:3, :3].T @ light_eye)
+  welded = weld.weld(soup, soup_faces)
+  for groups in (None, weld.normal_groups(soup_faces)):
+    points = rigid.shading_points(welded.verts, welded.faces, camera, np.asarray(flat[0]),
+                                  np.asarray(flat_coverage[0]) > 0.5, 400, normal_groups_Fx3=groups)
+    np.testing.assert_allclose(points.light, [0.245, *(0.455 * light_eye)], atol=0.01)
 
 
 def test_the_light_is_left_unknown_where_frame_0_s_normals_lie_on_a_plane():

@@ -276,6 +276,40 @@ def test_shading_normals_light_and_its_estimate():
                 (jnp.asarray(corners[:50]),), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5, eps=1e-6)
 
 
+def test_smooth_normals_are_the_renderer_s_and_a_soup_s_are_its_faces():
+  """`smooth_normals` at surface points: on a mesh whose corners share their vertices, the renderer's normals
+  (`geometry.vertex_normal_sums`, the area-weighted sums it draws, interpolated and normalized), turned towards
+  the camera as the face is; on the same faces as a triangle soup (every corner its own vertex), each face's
+  normal (`facing_normals`); with their gradients."""
+  import trimesh
+  from blarm_jax import geometry
+  with jax.enable_x64(True):
+    rng = np.random.default_rng(2)
+    sphere = trimesh.creation.icosphere(subdivisions=1, radius=0.5)
+    verts = np.asarray(sphere.vertices) * [1.0, 0.7, 1.2] + rng.normal(0.0, 0.02, sphere.vertices.shape)
+    faces = np.asarray(sphere.faces)
+    view = np.eye(4)
+    view[:3, 3] = [0.1, -0.2, -3.0]
+    face = rng.integers(0, len(faces), 200)
+    bary = rng.dirichlet(np.ones(3), 200)
+    args = (jnp.asarray(view), jnp.asarray(verts)[None], jnp.asarray(faces))
+    got = np.asarray(fitting.smooth_normals(*args, jnp.asarray(faces), jnp.asarray(face), jnp.asarray(bary)))[0]
+    sums = geometry.vertex_normal_sums(verts, faces)
+    want = np.einsum("nc,ncd->nd", bary, sums[faces[face]]) @ view[:3, :3].T
+    want /= np.linalg.norm(want, axis=1, keepdims=True)
+    facing = np.asarray(fitting.facing_normals(jnp.asarray(view), jnp.asarray(verts[faces[face]])))
+    raw = np.cross(verts[faces[face, 1]] - verts[faces[face, 0]], verts[faces[face, 2]] - verts[faces[face, 0]])
+    want *= np.sign(np.sum(raw * facing, axis=1))[:, None]  # as the face is turned
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    assert np.mean(np.sum(got * facing, axis=1) < 0.9999) > 0.5  # not the faces' own normals
+    soup = np.arange(3 * len(faces)).reshape(-1, 3)
+    flat = np.asarray(fitting.smooth_normals(*args, jnp.asarray(soup), jnp.asarray(face), jnp.asarray(bary)))[0]
+    np.testing.assert_allclose(flat, facing, atol=1e-12)
+    check_grads(jax.jit(lambda v: fitting.smooth_normals(args[0], v, args[2], jnp.asarray(faces), jnp.asarray(face),
+                                                         jnp.asarray(bary))),
+                (args[1],), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5, eps=1e-6)
+
+
 def test_distance_map_cost_closed_form():
   """On a distance map of column j |j - 7.5| (its value at the pixel's centre, x = j + 0.5), a point at x away from
   the kink between columns 7 and 8 reads d = |x - 8| and pays w s^2 d^2 / (d^2 + s^2)."""
