@@ -5,8 +5,9 @@ fit runs on the mesh itself, without a proxy) trots: each leg turns about its hi
 by `amplitude * sin(2 pi t / period + 0.7)`, diagonal pairs in phase, so that seen head-on the legs swing along the
 line of sight. The input mesh is frame 0's pose (legs already swung) or, in the case "straight start", a pose with
 straight legs (the swing measured from frame 0, so frame 0 tells nothing of which way each leg goes). It is
-rendered by the project's renderer (the headlight, smooth shading, grey) at 256 px, and the stage fits it with the
-true camera from no motion (`stage.fit_animation`, every candidate kept), under one of three weight sets:
+rendered by the project's renderer (the headlight, or in the "side light" cases a light from the upper left; smooth
+shading, grey) at 256 px, and the stage fits it with the true camera from no motion (`stage.fit_animation`, every
+candidate kept), under one of three weight sets:
 - `parts`: the true parts (body and legs, blended over the hips as the motion is);
 - `network`: the bundled model's weights, predicted from the video at its 64 px;
 - `kmeans`: k-means parts of the rest pose (`static+fit`'s).
@@ -52,6 +53,9 @@ FOV_DEG = 40.0
 PHASE = 0.7
 SIGNS = (1.0, -1.0, -1.0, 1.0)  # front left, front right, hind left, hind right: a trot
 
+# A light from the upper left, in front (the camera's frame: x right, y up, z towards the camera), instead of the
+# headlight, under which a face turned towards the camera and one turned as far away shade alike.
+SIDE_LIGHT = (-0.6, 0.5, 0.62)
 # name -> the options that differ from the base case
 CASES = {
     "base": {},
@@ -64,9 +68,13 @@ CASES = {
     "oblique view": {"view": (30.0, 25.0)},
     "side view": {"view": (90.0, 10.0)},
     "flat shading": {"render": "flat"},
+    "side light": {"light": SIDE_LIGHT},
+    "side light straight start": {"light": SIDE_LIGHT, "start": "straight"},
+    "side light network weights": {"light": SIDE_LIGHT, "weights": "network"},
+    "side light side view": {"light": SIDE_LIGHT, "view": (90.0, 10.0)},
 }
 BASE = {"amplitude": 30.0, "period": 16.0, "frames": 16, "view": (0.0, 10.0), "start": "swung", "weights": "parts",
-        "leg_width": 0.1}
+        "leg_width": 0.1, "light": None}
 
 
 def voxel_surface(occupied_XxYxZ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -143,9 +151,11 @@ def run_case(options: dict, fit_set: list, runner_cache: dict, sequential: bool 
   center = (mesh.min(axis=0) + mesh.max(axis=0)) / 2
   az, el = options["view"]
   view = cam.orbit(az, el, 3.2, target=tuple(center), fov_deg=FOV_DEG)
+  # The renderer takes the light's direction in the world; the case gives it in the camera's frame.
+  light = None if options["light"] is None else np.asarray(view.view_4x4)[:3, :3].T @ np.asarray(options["light"])
   renderer = Renderer(SIZE, SIZE)
   frames, coverage = renderer.render_sequence(truth.astype(np.float32), faces, view, width=SIZE, height=SIZE,
-                                              shading=options.get("render", "smooth"))
+                                              shading=options.get("render", "smooth"), light_dir=light)
   frames, masks = np.asarray(frames), np.asarray(coverage) > 0.5
   camera = FitCamera(view.view_4x4, FOV_DEG, SIZE, SIZE)
   if options["weights"] == "parts":
@@ -156,7 +166,8 @@ def run_case(options: dict, fit_set: list, runner_cache: dict, sequential: bool 
     from blarm_jax.runner import Runner
     runner = runner_cache.setdefault("runner", Runner.from_checkpoint(None))
     size = runner.config.image_size
-    small, _ = Renderer(size, size).render_sequence(truth.astype(np.float32), faces, view, width=size, height=size)
+    small, _ = Renderer(size, size).render_sequence(truth.astype(np.float32), faces, view, width=size, height=size,
+                                                    light_dir=light)
     c, s = unit_box_transform(mesh)
     weights = runner.predict_window(np.asarray(small)[:runner.max_frames], ((mesh - c) * s).astype(np.float32),
                                     faces).weights.astype(np.float64)
