@@ -10,7 +10,9 @@ estimated from the video, as `model+fit` and `model+fit known camera` run), the 
 choice (`fit.stage.CHOICES`: no motion, the model alone, the tracked rigid motion, the articulation from the turns,
 from no motion, with `--sequential` frame by frame, with `--restarts N` N more from the turns with other
 seeds); printed and saved: each one's mean vertex L2 in the unit box of frame 0 (the benchmark's `Vtx L2 box`),
-its image terms (what the choice minimizes; `terms`: each of them), the one kept and the one nearest the truth.
+its image terms (what the choice minimizes; `terms`: each of them), the one kept and the one nearest the truth,
+and the truth's own image terms (`stage.fit_animation`'s `judged`): where they are below the kept candidate's,
+the objective prefers the truth.
 `--synthetic-seed` and `--no-real` fit other synthetic test objects than the benchmark's, alone, and
 `--all-windows` up to 4 windows of each clip (its first, the benchmark's, and later ones): checks of a choice rule
 on windows it was not read from. The means over windows: the choice, each candidate always, and the best
@@ -59,12 +61,12 @@ def main(argv=None) -> int:
       settings = fit_methods.fit_settings(args.sequential, restarts=args.restarts)
       fitted = stage.fit_animation(win.norm[0], win.faces, win.frames, win.masks, pred.rotations,
                                    pred.translations, pred.weights, camera=camera, views=win.views,
-                                   keep_candidates=True, settings=settings)
+                                   keep_candidates=True, settings=settings, judged={"truth": win.norm})
       l2 = {name: float(np.linalg.norm(fitted.candidate_vertices(name) - win.norm, axis=-1).mean())
-            for name in fitted.costs}
-      cost = {name: fitted.costs[name]["total"] for name in fitted.costs}
+            for name in fitted.candidates}
+      cost = {name: fitted.costs[name]["total"] for name in fitted.candidates}
       rows[win.uid][label] = {"vertex_l2": l2, "image_terms": cost, "terms": fitted.costs, "choice": fitted.choice,
-                              "nearest": min(l2, key=l2.get)}
+                              "nearest": min(l2, key=l2.get), "truth_image_terms": fitted.costs["truth"]["total"]}
       print(f"{win.uid} ({label}): kept {fitted.choice} {l2[fitted.choice]:.4f}, nearest "
             f"{rows[win.uid][label]['nearest']} {min(l2.values()):.4f}; "
             + " ".join(f"{name} {value:.4f}" for name, value in l2.items()), flush=True)
@@ -76,7 +78,12 @@ def main(argv=None) -> int:
           "nearest": float(np.mean([min(r["vertex_l2"].values()) for r in picked])),
           **{f"always {name}": float(np.mean([r["vertex_l2"][name] for r in picked]))
              for name in picked[0]["vertex_l2"]},
-          "chose the nearest": int(sum(r["choice"] == r["nearest"] for r in picked)), "windows": len(picked)}
+          "chose the nearest": int(sum(r["choice"] == r["nearest"] for r in picked)),
+          # Windows where the objective prefers the truth: its image terms below the kept candidate's.
+          "truth below the kept": int(sum(r["truth_image_terms"] < r["image_terms"][r["choice"]] for r in picked)),
+          "truth over the kept": float(np.mean([r["truth_image_terms"] / r["image_terms"][r["choice"]]
+                                                for r in picked])),
+          "windows": len(picked)}
       print(f"{label}, {group}: " + ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}"
                                              for k, v in summary[f"{label}, {group}"].items()))
   write_results(args.out, "experiments/fit_choice.py", argv, rows, summary)
