@@ -100,10 +100,11 @@ def fit_scene(seq, frames_TxHxWx3: np.ndarray, view: dict) -> dict:
   obs = observe.observe(frames_TxHxWx3, None)
   track = rigid.track_rigid(welded.verts, welded.faces, camera, obs)
   settings = articulate.ArticulationSettings()
+  groups = weld.normal_groups(seq.faces)
   prepared = articulate.prepare(welded.verts.astype(np.float32), welded.faces, camera, obs, track, settings,
-                              normal_groups_Fx3=weld.normal_groups(seq.faces))
+                                normal_groups_Fx3=groups)
   return {"center": center, "scale": scale, "welded": welded, "camera": camera, "obs": obs, "track": track,
-          "settings": settings, "prepared": prepared}
+          "settings": settings, "prepared": prepared, "normal_groups": groups}
 
 
 def to_box(scene: dict, verts_TxVx3: np.ndarray) -> np.ndarray:

@@ -198,7 +198,7 @@ def main(argv=None) -> int:
                                             ("articulation from the oracle of its own weights", again))}
     if args.sequential:
       scene = {"welded": welded, "camera": camera, "obs": obs, "track": track, "settings": art_settings,
-               "prepared": prepared}
+               "prepared": prepared, "normal_groups": weld.normal_groups(win.faces)}
       for variant, verts in sequential_articulation(scene, own).items():
         stages[f"sequential articulation, {variant}"] = split(verts, truth, eye_rot)
     if args.mirrored:

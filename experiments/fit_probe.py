@@ -99,10 +99,14 @@ def main(argv=None):
     rigid_rot = np.repeat(track.rotations[:, None], num_k, axis=1)
     rigid_trans = np.repeat(track.translations[:, None], num_k, axis=1)
     identity_rot = np.broadcast_to(np.eye(3), rigid_rot.shape).copy()
+    art_settings = articulate.ArticulationSettings(steps=args.steps)
+    prepared = articulate.prepare(welded.verts, welded.faces, camera, obs, track, art_settings,
+                                  normal_groups_Fx3=weld.normal_groups(seq.faces))
     for label, (srot, strans) in (("art_from_rigid", (rigid_rot, rigid_trans)),
                                   ("art_from_static", (identity_rot, np.zeros_like(rigid_trans)))):
       ta = time.perf_counter()
-      art = articulate.articulate(welded.verts, welded.faces, camera, obs, track, srot, strans, net_w, articulate.ArticulationSettings(steps=args.steps))
+      art = articulate.articulate(welded.verts, welded.faces, camera, obs, track, srot, strans, net_w, art_settings,
+                                  prepared=prepared)
       print(label, 'seconds', time.perf_counter() - ta, flush=True)
       row[label] = mean_l2(art.vertices, gt_welded)
       row[label + "_losses"] = art.losses

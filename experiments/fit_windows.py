@@ -110,7 +110,8 @@ def split(verts_TxVx3, truth_TxVx3, rot_3x3) -> dict:
 def first_frames(scene: dict, count: int) -> tuple:
   """The observations and the tracking of the first `count` frames of a scene: a dict with the fit's "welded"
   mesh, "camera", "obs" (`fit.observe.Observations`), "track" (`fit.rigid.RigidTrack`), articulation "settings"
-  and what `fit.articulate.prepare` made of them ("prepared")."""
+  and what `fit.articulate.prepare` made of them ("prepared"), with the input's vertex of each face corner
+  ("normal_groups", `fit.weld.normal_groups`) for the shading term's normals."""
   obs, track = scene["obs"], scene["track"]
   obs = dataclasses.replace(obs, frames=obs.frames[:count], grey=obs.grey[:count], masks=obs.masks[:count],
                             signed_distance=obs.signed_distance[:count], flow_forward=obs.flow_forward[:count - 1],
@@ -151,8 +152,10 @@ def sequential_articulation(scene: dict, weights_WxK: np.ndarray, pin_depth: boo
       shift = tracked_depth[:count] - start[..., 2].mean(axis=1)
       trans = trans + shift[:, None, None] * view[2, :3][None, None, :]
     obs, track = first_frames(scene, count)
+    prepared = scene["prepared"] if count == num_t else articulate.prepare(
+        rest, welded.faces, camera, obs, track, scene["settings"], normal_groups_Fx3=scene.get("normal_groups"))
     fit = articulate.articulate(rest, welded.faces, camera, obs, track, rot, trans, weights, scene["settings"],
-                                prepared=scene["prepared"] if count == num_t else None)
+                                prepared=prepared)
     rot, trans = fit.rotations, fit.translations
   eye = fit.vertices @ view[:3, :3].T + view[:3, 3]
   rescaled = (eye * (tracked_depth / eye[..., 2].mean(axis=1))[:, None, None] - view[:3, 3]) @ view[:3, :3]
