@@ -58,6 +58,13 @@ PLATE_MAX_SHIFT = 0.1
 # which moved the masks by under 0.001 IoU and the fit's result, which follows its masks' every pixel, by up to
 # 0.46% of the box diagonal on one view of `experiments/plate.py`).
 PLATE_ALIGN_GAIN = 0.02
+# A third start of the alignment (`_matched_motion`): SIFT matches passing Lowe's ratio test at this, at least this
+# many of them RANSAC's inliers. On a 96-pixel test scene of clutter (`tests/fit/test_observe.py`) the scene's edges
+# differed from the unaligned plate over 44% of the frame; outside them grown, ECC had 18% of it and did not
+# converge, and from the whole frame, object included, it stopped 1.6 px off on one frame of three. From the
+# matches, refined as the others, 0.2-0.6 px.
+PLATE_MATCH_RATIO = 0.8
+PLATE_MIN_MATCHES = 5
 
 
 @dataclasses.dataclass
@@ -162,7 +169,8 @@ def aligned_plate(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray,
   camera that is not quite still. `differs(plate)` gives the pixels that differ from a plate (`(H, W) bool`).
   ECC starts from no motion twice: outside the largest parts of what differs (the object, grown by
   `PLATE_ALIGN_MARGIN`; a shaken plate also differs along the scene's edges, which ECC needs), and over the whole
-  frame; each is refined outside all that differs from the plate so aligned. Of the two aligned (a motion that
+  frame; a third start is the motion of SIFT matches between the two (`_matched_motion`). Each is refined
+  outside all that differs from the plate so aligned. Of those aligned (a motion that
   moves a corner of the frame by more than `PLATE_MAX_SHIFT` of its longer side is no shake), the one that differs
   from the frame in the fewest pixels is kept, where that is `PLATE_ALIGN_GAIN` fewer than the plate as it is;
   otherwise the plate as it is. Returns it, `(H, W, 3)` float32, and its motion `(2, 3)` (the identity where it is
@@ -180,13 +188,21 @@ def aligned_plate(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray,
   far = differs(plate)
   best, best_count, best_warp = plate, (1.0 - PLATE_ALIGN_GAIN) * float(far.sum()), np.eye(2, 3, dtype=np.float32)
   objects = _largest_parts(far)
+  starts = []
   for first in ([] if objects is None else [outside(objects)]) + [None]:
     try:
-      _, warp = cv2.findTransformECC(grey_plate, grey_frame, np.eye(2, 3, dtype=np.float32), cv2.MOTION_AFFINE,
-                                     criteria, first, 5)
+      starts.append(cv2.findTransformECC(grey_plate, grey_frame, np.eye(2, 3, dtype=np.float32),
+                                         cv2.MOTION_AFFINE, criteria, first, 5)[1])
+    except cv2.error:  # no texture to align (a plain plate), or no convergence
+      continue
+  matched = _matched_motion(grey_plate, grey_frame)
+  if matched is not None:
+    starts.append(matched)
+  for warp in starts:
+    try:
       _, warp = cv2.findTransformECC(grey_plate, grey_frame, warp, cv2.MOTION_AFFINE, criteria,
                                      outside(differs(moved_by(warp))), 5)
-    except cv2.error:  # no texture to align (a plain plate), or no convergence
+    except cv2.error:
       continue
     if corner_shift(warp, height, width) > PLATE_MAX_SHIFT * side:
       continue
@@ -195,6 +211,29 @@ def aligned_plate(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray,
     if count < best_count:
       best, best_count, best_warp = moved, count, warp
   return best, best_warp
+
+
+def _matched_motion(grey_plate_HxW: np.ndarray, grey_frame_HxW: np.ndarray) -> np.ndarray | None:
+  """The plate's motion onto the frame (a rotation, a scale and a shift: `(2, 3)` float32) from SIFT keypoints
+  matched between them (Lowe's ratio test at `PLATE_MATCH_RATIO`) and fitted by RANSAC, which leaves out the
+  matches on the object; None with fewer than `PLATE_MIN_MATCHES` inliers. ECC from no motion needs the scene's
+  share of the frame, which the object may crowd out: a start that needs no mask."""
+  sift = cv2.SIFT_create()
+  found = [sift.detectAndCompute(np.clip(np.rint(grey), 0, 255).astype(np.uint8), None)
+           for grey in (grey_plate_HxW, grey_frame_HxW)]
+  (keys_p, desc_p), (keys_f, desc_f) = found
+  if desc_p is None or desc_f is None or len(keys_p) < 2 or len(keys_f) < 2:
+    return None
+  pairs = cv2.BFMatcher().knnMatch(desc_p, desc_f, k=2)
+  good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < PLATE_MATCH_RATIO * p[1].distance]
+  if len(good) < PLATE_MIN_MATCHES:
+    return None
+  src = np.float32([keys_p[m.queryIdx].pt for m in good])
+  dst = np.float32([keys_f[m.trainIdx].pt for m in good])
+  warp, inliers = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=2.0)
+  if warp is None or int(inliers.sum()) < PLATE_MIN_MATCHES:
+    return None
+  return warp.astype(np.float32)
 
 
 def plate_mask(frame_HxWx3: np.ndarray, plate_HxWx3: np.ndarray, index: int, source: str | None = None,

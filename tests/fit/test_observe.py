@@ -139,14 +139,18 @@ def test_a_shaken_camera_s_frames_are_found_against_the_plate_aligned(rendered, 
 
 def test_a_shaken_camera_s_frames_and_masks_are_moved_back_onto_the_plate_s_view(rendered, shaken):
   # Stabilized, each frame and mask moved back by the plate's motion are the still camera's (away from the edge
-  # the shake uncovered); still frames come back as they are.
+  # the shake uncovered), within half a grey level of each frame moved back by the true motion (what the two
+  # interpolations alone leave: 2.3; 1.6 px off on one frame, 4.2); still frames come back as they are.
   coverage = rendered[3]
-  plate, still, moved, _ = shaken
+  plate, still, moved, motion = shaken
   back, masks, shift = observe.stabilized_plate_masks(moved, plate)
   assert 3.0 < shift < 6.0  # the largest corner displacement: a 3.6 px shift and 1 degree 68 px from the centre
   inner = (slice(8, -8), slice(8, -8))
   for t in range(len(still)):
-    assert np.abs(back[t][inner].astype(float) - still[t][inner]).mean() < 4.0, t
+    floor = cv2.warpAffine(moved[t], motion, (96, 96), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                           borderMode=cv2.BORDER_REPLICATE)
+    error = lambda image: np.abs(image[inner].astype(float) - still[t][inner]).mean()  # noqa: E731
+    assert error(back[t]) < error(floor) + 0.5, (t, error(back[t]), error(floor))
     iou = (masks[t] & coverage[t]).sum() / (masks[t] | coverage[t]).sum()
     assert iou > 0.93, (t, iou)
   same, same_masks, none = observe.stabilized_plate_masks(still, plate)
