@@ -15,7 +15,9 @@ rigid motion per frame fitted to the true vertices by least squares: the bound o
 weights), the turns about the joints (`fit.pose_search`, the stage's first start), and every component on the tracked
 pose (and, with `--starts`, the network's own root-relative components on the tracked pose, no motion, and the turns
 searched from no motion, the stage's second start and the one before it, the turns from the tracked pose held at frame
-0's depth, `pinned_track`, and from the tracked centre's path without the whole object's turn). Printed and saved per
+0's depth, `pinned_track`, from the tracked centre's path without the whole object's turn, and from the end of the
+turns' articulation mirrored in depth about the tracked pose, `depth_ambiguity.mirrored_in_depth`, its components
+refitted under the weights: the same pixels, each part's motion in depth reversed). Printed and saved per
 window and start: the mean vertex L2 in the unit box before and after, the image terms at the start, and the
 objective's terms after: the image terms (what the stage's choice reads) and the whole objective but its closeness to
 the start (which each start measures from itself). An articulation that stays near the oracle from the oracle, at a
@@ -48,12 +50,13 @@ from blarm_jax.geometry import blend_world, refit_bone_transforms
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from fit_windows import by_group, fit_windows, replaced, write_results  # noqa: E402  (the benchmark's windows)
 from track_bound import Truth, with_true_tracks  # noqa: E402
+from depth_ambiguity import mirrored_in_depth  # noqa: E402
 
 # What the stage's choice reads (shading and image edges: when on).
 IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading", "image_edge")
 START_NAMES = ("from the oracle", "from the turns", "from the tracked pose", "from the model on the track",
                "from no motion", "from the turns on no motion", "from the turns on the pinned track",
-               "from the turns on the track's translation")
+               "from the turns on the track's translation", "from the turns' end mirrored in depth")
 WEIGHT_SETS = ("network", "oracle", "clusters", "k-means")
 
 
@@ -109,6 +112,8 @@ def main(argv=None) -> int:
   unknown = sorted(set(starts) - set(START_NAMES))
   if unknown:
     p.error(f"unknown start(s) {', '.join(unknown)}: choose from {', '.join(START_NAMES)}")
+  if "from the turns' end mirrored in depth" in starts and "from the turns" not in starts:
+    p.error("the start \"from the turns' end mirrored in depth\" needs \"from the turns\" among --starts")
   art_settings = replaced(articulate.ArticulationSettings(), args.set)
   search_settings = replaced(pose_search.SearchSettings(), args.search_set)
   rigid_settings = replaced(rigid.RigidSettings(), args.rigid_set)
@@ -172,6 +177,17 @@ def main(argv=None) -> int:
 
       def l2(verts_TxVx3):
         return float(np.linalg.norm(np.asarray(verts_TxVx3, np.float64) - truth, axis=-1).mean())
+      def articulated(name, srot, strans):
+        fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, srot, strans,
+                                    weights.astype(np.float32), art_settings, prepared=prepared)
+        final = fit.losses["final"]
+        row[prefix + name] = {"start_l2": l2(blend_world(srot, strans, weights, rest)), "final_l2": l2(fit.vertices),
+                     "start_image_terms": float(sum(fit.losses["start"].get(k, 0.0) for k in IMAGE_TERMS)),
+                     "image_terms": float(sum(final.get(k, 0.0) for k in IMAGE_TERMS)),
+                     "objective": float(sum(final.values())),
+                     "objective_but_prior": float(sum(v for k, v in final.items() if k != "prior")), "terms": final}
+        return fit
+      fits = {}
       for name, (srot, strans) in (("from the oracle", (oracle_rot, oracle_trans)),
                                    ("from the turns", (turned_rot, turned_trans)),
                                    ("from the tracked pose", (rigid_rot, rigid_trans)),
@@ -182,14 +198,14 @@ def main(argv=None) -> int:
                                    ("from the turns on the track's translation", (moved_rot, moved_trans))):
         if name not in starts:
           continue
-        fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, srot, strans,
-                                    weights.astype(np.float32), art_settings, prepared=prepared)
-        final = fit.losses["final"]
-        row[prefix + name] = {"start_l2": l2(blend_world(srot, strans, weights, rest)), "final_l2": l2(fit.vertices),
-                     "start_image_terms": float(sum(fit.losses["start"].get(k, 0.0) for k in IMAGE_TERMS)),
-                     "image_terms": float(sum(final.get(k, 0.0) for k in IMAGE_TERMS)),
-                     "objective": float(sum(final.values())),
-                     "objective_but_prior": float(sum(v for k, v in final.items() if k != "prior")), "terms": final}
+        fits[name] = articulated(name, srot, strans)
+      if "from the turns' end mirrored in depth" in starts:  # needs "from the turns" among the starts
+        # The turns' articulation moved along each vertex's line of sight to its depth offset from the tracked pose
+        # negated (`depth_ambiguity.mirrored_in_depth`: the same pixels, each part's depth motion reversed), its
+        # components refitted to that under the start's weights: a second articulation, which the objective judges.
+        posed = np.einsum("tij,vj->tvi", track.rotations, rest) + track.translations[:, None]
+        mirrored = mirrored_in_depth(np.asarray(fits["from the turns"].vertices, np.float64), posed, camera.view_4x4)
+        articulated("from the turns' end mirrored in depth", *refit_bone_transforms(rest, weights, mirrored))
       if "from the turns on the pinned track" in starts:
         row[prefix + "from the turns on the pinned track"]["rigid_iou_ratio"] = pinned_ratio
     rows[win.uid] = row
