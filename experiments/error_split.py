@@ -169,8 +169,9 @@ def main(argv=None) -> int:
                                                            track.rotations, track.translations,
                                                            search_settings, tracks=track,
                                                            frames_TxHxWx3=obs.frames)
+    groups = weld.normal_groups(win.faces)
     prepared = articulate.prepare(rest.astype(np.float32), welded.faces, camera, obs, track, art_settings,
-                                  normal_groups_Fx3=weld.normal_groups(win.faces))
+                                  normal_groups_Fx3=groups)
     if args.fill_after_turns:  # a new component starts where the one it took its part from was turned
       weights, turned_rot, turned_trans = sets["network, filled"], turned_rot[:, source], turned_trans[:, source]
     fit = articulate.articulate(rest.astype(np.float32), welded.faces, camera, obs, track, turned_rot, turned_trans,
@@ -198,7 +199,7 @@ def main(argv=None) -> int:
                                             ("articulation from the oracle of its own weights", again))}
     if args.sequential:
       scene = {"welded": welded, "camera": camera, "obs": obs, "track": track, "settings": art_settings,
-               "prepared": prepared, "normal_groups": weld.normal_groups(win.faces)}
+               "prepared": prepared, "normal_groups": groups}
       for variant, verts in sequential_articulation(scene, own).items():
         stages[f"sequential articulation, {variant}"] = split(verts, truth, eye_rot)
     if args.mirrored:

@@ -20,9 +20,9 @@ All frames are optimized together with Adam, the objective the sum of:
   must show, where they are seen in frame t, their frame-0 colour times the ratio of their Lambert shading at t
   and at 0 (`ops.fitting.lambert`, one directional light plus ambient estimated from frame 0, whose pose is
   exact; the normals a renderer draws there from the input's own vertices, `ops.fitting.smooth_normals`, given
-  `prepare`'s `normal_groups`, else their faces', turned towards the camera). Silhouettes and tracks cannot tell a part turned
-  towards the camera from its mirror turned away; the shading can. Which points frame t sees is decided from a
-  face-id render of the current animation whenever the contour candidates are chosen;
+  `prepare`'s `normal_groups`, else their faces', turned towards the camera). Silhouettes and tracks cannot tell a
+  part turned towards the camera from its mirror turned away; the shading can. Which points frame t sees is decided
+  from a face-id render of the current animation whenever the contour candidates are chosen;
 - image edges (`image_edge_weight`; 0, the default: measured and not kept): the visible points of the mesh's occluding
   contours, the outline's and those inside it where a part passes in front of another, must lie on edges of the
   frame (Canny), a robust cost of the distance to the nearest one (the silhouette terms see the outline only; a

@@ -176,14 +176,21 @@ def edge_length_cost(verts_TxVx3: jax.Array, rest_Vx3: jax.Array, edges_Ex2: jax
   return jnp.sum(jnp.square(change))
 
 
+def _towards_camera(face_normal_x3: jax.Array, eye_centroid_x3: jax.Array) -> jax.Array:
+  """(...,): +1 where a face (its eye-space normal and centroid) faces the camera at the eye's origin, -1 where it
+  is turned away, +1 edge-on; without gradient."""
+  towards = jax.lax.stop_gradient(jnp.sign(jnp.sum(face_normal_x3 * -eye_centroid_x3, axis=-1)))
+  return jnp.where(towards == 0, 1.0, towards)
+
+
 def facing_normals(view_4x4: jax.Array, corners_Nx3x3: jax.Array) -> jax.Array:
   """Unit normals in eye space of triangles given by their world corners, each turned towards the camera (the
   renderer lights a back face as seen from the camera); the sign is taken without gradient."""
   eye = jax.vmap(lambda c: to_eye(view_4x4, c))(corners_Nx3x3.reshape(-1, 3, 3))
   normal = jnp.cross(eye[:, 1] - eye[:, 0], eye[:, 2] - eye[:, 0])
   normal = normal / jnp.maximum(jnp.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
-  towards = jax.lax.stop_gradient(jnp.sign(jnp.sum(normal * -eye.mean(axis=1), axis=-1)))
-  return (normal * jnp.where(towards == 0, 1.0, towards)[:, None]).reshape(corners_Nx3x3.shape[:-2] + (3,))
+  towards = _towards_camera(normal, eye.mean(axis=1))
+  return (normal * towards[:, None]).reshape(corners_Nx3x3.shape[:-2] + (3,))
 
 
 def smooth_normals(view_4x4: jax.Array, verts_TxVx3: jax.Array, faces_Fx3: jax.Array, groups_Fx3: jax.Array,
@@ -207,8 +214,7 @@ def smooth_normals(view_4x4: jax.Array, verts_TxVx3: jax.Array, faces_Fx3: jax.A
   normal = normal / jnp.maximum(jnp.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
   face_normal = jnp.einsum("ij,tnj->tni", view_4x4[:3, :3], cross[:, face_N])
   centroid = jnp.einsum("ij,tnj->tni", view_4x4[:3, :3], corners[:, face_N].mean(axis=2)) + view_4x4[None, None, :3, 3]
-  towards = jax.lax.stop_gradient(jnp.sign(jnp.sum(face_normal * -centroid, axis=-1)))
-  return normal * jnp.where(towards == 0, 1.0, towards)[..., None]
+  return normal * _towards_camera(face_normal, centroid)[..., None]
 
 
 def lambert(normals_xNx3: jax.Array, light_4: jax.Array) -> jax.Array:

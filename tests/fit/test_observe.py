@@ -149,8 +149,8 @@ def test_a_shaken_camera_s_frames_and_masks_are_moved_back_onto_the_plate_s_view
   for t in range(len(still)):
     floor = cv2.warpAffine(moved[t], motion, (96, 96), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                            borderMode=cv2.BORDER_REPLICATE)
-    error = lambda image: np.abs(image[inner].astype(float) - still[t][inner]).mean()  # noqa: E731
-    assert error(back[t]) < error(floor) + 0.5, (t, error(back[t]), error(floor))
+    error, floor_error = (np.abs(image[inner].astype(float) - still[t][inner]).mean() for image in (back[t], floor))
+    assert error < floor_error + 0.5, (t, error, floor_error)
     iou = (masks[t] & coverage[t]).sum() / (masks[t] | coverage[t]).sum()
     assert iou > 0.93, (t, iou)
   same, same_masks, none = observe.stabilized_plate_masks(still, plate)
