@@ -3,6 +3,7 @@
   python experiments/articulation_basin.py [--synthetic 12] [--out experiments/results/articulation_basin]
       [--only UID,UID] [--set smooth_weight=0 ...] [--search-set scales=1,0.5 ...]
       [--rigid-set shading_weight=100 ...] [--starts NAME,NAME] [--true-tracks] [--weights network,oracle,...]
+      [--depth-factors 2,-2]
   (`--set`: a field of `ArticulationSettings`, for every start; `--search-set`: one of `pose_search.SearchSettings`,
   a tuple as comma-separated numbers; `--rigid-set`: one of `rigid.RigidSettings`; `--starts`: some of the starts
   below, by name)
@@ -17,7 +18,8 @@ pose (and, with `--starts`, the network's own root-relative components on the tr
 searched from no motion, the stage's second start and the one before it, the turns from the tracked pose held at frame
 0's depth, `pinned_track`, from the tracked centre's path without the whole object's turn, and from the end of the
 turns' articulation mirrored in depth about the tracked pose, `depth_ambiguity.mirrored_in_depth`, its components
-refitted under the weights: the same pixels, each part's motion in depth reversed). Printed and saved per
+refitted under the weights: the same pixels, each part's motion in depth reversed; with `--depth-factors`, that
+end's depth offsets scaled by each factor instead, `depth_ambiguity.scaled_in_depth`). Printed and saved per
 window and start: the mean vertex L2 in the unit box before and after, the image terms at the start, and the
 objective's terms after: the image terms (what the stage's choice reads) and the whole objective but its closeness to
 the start (which each start measures from itself). An articulation that stays near the oracle from the oracle, at a
@@ -50,7 +52,7 @@ from blarm_jax.geometry import blend_world, refit_bone_transforms
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from fit_windows import by_group, fit_windows, replaced, write_results  # noqa: E402  (the benchmark's windows)
 from track_bound import Truth, with_true_tracks  # noqa: E402
-from depth_ambiguity import mirrored_in_depth  # noqa: E402
+from depth_ambiguity import mirrored_in_depth, scaled_in_depth  # noqa: E402
 
 # What the stage's choice reads (shading and image edges: when on).
 IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading", "image_edge")
@@ -104,7 +106,11 @@ def main(argv=None) -> int:
                       "'from the turns on no motion', 'from the turns on the pinned track', "
                       "\"from the turns on the track's translation\")")
   p.add_argument("--weights", default="network", help=f"comma-separated weight sets: {', '.join(WEIGHT_SETS)}")
+  p.add_argument("--depth-factors", default="", metavar="F,F",
+                 help="one more start per factor (needs 'from the turns'): the turns' end with each vertex's depth "
+                      "offset from the tracked pose scaled by it along its line of sight, refitted, articulated")
   args = p.parse_args(argv)
+  depth_factors = [float(f) for f in args.depth_factors.split(",") if f]
   starts = args.starts.split(",")
   weight_names = args.weights.split(",")
   if sorted(set(weight_names) - set(WEIGHT_SETS)):
@@ -112,7 +118,7 @@ def main(argv=None) -> int:
   unknown = sorted(set(starts) - set(START_NAMES))
   if unknown:
     p.error(f"unknown start(s) {', '.join(unknown)}: choose from {', '.join(START_NAMES)}")
-  if "from the turns' end mirrored in depth" in starts and "from the turns" not in starts:
+  if ("from the turns' end mirrored in depth" in starts or depth_factors) and "from the turns" not in starts:
     p.error("the start \"from the turns' end mirrored in depth\" needs \"from the turns\" among --starts")
   art_settings = replaced(articulate.ArticulationSettings(), args.set)
   search_settings = replaced(pose_search.SearchSettings(), args.search_set)
@@ -206,6 +212,11 @@ def main(argv=None) -> int:
         posed = np.einsum("tij,vj->tvi", track.rotations, rest) + track.translations[:, None]
         mirrored = mirrored_in_depth(np.asarray(fits["from the turns"].vertices, np.float64), posed, camera.view_4x4)
         articulated("from the turns' end mirrored in depth", *refit_bone_transforms(rest, weights, mirrored))
+      for factor in depth_factors:  # the same pixels, each part's depth motion scaled (needs "from the turns")
+        posed = np.einsum("tij,vj->tvi", track.rotations, rest) + track.translations[:, None]
+        stretched = scaled_in_depth(np.asarray(fits["from the turns"].vertices, np.float64), posed, camera.view_4x4,
+                                    factor)
+        articulated(f"from the turns' end, depth x{factor:g}", *refit_bone_transforms(rest, weights, stretched))
       if "from the turns on the pinned track" in starts:
         row[prefix + "from the turns on the pinned track"]["rigid_iou_ratio"] = pinned_ratio
     rows[win.uid] = row

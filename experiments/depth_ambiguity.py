@@ -39,14 +39,21 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from fit_probe import scene_of  # noqa: E402  (the same scenes as the probe)
 
 
-def mirrored_in_depth(truth_TxVx3: np.ndarray, pose_TxVx3: np.ndarray, view_4x4: np.ndarray) -> np.ndarray:
-  """Each vertex moved along its line of sight to depth 2 z_pose - z_truth (camera looks down -z)."""
+def scaled_in_depth(truth_TxVx3: np.ndarray, pose_TxVx3: np.ndarray, view_4x4: np.ndarray, factor: float
+                    ) -> np.ndarray:
+  """Each vertex moved along its line of sight to depth z_pose + factor (z_truth - z_pose) (camera looks down -z):
+  the same pixels, each vertex's depth offset from the pose scaled by `factor`."""
   rot, trans = view_4x4[:3, :3], view_4x4[:3, 3]
   eye_truth = truth_TxVx3 @ rot.T + trans
   eye_pose = pose_TxVx3 @ rot.T + trans
   depth_t, depth_p = eye_truth[..., 2], eye_pose[..., 2]
-  moved = eye_truth * ((2.0 * depth_p - depth_t) / depth_t)[..., None]
+  moved = eye_truth * ((depth_p + factor * (depth_t - depth_p)) / depth_t)[..., None]
   return (moved - trans) @ rot
+
+
+def mirrored_in_depth(truth_TxVx3: np.ndarray, pose_TxVx3: np.ndarray, view_4x4: np.ndarray) -> np.ndarray:
+  """Each vertex moved along its line of sight to depth 2 z_pose - z_truth (camera looks down -z)."""
+  return scaled_in_depth(truth_TxVx3, pose_TxVx3, view_4x4, -1.0)
 
 
 def main(argv=None):
