@@ -70,11 +70,16 @@ def fit_windows(gltf_dir: str, synthetic: int, only: str | None = None,
 
 def replaced(defaults, items):
   """`defaults` with FIELD=VALUE items, each value read as its field's type (an int stays an int; a tuple from
-  comma-separated numbers)."""
+  comma-separated numbers); FIELD.SUBFIELD=VALUE changes a field of a nested settings object."""
   def value(field, text):
     kind = type(getattr(defaults, field))
     return tuple(float(x) for x in text.split(",")) if kind is tuple else kind(text)
-  return dataclasses.replace(defaults, **{k: value(k, v) for k, v in (item.split("=", 1) for item in items)})
+  for item in items:
+    key, text = item.split("=", 1)
+    field, _, rest = key.partition(".")
+    defaults = dataclasses.replace(defaults, **{field: replaced(getattr(defaults, field), [f"{rest}={text}"]) if rest
+                                                else value(field, text)})
+  return defaults
 
 
 def by_group(rows: dict) -> Iterator[tuple[str, list]]:

@@ -13,8 +13,9 @@ All frames are optimized together with Adam, the objective the sum of:
   so the true pose pays nothing but the half pixel between an outline pixel's centre and the outline (distances
   to surface samples pay the gaps between samples: with 1024 of them, the true pose paid most of the objective).
   The candidate edges of each frame are the contour edges of the current animation and those near it (both
-  faces within `contour_band` of edge-on), up to `num_contour`, chosen again every `contour_every` steps; which
-  of them are contours is decided again at every step;
+  faces within `contour_band` of edge-on), up to `num_contour`, chosen again every `contour_every` steps, and
+  with them each outline point's nearest `num_near` of those; which of them are contours is decided again at
+  every step;
 - colour: tracked points keep the colour they had where they were seeded;
 - shading (`shading_weight`; 0 turns it off): surface points seen in frame 0 (on a pixel grid, textured or not)
   must show, where they are seen in frame t, their frame-0 colour times the ratio of their Lambert shading at t
@@ -76,6 +77,9 @@ class ArticulationSettings:
   contour_every: int = 50  # steps between choices of the candidates
   contour_band: float = 0.5  # |cos| of the angle between a face's normal and its line of sight
   num_outline: int = 256  # observed outline points per frame of the coverage term
+  # Each outline point measures against its nearest this many candidate edges, picked with the candidates (valid
+  # ones, by distance at the animation they were chosen at; 0: against every candidate at every step).
+  num_near: int = 16
   track_scale_px: float = 2.0  # per 256 px of image height
   track_weight: float = 1.0
   inside_weight: float = 1.0
@@ -172,7 +176,10 @@ def data_terms(verts_TxVx3, data: dict, hyper: dict) -> dict:
   inside_d = jax.vmap(lambda f, p: proj.bilinear(f[..., None], p)[:, 0])(data["sdf"], samples)
   inside = jnp.sum(frame_mask[:, None] * jnp.square(jax.nn.relu(inside_d + 0.5))) * hyper["inside_weight"]
   segments = contour_segments(verts_TxVx3, data)
-  nearest = jax.vmap(fitting.nearest_segment_distance)(data["outline"], *segments)
+  if "outline_near" in data:  # each outline point against its own nearest candidates (`with_contours`)
+    nearest = jax.vmap(fitting.nearest_segment_distance)(data["outline"], *segments, data["outline_near"])
+  else:
+    nearest = jax.vmap(fitting.nearest_segment_distance)(data["outline"], *segments)
   coverage = jnp.sum(data["outline_w"] * frame_mask[:, None]
                      * jnp.square(jax.nn.relu(nearest - hyper["coverage_tol"]))) * hyper["coverage_weight"]
   terms = {"track": track, "colour": colour, "inside": inside, "coverage": coverage}
@@ -213,6 +220,14 @@ def facing(verts_TxVx3, faces_Fx3, eye_3):
 
 
 _facing = xla.jit(facing)
+
+
+@xla.jit(static_argnames=("count",))
+def _near_outline(verts_TxVx3, data: dict, count: int):
+  """(T, Q, count) the candidate edges (`contour_edges`' columns) nearest each observed outline point."""
+  start, end, _ = contour_segments(verts_TxVx3, data)
+  return jax.vmap(lambda q, a, b, v: fitting.nearest_segments(q, a, b, v, count))(data["outline"], start, end,
+                                                                                  data["contour_valid"])
 
 
 def is_contour(cos_x2, border):
@@ -271,7 +286,8 @@ def with_contours(data: dict, verts_TxVx3: np.ndarray, settings: ArticulationSet
   """`data` with the coverage term's candidate edges for an animation near `verts` (module docstring): per frame
   its contour edges, then the edges whose faces are nearest edge-on (within `contour_band`), up to `num_contour`;
   and, with the shading term on and `camera` given, which of its points each frame of `verts` sees."""
-  cos_TxF = np.asarray(_facing(jnp.asarray(padded_vertices(verts_TxVx3, data)), data["faces"], data["eye"]))
+  padded = jnp.asarray(padded_vertices(verts_TxVx3, data))
+  cos_TxF = np.asarray(_facing(padded, data["faces"], data["eye"]))
   ef = np.asarray(data["edge_faces"])
   cos_TxEx2 = cos_TxF[:, np.maximum(ef, 0)]
   contour = is_contour(cos_TxEx2, (ef[:, 1] < 0)[None])
@@ -285,6 +301,9 @@ def with_contours(data: dict, verts_TxVx3: np.ndarray, settings: ArticulationSet
     order = np.pad(order, ((0, 0), (0, pad)))
     valid = np.pad(valid, ((0, 0), (0, pad)))
   out = {**data, "contour_edges": jnp.asarray(order, jnp.int32), "contour_valid": jnp.asarray(valid)}
+  if 0 < settings.num_near < limit:
+    keys = ("faces", "eye", "edge_faces", "edges", "view", "intrinsics", "outline", "contour_edges", "contour_valid")
+    out["outline_near"] = _near_outline(padded, {k: out[k] for k in keys}, settings.num_near)
   # What each frame's face-id render sees, a few frames at a time (`face_id_chunks`: a long video's renders at
   # once would take gigabytes).
   shade = "shade_face" in data and camera is not None

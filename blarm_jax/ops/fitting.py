@@ -13,7 +13,8 @@ residual vector, so that Gauss-Newton (rigid stage) and gradient descent (articu
 - `coverage_residuals`: for points of the observed outline, the distance (pixels) to the nearest projected
   outline point of the mesh (the other side of the silhouette chamfer).
 - `nearest_segment_distance`: the same to the nearest of a set of projected segments (the articulation's
-  coverage: the mesh's occluding contour edges, whose projections make the outline of its silhouette).
+  coverage: the mesh's occluding contour edges, whose projections make the outline of its silhouette), over all
+  of them or each query's own few (`nearest_segments`: those nearest it at a pose, for the steps near it).
 - `edge_length_cost`: how far the mesh's edges change length from the rest pose (the articulation's guard
   against webs and tears), with a tolerance.
 - `constant_velocity_cost`: how far each component's motion departs from a constant screw motion, measured on the
@@ -103,25 +104,48 @@ def nearest_distance(queries_Qx2: jax.Array, points_Px2: jax.Array, valid_P: jax
   return jnp.sqrt(jnp.sum(jnp.square(queries_Qx2 - nearest), axis=-1) + 1e-6)
 
 
-def nearest_segment_distance(queries_Qx2: jax.Array, start_Px2: jax.Array, end_Px2: jax.Array,
-                             valid_P: jax.Array) -> jax.Array:
-  """Distance from each query to the nearest valid segment [start_p, end_p], `sqrt(d^2 + 1e-6)`.
-
-  As `nearest_distance`: the nearest segment is chosen without a gradient (all Q x P point-segment distances),
-  then the distance to its closest point is computed exactly (gradient to the query and both ends). With no valid
-  segment the distance is 0."""
-  q, a, b = (jax.lax.stop_gradient(x) for x in (queries_Qx2, start_Px2, end_Px2))
+def _segment_d2(queries_Qx2, start_xPx2, end_xPx2, valid_xP) -> jax.Array:
+  """(Q, P) squared distances from each query to each segment, without a gradient; inf for invalid segments. The
+  segments are (P, 2) and (P,), the same for every query, or (Q, P, 2) and (Q, P), each query's own."""
+  q, a, b = (jax.lax.stop_gradient(x) for x in (queries_Qx2, start_xPx2, end_xPx2))
+  if a.ndim == 2:
+    a, b, valid_xP = a[None], b[None], valid_xP[None]
   # Every pair, per axis (as in `nearest_distance`): with d = b - a and s = (q - a).d, the closest point is
   # a + u d, u = clip(s / |d|^2, 0, 1), at squared distance |q - a|^2 - 2 u s + u^2 |d|^2.
-  d = b - a
-  dd_P = jnp.maximum(jnp.sum(d * d, axis=-1), 1e-12)
-  qa_x = q[:, None, 0] - a[None, :, 0]
-  qa_y = q[:, None, 1] - a[None, :, 1]
-  s_QxP = qa_x * d[None, :, 0] + qa_y * d[None, :, 1]
-  u_QxP = jnp.clip(s_QxP / dd_P[None, :], 0.0, 1.0)
-  d2 = jnp.square(qa_x) + jnp.square(qa_y) - u_QxP * (2.0 * s_QxP - u_QxP * dd_P[None, :])
-  d2 = jnp.where(valid_P[None, :], d2, jnp.inf)
-  index = first_argmin(d2)
+  d_x = b[..., 0] - a[..., 0]
+  d_y = b[..., 1] - a[..., 1]
+  dd = jnp.maximum(jnp.square(d_x) + jnp.square(d_y), 1e-12)
+  qa_x = q[:, None, 0] - a[..., 0]
+  qa_y = q[:, None, 1] - a[..., 1]
+  s_QxP = qa_x * d_x + qa_y * d_y
+  u_QxP = jnp.clip(s_QxP / dd, 0.0, 1.0)
+  d2 = jnp.square(qa_x) + jnp.square(qa_y) - u_QxP * (2.0 * s_QxP - u_QxP * dd)
+  return jnp.where(valid_xP, d2, jnp.inf)
+
+
+def nearest_segments(queries_Qx2: jax.Array, start_Px2: jax.Array, end_Px2: jax.Array, valid_P: jax.Array,
+                     count: int) -> jax.Array:
+  """(Q, count) int32: the indices of the `count` valid segments nearest each query, nearest first (then invalid
+  ones, where fewer are valid): `nearest_segment_distance`'s `near`."""
+  _, index = jax.lax.top_k(-_segment_d2(queries_Qx2, start_Px2, end_Px2, valid_P), count)
+  return index.astype(jnp.int32)
+
+
+def nearest_segment_distance(queries_Qx2: jax.Array, start_Px2: jax.Array, end_Px2: jax.Array,
+                             valid_P: jax.Array, near_QxN: jax.Array | None = None) -> jax.Array:
+  """Distance from each query to the nearest valid segment [start_p, end_p], `sqrt(d^2 + 1e-6)`.
+
+  As `nearest_distance`: the nearest segment is chosen without a gradient (all Q x P point-segment distances, or
+  with `near`, each query's own N segments of them), then the distance to its closest point is computed exactly
+  (gradient to the query and both ends). With no valid segment (among a query's `near`) the distance is 0."""
+  if near_QxN is None:
+    index = first_argmin(_segment_d2(queries_Qx2, start_Px2, end_Px2, valid_P))
+    any_valid = jnp.any(valid_P)
+  else:
+    valid_QxN = valid_P[near_QxN]
+    index = jnp.take_along_axis(near_QxN, first_argmin(_segment_d2(
+        queries_Qx2, start_Px2[near_QxN], end_Px2[near_QxN], valid_QxN))[:, None], axis=1)[:, 0]
+    any_valid = jnp.any(valid_QxN, axis=1)
 
   def closest(q_x2, a_x2, b_x2):
     ab = b_x2 - a_x2
@@ -129,7 +153,7 @@ def nearest_segment_distance(queries_Qx2: jax.Array, start_Px2: jax.Array, end_P
     return q_x2 - (a_x2 + u[..., None] * ab)
 
   offset = closest(queries_Qx2, jnp.take(start_Px2, index, axis=0), jnp.take(end_Px2, index, axis=0))
-  return jnp.where(jnp.any(valid_P), jnp.sqrt(jnp.sum(jnp.square(offset), axis=-1) + 1e-6), 0.0)
+  return jnp.where(any_valid, jnp.sqrt(jnp.sum(jnp.square(offset), axis=-1) + 1e-6), 0.0)
 
 
 def robust_weights(residuals_x2: jax.Array, scale: float) -> jax.Array:

@@ -10,10 +10,9 @@ outputs. The load average is recorded: the cores are shared, so wall time depend
 
   .venv/bin/python experiments/bench/fit_speed.py [--also FIELD=VALUE ...] [--out fit_speed.json]
 
-writes experiments/results/fit_speed.json. `--also`: each window is then fitted once more, warm, with that field
-of `fit.stage.FitSettings` changed (e.g. `--also second_start=static`), in the same process: a comparison on the
-same cores at the same time.
-"""
+writes experiments/results/fit_speed.json. `--also`: each window is then fitted twice more with that field of
+`fit.stage.FitSettings` changed (e.g. `--also second_start=static`, `--also articulation.num_near=0`), in the same
+process: a comparison on the same cores at the same time (the first of the two compiles what the change needs)."""
 
 from __future__ import annotations
 
@@ -69,7 +68,7 @@ def main(argv=None) -> int:
   p.add_argument("--out", default="fit_speed.json")
   args = p.parse_args(argv)
   variants = {"cold": FitSettings(), "warm": FitSettings(),
-              **{f"warm, {item}": fit_settings([item]) for item in args.also}}
+              **{f"{when}, {item}": fit_settings([item]) for item in args.also for when in ("cold", "warm")}}
   runner = Runner.from_checkpoint(None)
   renderer = Renderer(SIZE, SIZE)
   windows = {"fox_walk": load_sequence(demo.EXAMPLE, clip=demo.CLIP, fps=runner.fps).window(0, FRAMES),

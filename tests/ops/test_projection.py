@@ -180,6 +180,42 @@ def test_nearest_segment_distance_is_the_minimum_over_all_segments_with_its_grad
                                                 jnp.zeros(25, bool)).max()) == 0.0
 
 
+def test_nearest_segments_hold_each_querys_nearest_and_the_distance_over_them():
+  rng = np.random.default_rng(6)
+  queries = rng.uniform(0, 50, (20, 2))
+  start = rng.uniform(0, 50, (40, 2))
+  end = start + rng.normal(0, 6, (40, 2))
+  valid = rng.uniform(size=40) > 0.3
+  t = np.linspace(0.0, 1.0, 2001)  # each query's distance to each segment by dense sampling along it
+  along = start[None, :, None] + t[None, None, :, None] * (end - start)[None, :, None]
+  d2 = np.where(valid[None], np.sum((queries[:, None, None] - along) ** 2, axis=-1).min(axis=2), np.inf)
+  near = np.asarray(fitting.nearest_segments(jnp.asarray(queries), jnp.asarray(start), jnp.asarray(end),
+                                             jnp.asarray(valid), 6))
+  assert near.shape == (20, 6) and valid[near].all()
+  order = np.argsort(d2, axis=1)[:, :6]
+  np.testing.assert_allclose(np.take_along_axis(d2, near, axis=1), np.take_along_axis(d2, order, axis=1), atol=0.1)
+  # Over a query's own few, the distance is the one over every segment; its gradient is the exact one's.
+  with jax.enable_x64(True):
+    def total(a, picked):
+      return jnp.sum(fitting.nearest_segment_distance(jnp.asarray(queries), a, jnp.asarray(end), jnp.asarray(valid),
+                                                      picked))
+    got = np.asarray(fitting.nearest_segment_distance(jnp.asarray(queries), jnp.asarray(start), jnp.asarray(end),
+                                                      jnp.asarray(valid), jnp.asarray(near)))
+    np.testing.assert_allclose(got, np.sqrt(d2.min(axis=1) + 1e-6), atol=2e-2)
+    grad = np.asarray(jax.grad(total)(jnp.asarray(start), jnp.asarray(near)))
+    eps = 1e-4
+    for i in np.flatnonzero(np.abs(grad).sum(axis=1) > 0)[:3]:
+      hi, lo = start.copy(), start.copy()
+      hi[i, 0] += eps
+      lo[i, 0] -= eps
+      want = (float(total(jnp.asarray(hi), None)) - float(total(jnp.asarray(lo), None))) / (2 * eps)
+      np.testing.assert_allclose(grad[i, 0], want, atol=1e-3)
+    # A query none of whose own segments is valid pays nothing.
+    none = jnp.asarray(np.broadcast_to(np.flatnonzero(~valid)[:6], (20, 6)))
+    assert float(jnp.max(fitting.nearest_segment_distance(jnp.asarray(queries), jnp.asarray(start),
+                                                          jnp.asarray(end), jnp.asarray(valid), none))) == 0.0
+
+
 def test_constant_velocity_cost_is_zero_for_a_screw_and_matches_the_vertex_sum():
   with jax.enable_x64(True):
     rng = np.random.default_rng(5)
