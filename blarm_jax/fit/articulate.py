@@ -14,8 +14,8 @@ All frames are optimized together with Adam, the objective the sum of:
   to surface samples pay the gaps between samples: with 1024 of them, the true pose paid most of the objective).
   The candidate edges of each frame are the contour edges of the current animation and those near it (both
   faces within `contour_band` of edge-on), up to `num_contour`, chosen again every `contour_every` steps, and
-  with them each outline point's nearest `num_near` of those; which of them are contours is decided again at
-  every step;
+  with them each outline point's nearest few of those (`num_near` contours and `num_near_other` edges near
+  being one); which of them are contours is decided again at every step;
 - colour: tracked points keep the colour they had where they were seeded;
 - shading (`shading_weight`; 0 turns it off): surface points seen in frame 0 (on a pixel grid, textured or not)
   must show, where they are seen in frame t, their frame-0 colour times the ratio of their Lambert shading at t
@@ -77,9 +77,11 @@ class ArticulationSettings:
   contour_every: int = 50  # steps between choices of the candidates
   contour_band: float = 0.5  # |cos| of the angle between a face's normal and its line of sight
   num_outline: int = 256  # observed outline points per frame of the coverage term
-  # Each outline point measures against its nearest this many candidate edges, picked with the candidates (valid
-  # ones, by distance at the animation they were chosen at; 0: against every candidate at every step).
+  # Each outline point measures against its nearest this many candidate edges that are contours of the animation
+  # they were chosen at, and `num_near_other` more of those that are not (yet), picked with the candidates (so at
+  # that animation the coverage is the one over them all; 0: against every candidate at every step).
   num_near: int = 16
+  num_near_other: int = 8
   track_scale_px: float = 2.0  # per 256 px of image height
   track_weight: float = 1.0
   inside_weight: float = 1.0
@@ -222,12 +224,17 @@ def facing(verts_TxVx3, faces_Fx3, eye_3):
 _facing = xla.jit(facing)
 
 
-@xla.jit(static_argnames=("count",))
-def _near_outline(verts_TxVx3, data: dict, count: int):
-  """(T, Q, count) the candidate edges (`contour_edges`' columns) nearest each observed outline point."""
-  start, end, _ = contour_segments(verts_TxVx3, data)
-  return jax.vmap(lambda q, a, b, v: fitting.nearest_segments(q, a, b, v, count))(data["outline"], start, end,
-                                                                                  data["contour_valid"])
+@xla.jit(static_argnames=("count", "other"))
+def _near_outline(verts_TxVx3, data: dict, count: int, other: int):
+  """(T, Q, count + other) the candidate edges (`contour_edges`' columns) nearest each observed outline point: the
+  `count` nearest of those that are contours of `verts`, then the `other` nearest of the other valid ones."""
+  start, end, contour = contour_segments(verts_TxVx3, data)
+  near = jax.vmap(lambda q, a, b, v: fitting.nearest_segments(q, a, b, v, count))
+  picked = [near(data["outline"], start, end, contour)]
+  if other > 0:
+    picked.append(jax.vmap(lambda q, a, b, v: fitting.nearest_segments(q, a, b, v, other))(
+        data["outline"], start, end, data["contour_valid"] & ~contour))
+  return jnp.concatenate(picked, axis=-1)
 
 
 def is_contour(cos_x2, border):
@@ -301,9 +308,10 @@ def with_contours(data: dict, verts_TxVx3: np.ndarray, settings: ArticulationSet
     order = np.pad(order, ((0, 0), (0, pad)))
     valid = np.pad(valid, ((0, 0), (0, pad)))
   out = {**data, "contour_edges": jnp.asarray(order, jnp.int32), "contour_valid": jnp.asarray(valid)}
-  if 0 < settings.num_near < limit:
+  if 0 < settings.num_near and settings.num_near + settings.num_near_other < limit:
     keys = ("faces", "eye", "edge_faces", "edges", "view", "intrinsics", "outline", "contour_edges", "contour_valid")
-    out["outline_near"] = _near_outline(padded, {k: out[k] for k in keys}, settings.num_near)
+    out["outline_near"] = _near_outline(padded, {k: out[k] for k in keys}, settings.num_near,
+                                        settings.num_near_other)
   # What each frame's face-id render sees, a few frames at a time (`face_id_chunks`: a long video's renders at
   # once would take gigabytes).
   shade = "shade_face" in data and camera is not None

@@ -397,11 +397,12 @@ def test_the_articulation_terms_prefer_the_true_motion():
   # The true silhouette covers the observed outline: its coverage term is almost nothing.
   assert of(truth)["coverage"] < 0.04 * total(truth)
   # Each outline point's nearest candidates (`num_near`) hold its nearest contour: the coverage over every
-  # candidate at once (`num_near` 0) is the same where they were picked.
-  every = articulate.with_contours(data, perturbed, articulate.ArticulationSettings(num_near=0), camera)
-  assert "outline_near" not in every
-  np.testing.assert_allclose(of(perturbed)["coverage"],
-                             float(terms(jnp.asarray(perturbed, jnp.float32), every, hyper)["coverage"]), rtol=1e-5)
+  # candidate at once (`num_near` 0) is the same where they were picked, near the truth and far from it.
+  for verts in (perturbed, static):
+    every = articulate.with_contours(data, verts, articulate.ArticulationSettings(num_near=0), camera)
+    assert "outline_near" not in every
+    np.testing.assert_allclose(of(verts)["coverage"],
+                               float(terms(jnp.asarray(verts, jnp.float32), every, hyper)["coverage"]), rtol=1e-5)
 
   # The shading term tells the truth from its mirror in depth about the tracked pose (each vertex moved along its
   # line of sight to the other side of the pose: the same pixels, so the silhouette and the tracks cannot).
