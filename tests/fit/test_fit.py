@@ -486,7 +486,7 @@ def test_a_window_s_frames_not_yet_reached_leave_its_objective_as_the_reached_fr
     (_, terms), grads = jax.jit(jax.value_and_grad(total, has_aux=True))({"xi": xi[:count], "logits": logits})
     return {k: float(v) for k, v in terms.items()}, np.asarray(grads["xi"]), np.asarray(grads["logits"])
 
-  time_keys = articulate.TIME_KEYS + ("contour_edges", "contour_valid")
+  time_keys = articulate.TIME_KEYS + ("contour_edges", "contour_valid", "outline_near")
   reached = {**{k: v[:3] for k, v in data.items() if k in time_keys}, "target_depth": target[:3]}
   plain, plain_xi, plain_logits = objective({**data, **reached}, 3)
   window = {**data, "target_depth": target, "frame_w": jnp.asarray([1.0, 1.0, 1.0, 0.0]),

@@ -146,18 +146,26 @@ def test_nearest_distance_is_the_minimum_over_all_pairs_with_its_gradient():
     np.testing.assert_allclose(grad[i, j], want, atol=1e-3)
 
 
-def test_nearest_segment_distance_is_the_minimum_over_all_segments_with_its_gradient():
-  rng = np.random.default_rng(4)
-  queries = rng.uniform(0, 50, (30, 2))
-  start = rng.uniform(0, 50, (25, 2))
-  end = start + rng.normal(0, 6, (25, 2))
-  valid = rng.uniform(size=25) > 0.3
+def random_segments(seed: int, num_q: int, num_p: int):
+  """Queries, segments and their validity, in a 50-pixel square."""
+  rng = np.random.default_rng(seed)
+  queries = rng.uniform(0, 50, (num_q, 2))
+  start = rng.uniform(0, 50, (num_p, 2))
+  return queries, start, start + rng.normal(0, 6, (num_p, 2)), rng.uniform(size=num_p) > 0.3
 
-  def brute(a, b):  # the closest point of each segment by dense sampling along it, then refined in closed form
-    t = np.linspace(0.0, 1.0, 2001)
-    along = a[None, :, None] + t[None, None, :, None] * (b - a)[None, :, None]  # (1, P, S, 2)
-    d2 = np.sum((queries[:, None, None] - along) ** 2, axis=-1).min(axis=2)
-    return np.sqrt(np.where(valid[None], d2, np.inf).min(axis=1) + 1e-6)
+
+def sampled_d2(queries, a, b, valid):
+  """(Q, P) each query's squared distance to each valid segment by dense sampling along it (inf if invalid)."""
+  t = np.linspace(0.0, 1.0, 2001)
+  along = a[None, :, None] + t[None, None, :, None] * (b - a)[None, :, None]  # (1, P, S, 2)
+  return np.where(valid[None], np.sum((queries[:, None, None] - along) ** 2, axis=-1).min(axis=2), np.inf)
+
+
+def test_nearest_segment_distance_is_the_minimum_over_all_segments_with_its_gradient():
+  queries, start, end, valid = random_segments(4, 30, 25)
+
+  def brute(a, b):
+    return np.sqrt(sampled_d2(queries, a, b, valid).min(axis=1) + 1e-6)
 
   got = np.asarray(fitting.nearest_segment_distance(jnp.asarray(queries), jnp.asarray(start), jnp.asarray(end),
                                                     jnp.asarray(valid)))
@@ -181,14 +189,8 @@ def test_nearest_segment_distance_is_the_minimum_over_all_segments_with_its_grad
 
 
 def test_nearest_segments_hold_each_querys_nearest_and_the_distance_over_them():
-  rng = np.random.default_rng(6)
-  queries = rng.uniform(0, 50, (20, 2))
-  start = rng.uniform(0, 50, (40, 2))
-  end = start + rng.normal(0, 6, (40, 2))
-  valid = rng.uniform(size=40) > 0.3
-  t = np.linspace(0.0, 1.0, 2001)  # each query's distance to each segment by dense sampling along it
-  along = start[None, :, None] + t[None, None, :, None] * (end - start)[None, :, None]
-  d2 = np.where(valid[None], np.sum((queries[:, None, None] - along) ** 2, axis=-1).min(axis=2), np.inf)
+  queries, start, end, valid = random_segments(6, 20, 40)
+  d2 = sampled_d2(queries, start, end, valid)
   near = np.asarray(fitting.nearest_segments(jnp.asarray(queries), jnp.asarray(start), jnp.asarray(end),
                                              jnp.asarray(valid), 6))
   assert near.shape == (20, 6) and valid[near].all()
