@@ -17,7 +17,7 @@ weights), the turns about the joints (`fit.pose_search`, the stage's first start
 pose (and, with `--starts`, the network's own root-relative components on the tracked pose, no motion, and the turns
 searched from no motion, the stage's second start and the one before it, the turns from the tracked pose held at frame
 0's depth, `pinned_track`, from the tracked centre's path without the whole object's turn, and from the end of the
-turns' articulation mirrored in depth about the tracked pose, `depth_ambiguity.mirrored_in_depth`, its components
+turns' articulation mirrored in depth about the tracked pose, `depth_ambiguity.scaled_in_depth` by -1, its components
 refitted under the weights: the same pixels, each part's motion in depth reversed; with `--depth-factors`, that
 end's depth offsets scaled by each factor instead, `depth_ambiguity.scaled_in_depth`). Printed and saved per
 window and start: the mean vertex L2 in the unit box before and after, the image terms at the start, and the
@@ -52,7 +52,7 @@ from blarm_jax.geometry import blend_world, refit_bone_transforms
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from fit_windows import by_group, fit_windows, replaced, write_results  # noqa: E402  (the benchmark's windows)
 from track_bound import Truth, with_true_tracks  # noqa: E402
-from depth_ambiguity import mirrored_in_depth, scaled_in_depth  # noqa: E402
+from depth_ambiguity import scaled_in_depth  # noqa: E402
 
 # What the stage's choice reads (shading and image edges: when on).
 IMAGE_TERMS = ("track", "colour", "inside", "coverage", "shading", "image_edge")
@@ -119,7 +119,8 @@ def main(argv=None) -> int:
   if unknown:
     p.error(f"unknown start(s) {', '.join(unknown)}: choose from {', '.join(START_NAMES)}")
   if ("from the turns' end mirrored in depth" in starts or depth_factors) and "from the turns" not in starts:
-    p.error("the start \"from the turns' end mirrored in depth\" needs \"from the turns\" among --starts")
+    p.error("the starts from the turns' end (mirrored in depth, --depth-factors) need \"from the turns\" among "
+            "--starts")
   art_settings = replaced(articulate.ArticulationSettings(), args.set)
   search_settings = replaced(pose_search.SearchSettings(), args.search_set)
   rigid_settings = replaced(rigid.RigidSettings(), args.rigid_set)
@@ -205,18 +206,19 @@ def main(argv=None) -> int:
         if name not in starts:
           continue
         fits[name] = articulated(name, srot, strans)
-      if "from the turns' end mirrored in depth" in starts:  # needs "from the turns" among the starts
-        # The turns' articulation moved along each vertex's line of sight to its depth offset from the tracked pose
-        # negated (`depth_ambiguity.mirrored_in_depth`: the same pixels, each part's depth motion reversed), its
-        # components refitted to that under the start's weights: a second articulation, which the objective judges.
+      # The turns' articulation moved along each vertex's line of sight so that its depth offset from the tracked
+      # pose is scaled by a factor (`depth_ambiguity.scaled_in_depth`: the same pixels; -1, the mirror, reverses each
+      # part's depth motion), its components refitted to that under the start's weights: a second articulation,
+      # which the objective judges (needs "from the turns" among the starts).
+      stretches = ([("from the turns' end mirrored in depth", -1.0)]
+                   if "from the turns' end mirrored in depth" in starts else [])
+      stretches += [(f"from the turns' end, depth x{factor:g}", factor) for factor in depth_factors]
+      if stretches:
         posed = np.einsum("tij,vj->tvi", track.rotations, rest) + track.translations[:, None]
-        mirrored = mirrored_in_depth(np.asarray(fits["from the turns"].vertices, np.float64), posed, camera.view_4x4)
-        articulated("from the turns' end mirrored in depth", *refit_bone_transforms(rest, weights, mirrored))
-      for factor in depth_factors:  # the same pixels, each part's depth motion scaled (needs "from the turns")
-        posed = np.einsum("tij,vj->tvi", track.rotations, rest) + track.translations[:, None]
-        stretched = scaled_in_depth(np.asarray(fits["from the turns"].vertices, np.float64), posed, camera.view_4x4,
-                                    factor)
-        articulated(f"from the turns' end, depth x{factor:g}", *refit_bone_transforms(rest, weights, stretched))
+        turned_end = np.asarray(fits["from the turns"].vertices, np.float64)
+      for name, factor in stretches:
+        stretched = scaled_in_depth(turned_end, posed, camera.view_4x4, factor)
+        articulated(name, *refit_bone_transforms(rest, weights, stretched))
       if "from the turns on the pinned track" in starts:
         row[prefix + "from the turns on the pinned track"]["rigid_iou_ratio"] = pinned_ratio
     rows[win.uid] = row

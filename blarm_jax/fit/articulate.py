@@ -50,6 +50,7 @@ process, and across runs through the command line's compilation cache, `blarm_ja
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -178,10 +179,8 @@ def data_terms(verts_TxVx3, data: dict, hyper: dict) -> dict:
   inside_d = jax.vmap(lambda f, p: proj.bilinear(f[..., None], p)[:, 0])(data["sdf"], samples)
   inside = jnp.sum(frame_mask[:, None] * jnp.square(jax.nn.relu(inside_d + 0.5))) * hyper["inside_weight"]
   segments = contour_segments(verts_TxVx3, data)
-  if "outline_near" in data:  # each outline point against its own nearest candidates (`with_contours`)
-    nearest = jax.vmap(fitting.nearest_segment_distance)(data["outline"], *segments, data["outline_near"])
-  else:
-    nearest = jax.vmap(fitting.nearest_segment_distance)(data["outline"], *segments)
+  # Each outline point against its own nearest candidates where `with_contours` picked them, else against all.
+  nearest = jax.vmap(fitting.nearest_segment_distance)(data["outline"], *segments, data.get("outline_near"))
   coverage = jnp.sum(data["outline_w"] * frame_mask[:, None]
                      * jnp.square(jax.nn.relu(nearest - hyper["coverage_tol"]))) * hyper["coverage_weight"]
   terms = {"track": track, "colour": colour, "inside": inside, "coverage": coverage}
@@ -229,11 +228,10 @@ def _near_outline(verts_TxVx3, data: dict, count: int, other: int):
   """(T, Q, count + other) the candidate edges (`contour_edges`' columns) nearest each observed outline point: the
   `count` nearest of those that are contours of `verts`, then the `other` nearest of the other valid ones."""
   start, end, contour = contour_segments(verts_TxVx3, data)
-  near = jax.vmap(lambda q, a, b, v: fitting.nearest_segments(q, a, b, v, count))
-  picked = [near(data["outline"], start, end, contour)]
-  if other > 0:
-    picked.append(jax.vmap(lambda q, a, b, v: fitting.nearest_segments(q, a, b, v, other))(
-        data["outline"], start, end, data["contour_valid"] & ~contour))
+
+  def nearest(valid_TxP, n):
+    return jax.vmap(functools.partial(fitting.nearest_segments, count=n))(data["outline"], start, end, valid_TxP)
+  picked = [nearest(contour, count)] + ([nearest(data["contour_valid"] & ~contour, other)] if other > 0 else [])
   return jnp.concatenate(picked, axis=-1)
 
 
