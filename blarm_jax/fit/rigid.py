@@ -57,6 +57,9 @@ class RigidSettings:
   # Coverage: every point of the observed outline near a point of the rendered one (the other side of the
   # silhouette chamfer: without it, nothing stops the mesh from shrinking inside the mask by moving away).
   coverage_weight: float = 1.0
+  # Each solve measures every observed outline point against only the rendered outline points nearest it at the
+  # solve's start, this many (0: against all of them at every step, as before, several times slower).
+  coverage_near: int = 16
   velocity_start: bool = True  # also start each frame from the previous frame's motion repeated
   iou_tie: float = 0.02  # starts whose silhouette IoUs are this close are compared by the objective
   # The second start is solved only where the first one's silhouette IoU is below this fraction of the previous
@@ -298,34 +301,45 @@ def shading_residuals(eye_rot, eye_trans, corners_Nx3x3, points_Nx3, image_HxWx3
   return (residual * jnp.sqrt(weights_N)[:, None]).reshape(-1)
 
 
-@xla.jit(static_argnames=("iterations",))
+@xla.jit(static_argnames=("iterations", "near"))
 def solve_pose(rot0, trans0, center, track_points, track_targets, track_w, track_templates, contour_points,
                contour_w, sdf, image, view, intrinsics, scales, term_weights, depth_weight, observed_outline,
-               observed_outline_w, iterations: int, shade=None):
+               observed_outline_w, iterations: int, shade=None, near: int = 0):
   """Robust Levenberg-Marquardt over a rigid update about `center`: returns (rotation, translation, cost0, cost).
 
   The pose is x -> R(w) (R0 x + t0 - c) + c + tau for canonical points x; the update (w, tau) starts at zero.
   `shade`: the shading term's `(points, corners, templates, shade0, weights, light, weight, scale)`, or None.
+  `near` > 0: each observed outline point is measured against only the `near` rendered outline points nearest it
+  at the start (`RigidSettings.coverage_near`), so `cost0` is the cost over all of them.
   """
   track_scale, contour_scale, colour_scale = scales[0], scales[1], scales[2]
   w_track, w_contour, w_colour, w_coverage = term_weights[0], term_weights[1], term_weights[2], term_weights[3]
 
-  def blocks(xi):
+  def posed(xi):
     rot_d, tau = proj.pose_from_vector(xi)
     rot = rot_d @ rot0
     trans = rot_d @ (trans0 - center) + center + tau
-
     # The pose and the camera as one transform, unrolled (`proj.apply_rigid`: faster in forward mode).
     to_eye_rot, to_eye_trans = view[:3, :3] @ rot, view[:3, :3] @ trans + view[:3, 3]
 
     def pixels(points):
       return proj.project(proj.apply_rigid(to_eye_rot, to_eye_trans, points, unrolled=True), intrinsics)[0]
+    return tau, to_eye_rot, to_eye_trans, pixels
+
+  near_set = None
+  if near:
+    near_set = fitting.nearest_points(observed_outline, posed(jnp.zeros(6))[3](contour_points), contour_w > 0,
+                                      min(near, contour_points.shape[0]))
+
+  def blocks(xi):
+    tau, to_eye_rot, to_eye_trans, pixels = posed(xi)
     tp = pixels(track_points)
     cp = pixels(contour_points)
     r_track = fitting.track_residuals(tp, track_targets, track_w * w_track)
     r_contour = fitting.contour_residuals(cp, sdf, contour_w * w_contour)
     r_colour = fitting.colour_residuals(tp, image, track_templates, track_w * w_colour)
-    r_coverage = fitting.coverage_residuals(cp, contour_w, observed_outline, observed_outline_w * w_coverage)
+    r_coverage = fitting.coverage_residuals(cp, contour_w, observed_outline, observed_outline_w * w_coverage,
+                                            near_set)
     depth = -(view[:3, :3] @ center + view[:3, 3])[2]
     r_depth = jnp.sqrt(depth_weight) * intrinsics[1] / depth * (view[2, :3] @ tau)[None]
     if shade is None:
@@ -464,7 +478,8 @@ def track_rigid(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCamera,
       for r in range(settings.outer_rounds):
         factor = settings.scale_schedule[r] if r < len(settings.scale_schedule) else 1.0
         shade, args = frame_args(cur_rot, cur_trans, factor=factor, round_index=r)
-        new_rot, new_trans, _, cost = solve_pose(*args, iterations=settings.iterations, shade=shade)
+        new_rot, new_trans, _, cost = solve_pose(*args, iterations=settings.iterations, shade=shade,
+                                                 near=settings.coverage_near)
         cur_rot, cur_trans = np.asarray(new_rot, np.float64), np.asarray(new_trans, np.float64)
       return cur_rot, cur_trans, cost
 

@@ -11,7 +11,8 @@ residual vector, so that Gauss-Newton (rigid stage) and gradient descent (articu
 - `colour_residuals`: the frame's colour at the projection of each tracked point minus the colour it had where
   it was first seen (direct alignment to the template frame).
 - `coverage_residuals`: for points of the observed outline, the distance (pixels) to the nearest projected
-  outline point of the mesh (the other side of the silhouette chamfer).
+  outline point of the mesh (the other side of the silhouette chamfer), over all of them or each query's own few
+  (`nearest_points`: those nearest it at a pose, for the steps near it).
 - `nearest_segment_distance`: the same to the nearest of a set of projected segments (the articulation's
   coverage: the mesh's occluding contour edges, whose projections make the outline of its silhouette), over all
   of them or each query's own few (`nearest_segments`: those nearest it at a pose, for the steps near it).
@@ -68,9 +69,10 @@ def colour_residuals(pixels_Nx2: jax.Array, image_HxWxC: jax.Array, template_NxC
 
 
 def coverage_residuals(pixels_Cx2: jax.Array, weights_C: jax.Array, outline_Bx2: jax.Array,
-                       outline_weights_B: jax.Array) -> jax.Array:
-  """Distance from each observed outline point to the nearest weighted projected outline point."""
-  return nearest_distance(outline_Bx2, pixels_Cx2, weights_C > 0) * jnp.sqrt(outline_weights_B)
+                       outline_weights_B: jax.Array, near_BxN: jax.Array | None = None) -> jax.Array:
+  """Distance from each observed outline point to the nearest weighted projected outline point (among its own
+  `near` ones, `nearest_points`, where given)."""
+  return nearest_distance(outline_Bx2, pixels_Cx2, weights_C > 0, near_BxN) * jnp.sqrt(outline_weights_B)
 
 
 def first_argmin(values_xN: jax.Array, group: int = 8) -> jax.Array:
@@ -88,19 +90,40 @@ def first_argmin(values_xN: jax.Array, group: int = 8) -> jax.Array:
   return best_group * group + jnp.argmin(within, axis=-1)
 
 
-def nearest_distance(queries_Qx2: jax.Array, points_Px2: jax.Array, valid_P: jax.Array | None = None) -> jax.Array:
-  """Distance from each query to the nearest (valid) point, `sqrt(min_p |q - p|^2 + 1e-6)`.
+def _point_d2(queries_Qx2, points_xPx2, valid_xP) -> jax.Array:
+  """(Q, P) squared distances from each query to each point, without a gradient (inf for invalid points; `valid`
+  None: all valid). The points are (P, 2) and (P,), the same for every query, or (Q, P, 2) and (Q, P), each
+  query's own. As differences per axis: XLA's CPU backend runs a matrix product over 2 coordinates up to 3 times
+  slower."""
+  q, p = jax.lax.stop_gradient(queries_Qx2), jax.lax.stop_gradient(points_xPx2)
+  if p.ndim == 2:
+    p = p[None]
+    valid_xP = None if valid_xP is None else valid_xP[None]
+  d2 = jnp.square(q[:, None, 0] - p[..., 0]) + jnp.square(q[:, None, 1] - p[..., 1])
+  return d2 if valid_xP is None else jnp.where(valid_xP, d2, jnp.inf)
 
-  The nearest point is chosen without a gradient (the Q x P squared distances as differences per axis: XLA's CPU
-  backend runs a matrix product over 2 coordinates up to 3 times slower) and the distance to it is then computed
-  exactly: the same value and gradient as the minimum over all pairs (away from ties), without differentiating
-  through the Q x P matrix."""
-  q = jax.lax.stop_gradient(queries_Qx2)
-  p = jax.lax.stop_gradient(points_Px2)
-  d2 = jnp.square(q[:, None, 0] - p[None, :, 0]) + jnp.square(q[:, None, 1] - p[None, :, 1])
-  if valid_P is not None:
-    d2 = jnp.where(valid_P[None, :], d2, jnp.inf)
-  nearest = jnp.take(points_Px2, first_argmin(d2), axis=0)
+
+def nearest_points(queries_Qx2: jax.Array, points_Px2: jax.Array, valid_P: jax.Array, count: int) -> jax.Array:
+  """(Q, count) int32: the indices of the `count` valid points nearest each query, nearest first (then invalid
+  ones, where fewer are valid): `nearest_distance`'s `near`."""
+  _, index = jax.lax.top_k(-_point_d2(queries_Qx2, points_Px2, valid_P), count)
+  return index.astype(jnp.int32)
+
+
+def nearest_distance(queries_Qx2: jax.Array, points_Px2: jax.Array, valid_P: jax.Array | None = None,
+                     near_QxN: jax.Array | None = None) -> jax.Array:
+  """Distance from each query to the nearest (valid) point, `sqrt(min_p |q - p|^2 + 1e-6)`: over all points, or
+  with `near`, over each query's own N of them (`nearest_points`).
+
+  The nearest point is chosen without a gradient (`_point_d2`) and the distance to it is then computed exactly:
+  the same value and gradient as the minimum over all pairs (away from ties), without differentiating through
+  the Q x P matrix."""
+  if near_QxN is None:
+    index = first_argmin(_point_d2(queries_Qx2, points_Px2, valid_P))
+  else:
+    index = jnp.take_along_axis(near_QxN, first_argmin(_point_d2(
+        queries_Qx2, points_Px2[near_QxN], None if valid_P is None else valid_P[near_QxN]))[:, None], axis=1)[:, 0]
+  nearest = jnp.take(points_Px2, index, axis=0)
   return jnp.sqrt(jnp.sum(jnp.square(queries_Qx2 - nearest), axis=-1) + 1e-6)
 
 

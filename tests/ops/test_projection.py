@@ -146,6 +146,37 @@ def test_nearest_distance_is_the_minimum_over_all_pairs_with_its_gradient():
     np.testing.assert_allclose(grad[i, j], want, atol=1e-3)
 
 
+def test_nearest_points_hold_each_querys_nearest_and_the_distance_over_them():
+  rng = np.random.default_rng(5)
+  queries = rng.uniform(0, 50, (30, 2))
+  points = rng.uniform(0, 50, (60, 2))
+  valid = rng.uniform(size=60) > 0.3
+  d2 = np.where(valid[None], np.sum((queries[:, None] - points[None]) ** 2, axis=-1), np.inf)
+  near = np.asarray(fitting.nearest_points(jnp.asarray(queries), jnp.asarray(points), jnp.asarray(valid), 5))
+  assert near.shape == (30, 5) and valid[near].all()
+  np.testing.assert_allclose(np.take_along_axis(d2, near, axis=1), np.sort(d2, axis=1)[:, :5], rtol=1e-5)
+  # Over a query's own few, the distance and its gradient are those over every point (whose gradient the test
+  # above checks by finite differences), also with the points moved a little since they were picked.
+  moved = jnp.asarray(points + rng.normal(0, 0.05, points.shape))
+
+  def total(p, near_set):
+    return jnp.sum(fitting.nearest_distance(jnp.asarray(queries), p, jnp.asarray(valid), near_set))
+  np.testing.assert_allclose(float(total(moved, jnp.asarray(near))), np.sqrt(np.sort(np.where(
+      valid[None], np.sum((queries[:, None] - np.asarray(moved, np.float64)[None]) ** 2, axis=-1), np.inf),
+      axis=1)[:, 0] + 1e-6).sum(), rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(jax.grad(total)(moved, jnp.asarray(near))),
+                             np.asarray(jax.grad(total)(moved, None)), atol=1e-6)
+  # With fewer valid points than asked for, the invalid ones come last and are never the nearest.
+  few = np.zeros(60, bool)
+  few[[3, 17, 40]] = True
+  near = np.asarray(fitting.nearest_points(jnp.asarray(queries), jnp.asarray(points), jnp.asarray(few), 5))
+  assert few[near[:, :3]].all() and not few[near[:, 3:]].any()
+  np.testing.assert_allclose(np.asarray(fitting.nearest_distance(jnp.asarray(queries), jnp.asarray(points),
+                                                                 jnp.asarray(few), jnp.asarray(near))),
+                             np.sqrt(np.sum((queries[:, None] - points[few][None]) ** 2, axis=-1).min(axis=1) + 1e-6),
+                             rtol=1e-5)
+
+
 def random_segments(seed: int, num_q: int, num_p: int):
   """Queries, segments and their validity, in a 50-pixel square."""
   rng = np.random.default_rng(seed)
