@@ -8,7 +8,9 @@ IRLS weights) over 6 numbers, the sum of:
   land on their tracks. Tracks start in frame 0, where the pose is exact, so their 3D points do not drift;
   new ones are seeded from the current pose when fewer than half are left.
 - silhouette: points of the rendered outline at the current pose must lie on the observed mask's outline
-  (its signed distance, sampled at sub-pixel positions).
+  (its signed distance, sampled at sub-pixel positions), and every point of the mask's outline must have a
+  rendered one near it (coverage: each measured against the `coverage_near` rendered ones nearest it where the
+  solve starts).
 - colour: each tracked point's colour in this frame must match its colour where it was first seen.
 - shading (off unless `shading_weight` > 0): surface points seen in frame 0 on a pixel grid, textured or not,
   must show their frame-0 colour times the ratio of their Lambert shading now and then, under one light plus
