@@ -60,7 +60,7 @@ class RigidSettings:
   # silhouette chamfer: without it, nothing stops the mesh from shrinking inside the mask by moving away).
   coverage_weight: float = 1.0
   # Each solve measures every observed outline point against only the rendered outline points nearest it at the
-  # solve's start, this many (0: against all of them at every step, as before, several times slower).
+  # solve's start, this many (0: against all of them at every step, which made a solve about twice as slow).
   coverage_near: int = 16
   velocity_start: bool = True  # also start each frame from the previous frame's motion repeated
   iou_tie: float = 0.02  # starts whose silhouette IoUs are this close are compared by the objective
