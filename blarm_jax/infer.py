@@ -163,7 +163,7 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
                    "camera_size": np.asarray([fitted.camera.width, fitted.camera.height], np.int64),
                    "model_vertices": model_anim.vertices, "model_weights": model_anim.weights,
                    "fit_iou_model": fitted.iou_model.astype(np.float32),
-                   "fit_iou": fitted.iou_fitted.astype(np.float32)},
+                   "fit_iou": fitted.iou_fitted.astype(np.float32), **fitted.arrays()},
         silhouettes=fitted.silhouettes, silhouette_iou=fitted.iou_fitted)
     log(f"fit: silhouette IoU {fitted.iou_model.mean():.3f} (model) -> {fitted.iou_fitted.mean():.3f} "
         f"('{fitted.choice}'), {timings.wall['fit']:.1f} s")

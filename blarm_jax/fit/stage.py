@@ -128,6 +128,23 @@ class FitResult:
     """(T, V, 3) the candidate `name`'s vertices for every input vertex, in mesh coordinates."""
     return self.to_mesh(self.candidates[name])
 
+  def arrays(self) -> dict[str, np.ndarray]:
+    """The choice and the fit's final losses as arrays (for `animation.npz`): `fit_choice`, the candidates'
+    names (`fit_candidates`) and their image terms (`fit_image_terms`, candidates x `fit_image_term_names`, the
+    last one their total), and each articulation's losses at its end (`fit_losses`, `fit_articulations` x
+    `fit_loss_names`)."""
+    candidates = list(self.costs)
+    image_names = sorted(t for t in self.costs[candidates[0]] if t != "total") + ["total"]
+    articulations = list(self.losses)
+    loss_names = sorted(self.losses[articulations[0]]["final"]) if articulations else []
+    image_terms = [[self.costs[c][t] for t in image_names] for c in candidates]
+    losses = [[self.losses[a]["final"][t] for t in loss_names] for a in articulations]
+    return {"fit_choice": np.asarray(self.choice), "fit_candidates": np.asarray(candidates),
+            "fit_image_term_names": np.asarray(image_names), "fit_image_terms": np.asarray(image_terms, np.float64),
+            "fit_articulations": np.asarray(articulations, dtype=str),
+            "fit_loss_names": np.asarray(loss_names, dtype=str),
+            "fit_losses": np.asarray(losses, np.float64).reshape(len(articulations), len(loss_names))}
+
   def report(self) -> dict:
     return {"choice": self.choice, "camera": self.camera.to_json(), "camera_source": self.camera_source,
             "camera_iou": self.camera_iou, "iou_model": [round(float(v), 4) for v in self.iou_model],

@@ -90,3 +90,15 @@ def test_the_report_and_arrays_hold_the_camera_and_the_silhouettes(fitted):
     iou = (face >= 0) & truth
     iou = iou.reshape(NUM_FRAMES, -1).sum(1) / ((face >= 0) | truth).reshape(NUM_FRAMES, -1).sum(1)
     np.testing.assert_allclose(z["fit_iou"], iou, atol=0.05)
+    # The choice and the fit's final losses: the kept candidate has the lowest total image terms (the stage's rule
+    # with no margin), and the arrays hold what report.json says of every candidate and articulation.
+    names, terms = z["fit_candidates"].tolist(), z["fit_image_terms"]
+    assert str(z["fit_choice"]) == fit["choice"] == names[int(np.argmin(terms[:, -1]))]
+    assert z["fit_image_term_names"][-1] == "total" and set(names) == set(fit["costs"])
+    for name, row in zip(names, terms):
+      np.testing.assert_allclose(row[:-1].sum(), row[-1], rtol=1e-5)
+      np.testing.assert_allclose(row, [fit["costs"][name][t] for t in z["fit_image_term_names"]], atol=1e-3)
+    assert set(z["fit_articulations"].tolist()) == set(fit["losses"]) and len(fit["losses"]) >= 2
+    for name, row in zip(z["fit_articulations"], z["fit_losses"]):
+      assert np.all(np.isfinite(row))
+      np.testing.assert_allclose(row, [fit["losses"][name]["final"][t] for t in z["fit_loss_names"]], rtol=1e-6)
