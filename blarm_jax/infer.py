@@ -151,7 +151,8 @@ def run(mesh_path: str, video_path: str, out_dir: str, *, checkpoint: str | None
                                                                                   steps=fit_steps))
       fitted = fit_animation(mesh.verts, mesh.faces, video.frames, masks, anim.rotations, anim.translations,
                              anim.weights, camera=camera, views=runner.views, settings=settings,
-                             source=mask_dir or video_path, log=log, progress=progress, fov_deg=fov)
+                             source=mask_dir or video_path, log=log, progress=progress, fov_deg=fov,
+                             appearance={"vertex_colors": mesh.vertex_colors, "uv": mesh.uv, "texture": mesh.texture})
     model_anim = anim
     anim = Animation(vertices=fitted.vertices, rotations=fitted.rotations, translations=fitted.translations,
                      weights=fitted.weights, window_starts=np.zeros(1, np.int64), window_weights=fitted.weights[None],

@@ -15,6 +15,11 @@ orbit directions (the model's training band of views, or all directions), the ca
 direction, at the distance and image offset that match the observed silhouette's box; the start of best
 silhouette IoU is refined by a local search over rotations on the IoU, then by Gauss-Newton on the silhouette's
 outline (`fit.rigid.refine_camera`). The IoU reached is reported: below `MIN_IOU` the estimate is not trusted.
+Where the mesh has colours of its own (vertex colours, or a texture at its uvs: `Appearance`), the starts whose
+IoU is within `COLOUR_TIE` of the best are ranked by their IoU less `COLOUR_WEIGHT` times how far the mesh's
+colours, drawn by that camera, lie from frame 0's (`colour_difference`: chromaticity, so that the video's light
+does not count): a silhouette with a symmetry (a box seen from any of its four sides) has near-equal IoUs from
+several directions, and its colours tell them apart.
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ from blarm_jax.render import camera as cam
 from blarm_jax.render.face_ids import render_face_ids
 
 DEFAULT_FOV_DEG = 40.0
+COLOUR_TIE = 0.05  # starts within this IoU of the best are ranked by their colours too
+COLOUR_WEIGHT = 0.5  # IoU per unit of `colour_difference`
 FOV_RANGE_DEG = (1.0, 170.0)  # the fields of view a camera file or `--fov` may give
 MIN_IOU = 0.6
 
@@ -154,6 +161,60 @@ def silhouette_iou(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, camera: FitCame
   return float(np.logical_and(drawn, mask_HxW).sum() / max(union, 1))
 
 
+@dataclasses.dataclass(frozen=True)
+class Appearance:
+  """The mesh's own colours: its vertices (in the coordinates of the mesh the camera is searched for) and faces,
+  with colours per vertex or a texture at per-vertex uvs (glTF's convention: (0, 0) the texture's top-left
+  corner, row = v * height, repeating outside [0, 1]), as `io.mesh.load_mesh` reads them."""
+
+  verts: np.ndarray  # (V, 3)
+  faces: np.ndarray  # (F, 3)
+  vertex_colors: np.ndarray | None = None  # (V, 3|4) uint8
+  uv: np.ndarray | None = None  # (V, 2)
+  texture: np.ndarray | None = None  # (H, W, 3) uint8
+
+  @classmethod
+  def of(cls, verts_Vx3, faces_Fx3, vertex_colors=None, uv=None, texture=None) -> "Appearance | None":
+    """The appearance, or None where the mesh has no colours of its own (a texture needs its uvs)."""
+    textured = texture is not None and uv is not None
+    if not textured and vertex_colors is None:
+      return None
+    return cls(np.asarray(verts_Vx3, np.float64), np.asarray(faces_Fx3), None if textured else vertex_colors,
+               uv if textured else None, texture if textured else None)
+
+  def colours(self, face_N: np.ndarray, bary_Nx3: np.ndarray) -> np.ndarray:
+    """(N, 3) RGB in [0, 1] at surface points (face, barycentrics): the texture's nearest texel, or the vertex
+    colours interpolated."""
+    tri = self.faces[face_N]
+    if self.texture is not None:
+      uv = np.einsum("nj,njc->nc", bary_Nx3, np.asarray(self.uv, np.float64)[tri]) % 1.0
+      rows, cols = self.texture.shape[:2]
+      texel = self.texture[np.minimum((uv[:, 1] * rows).astype(int), rows - 1),
+                           np.minimum((uv[:, 0] * cols).astype(int), cols - 1)]
+      return texel[:, :3].astype(np.float64) / 255.0
+    return np.einsum("nj,njc->nc", bary_Nx3, np.asarray(self.vertex_colors, np.float64)[tri][..., :3]) / 255.0
+
+
+def _chromaticity(rgb_Nx3: np.ndarray) -> np.ndarray:
+  # Each colour over its brightness (plus a floor, so that near-black pixels, whose hue is noise, tend to grey).
+  return rgb_Nx3 / (rgb_Nx3.sum(axis=-1, keepdims=True) + 0.05)
+
+
+def colour_difference(appearance: Appearance, camera: FitCamera, frame_HxWx3: np.ndarray,
+                      mask_HxW: np.ndarray) -> float:
+  """Mean L1 distance between the chromaticities of the mesh's own colours, drawn by `camera`, and of the frame,
+  over the pixels both the drawing and the mask cover (1.0 where fewer than 16 do). Chromaticity (each colour
+  over its brightness) leaves out the shading, which the video's unknown light sets."""
+  face, bary = render_face_ids(appearance.verts[None], appearance.faces, camera.render_camera(), camera.width,
+                               camera.height)
+  both = (face[0] >= 0) & np.asarray(mask_HxW, bool)
+  if both.sum() < 16:
+    return 1.0
+  drawn = appearance.colours(face[0][both], bary[0][both].astype(np.float64))
+  seen = np.asarray(frame_HxWx3, np.float64)[both][:, :3] / 255.0
+  return float(np.abs(_chromaticity(drawn) - _chromaticity(seen)).sum(axis=-1).mean())
+
+
 def _look_from(direction_3: np.ndarray, up_3=(0.0, 1.0, 0.0)) -> np.ndarray:
   """The rotation (world -> eye) of a camera on `direction` (from the origin) looking at the origin."""
   back = direction_3 / np.linalg.norm(direction_3)
@@ -199,9 +260,11 @@ def _placed(rot: np.ndarray, verts_Vx3: np.ndarray, mask_HxW: np.ndarray, fov_y_
 def estimate_camera(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, mask_HxW: np.ndarray, *,
                     fov_y_deg: float | None = None, azimuth_band=(0.0, 360.0), elevation_band=(-30.0, 60.0),
                     num_azimuths: int = 24, num_elevations: int = 5, refine_rounds: int = 4,
-                    search_size: int = 128) -> tuple[FitCamera, float]:
+                    search_size: int = 128, appearance: Appearance | None = None,
+                    frame_HxWx3: np.ndarray | None = None) -> tuple[FitCamera, float]:
   """The camera that best explains frame 0's silhouette (module docstring): `(camera, IoU)`. Its vertical field of
-  view is `fov_y_deg`, or `default_fov_y_deg` of the frame."""
+  view is `fov_y_deg`, or `default_fov_y_deg` of the frame. With `appearance` (of the same mesh) and frame 0 itself,
+  the starts near the best IoU are told apart by their colours too."""
   mask = np.asarray(mask_HxW, bool)
   if not mask.any():
     raise UserError("frame 0: the object mask is empty")
@@ -230,6 +293,14 @@ def estimate_camera(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, mask_HxW: np.n
       starts.append((score(view, small, small_hw), view))
   starts.sort(key=lambda s: -s[0])
   best_iou, best_view = starts[0]
+  if appearance is not None and frame_HxWx3 is not None:
+    small_frame = cv2.resize(np.asarray(frame_HxWx3, np.uint8), (small_hw[1], small_hw[0]),
+                             interpolation=cv2.INTER_AREA)
+
+    def with_colour(start) -> float:
+      c = FitCamera(start[1], fov_y_deg, small_hw[1], small_hw[0])
+      return start[0] - COLOUR_WEIGHT * colour_difference(appearance, c, small_frame, small)
+    best_iou, best_view = max((s for s in starts if s[0] >= best_iou - COLOUR_TIE), key=with_colour)
   # Local search: small rotations about the eye axes, then offsets re-placed from the mask.
   step_deg = 0.5 * max((az_hi - az_lo) / max(num_azimuths, 1), 5.0)
   for _ in range(refine_rounds):

@@ -35,7 +35,7 @@ import numpy as np
 
 from blarm_jax.errors import UserError
 from blarm_jax.fit import articulate, observe, pose_search, rigid, weld, xla
-from blarm_jax.fit.camera import (MIN_IOU, FitCamera, default_fov_y_deg, estimate_camera, resized,
+from blarm_jax.fit.camera import (MIN_IOU, Appearance, FitCamera, default_fov_y_deg, estimate_camera, resized,
                                   silhouette_iou)
 from blarm_jax.geometry import blend_world, unit_box_transform, unnormalize_transforms
 from blarm_jax.render.face_ids import face_id_chunks
@@ -178,13 +178,17 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
                   log: Callable[[str], None] | None = None,
                   progress: Callable[[str, int, int], None] | None = None,
                   keep_candidates: bool = False, fov_deg: float | None = None,
-                  judged: dict[str, np.ndarray] | None = None) -> FitResult:
+                  judged: dict[str, np.ndarray] | None = None, appearance: dict | None = None) -> FitResult:
   """The fitted animation (module docstring). Transforms in and out are root-relative, in mesh coordinates.
 
   `fov_deg`: where `camera` is None, the field of view across the frame's shorter side that the estimated camera
   has (`camera.default_fov_y_deg`; None: 40 degrees).
 
   `keep_candidates`: the result also holds every candidate of the choice (`FitResult.candidates`).
+
+  `appearance`: the mesh's own colours, `vertex_colors` or `uv` and `texture` of its vertices (as `io.mesh.load_mesh`
+  reads them), with which the camera search tells apart views whose silhouettes are alike
+  (`camera.estimate_camera`).
 
   `judged`: animations of the input's vertices (name -> (T, V, 3), mesh coordinates), e.g. a known truth, whose
   image terms go into `FitResult.costs` beside the candidates' and which are never chosen (on a proxy, each proxy
@@ -233,9 +237,11 @@ def fit_animation(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, frames_TxHxWx3: 
     cam_source = "given"
   else:
     band = views or {}
+    colours = None if appearance is None else Appearance.of((verts - center) * scale, faces_Fx3, **appearance)
     cam_box, _ = estimate_camera(rest, fit_faces, obs.masks[0], fov_y_deg=default_fov_y_deg(height, width, fov_deg),
-                                       azimuth_band=tuple(band.get("azimuth_deg", (0.0, 360.0))),
-                                       elevation_band=tuple(band.get("elevation_deg", (-30.0, 60.0))))
+                                 azimuth_band=tuple(band.get("azimuth_deg", (0.0, 360.0))),
+                                 elevation_band=tuple(band.get("elevation_deg", (-30.0, 60.0))),
+                                 appearance=colours, frame_HxWx3=obs.frames[0])
     cam_box = rigid.refine_camera(rest, fit_faces, cam_box, obs.masks[0], obs.signed_distance[0],
                                   seed=settings.seed)
     cam_source = "estimated"

@@ -311,6 +311,47 @@ def test_the_camera_search_recovers_a_rendered_camera(turning):
   assert fit_camera.silhouette_iou(rest, seq.faces, refined, masks[0]) > 0.9
 
 
+def _coloured_cube():
+  """A cube of side 0.6, each face its own colour (its 4 corners split from the other faces')."""
+  verts, faces, colours = [], [], []
+  palette = [(220, 40, 40), (40, 180, 60), (40, 70, 220), (230, 210, 40), (240, 240, 240), (200, 40, 200)]
+  for k, (axis, sign) in enumerate((a, s) for a in range(3) for s in (1.0, -1.0)):
+    u, v = [(axis + 1) % 3, (axis + 2) % 3][::int(sign)]  # so that u x v points out of the face
+    for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+      corner = np.zeros(3)
+      corner[axis], corner[u], corner[v] = sign * 0.3, a * 0.3, b * 0.3
+      verts.append(corner)
+      colours.append(palette[k])
+    faces += [[4 * k, 4 * k + 1, 4 * k + 2], [4 * k, 4 * k + 2, 4 * k + 3]]
+  return np.asarray(verts), np.asarray(faces, np.int32), np.asarray(colours, np.uint8)
+
+
+def test_the_camera_search_tells_a_symmetric_silhouette_s_views_apart_by_the_mesh_s_colours():
+  """A cube seen from azimuth 123 draws the silhouette it draws from 33, 213 and 303 (its four sides), so the
+  IoU ties; its faces' colours, drawn by the renderer's light, tell the true view (within 5 degrees, closed form
+  of the rendered camera). Without the colours, the first of the tied starts wins: a side off."""
+  verts, faces, colours = _coloured_cube()
+  view = cam.orbit(123.0, 18.0, 2.5, fov_deg=FOV)
+  frames, coverage = render_sequence(verts[None].astype(np.float32), faces, view, width=96, vertex_colors=colours)
+  frame, mask = np.asarray(frames[0]), np.asarray(coverage[0]) > 0.5
+  appearance = fit_camera.Appearance.of(verts, faces, vertex_colors=colours)
+  with_colours, iou = fit_camera.estimate_camera(verts, faces, mask, appearance=appearance, frame_HxWx3=frame)
+  assert _angle_deg(with_colours.view_4x4[:3, :3], view.view_4x4[:3, :3]) < 5.0 and iou > 0.9
+  assert fit_camera.colour_difference(appearance, with_colours, frame, mask) < 0.1
+  alone, iou_alone = fit_camera.estimate_camera(verts, faces, mask)
+  assert iou_alone > 0.9 and _angle_deg(alone.view_4x4[:3, :3], view.view_4x4[:3, :3]) > 60.0
+  assert fit_camera.colour_difference(appearance, alone, frame, mask) > 0.3
+  # A texture at uvs is read as the renderer reads it: the same colours as texels of a 6 x 1 image.
+  texture = np.stack([c[::4] for c in np.split(colours, 6)])[:, 0][None]
+  uv = np.repeat((np.arange(6) + 0.5) / 6.0, 4)[:, None] * np.array([1.0, 0.0]) + np.array([0.0, 0.5])
+  textured = fit_camera.Appearance.of(verts, faces, uv=uv, texture=texture)
+  face_ids = np.arange(len(faces))
+  np.testing.assert_allclose(textured.colours(face_ids, np.full((len(faces), 3), 1 / 3)),
+                             appearance.colours(face_ids, np.full((len(faces), 3), 1 / 3)), atol=1e-12)
+  assert fit_camera.Appearance.of(verts, faces) is None and fit_camera.Appearance.of(verts, faces, texture=texture) \
+      is None
+
+
 def test_a_portrait_frame_is_searched_with_the_field_of_view_across_its_width(turning):
   """A camera of 40 degrees across the shorter side held upright: a square render of the turning object at the
   vertical field of view that gives, cropped to its middle two thirds of columns. The search assumes that field of
