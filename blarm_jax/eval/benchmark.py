@@ -588,11 +588,16 @@ def _fmt(value: float | None) -> str:
   return "-" if value is None else f"{value:.4g}"
 
 
-def _table(rows: list[tuple[list[str], dict[str, float]]], lead: list[str]) -> list[str]:
-  lines = ["| " + " | ".join(lead + [COLUMNS[k] for k in RUN_KEYS]) + " |",
-           "|" + "---|" * (len(lead) + len(RUN_KEYS))]
-  for cells, scores in rows:
-    lines.append("| " + " | ".join(cells + [_fmt(scores.get(k)) for k in RUN_KEYS]) + " |")
+def _table(rows: list[tuple[list[str], dict[str, float]]], lead: list[str], last: str | None = None,
+           last_cells: list[str] | None = None) -> list[str]:
+  """A markdown table of the run's scores, after the `lead` cells of each row; `last`: one more column's header,
+  `last_cells` its cell in each row."""
+  extra = [] if last is None else [last]
+  lines = ["| " + " | ".join(lead + [COLUMNS[k] for k in RUN_KEYS] + extra) + " |",
+           "|" + "---|" * (len(lead) + len(RUN_KEYS) + len(extra))]
+  for i, (cells, scores) in enumerate(rows):
+    lines.append("| " + " | ".join(cells + [_fmt(scores.get(k)) for k in RUN_KEYS]
+                                   + ([] if last is None else [last_cells[i]])) + " |")
   return lines
 
 
@@ -638,7 +643,9 @@ def markdown_report(results: dict[str, Any]) -> str:
       + ".", "",
       f"## Mean over {len(results['inputs'])} inputs", "",
   ]
-  lines += _table([([name], results["mean"][name]) for name in results["methods"]], ["method"])
+  per_window = results.get("seconds_per_window", {})
+  lines += _table([([name], results["mean"][name]) for name in results["methods"]], ["method"], "s / window",
+                  [f"{per_window[name]:.2f}" if name in per_window else "-" for name in results["methods"]])
   lines += ["", "## Per input", ""]
   lines += _table([([uid if j == 0 else "", name], results["per_input"][name][uid])
                    for uid in [x["uid"] for x in results["inputs"]]

@@ -245,9 +245,14 @@ def test_run_quick_writes_tables_with_all_methods(tmp_path, gltf_dir, tiny_bundl
   uids = [x["uid"] for x in results["inputs"]]
   assert len(uids) == 2 and uids[1] == "synthetic-2000000"
   assert results["settings"]["oracle"]["num_components"] == 4  # J of the checkpoint
+  mean_table = markdown.split("## Mean over")[1].split("## Per input")[0]
+  assert mean_table.count("| s / window |") == 1
   for name in methods:
     assert sorted(results["per_input"][name]) == sorted(uids)
     assert f"| {name} |" in markdown
+    # The mean table's last column: the method's seconds per window, as the results hold them.
+    row = next(line for line in mean_table.splitlines() if line.startswith(f"| {name} |"))
+    assert row.split("|")[-2].strip() == f"{results['seconds_per_window'][name]:.2f}"
   for uid in uids:
     static, oracle = results["per_input"]["static"][uid], results["per_input"]["oracle"][uid]
     for key in ("cd_motion", "paper_cd_motion"):
