@@ -15,11 +15,12 @@ orbit directions (the model's training band of views, or all directions), the ca
 direction, at the distance and image offset that match the observed silhouette's box; the start of best
 silhouette IoU is refined by a local search over rotations on the IoU, then by Gauss-Newton on the silhouette's
 outline (`fit.rigid.refine_camera`). The IoU reached is reported: below `MIN_IOU` the estimate is not trusted.
-Where the mesh has colours of its own (vertex colours, or a texture at its uvs: `Appearance`), the starts whose
-IoU is within `COLOUR_TIE` of the best are ranked by their IoU less `COLOUR_WEIGHT` times how far the mesh's
-colours, drawn by that camera, lie from frame 0's (`colour_difference`: chromaticity, so that the video's light
-does not count): a silhouette with a symmetry (a box seen from any of its four sides) has near-equal IoUs from
-several directions, and its colours tell them apart.
+Where the mesh has colours of its own (vertex colours, or a texture at its uvs: `Appearance`), the start of best
+IoU gives way to the start whose colours, drawn by its camera, lie nearest frame 0's (`colour_difference`:
+chromaticity, so that the video's light does not count) among those whose IoU is within `COLOUR_TIE` of the best,
+where it is nearer by more than `COLOUR_MARGIN`: a silhouette with a symmetry (a box seen from any of its four
+sides) has near-equal IoUs from several directions, and its colours tell them apart; between neighbouring starts,
+which show the same sides, the colours' small differences are noise, and the IoU decides.
 """
 
 from __future__ import annotations
@@ -36,8 +37,8 @@ from blarm_jax.render import camera as cam
 from blarm_jax.render.face_ids import render_face_ids
 
 DEFAULT_FOV_DEG = 40.0
-COLOUR_TIE = 0.05  # starts within this IoU of the best are ranked by their colours too
-COLOUR_WEIGHT = 0.5  # IoU per unit of `colour_difference`
+COLOUR_TIE = 0.05  # starts within this IoU of the best may take its place by their colours
+COLOUR_MARGIN = 0.05  # of `colour_difference`, by which such a start's colours must be nearer frame 0's
 FOV_RANGE_DEG = (1.0, 170.0)  # the fields of view a camera file or `--fov` may give
 MIN_IOU = 0.6
 
@@ -297,10 +298,12 @@ def estimate_camera(verts_Vx3: np.ndarray, faces_Fx3: np.ndarray, mask_HxW: np.n
     small_frame = cv2.resize(np.asarray(frame_HxWx3, np.uint8), (small_hw[1], small_hw[0]),
                              interpolation=cv2.INTER_AREA)
 
-    def with_colour(start) -> float:
-      c = FitCamera(start[1], fov_y_deg, small_hw[1], small_hw[0])
-      return start[0] - COLOUR_WEIGHT * colour_difference(appearance, c, small_frame, small)
-    best_iou, best_view = max((s for s in starts if s[0] >= best_iou - COLOUR_TIE), key=with_colour)
+    tied = [s for s in starts if s[0] >= best_iou - COLOUR_TIE]
+    apart = [colour_difference(appearance, FitCamera(view, fov_y_deg, small_hw[1], small_hw[0]), small_frame, small)
+             for _, view in tied]
+    nearest = int(np.argmin(apart))
+    if apart[nearest] < apart[0] - COLOUR_MARGIN:
+      best_iou, best_view = tied[nearest]
   # Local search: small rotations about the eye axes, then offsets re-placed from the mask.
   step_deg = 0.5 * max((az_hi - az_lo) / max(num_azimuths, 1), 5.0)
   for _ in range(refine_rounds):
