@@ -103,11 +103,22 @@ def _point_d2(queries_Qx2, points_xPx2, valid_xP) -> jax.Array:
   return d2 if valid_xP is None else jnp.where(valid_xP, d2, jnp.inf)
 
 
+def _smallest(d2_QxP: jax.Array, count: int) -> jax.Array:
+  """(Q, count) int32: each row's `count` smallest entries' columns, smallest first."""
+  return jax.lax.top_k(-d2_QxP, count)[1].astype(jnp.int32)
+
+
+def _first_nearest(d2_QxN: jax.Array, near_QxN: jax.Array | None) -> jax.Array:
+  """(Q,) each row's nearest: the column of its least entry, or with `near` (the columns `d2` was measured at),
+  that column of `near`."""
+  index = first_argmin(d2_QxN)
+  return index if near_QxN is None else jnp.take_along_axis(near_QxN, index[:, None], axis=1)[:, 0]
+
+
 def nearest_points(queries_Qx2: jax.Array, points_Px2: jax.Array, valid_P: jax.Array, count: int) -> jax.Array:
   """(Q, count) int32: the indices of the `count` valid points nearest each query, nearest first (then invalid
   ones, where fewer are valid): `nearest_distance`'s `near`."""
-  _, index = jax.lax.top_k(-_point_d2(queries_Qx2, points_Px2, valid_P), count)
-  return index.astype(jnp.int32)
+  return _smallest(_point_d2(queries_Qx2, points_Px2, valid_P), count)
 
 
 def nearest_distance(queries_Qx2: jax.Array, points_Px2: jax.Array, valid_P: jax.Array | None = None,
@@ -119,11 +130,10 @@ def nearest_distance(queries_Qx2: jax.Array, points_Px2: jax.Array, valid_P: jax
   the same value and gradient as the minimum over all pairs (away from ties), without differentiating through
   the Q x P matrix."""
   if near_QxN is None:
-    index = first_argmin(_point_d2(queries_Qx2, points_Px2, valid_P))
+    d2 = _point_d2(queries_Qx2, points_Px2, valid_P)
   else:
-    index = jnp.take_along_axis(near_QxN, first_argmin(_point_d2(
-        queries_Qx2, points_Px2[near_QxN], None if valid_P is None else valid_P[near_QxN]))[:, None], axis=1)[:, 0]
-  nearest = jnp.take(points_Px2, index, axis=0)
+    d2 = _point_d2(queries_Qx2, points_Px2[near_QxN], None if valid_P is None else valid_P[near_QxN])
+  nearest = jnp.take(points_Px2, _first_nearest(d2, near_QxN), axis=0)
   return jnp.sqrt(jnp.sum(jnp.square(queries_Qx2 - nearest), axis=-1) + 1e-6)
 
 
@@ -150,8 +160,7 @@ def nearest_segments(queries_Qx2: jax.Array, start_Px2: jax.Array, end_Px2: jax.
                      count: int) -> jax.Array:
   """(Q, count) int32: the indices of the `count` valid segments nearest each query, nearest first (then invalid
   ones, where fewer are valid): `nearest_segment_distance`'s `near`."""
-  _, index = jax.lax.top_k(-_segment_d2(queries_Qx2, start_Px2, end_Px2, valid_P), count)
-  return index.astype(jnp.int32)
+  return _smallest(_segment_d2(queries_Qx2, start_Px2, end_Px2, valid_P), count)
 
 
 def nearest_segment_distance(queries_Qx2: jax.Array, start_Px2: jax.Array, end_Px2: jax.Array,
@@ -162,13 +171,13 @@ def nearest_segment_distance(queries_Qx2: jax.Array, start_Px2: jax.Array, end_P
   with `near`, each query's own N segments of them), then the distance to its closest point is computed exactly
   (gradient to the query and both ends). With no valid segment (among a query's `near`) the distance is 0."""
   if near_QxN is None:
-    index = first_argmin(_segment_d2(queries_Qx2, start_Px2, end_Px2, valid_P))
+    d2 = _segment_d2(queries_Qx2, start_Px2, end_Px2, valid_P)
     any_valid = jnp.any(valid_P)
   else:
     valid_QxN = valid_P[near_QxN]
-    index = jnp.take_along_axis(near_QxN, first_argmin(_segment_d2(
-        queries_Qx2, start_Px2[near_QxN], end_Px2[near_QxN], valid_QxN))[:, None], axis=1)[:, 0]
+    d2 = _segment_d2(queries_Qx2, start_Px2[near_QxN], end_Px2[near_QxN], valid_QxN)
     any_valid = jnp.any(valid_QxN, axis=1)
+  index = _first_nearest(d2, near_QxN)
 
   def closest(q_x2, a_x2, b_x2):
     ab = b_x2 - a_x2

@@ -341,13 +341,16 @@ def test_the_camera_search_tells_a_symmetric_silhouette_s_views_apart_by_the_mes
   alone, iou_alone = fit_camera.estimate_camera(verts, faces, mask)
   assert iou_alone > 0.9 and _angle_deg(alone.view_4x4[:3, :3], view.view_4x4[:3, :3]) > 60.0
   assert fit_camera.colour_difference(appearance, alone, frame, mask) > 0.3
-  # A texture at uvs is read as the renderer reads it: the same colours as texels of a 6 x 1 image.
-  texture = np.stack([c[::4] for c in np.split(colours, 6)])[:, 0][None]
-  uv = np.repeat((np.arange(6) + 0.5) / 6.0, 4)[:, None] * np.array([1.0, 0.0]) + np.array([0.0, 0.5])
+  # The surface's colours, from the vertex colours and from a texture at uvs (the faces' colours as texels of a
+  # 6 x 1 image, each face's uvs at its texel's centre): each face's own colour, at any barycentrics.
+  texture = colours[::4][None]
+  uv = np.stack([np.repeat((np.arange(6) + 0.5) / 6.0, 4), np.full(24, 0.5)], axis=-1)
   textured = fit_camera.Appearance.of(verts, faces, uv=uv, texture=texture)
   face_ids = np.arange(len(faces))
-  np.testing.assert_allclose(textured.colours(face_ids, np.full((len(faces), 3), 1 / 3)),
-                             appearance.colours(face_ids, np.full((len(faces), 3), 1 / 3)), atol=1e-12)
+  bary = np.random.default_rng(0).dirichlet(np.ones(3), len(faces))
+  own = colours[faces[:, 0]] / 255.0
+  for surface in (appearance, textured):
+    np.testing.assert_allclose(surface.colours(face_ids, bary), own, atol=1e-12)
   assert fit_camera.Appearance.of(verts, faces) is None and fit_camera.Appearance.of(verts, faces, texture=texture) \
       is None
 
